@@ -1,0 +1,78 @@
+# Every target sets up the environment first when it is missing (see `setup`).
+# Variables: CLASS=chair|table, SIZE=small|paper, SHARD=i/N, ARGS="extra flags".
+SHELL := /bin/bash
+VENV ?= .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.setup-stamp
+CLASS ?= chair
+SIZE ?= small
+SHARD ?= 0/1
+CACHE ?= cache
+ARGS ?=
+DEB_PACKAGES := libosmesa6 libgl1 libegl1 libxrender1 libxi6 libxkbcommon0 libsm6 libxxf86vm1 libxfixes3 libusb-1.0-0
+export PYOPENGL_PLATFORM ?= osmesa
+export OPENCV_IO_ENABLE_OPENEXR := 1
+
+.PHONY: help setup lock test demo objects dataset recording train export-jetson bench launch clean
+
+help:
+	@grep -E '^## ' Makefile | sed 's/^## //'
+
+## setup          build .venv from the pinned lock (quick when nothing changed)
+setup: $(STAMP)
+
+$(STAMP): requirements/lock.txt pyproject.toml
+	@missing=$$(for p in $(DEB_PACKAGES); do dpkg -s $$p >/dev/null 2>&1 || echo $$p; done); \
+	if [ -n "$$missing" ]; then \
+	  echo "installing Debian packages: $$missing"; \
+	  if [ "$$(id -u)" = 0 ]; then apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing; \
+	  else sudo apt-get update -qq && sudo DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing; fi; \
+	fi
+	test -x $(PY) || python3.11 -m venv $(VENV) || python3 -m venv $(VENV)
+	$(PY) -m pip install -q --no-deps -r requirements/lock.txt
+	$(PY) -m pip install -q --no-deps --no-build-isolation -e .
+	touch $(STAMP)
+
+## lock           re-resolve and rewrite requirements/lock.txt from pyproject.toml
+lock: $(STAMP)
+	$(PY) -m pip install -q -e '.[dev]' && $(PY) -m pip freeze --all --exclude-editable | grep -v "^pip==" | \
+	  (echo "# Pinned lock of the full environment (Python 3.11, x86_64), installed with --no-deps."; cat) > requirements/lock.txt
+
+## test           the test suite (what CI runs)
+test: $(STAMP)
+	$(PY) -m pytest -q $(ARGS)
+
+## demo           the main job on a small built-in default
+demo: $(STAMP)
+	$(PY) -m runtime.demo $(ARGS)
+
+## objects        regenerate the committed object catalogue in assets/objects/
+objects: $(STAMP)
+	$(PY) -m scenegen.library generate --out assets/objects $(ARGS)
+
+## dataset        render a keypoint dataset: make dataset CLASS=chair SIZE=small|paper SHARD=i/N
+dataset: $(STAMP)
+	$(PY) -m scenegen.dataset render --class $(CLASS) --size $(SIZE) --shard $(SHARD) --out $(CACHE)/datasets/$(CLASS) $(ARGS)
+
+## recording      render a multi-camera RGB-D recording in the BEHAVE layout
+recording: $(STAMP)
+	$(PY) -m scenegen.recording --out $(CACHE)/recordings $(ARGS)
+
+## train          train a keypoint network: make train CLASS=chair
+train: $(STAMP)
+	$(PY) -m training.train --config configs/train.yaml --set data.cls=$(CLASS) $(ARGS)
+
+## export-jetson  export ONNX FP32/FP16/INT8 models and the zoo folder
+export-jetson: $(STAMP)
+	$(PY) -m export.zoo $(ARGS)
+
+## bench          run every benchmark and record the figures in docs/benchmarks.md
+bench: $(STAMP)
+	$(PY) -m runtime.bench $(ARGS)
+
+## launch         run the runtime against a recording: make launch ARGS="--source ... --object ..."
+launch: $(STAMP)
+	$(VENV)/bin/runtime launch $(ARGS)
+
+clean:
+	rm -rf $(VENV)
