@@ -82,18 +82,19 @@ class ClassSchema:
         return perm
 
     def yaw_permutation(self, quarter_turns: int) -> np.ndarray:
-        """Relabelling after rotating the object by `quarter_turns` x 90 degrees about up.
+        """Where keypoints go when the object turns by `quarter_turns` x 90 degrees about up.
 
-        Returns `perm` with `new_label[i] = old_label[perm[i]]`: the point that is now
-        front-left was the point at quadrant `(i + quarter_turns) % 4` before. Both
-        classes keep their keypoints in groups of four quadrants (tables: top, legs;
-        chairs: the seat only; the backrest pair has no 90 degree equivalent).
+        Returns `perm`: the rotation (counter-clockwise seen from above, right-hand rule about
+        +z) carries keypoint i onto the rest position of keypoint perm[i]. So for the
+        equivalent pose T @ S, label i sits where label perm[i] sits under T. Both classes keep
+        their keypoints in groups of four quadrants in clockwise order seen from above (tables:
+        top, legs; chairs: the seat; the backrest pair has no 90 degree equivalent).
         """
         k = self.num_keypoints
         perm = np.arange(k)
         for start in range(0, k - k % 4, 4):
             for i in range(4):
-                perm[start + i] = start + (i + quarter_turns) % 4
+                perm[start + i] = start + (i - quarter_turns) % 4
         return perm
 
     def coco_category(self) -> dict:
