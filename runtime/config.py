@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import os
 from pathlib import Path
 
 import yaml
@@ -13,6 +14,8 @@ from runtime.fileio import atomic_write_text
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 CONFIG_DIR = REPO_ROOT / "configs"
+# The contracts and fixtures shared beside the project (`../shared`); overridable for other layouts.
+SHARED_DIR = Path(os.environ.get("EDGEMAP_SHARED", REPO_ROOT.parent / "shared"))
 
 
 class ConfigError(ValueError):

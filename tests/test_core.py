@@ -4,12 +4,12 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from runtime import geometry
-from runtime.config import ConfigError, apply_overrides, load_config, save_config
+from runtime.config import SHARED_DIR, ConfigError, apply_overrides, load_config, save_config
 from runtime.messages import MessageError, ObjectMessage, SegmentMessage, object_id
 from runtime.objects import load_object
 from runtime.schema import class_schema
 
-FIXTURE_OBJECT = "../shared/fixtures/behave_sample/object/samplechair"
+FIXTURE_OBJECT = SHARED_DIR / "fixtures/behave_sample/object/samplechair"
 
 
 def test_flip_permutation_is_derived_from_pairs_and_is_an_involution():
