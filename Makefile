@@ -48,7 +48,7 @@ demo: $(STAMP)
 
 ## objects        regenerate the committed object catalogue in assets/objects/
 objects: $(STAMP)
-	$(PY) -m scenegen.library generate --out assets/objects $(ARGS)
+	$(PY) -m scenegen.library catalogue --out assets/objects $(ARGS)
 
 ## dataset        render a keypoint dataset: make dataset CLASS=chair SIZE=small|paper SHARD=i/N
 dataset: $(STAMP)

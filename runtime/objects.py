@@ -57,7 +57,10 @@ class ObjectModel:
         """The mesh as one trimesh.Trimesh (scenes are concatenated)."""
         import trimesh
 
-        loaded = trimesh.load(self.mesh_path, force="mesh", process=False)
+        try:
+            loaded = trimesh.load(self.mesh_path, force="mesh", process=False)
+        except (ValueError, OSError, KeyError) as e:
+            raise ObjectModelError(self.json_path, "mesh", f"{self.mesh_path} cannot be loaded ({e})") from None
         if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
             raise ObjectModelError(self.json_path, "mesh", f"{self.mesh_path} holds no triangles")
         return loaded
@@ -182,6 +185,8 @@ def _parse(path: Path, data: dict) -> ObjectModel:
     symmetry = data.get("symmetry", "none")
     if symmetry not in SYMMETRIES:
         raise ObjectModelError(path, "symmetry", f"{symmetry!r} is not one of {SYMMETRIES}")
+    if cls == "chair" and symmetry != "none":
+        raise ObjectModelError(path, "symmetry", f"a chair has no rotational symmetry, got {symmetry!r}")
     source = data.get("source", "")
     known = {"name", "class", "mesh", "up", "keypoints", "symmetry", "source"}
     extra = {key: v for key, v in data.items() if key not in known}
@@ -218,12 +223,31 @@ def validate_geometry(model: ObjectModel) -> None:
             raise ObjectModelError(path, "keypoints", "back_top_left must be at +y (left), back_top_right at -y")
         if kc[4:6, 2].min() <= kc[:4, 2].max():
             raise ObjectModelError(path, "keypoints", "backrest top keypoints must lie above the seat")
+    if model.cls == "table":
+        _check_table(path, model.symmetry, kc)
     _, dist, _ = model.mesh.nearest.on_surface(model.keypoints)
     worst = int(np.argmax(dist))
     if dist[worst] > SURFACE_TOLERANCE_M:
         raise ObjectModelError(
             path, "keypoints", f"keypoint {worst} ({names[worst]}) is {dist[worst] * 100:.1f} cm "
             f"from the mesh surface (tolerance {SURFACE_TOLERANCE_M * 100:.0f} cm)")
+
+
+def _check_table(path: Path, symmetry: str, kc: np.ndarray) -> None:
+    """Table rules of the spec: feet on the floor under the top, +x along the longer side."""
+    worst = 4 + int(np.argmax(np.abs(kc[4:8, 2])))
+    if abs(kc[worst, 2]) > SURFACE_TOLERANCE_M:
+        raise ObjectModelError(path, "keypoints", f"leg keypoint {worst} must be the floor end of its leg "
+                               f"(it is {kc[worst, 2]:.3f} m above the floor)")
+    if kc[:4, 2].min() <= kc[4:8, 2].max():
+        raise ObjectModelError(path, "keypoints", "top keypoints 0-3 must lie above the leg keypoints 4-7")
+    length = np.linalg.norm(kc[0] - kc[3])  # front-left to back-left: along x
+    width = np.linalg.norm(kc[0] - kc[1])  # front-left to front-right: along y
+    if length < width - SURFACE_TOLERANCE_M:
+        raise ObjectModelError(path, "keypoints", f"+x must run along the longer side of the top "
+                               f"(x side {length:.3f} m, y side {width:.3f} m)")
+    if symmetry == "yaw4" and abs(length - width) > 0.02:
+        raise ObjectModelError(path, "symmetry", f"yaw4 needs a square top, sides are {length:.3f} and {width:.3f} m")
 
 
 def write_object_json(model: ObjectModel, folder: str | Path | None = None) -> Path:
