@@ -1,0 +1,74 @@
+# Runtime config. The edge sensor node reads `edge:` (runtime/edge.py, EdgeConfig; docs/edge.md).
+# Override any value with --set edge.KEY=VALUE.
+edge:
+  tau_dist: 0.25              # m, eq. 2: max skeleton-to-segment distance for an association
+  mask_erode_px: 1            # px, masks shrink so edge pixels do not pull in background depth
+  mask_fill: true             # fill each mask's outer contour (wire-frame or holed masks)
+  min_depth_m: 0.2            # depth outside [min, max] counts as missing
+  max_depth_m: 8.0
+  floor_margin: 0.02          # m, segment points this close to the floor are dropped
+  voxel_size: 0.015           # m, voxel grid edge for segments
+  outlier_k: 12               # statistical outlier filter: neighbours
+  outlier_std: 2.0            #   and the std factor
+  cluster_radius: 0.05        # m, Euclidean clustering radius
+  cluster_merge_m: 0.25       # m, clusters whose nearest point is this close to the largest join it
+  min_points: 40              # min segment points after the voxel grid
+  floor_threshold: 0.02       # m, RANSAC inlier distance for the floor plane
+  floor_iterations: 200
+  floor_max_angle_deg: 50.0   # floor normal within this angle of the image's up direction
+  floor_stride: 4             # px, depth subsampling for the floor fit
+  floor_refresh_frames: 30    # re-estimate the floor every N frames (static cameras)
+  upright: true               # make PnP poses upright on the floor
+  pnp_min_confidence: 0.3     # keypoints below this heatmap maximum are not used
+  pnp_reproj_px: 8.0          # RANSAC inlier threshold, px
+  pnp_iterations: 300
+  icp_iterations: 30
+  icp_max_dist: 0.15          # m, correspondence distance at the start,
+  icp_max_dist_final: 0.03    #   shrinking to this
+  icp_model_points: 3000      # points sampled on each model surface
+  icp_constrain_floor: true   # ICP only turns about the floor normal and slides on the floor
+  icp_visible_only: true      # match only model points that face the camera
+  segment_yaw_hypotheses: 8   # segment mode: yaw starts around the segment's principal axis
+  segment_fallback: false     # segment mode also where a keypoint model gave no pose
+  max_segment_points: 2000    # points per SegmentMessage
+  send_segments: true
+  seed: 0
+
+# The backend (runtime/backend.py; docs/backend.md). Override with --set backend.KEY=VALUE.
+backend:
+  sync:
+    tolerance_s: 0.05         # s, frames this close (after offset correction) form one frame-set
+    max_lag_s: 1.0            # s, emit a frame-set once stamps this much newer arrived (null: never)
+    timeout_s: 2.0            # s wall time a frame-set waits for missing sensors (null: forever)
+    alive_s: 5.0              # s, a sensor this far behind the newest stamp counts as stopped
+    offsets: {}               # sensor id -> clock offset in s (its stamps minus the common clock)
+    estimate_offsets: false   # estimate offsets online from arrival times (live sensors only)
+  fusion:
+    cluster_distance: 0.5     # m, views of one object model closer than this are one object
+  tracking:
+    tau_track: 0.75           # m, gate between a prediction and an observation
+    velocity_window: 4        # past positions in the moving-average velocity
+    t_lost: 10.0              # s unseen before a track is removed
+    n_min: 2                  # hits a tentative track needs within its first n_window frame-sets
+    n_window: 3
+    confirm_views: 2          # seen by this many cameras at once: confirmed at once
+    position_gain: 1.0        # 1 = take the fused position, less blends with the prediction
+    rotation_gain: 0.8        # slerp fraction towards the fused orientation,
+    rotation_snap_deg: 20.0   #   for turns up to this; larger turns are real, taken as observed
+    unique_objects: true      # each --object folder is one physical object: no gate for it
+    max_speed: 2.0            # m/s cap on the velocity estimate
+  submap:
+    voxel_size: 0.05          # m, object-frame voxels
+    tau_occ: 3                # points a voxel needs to count as occupied
+  report_coasting: true       # report confirmed tracks while unseen (views 0, predicted pose)
+  idle_exit_s: 30.0           # s without any message before the backend ends
+  viz:
+    ellipsoid_sigma: 2.0
+    show_mesh: true
+    show_submap: true
+  recording:                  # applied by `runtime launch` / `runtime backend --recording`
+    sync:
+      max_lag_s: null         # nodes replay as fast as they run: wait for every sensor,
+      timeout_s: 120.0        #   or give up on a silent one after this long;
+      alive_s: null           #   a sensor far behind the others is slow, not stopped
+    idle_exit_s: 120.0

@@ -1,0 +1,58 @@
+"""Association of keypoint skeletons with point-cloud segments (the paper's eqs. 1 and 2).
+
+Eq. 1: the distance of a skeleton to a segment is the mean, over the skeleton's 3D keypoints
+(the posed model's keypoints in the camera frame), of the distance to the nearest segment
+point. Eq. 2: segments are taken from the largest down; each takes the nearest skeleton not yet
+used if its distance is below tau_dist; skeletons and segments left over are dropped.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+
+@dataclass
+class Association:
+    segment: int  # index into the segment list
+    skeleton: int  # index into the skeleton list
+    distance: float  # eq. 1, metres
+
+
+def skeleton_distance(keypoints_cam: np.ndarray, tree: cKDTree) -> float:
+    """Eq. 1: mean over the (K, 3) keypoints of the distance to the nearest segment point."""
+    d, _ = tree.query(np.asarray(keypoints_cam, float))
+    return float(np.mean(d))
+
+
+def distance_matrix(skeletons: list[np.ndarray], segments: list[np.ndarray]) -> np.ndarray:
+    """(S, K) eq. 1 distances, segments by skeletons (inf where a segment is empty)."""
+    out = np.full((len(segments), len(skeletons)), np.inf)
+    for i, seg in enumerate(segments):
+        if len(seg) == 0:
+            continue
+        tree = cKDTree(seg)
+        for j, skel in enumerate(skeletons):
+            out[i, j] = skeleton_distance(skel, tree)
+    return out
+
+
+def associate(skeletons: list[np.ndarray], segments: list[np.ndarray], tau_dist: float,
+              allowed: np.ndarray | None = None) -> list[Association]:
+    """Eq. 2, greedy from the largest segment. allowed (S, K) bool: pairs that may match at all
+    (e.g. the same class); default all."""
+    dist = distance_matrix(skeletons, segments)
+    if allowed is not None:
+        dist = np.where(allowed, dist, np.inf)
+    used = np.zeros(len(skeletons), bool)
+    out = []
+    for i in sorted(range(len(segments)), key=lambda s: len(segments[s]), reverse=True):
+        row = np.where(used, np.inf, dist[i]) if len(skeletons) else np.empty(0)
+        if row.size == 0:
+            break
+        j = int(np.argmin(row))
+        if row[j] < tau_dist:
+            used[j] = True
+            out.append(Association(i, j, float(row[j])))
+    return out

@@ -1,0 +1,371 @@
+"""The edge sensor node: one RGB-D frame in, 84-byte object messages out.
+
+Stages (docs/edge.md): detection and instance masks -> depth segments (back-projection,
+floor removal, voxel grid, outlier filter, Euclidean clustering) -> 2D keypoints (ONNX model,
+or the recording's ground truth) -> PnP pose, made upright on the floor -> association of
+skeletons with segments (paper eqs. 1, 2) -> ICP refinement -> ObjectMessage in the camera frame.
+
+Pose modes, written to Detection3D.debug["mode"] and to the message confidence:
+- "keypoints": a keypoint network; confidence = mean heatmap maximum of the PnP inliers.
+- "gt_keypoints": the recording's ground-truth 2D keypoints; confidence = 1.0.
+- "segment": no keypoints for the class; pose from the segment alone (centroid on the floor,
+  yaw hypotheses from PCA, ICP each); confidence = ICP fitness, capped at 0.5 so a backend can
+  tell this mode from the others by confidence alone.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from runtime import association, geometry, icp, pointcloud, pose
+from runtime.config import ConfigError
+from runtime.keypoints import KeypointModel
+from runtime.messages import ObjectMessage, SegmentMessage, object_id
+from runtime.objects import ObjectModel
+from runtime.schema import CATEGORY_IDS
+from runtime.segmentation import Detection2D, Detector
+from runtime.sources import Frame
+
+SEGMENT_MODE_MAX_CONFIDENCE = 0.5
+
+
+@dataclass
+class EdgeConfig:
+    """The `edge:` section of configs/runtime.yaml (metres, pixels, counts)."""
+
+    tau_dist: float = 0.25  # eq. 2 threshold on the skeleton-to-segment distance
+    mask_erode_px: int = 1  # shrink masks so edge pixels do not pull in background depth
+    mask_fill: bool = True  # fill the outer contour of masks (wire-frame or holed masks)
+    min_depth_m: float = 0.2
+    max_depth_m: float = 8.0
+    floor_margin: float = 0.02  # drop segment points this close to the floor
+    voxel_size: float = 0.015
+    outlier_k: int = 12
+    outlier_std: float = 2.0
+    cluster_radius: float = 0.05
+    cluster_merge_m: float = 0.25  # clusters this close (nearest points) to the largest join it
+    min_points: int = 40  # segment points after the voxel grid
+    floor_threshold: float = 0.02
+    floor_iterations: int = 200
+    floor_max_angle_deg: float = 50.0
+    floor_stride: int = 4
+    floor_refresh_frames: int = 30  # re-estimate the floor every N frames (cameras are static)
+    upright: bool = True
+    pnp_min_confidence: float = 0.3
+    pnp_reproj_px: float = 8.0
+    pnp_iterations: int = 300
+    icp_iterations: int = 30
+    icp_max_dist: float = 0.15
+    icp_max_dist_final: float = 0.03
+    icp_model_points: int = 3000
+    icp_constrain_floor: bool = True
+    icp_visible_only: bool = True
+    segment_yaw_hypotheses: int = 8
+    segment_fallback: bool = False  # segment mode also when a keypoint model found no pose
+    max_segment_points: int = 2000  # points sent in a SegmentMessage
+    send_segments: bool = True
+    seed: int = 0
+
+    @classmethod
+    def from_dict(cls, cfg: dict | None) -> "EdgeConfig":
+        """From the whole runtime config (its `edge:` section) or the section itself."""
+        cfg = dict(cfg or {})
+        section = cfg.get("edge", cfg)
+        if not isinstance(section, dict):
+            raise ConfigError("runtime config: section 'edge' must be a mapping")
+        known = {f.name: f for f in dataclasses.fields(cls)}
+        unknown = sorted(set(section) - set(known))
+        if unknown:
+            raise ConfigError(f"runtime config: section 'edge' has unknown keys {unknown}; known: {sorted(known)}")
+        values = {}
+        for key, v in section.items():
+            kind = type(known[key].default)
+            if kind is bool and not isinstance(v, bool) or kind is not bool and not isinstance(v, (int, float)):
+                raise ConfigError(f"runtime config: field 'edge.{key}' must be {kind.__name__}, got {v!r}")
+            values[key] = kind(v)
+        return cls(**values)
+
+
+@dataclass
+class Detection3D:
+    message: ObjectMessage
+    points: np.ndarray  # (N, 3) segment points, camera frame
+    model: ObjectModel
+    T_cam_object: np.ndarray  # (4, 4) final pose, mesh -> camera
+    debug: dict = field(default_factory=dict)  # mode, pnp/icp poses, keypoints, fit figures
+
+
+@dataclass
+class _Candidate:
+    """One detection on its way through the stages."""
+
+    index: int
+    det: Detection2D
+    points: np.ndarray
+    mode: str = "segment"
+    pnp: pose.PnPResult | None = None
+    keypoints: np.ndarray | None = None  # (K, 2)
+    confidences: np.ndarray | None = None  # (K,)
+    T_init: np.ndarray | None = None
+
+
+class EdgeNode:
+    def __init__(self, config: dict | EdgeConfig | None, objects: list[ObjectModel],
+                 keypoint_models: dict[str, str | Path | KeypointModel] | None, detector: Detector):
+        self.cfg = config if isinstance(config, EdgeConfig) else EdgeConfig.from_dict(config)
+        self.objects = list(objects)
+        self.by_class: dict[str, list[ObjectModel]] = {}
+        for m in self.objects:
+            self.by_class.setdefault(m.cls, []).append(m)
+        self.keypoint_models = {c: (m if isinstance(m, KeypointModel) else KeypointModel(m))
+                                for c, m in (keypoint_models or {}).items()}
+        self.detector = detector
+        self.rng = np.random.default_rng(self.cfg.seed)
+        self._clouds: dict[str, icp.ModelCloud] = {}
+        self._floor: np.ndarray | None = None  # camera frame, cached (static cameras)
+        self._floor_age = 0
+
+    # ------------------------------------------------------------------ main entry
+
+    def process(self, frame: Frame) -> list[Detection3D]:
+        """All objects of one frame; an empty list for a frame without depth or objects."""
+        depth = np.where((frame.depth_m >= self.cfg.min_depth_m) & (frame.depth_m <= self.cfg.max_depth_m),
+                         frame.depth_m, 0).astype(np.float32)
+        if not np.any(depth > 0):
+            return []
+        frame = dataclasses.replace(frame, depth_m=depth)
+        dets = [d for d in self.detector.detect(frame) if d.cls in self.by_class]
+        if not dets:
+            return []
+        plane = self.floor_plane(frame, dets)
+        cands = [c for c in (self._segment(i, d, frame, plane) for i, d in enumerate(dets)) if c is not None]
+        self._keypoints(cands, frame, plane)
+        out = []
+        for cand, dist in self._associate(cands):
+            det3 = self._refine(cand, dist, frame, plane)
+            if det3 is not None:
+                out.append(det3)
+        return out
+
+    def encode(self, detections: list[Detection3D]) -> list[tuple[bytes, bytes | None]]:
+        """(ObjectMessage bytes, SegmentMessage bytes or None) per detection."""
+        out = []
+        for d in detections:
+            seg = None
+            if self.cfg.send_segments:
+                step = max(1, int(np.ceil(len(d.points) / self.cfg.max_segment_points)))
+                m = d.message
+                seg = SegmentMessage(m.sensor_id, m.seq, m.stamp, m.detection, d.points[::step]).encode()
+            out.append((d.message.encode(), seg))
+        return out
+
+    # ------------------------------------------------------------------ stages
+
+    def floor_plane(self, frame: Frame, dets: list[Detection2D]) -> np.ndarray | None:
+        """(4,) floor plane in the camera frame: from the recording's calibration when it has
+        one, else RANSAC on the depth (objects and people masked out), cached for
+        floor_refresh_frames frames."""
+        if frame.floor_world is not None:
+            return pointcloud.transform_plane(frame.T_cam_world, frame.floor_world)
+        if self._floor is not None and self._floor_age < self.cfg.floor_refresh_frames:
+            self._floor_age += 1
+            return self._floor
+        exclude = np.zeros(frame.depth_m.shape, bool)
+        for d in dets:
+            exclude |= cv2.dilate(self._fill(d.mask).astype(np.uint8), np.ones((9, 9), np.uint8)) > 0
+        if frame.person_mask is not None:
+            exclude |= frame.person_mask
+        c = self.cfg
+        plane = pointcloud.floor_from_depth(frame.depth_m, frame.K, self.rng, exclude, frame.pointcloud_table,
+                                            c.floor_stride, c.floor_threshold, c.floor_iterations,
+                                            c.floor_max_angle_deg)
+        if plane is not None:
+            self._floor, self._floor_age = plane, 0
+        return plane if plane is not None else self._floor
+
+    def _fill(self, mask: np.ndarray) -> np.ndarray:
+        if not self.cfg.mask_fill:
+            return mask
+        contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        filled = np.zeros(mask.shape, np.uint8)
+        cv2.drawContours(filled, contours, -1, 1, thickness=cv2.FILLED)
+        return filled > 0
+
+    def segment_points(self, mask: np.ndarray, frame: Frame, plane: np.ndarray | None) -> np.ndarray:
+        """(N, 3) camera-frame points of one instance mask, cleaned; empty if too few."""
+        c = self.cfg
+        m = self._fill(mask)
+        if frame.person_mask is not None:
+            m &= ~frame.person_mask
+        if c.mask_erode_px > 0:
+            k = 2 * c.mask_erode_px + 1
+            m = cv2.erode(m.astype(np.uint8), np.ones((k, k), np.uint8)) > 0
+        pts = pointcloud.depth_points(frame.depth_m, m, frame.K, frame.pointcloud_table)
+        if plane is not None and len(pts):
+            pts = pts[pointcloud.plane_distance(plane, pts) > c.floor_margin]
+        pts = pointcloud.voxel_downsample(pts, c.voxel_size)
+        pts = pointcloud.statistical_outlier_filter(pts, c.outlier_k, c.outlier_std)
+        clusters = pointcloud.euclidean_clusters(pts, c.cluster_radius, c.min_points)
+        if not clusters:
+            return np.zeros((0, 3))
+        # The largest cluster is the object; other big clusters close to it are parts split off
+        # by occlusion (a person's arm across a chair), far ones are background seen through.
+        keep = [clusters[0]]
+        tree = cKDTree(pts[clusters[0]])
+        for cl in clusters[1:]:
+            if tree.query(pts[cl])[0].min() < c.cluster_merge_m:
+                keep.append(cl)
+        return pts[np.concatenate(keep)]
+
+    def _segment(self, i: int, det: Detection2D, frame: Frame, plane) -> _Candidate | None:
+        pts = self.segment_points(det.mask, frame, plane)
+        if len(pts) < self.cfg.min_points:
+            return None
+        return _Candidate(i, det, pts)
+
+    def _models_for(self, det: Detection2D) -> list[ObjectModel]:
+        models = self.by_class.get(det.cls, [])
+        named = [m for m in models if det.object_name and m.name == det.object_name]
+        return named or models
+
+    def _keypoints(self, cands: list[_Candidate], frame: Frame, plane) -> None:
+        """2D keypoints and PnP poses for the candidates whose class has a source of keypoints."""
+        c = self.cfg
+        for cls, model in self.keypoint_models.items():
+            group = [k for k in cands if k.det.cls == cls]
+            if group:
+                uv, conf = model.predict(frame.color, np.stack([k.det.box for k in group]))
+                for k, u, cf in zip(group, uv, conf):
+                    k.mode, k.keypoints, k.confidences = "keypoints", u, cf
+        for k in cands:
+            if k.mode == "segment" and k.det.keypoints_2d is not None and k.det.cls not in self.keypoint_models:
+                kp = np.asarray(k.det.keypoints_2d, float)
+                k.mode, k.keypoints, k.confidences = "gt_keypoints", kp[:, :2], (kp[:, 2] > 0).astype(float)
+            if k.keypoints is None:
+                continue
+            k.pnp = pose.pnp_best_model(k.keypoints, k.confidences, self._models_for(k.det), frame.K, frame.dist,
+                                        min_confidence=c.pnp_min_confidence, reproj_px=c.pnp_reproj_px,
+                                        iterations=c.pnp_iterations)
+            if k.pnp is not None:
+                T = k.pnp.T_cam_object
+                k.T_init = pose.make_upright(k.pnp.model, T, plane) if (plane is not None and c.upright) else T
+
+    def _associate(self, cands: list[_Candidate]) -> list[tuple[_Candidate, float]]:
+        """Eq. 2 for candidates with a keypoint pose; segment-mode candidates pass through."""
+        with_pose = [k for k in cands if k.T_init is not None]
+        skeletons = [geometry.transform_points(k.T_init, k.pnp.model.keypoints) for k in with_pose]
+        segments = [k.points for k in with_pose]
+        allowed = np.array([[a.det.cls == b.det.cls for b in with_pose] for a in with_pose], bool)
+        allowed = allowed.reshape(len(with_pose), len(with_pose))
+        out = []
+        for a in association.associate(skeletons, segments, self.cfg.tau_dist, allowed):
+            seg, skel = with_pose[a.segment], with_pose[a.skeleton]
+            # The segment carries the points; the skeleton carries the pose and keypoints.
+            merged = dataclasses.replace(skel, points=seg.points, index=seg.index, det=seg.det)
+            out.append((merged, a.distance))
+        for k in cands:
+            if k.keypoints is None or (k.pnp is None and self.cfg.segment_fallback):
+                k.mode = "segment"
+                out.append((k, np.nan))
+        return sorted(out, key=lambda x: x[0].index)
+
+    def _cloud(self, model: ObjectModel) -> icp.ModelCloud:
+        if model.name not in self._clouds:
+            self._clouds[model.name] = icp.sample_model(model, self.cfg.icp_model_points, self.rng)
+        return self._clouds[model.name]
+
+    def _icp(self, model, points, T0, T_cam_floor) -> icp.IcpResult:
+        c = self.cfg
+        return icp.icp(self._cloud(model), points, T0, c.icp_iterations, c.icp_max_dist, c.icp_max_dist_final,
+                       T_cam_floor, c.icp_visible_only)
+
+    def _segment_pose(self, cand: _Candidate, plane, frame: Frame) -> tuple[ObjectModel, icp.IcpResult] | None:
+        """Pose from the segment alone: footprint under the segment centroid, yaw hypotheses
+        from the principal axis of the segment seen from above, ICP each, lowest cost wins."""
+        if plane is None:
+            return None
+        T_cam_floor = pose.floor_frame(plane)
+        flat = geometry.transform_points(geometry.invert_T(T_cam_floor), cand.points)[:, :2]
+        centre = flat.mean(0)
+        evals, evecs = np.linalg.eigh(np.cov((flat - centre).T))
+        major = np.arctan2(evecs[1, -1], evecs[0, -1])
+        # One-sided depth sees the near side: the object's centre lies beyond the centroid.
+        away = centre / max(np.linalg.norm(centre), 1e-9)
+        n = max(1, self.cfg.segment_yaw_hypotheses)
+        best = None
+        for model in self._models_for(cand.det):
+            ext = np.ptp(model.keypoints_canonical[:, :2], axis=0)
+            start = centre + away * 0.25 * float(np.min(ext))
+            for yaw in major + 2 * np.pi * np.arange(n) / n:
+                T0 = pose.pose_on_floor(model, T_cam_floor, yaw, start)
+                best = self._better(best, model, self._icp(model, cand.points, T0, T_cam_floor), frame)
+        # ICP with a yaw right can still stop a leg's width off: try the winner shifted along
+        # the floor by a third of the object's footprint in four directions.
+        model, r = best
+        yaw, xy = pose.floor_coordinates(model, T_cam_floor, r.T_cam_object)
+        step = float(np.min(np.ptp(model.keypoints_canonical[:, :2], axis=0))) / 3
+        for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+            shift = pose.yaw_rotation(yaw)[:2, :2] @ np.array([dx, dy]) * step
+            T0 = pose.pose_on_floor(model, T_cam_floor, yaw, xy + shift)
+            best = self._better(best, model, self._icp(model, cand.points, T0, T_cam_floor), frame)
+        return best
+
+    def _better(self, best, model, r: icp.IcpResult, frame: Frame):
+        r.cost = self._view_cost(model, r, frame)
+        return (model, r) if best is None or r.cost < best[1].cost else best
+
+    def _view_cost(self, model: ObjectModel, r: icp.IcpResult, frame: Frame) -> float:
+        """Hypothesis score (lower is better): mean truncated segment-to-model distance plus
+        a free-space term, the fraction of visible model points where the camera sees
+        farther than the model surface (it looks through where the object would be), times
+        icp_max_dist. Model points behind nearer surfaces (occluders) are not counted."""
+        c = self.cfg
+        P = icp.visible_points(self._cloud(model), r.T_cam_object)
+        P = P[P[:, 2] > 0.05]
+        uv = np.round(P[:, :2] / P[:, 2:3] * [frame.K[0, 0], frame.K[1, 1]] + [frame.K[0, 2], frame.K[1, 2]]).astype(int)
+        w, h = frame.size
+        inside = (uv[:, 0] >= 0) & (uv[:, 1] >= 0) & (uv[:, 0] < w) & (uv[:, 1] < h)
+        observed = np.zeros(len(P))
+        observed[inside] = frame.depth_m[uv[inside, 1], uv[inside, 0]]
+        known = observed > 0
+        through = known & (observed > P[:, 2] + c.icp_max_dist_final)
+        violation = through.sum() / max(1, known.sum())
+        return r.cost_segment + c.icp_max_dist * float(violation)
+
+    def _refine(self, cand: _Candidate, dist: float, frame: Frame, plane) -> Detection3D | None:
+        c = self.cfg
+        T_cam_floor = pose.floor_frame(plane) if (plane is not None and c.icp_constrain_floor) else None
+        if cand.mode == "segment":
+            found = self._segment_pose(cand, plane, frame)
+            if found is None:
+                return None
+            model, r = found
+            confidence = min(SEGMENT_MODE_MAX_CONFIDENCE, r.fitness)
+        else:
+            model = cand.pnp.model
+            r = self._icp(model, cand.points, cand.T_init, T_cam_floor)
+            inl = cand.pnp.inliers
+            confidence = float(np.mean(cand.confidences[inl])) if cand.mode == "keypoints" else 1.0
+        T = r.T_cam_object
+        if not np.isfinite(dist):  # segment mode: eq. 1 distance of the final pose's keypoints
+            skel = geometry.transform_points(T, model.keypoints)
+            dist = association.distance_matrix([skel], [cand.points])[0, 0]
+        msg = ObjectMessage(
+            sensor_id=int(frame.sensor_id), seq=int(frame.seq), stamp=float(frame.stamp),
+            class_id=CATEGORY_IDS[model.cls], object_id=object_id(model.name), position=T[:3, 3].copy(),
+            quaternion=Rotation.from_matrix(T[:3, :3]).as_quat(), assoc_distance=float(dist),
+            covariance=pointcloud.covariance(cand.points), confidence=float(np.clip(confidence, 0, 1)),
+            num_points=len(cand.points), detection=cand.index & 0xFF)
+        debug = {"mode": cand.mode, "object": model.name, "detection": cand.index,
+                 "pnp_pose": None if cand.pnp is None else cand.pnp.T_cam_object,
+                 "upright_pose": cand.T_init, "icp_pose": T, "keypoints_2d": cand.keypoints,
+                 "keypoint_confidences": cand.confidences,
+                 "pnp_reprojection_px": None if cand.pnp is None else cand.pnp.reprojection_px,
+                 "icp_fitness": r.fitness, "icp_rmse": r.rmse, "icp_cost": r.cost, "floor_plane": plane}
+        return Detection3D(msg, cand.points, model, T, debug)

@@ -1,0 +1,185 @@
+"""Top-down keypoint inference with ONNX Runtime, described by the model card beside MODEL.onnx.
+
+Card fields read here (shared/spec/interfaces.md, section 2):
+    class, keypoint_names, input_width, input_height, color_order ("RGB" or "BGR"),
+    mean, std: pixel values are scaled to 0-1, then (x - mean) / std (3 numbers each;
+        values above 1 are taken as 0-255 scale and divided by 255),
+    crop: {padding: factor applied to the box after growing it to the aspect ratio,
+           aspect_ratio: w / h (default input_width / input_height)},
+    output: {type: "heatmaps", stride: 4} (heatmaps (N, K, H/stride, W/stride)),
+    precision: fp32 | fp16 | int8.
+Crops and decoding follow the project's codec (training/codec.py), re-written here in numpy so
+the runtime needs no torch: a box [x, y, w, h] has its centre at (x + w/2 - 0.5, y + h/2 - 0.5);
+heatmap cell u maps to input pixel (u + 0.5) * stride - 0.5; sub-pixel refinement is DARK.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+PROVIDER_ORDER = ("TensorrtExecutionProvider", "CUDAExecutionProvider", "CPUExecutionProvider")
+
+
+class ModelCardError(ValueError):
+    def __init__(self, path, fieldname, problem):
+        super().__init__(f"{path}: field '{fieldname}': {problem}")
+
+
+@dataclass
+class KeypointCard:
+    cls: str
+    keypoint_names: list[str]
+    input_width: int
+    input_height: int
+    color_order: str
+    mean: np.ndarray  # (3,) 0-1 scale
+    std: np.ndarray  # (3,) 0-1 scale
+    padding: float
+    aspect_ratio: float
+    stride: int
+    precision: str
+
+
+def load_card(path: str | Path) -> KeypointCard:
+    path = Path(path)
+    try:
+        c = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise ModelCardError(path, "-", f"cannot read the model card ({e})") from None
+
+    def need(key, kind, node=c, name=None):
+        v = node.get(key) if isinstance(node, dict) else None
+        if not isinstance(v, kind) or isinstance(v, bool):
+            raise ModelCardError(path, name or key, f"missing or not {kind}")
+        return v
+
+    w, h = need("input_width", int), need("input_height", int)
+    mean = np.asarray(need("mean", list), float)
+    std = np.asarray(need("std", list), float)
+    if mean.shape != (3,) or std.shape != (3,) or np.any(std <= 0):
+        raise ModelCardError(path, "mean/std", "need 3 numbers each, std > 0")
+    if mean.max() > 1.0 or std.max() > 1.0:  # given on the 0-255 scale
+        mean, std = mean / 255.0, std / 255.0
+    crop = c.get("crop", {}) or {}
+    output = c.get("output", {}) or {}
+    if output.get("type", "heatmaps") != "heatmaps":
+        raise ModelCardError(path, "output.type", f"{output.get('type')!r}: only 'heatmaps' is supported")
+    order = c.get("color_order", "RGB")
+    if order not in ("RGB", "BGR"):
+        raise ModelCardError(path, "color_order", f"{order!r} is not RGB or BGR")
+    names = need("keypoint_names", list)
+    return KeypointCard(need("class", str), names, w, h, order, mean, std,
+                        float(crop.get("padding", 1.25)), float(crop.get("aspect_ratio", w / h)),
+                        int(output.get("stride", 4)), str(c.get("precision", "fp32")))
+
+
+def box_center_size(box: np.ndarray, card: KeypointCard) -> tuple[np.ndarray, np.ndarray]:
+    """COCO box [x, y, w, h] -> centre (2,), crop size (2,) at the card's aspect ratio and padding."""
+    x, y, w, h = (float(v) for v in box)
+    center = np.array([x + w / 2 - 0.5, y + h / 2 - 0.5])
+    w, h = max(w, 1.0), max(h, 1.0)
+    if w / h > card.aspect_ratio:
+        h = w / card.aspect_ratio
+    else:
+        w = h * card.aspect_ratio
+    return center, np.array([w, h]) * card.padding
+
+
+def crop_affine(center: np.ndarray, size: np.ndarray, out_w: int, out_h: int) -> np.ndarray:
+    """(2, 3) affine from image pixels to crop pixels."""
+    s = out_w / size[0]
+    out_center = np.array([(out_w - 1) / 2, (out_h - 1) / 2])
+    return np.array([[s, 0, out_center[0] - s * center[0]], [0, s, out_center[1] - s * center[1]]])
+
+
+def dark_decode(heatmaps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(N, K, h, w) heatmaps -> (N, K, 2) heatmap coordinates and (N, K) maxima.
+
+    Argmax, then DARK's Newton step on the log-heatmap (kept only where the Hessian is
+    negative definite, clipped to one cell)."""
+    hm = np.asarray(heatmaps, np.float32)
+    n, k, h, w = hm.shape
+    flat = hm.reshape(n, k, -1)
+    idx = flat.argmax(-1)
+    conf = np.take_along_axis(flat, idx[..., None], -1)[..., 0]
+    py, px = idx // w, idx % w
+    logh = np.pad(np.log(np.maximum(hm, 1e-10)).reshape(n * k, h, w), ((0, 0), (1, 1), (1, 1)), mode="edge")
+    b, y, x = np.arange(n * k), py.reshape(-1) + 1, px.reshape(-1) + 1
+
+    def at(dy, dx):
+        return logh[b, y + dy, x + dx]
+
+    dx, dy = 0.5 * (at(0, 1) - at(0, -1)), 0.5 * (at(1, 0) - at(-1, 0))
+    dxx, dyy = at(0, 1) - 2 * at(0, 0) + at(0, -1), at(1, 0) - 2 * at(0, 0) + at(-1, 0)
+    dxy = 0.25 * (at(1, 1) - at(1, -1) - at(-1, 1) + at(-1, -1))
+    det = dxx * dyy - dxy ** 2
+    ok = (det > 1e-12) & (dxx < 0)
+    safe = np.where(ok, det, 1.0)
+    ox = np.where(ok, -(dyy * dx - dxy * dy) / safe, 0.0)
+    oy = np.where(ok, -(dxx * dy - dxy * dx) / safe, 0.0)
+    off = np.clip(np.stack([ox, oy], -1), -1.0, 1.0).reshape(n, k, 2)
+    return np.stack([px, py], -1) + off, conf
+
+
+def pick_providers(available: list[str]) -> list[str]:
+    """TensorRT, then CUDA, then CPU: those of them that this onnxruntime build has."""
+    chosen = [p for p in PROVIDER_ORDER if p in available]
+    return chosen or list(available)
+
+
+class KeypointModel:
+    """An exported keypoint network and its card; `predict(image, boxes)` -> keypoints."""
+
+    def __init__(self, onnx_path: str | Path, card_path: str | Path | None = None, threads: int = 0):
+        import onnxruntime as ort
+
+        self.path = Path(onnx_path)
+        self.card = load_card(card_path or self.path.with_suffix(".json"))
+        opts = ort.SessionOptions()
+        if threads:
+            opts.intra_op_num_threads = threads
+        self.session = ort.InferenceSession(str(self.path), opts, providers=pick_providers(ort.get_available_providers()))
+        inp = self.session.get_inputs()[0]
+        self.input_name = inp.name
+        self.input_dtype = np.float16 if "float16" in inp.type else np.float32
+
+    @property
+    def cls(self) -> str:
+        return self.card.cls
+
+    def crops(self, image_rgb: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(N, 3, H, W) normalised input batch and (N, 2, 3) image -> crop affines."""
+        c = self.card
+        img = image_rgb if c.color_order == "RGB" else image_rgb[..., ::-1]
+        batch = np.empty((len(boxes), 3, c.input_height, c.input_width), np.float32)
+        affines = np.empty((len(boxes), 2, 3))
+        for i, box in enumerate(boxes):
+            center, size = box_center_size(box, c)
+            M = crop_affine(center, size, c.input_width, c.input_height)
+            crop = cv2.warpAffine(img, M, (c.input_width, c.input_height), flags=cv2.INTER_LINEAR,
+                                  borderMode=cv2.BORDER_CONSTANT)
+            x = (crop.astype(np.float32) / 255.0 - c.mean.astype(np.float32)) / c.std.astype(np.float32)
+            batch[i] = x.transpose(2, 0, 1)
+            affines[i] = M
+        return batch, affines
+
+    def predict(self, image_rgb: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """image (H, W, 3) uint8 RGB, boxes (N, 4) COCO [x, y, w, h] -> keypoints (N, K, 2) in
+        image pixels and confidences (N, K) (heatmap maxima)."""
+        boxes = np.asarray(boxes, float).reshape(-1, 4)
+        k = len(self.card.keypoint_names)
+        if len(boxes) == 0:
+            return np.zeros((0, k, 2)), np.zeros((0, k))
+        batch, affines = self.crops(image_rgb, boxes)
+        heatmaps = self.session.run(None, {self.input_name: batch.astype(self.input_dtype)})[0]
+        uv, conf = dark_decode(np.asarray(heatmaps, np.float32))
+        xy_crop = (uv + 0.5) * self.card.stride - 0.5
+        out = np.empty_like(xy_crop)
+        for i, M in enumerate(affines):
+            Minv = cv2.invertAffineTransform(M)
+            out[i] = xy_crop[i] @ Minv[:, :2].T + Minv[:, 2]
+        return out, conf.astype(float)

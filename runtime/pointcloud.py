@@ -1,0 +1,141 @@
+"""Point clouds from depth: back-projection, voxel grid, outlier filter, Euclidean clustering,
+floor plane. All points are (N, 3) float64 metres in the camera frame unless said otherwise.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+from runtime import geometry
+
+
+def depth_points(depth_m: np.ndarray, mask: np.ndarray, K: np.ndarray,
+                 table: np.ndarray | None = None) -> np.ndarray:
+    """Camera-frame points of the masked pixels with depth > 0.
+
+    depth_m (H, W) metres; mask (H, W) bool; table (H, W, 2): BEHAVE's per-pixel ray table
+    (used instead of K when given, since it includes the lens distortion).
+    """
+    sel = mask & (depth_m > 0) & np.isfinite(depth_m)
+    v, u = np.nonzero(sel)
+    z = depth_m[v, u].astype(np.float64)
+    if table is not None:
+        rays = table[v, u].astype(np.float64)
+    else:
+        rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1]], axis=1)
+    return np.column_stack([rays * z[:, None], z])
+
+
+def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
+    """Mean point per occupied voxel of edge `voxel` m (voxel <= 0: unchanged)."""
+    if voxel <= 0 or len(points) == 0:
+        return points
+    keys = np.floor(points / voxel).astype(np.int64)
+    _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    inverse = inverse.reshape(-1)
+    sums = np.zeros((len(counts), 3))
+    np.add.at(sums, inverse, points)
+    return sums / counts[:, None]
+
+
+def statistical_outlier_filter(points: np.ndarray, k: int = 16, std_ratio: float = 2.0) -> np.ndarray:
+    """Drop points whose mean distance to their k nearest neighbours exceeds
+    mean + std_ratio * std over the cloud (PCL's StatisticalOutlierRemoval, on cKDTree)."""
+    if len(points) <= k:
+        return points
+    dist, _ = cKDTree(points).query(points, k=k + 1)
+    mean_d = dist[:, 1:].mean(1)
+    keep = mean_d <= mean_d.mean() + std_ratio * mean_d.std()
+    return points[keep]
+
+
+def euclidean_clusters(points: np.ndarray, radius: float, min_points: int = 1) -> list[np.ndarray]:
+    """Connected components of the radius graph, largest first; each an index array."""
+    if len(points) == 0:
+        return []
+    pairs = cKDTree(points).query_pairs(radius, output_type="ndarray")
+    n = len(points)
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    count, labels = connected_components(graph, directed=False)
+    clusters = [np.flatnonzero(labels == c) for c in range(count)]
+    clusters = [c for c in clusters if len(c) >= min_points]
+    return sorted(clusters, key=len, reverse=True)
+
+
+def covariance(points: np.ndarray) -> np.ndarray:
+    """(3, 3) covariance of (N, 3) points (zeros for fewer than 2)."""
+    if len(points) < 2:
+        return np.zeros((3, 3))
+    return np.cov(points.T)
+
+
+def plane_distance(plane: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Signed distances of (N, 3) points to plane (4,) n . p + d = 0 (positive above)."""
+    return points @ plane[:3] + plane[3]
+
+
+def transform_plane(T_b_a: np.ndarray, plane_a: np.ndarray) -> np.ndarray:
+    """Plane (4,) in frame a -> the same plane in frame b."""
+    n = T_b_a[:3, :3] @ plane_a[:3]
+    point_a = -plane_a[3] * plane_a[:3]
+    point_b = geometry.transform_points(T_b_a, point_a[None])[0]
+    return np.array([*n, -n @ point_b])
+
+
+def fit_plane_ransac(points: np.ndarray, rng: np.random.Generator, threshold: float = 0.02,
+                     iterations: int = 200, up_hint: np.ndarray | None = None,
+                     max_angle_deg: float = 45.0) -> tuple[np.ndarray, np.ndarray] | None:
+    """Largest plane (4,) with inlier mask, or None.
+
+    Written by hand (a few lines of numpy RANSAC: no maintained library in the runtime's
+    dependencies fits a constrained plane). With `up_hint`, only planes whose normal is within
+    `max_angle_deg` of it count (the floor rather than a wall), and the normal is flipped to
+    point along the hint. The winner is refined by least squares on its inliers.
+    """
+    if len(points) < 3:
+        return None
+    hint = None if up_hint is None else np.asarray(up_hint, float) / np.linalg.norm(up_hint)
+    cos_max = np.cos(np.radians(max_angle_deg))
+    idx = rng.integers(0, len(points), size=(iterations, 3))
+    best, best_count = None, 0
+    for a, b, c in idx:
+        n = np.cross(points[b] - points[a], points[c] - points[a])
+        norm = np.linalg.norm(n)
+        if norm < 1e-9:
+            continue
+        n /= norm
+        if hint is not None:
+            if abs(n @ hint) < cos_max:
+                continue
+            n = n if n @ hint > 0 else -n
+        count = int((np.abs(points @ n - n @ points[a]) < threshold).sum())
+        if count > best_count:
+            best, best_count = np.array([*n, -n @ points[a]]), count
+    if best is None:
+        return None
+    inliers = np.abs(plane_distance(best, points)) < threshold
+    centroid = points[inliers].mean(0)
+    _, _, vt = np.linalg.svd(points[inliers] - centroid, full_matrices=False)
+    n = vt[2] if vt[2] @ best[:3] > 0 else -vt[2]
+    plane = np.array([*n, -n @ centroid])
+    return plane, np.abs(plane_distance(plane, points)) < threshold
+
+
+def floor_from_depth(depth_m: np.ndarray, K: np.ndarray, rng: np.random.Generator,
+                     exclude: np.ndarray | None = None, table: np.ndarray | None = None,
+                     stride: int = 4, threshold: float = 0.02, iterations: int = 200,
+                     max_angle_deg: float = 45.0) -> np.ndarray | None:
+    """Floor plane (4,) in the camera frame from one depth image, or None.
+
+    Cameras stand upright, so the floor normal is near the image's up direction (-y in OpenCV
+    axes); `exclude` (H, W) bool masks objects and people out.
+    """
+    mask = np.zeros(depth_m.shape, bool)
+    mask[::stride, ::stride] = True
+    if exclude is not None:
+        mask &= ~exclude
+    pts = depth_points(depth_m, mask, K, table)
+    found = fit_plane_ransac(pts, rng, threshold, iterations, np.array([0.0, -1.0, 0.0]), max_angle_deg)
+    return None if found is None else found[0]

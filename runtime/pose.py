@@ -1,0 +1,128 @@
+"""Object pose from 2D keypoints (PnP-RANSAC), and putting a pose upright on the floor.
+
+Poses are (4, 4) T_cam_object: mesh coordinates -> camera frame (OpenCV axes).
+Floor planes are (4,) arrays (n, d) with n . p + d = 0, n unit and pointing up.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from runtime import geometry
+from runtime.objects import ObjectModel
+from runtime.schema import class_schema, symmetry_order
+
+
+@dataclass
+class PnPResult:
+    T_cam_object: np.ndarray  # (4, 4)
+    reprojection_px: float  # mean reprojection error over the inliers
+    inliers: np.ndarray  # (K,) bool over the keypoints
+    model: ObjectModel | None = None
+    labelling: int = 0  # which symmetric labelling fitted best
+
+
+def solve_pnp(uv: np.ndarray, conf: np.ndarray, points_3d: np.ndarray, K: np.ndarray, dist: np.ndarray,
+              min_confidence: float = 0.3, reproj_px: float = 8.0, iterations: int = 300) -> PnPResult | None:
+    """PnP-RANSAC on keypoints with confidence >= min_confidence, refined by Levenberg-Marquardt.
+
+    uv (K, 2) pixels, conf (K,), points_3d (K, 3) mesh frame. The RANSAC kernel is AP3P (four
+    points a hypothesis, so 6 keypoints with 2 wrong still hold outlier-free samples); the
+    inlier set is then solved with SQPnP and refined with solvePnPRefineLM.
+    """
+    use = np.flatnonzero((conf >= min_confidence) & np.all(np.isfinite(uv), axis=1))
+    if len(use) < 4:
+        return None
+    obj = np.ascontiguousarray(points_3d[use], np.float64)
+    img = np.ascontiguousarray(uv[use], np.float64)
+    d = np.asarray(dist, np.float64) if len(dist) else None
+    ok, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, K, d, iterationsCount=iterations,
+                                              reprojectionError=reproj_px, confidence=0.999,
+                                              flags=cv2.SOLVEPNP_AP3P)
+    if not ok or inl is None or len(inl) < 4:
+        return None
+    inl = inl.reshape(-1)
+    ok, rvec, tvec = cv2.solvePnP(obj[inl], img[inl], K, d, flags=cv2.SOLVEPNP_SQPNP)
+    if not ok:
+        return None
+    rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], K, d, rvec, tvec)
+    R, _ = cv2.Rodrigues(rvec)
+    T = geometry.make_T(R, tvec.reshape(3))
+    proj, _ = cv2.projectPoints(obj, rvec, tvec, K, d)
+    err = np.linalg.norm(proj.reshape(-1, 2) - img, axis=1)
+    inliers_sel = err < reproj_px
+    if inliers_sel.sum() < 4 or geometry.transform_points(T, obj)[:, 2].min() <= 0:
+        return None
+    inliers = np.zeros(len(uv), bool)
+    inliers[use[inliers_sel]] = True
+    return PnPResult(T, float(err[inliers_sel].mean()), inliers)
+
+
+def labellings(model: ObjectModel) -> list[np.ndarray]:
+    """The model's 3D keypoints under each labelling of its symmetry group, identity first."""
+    n = symmetry_order(model.symmetry)
+    schema = class_schema(model.cls)
+    return [model.keypoints[schema.yaw_permutation(4 * k // n)] for k in range(n)]
+
+
+def pnp_best_model(uv: np.ndarray, conf: np.ndarray, models: list[ObjectModel], K: np.ndarray,
+                   dist: np.ndarray, **kw) -> PnPResult | None:
+    """PnP against every model of the class and every symmetric labelling; the result with the
+    lowest mean reprojection error wins (ties: more inliers)."""
+    best = None
+    for model in models:
+        for i, pts in enumerate(labellings(model)):
+            r = solve_pnp(uv, conf, pts, K, dist, **kw)
+            if r is None:
+                continue
+            r.model, r.labelling = model, i
+            key = (r.reprojection_px, -int(r.inliers.sum()))
+            if best is None or key < (best.reprojection_px, -int(best.inliers.sum())):
+                best = r
+    return best
+
+
+# ----------------------------------------------------------------------- floor
+
+def floor_frame(plane_cam: np.ndarray) -> np.ndarray:
+    """(4, 4) T_cam_floor: z along the floor normal, origin below the camera, x along the
+    camera's viewing direction projected on the floor."""
+    n = plane_cam[:3] / np.linalg.norm(plane_cam[:3])
+    origin = -plane_cam[3] * n
+    x = np.array([0.0, 0.0, 1.0]) - n * n[2]
+    if np.linalg.norm(x) < 1e-6:  # camera looking straight down
+        x = np.array([1.0, 0.0, 0.0]) - n * n[0]
+    x /= np.linalg.norm(x)
+    return geometry.make_T(np.column_stack([x, np.cross(n, x), n]), origin)
+
+
+def yaw_rotation(yaw: float) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def pose_on_floor(model: ObjectModel, T_cam_floor: np.ndarray, yaw: float, xy: np.ndarray) -> np.ndarray:
+    """T_cam_object of the model standing on the floor at floor coordinates xy (2,), turned by
+    yaw (radians about the floor normal). The canonical frame's origin is the footprint centre
+    at the lowest point, so z = 0 puts the lowest point on the floor."""
+    T_floor_canonical = geometry.make_T(yaw_rotation(yaw), [xy[0], xy[1], 0.0])
+    return T_cam_floor @ T_floor_canonical @ model.T_canonical_mesh
+
+
+def floor_coordinates(model: ObjectModel, T_cam_floor: np.ndarray, T_cam_object: np.ndarray) -> tuple[float, np.ndarray]:
+    """(yaw, xy (2,)) of a pose in the floor frame: the inverse of pose_on_floor for upright poses."""
+    T = geometry.invert_T(T_cam_floor) @ T_cam_object @ model.T_mesh_canonical
+    fwd = T[:3, 0]
+    if np.hypot(fwd[0], fwd[1]) < 1e-6:  # lying on its back: use the up axis instead
+        fwd = -T[:3, 2]
+    return float(np.arctan2(fwd[1], fwd[0])), T[:2, 3].copy()
+
+
+def make_upright(model: ObjectModel, T_cam_object: np.ndarray, plane_cam: np.ndarray) -> np.ndarray:
+    """Rotate a pose so the model's up axis is the floor normal (keeping its yaw) and set its
+    height so the model's lowest point lies on the floor."""
+    T_cam_floor = floor_frame(plane_cam)
+    yaw, xy = floor_coordinates(model, T_cam_floor, T_cam_object)
+    return pose_on_floor(model, T_cam_floor, yaw, xy)

@@ -1,0 +1,196 @@
+"""Edge node geometry: PnP, floor, ICP, clustering, association, keypoint and segmentation ONNX."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import onnx
+import pytest
+from onnx import TensorProto, helper, numpy_helper
+from scipy.spatial.transform import Rotation
+
+from edge_helpers import make_chair_folder, scene_frame, write_keypoint_onnx
+from runtime import association, geometry, icp, pointcloud, pose
+from runtime.keypoints import KeypointModel, dark_decode, pick_providers
+from runtime.segmentation import OnnxSegmenter
+from runtime.sources import project_points
+
+
+@pytest.fixture(scope="module")
+def chair(tmp_path_factory):
+    return make_chair_folder(tmp_path_factory.mktemp("obj") / "boxchair")
+
+
+@pytest.fixture(scope="module")
+def ychair(tmp_path_factory):
+    """The same chair in a centred +y-up template frame, as dataset templates come."""
+    T = geometry.make_T(Rotation.from_euler("x", -90, degrees=True).as_matrix(), [0.0, -0.4, 0.0])
+    return make_chair_folder(tmp_path_factory.mktemp("obj") / "ychair", "ychair", T)
+
+
+K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+
+
+def _pose_errors(T_est, T_gt):
+    return (np.linalg.norm(T_est[:3, 3] - T_gt[:3, 3]), geometry.rotation_angle_deg(T_est[:3, :3], T_gt[:3, :3]))
+
+
+def test_pnp_exact_and_with_outliers(chair):
+    rng = np.random.default_rng(1)
+    for trial in range(5):
+        R = Rotation.from_euler("xyz", rng.uniform(-40, 40, 3), degrees=True).as_matrix()
+        T = geometry.make_T(R, [rng.uniform(-0.5, 0.5), rng.uniform(-0.3, 0.3), rng.uniform(2.0, 4.0)])
+        uv = project_points(K, np.zeros(5), T, chair.keypoints)
+        r = pose.solve_pnp(uv, np.ones(6), chair.keypoints, K, np.zeros(5))
+        dt, dr = _pose_errors(r.T_cam_object, T)
+        assert dt < 1e-3 and dr < 0.1
+        bad = uv.copy()
+        bad[rng.choice(6, 2, replace=False)] += rng.uniform(40, 80, (2, 2)) * rng.choice([-1, 1], (2, 2))
+        r = pose.solve_pnp(bad, np.ones(6), chair.keypoints, K, np.zeros(5))
+        dt, dr = _pose_errors(r.T_cam_object, T)
+        assert r.inliers.sum() == 4 and dt < 1e-3 and dr < 0.1, (trial, dt, dr)
+
+
+def test_pnp_too_few_confident_keypoints(chair):
+    uv = project_points(K, np.zeros(5), geometry.make_T(np.eye(3), [0, 0, 3.0]), chair.keypoints)
+    assert pose.solve_pnp(uv, np.array([1, 1, 1, 0, 0, 0.1]), chair.keypoints, K, np.zeros(5)) is None
+
+
+def test_make_upright_keeps_yaw_and_puts_lowest_point_on_floor(ychair):
+    plane_cam = np.array([0.0, -0.8, -0.6, 1.2])  # a tilted camera 1.2 m above the floor
+    T_cam_floor = pose.floor_frame(plane_cam)
+    T_true = pose.pose_on_floor(ychair, T_cam_floor, 0.7, np.array([2.5, 0.3]))
+    tilt = geometry.rotation_about_axis([1, 0, 0], np.radians(8), T_true[:3, 3])
+    T_up = pose.make_upright(ychair, geometry.make_T(np.eye(3), [0, 0.05, 0]) @ tilt @ T_true, plane_cam)
+    low = pointcloud.plane_distance(plane_cam, geometry.transform_points(T_up, ychair.mesh.vertices)).min()
+    assert abs(low) < 1e-9
+    up_cam = T_up[:3, :3] @ ychair.up
+    assert np.degrees(np.arccos(np.clip(up_cam @ plane_cam[:3], -1, 1))) < 1e-6
+    assert abs(pose.floor_coordinates(ychair, T_cam_floor, T_up)[0] - 0.7) < np.radians(1.5)
+
+
+def test_floor_ransac_on_rendered_depth(chair):
+    frame, _ = scene_frame([(chair, np.eye(4))])
+    plane = pointcloud.floor_from_depth(frame.depth_m, frame.K, np.random.default_rng(0), stride=2)
+    truth = pointcloud.transform_plane(frame.T_cam_world, np.array([0, 0, 1.0, 0]))
+    assert np.degrees(np.arccos(plane[:3] @ truth[:3])) < 0.5 and abs(plane[3] - truth[3]) < 0.01
+
+
+def _one_sided_segment(model, T_world_object):
+    frame, ids = scene_frame([(model, T_world_object)], w=200, h=150, eye=(1.6, 0.4, 1.3))
+    pts = pointcloud.depth_points(frame.depth_m, ids == 0, frame.K)
+    T_cam_obj = frame.T_cam_world @ T_world_object
+    plane = pointcloud.transform_plane(frame.T_cam_world, np.array([0, 0, 1.0, 0]))
+    return pointcloud.voxel_downsample(pts, 0.01), T_cam_obj, plane
+
+
+@pytest.mark.parametrize("constrained", [False, True])
+def test_icp_converges_from_10cm_10deg(chair, ychair, constrained):
+    model = ychair
+    T_world = geometry.make_T(Rotation.from_euler("z", 30, degrees=True).as_matrix(), [0.1, -0.1, 0]) @ model.T_canonical_mesh
+    seg, T_true, plane = _one_sided_segment(model, T_world)
+    cloud = icp.sample_model(model, 3000, np.random.default_rng(0))
+    T_cam_floor = pose.floor_frame(plane)
+    if constrained:  # 10 degrees of yaw about the object's own vertical and 10 cm along the floor
+        yaw, xy = pose.floor_coordinates(model, T_cam_floor, T_true)
+        T0 = pose.pose_on_floor(model, T_cam_floor, yaw + np.radians(10), xy + [0.071, 0.071])
+    else:
+        axis = np.array([0.3, -1.0, 0.5]) / np.linalg.norm([0.3, -1.0, 0.5])
+        centre = geometry.transform_points(T_true, model.mesh.centroid[None])[0]
+        T0 = geometry.make_T(np.eye(3), [0.06, -0.055, 0.06]) @ geometry.rotation_about_axis(axis, np.radians(10), centre) @ T_true
+    dt0, dr0 = geometry.symmetric_pose_error(T0, T_true, [np.eye(4)], model.mesh.centroid)
+    assert dt0 >= 0.099 and dr0 >= 9.9
+    r = icp.icp(cloud, seg, T0, iterations=40, T_cam_floor=T_cam_floor if constrained else None)
+    centre = model.mesh.centroid
+    dt, dr = geometry.symmetric_pose_error(r.T_cam_object, T_true, [np.eye(4)], centre)
+    assert dt < 0.01 and dr < 1.0, (dt, dr)
+    assert r.fitness > 0.9
+
+
+def test_clustering_separates_two_chairs_20cm_apart(chair):
+    # Seats 0.45 m wide, centres 0.65 m apart along y: a 20 cm gap between the chairs.
+    poses = [(chair, np.eye(4)), (chair, geometry.make_T(np.eye(3), [0, 0.65, 0]))]
+    frame, ids = scene_frame(poses, w=200, h=150, eye=(2.0, 0.3, 1.4), target=(0, 0.3, 0.4))
+    plane = pointcloud.transform_plane(frame.T_cam_world, np.array([0, 0, 1.0, 0]))
+    pts = pointcloud.depth_points(frame.depth_m, frame.depth_m > 0, frame.K)
+    pts = pts[pointcloud.plane_distance(plane, pts) > 0.02]
+    owner = ids[frame.depth_m > 0][pointcloud.plane_distance(plane, pointcloud.depth_points(
+        frame.depth_m, frame.depth_m > 0, frame.K)) > 0.02]
+    clusters = pointcloud.euclidean_clusters(pts, 0.1, 10)
+    # One-sided depth may split a chair (a back leg seen below the seat), never join two.
+    for c in clusters:
+        assert len(np.unique(owner[c])) == 1
+    assert {int(owner[clusters[0]][0]), int(owner[clusters[1]][0])} == {0, 1}
+    assert sum(len(c) for c in clusters[:2]) > 0.8 * len(pts)
+
+
+def test_outlier_filter_and_voxel_grid():
+    rng = np.random.default_rng(0)
+    cloud = rng.normal(0, 0.05, (2000, 3))
+    noisy = np.vstack([cloud, rng.uniform(1, 2, (10, 3))])
+    kept = pointcloud.statistical_outlier_filter(noisy, 12, 2.0)
+    assert len(kept) >= 1900 and kept.max() < 0.5
+    vox = pointcloud.voxel_downsample(cloud, 0.05)
+    assert len(vox) < len(cloud) and len(np.unique(np.floor(vox / 0.05), axis=0)) == len(vox)
+
+
+def test_association_greedy_from_largest_segment_with_threshold(chair):
+    T_a = geometry.make_T(np.eye(3), [0, 0, 3.0])
+    T_b = geometry.make_T(np.eye(3), [1.0, 0, 3.0])
+    surf = chair.sample_surface(3000, np.random.default_rng(0))
+    seg_a = geometry.transform_points(T_a, surf)
+    seg_b = geometry.transform_points(T_b, surf[:1000])
+    skel_a = geometry.transform_points(T_a, chair.keypoints)
+    skel_b = geometry.transform_points(T_b, chair.keypoints)
+    far = skel_a + [5.0, 0, 0]
+    out = association.associate([far, skel_b, skel_a], [seg_b, seg_a], tau_dist=0.1)
+    pairs = {(a.segment, a.skeleton) for a in out}
+    assert pairs == {(1, 2), (0, 1)}
+    assert [a.segment for a in out] == [1, 0]  # the larger segment goes first
+    assert all(a.distance < 0.02 for a in out)
+    assert association.associate([far], [seg_a], tau_dist=0.1) == []
+
+
+def test_keypoint_model_onnx_crop_decode(tmp_path):
+    colours = write_keypoint_onnx(tmp_path / "kp.onnx")
+    img = np.zeros((240, 320, 3), np.uint8)
+    truth = np.array([[110, 60], [150, 70], [180, 100], [120, 140], [160, 150], [200, 170.0]])
+    yy, xx = np.mgrid[0:240, 0:320]
+    for (x, y), c in zip(truth, colours):
+        blob = np.exp(-((xx - x) ** 2 + (yy - y) ** 2) / (2 * 5.0 ** 2))
+        img = np.maximum(img, (blob[..., None] * c * 255).astype(np.uint8))
+    model = KeypointModel(tmp_path / "kp.onnx")
+    boxes = np.array([[90, 40, 130, 150], [80, 30, 150, 160]])  # COCO x, y, w, h
+    uv, conf = model.predict(img, boxes)
+    assert uv.shape == (2, 6, 2) and conf.shape == (2, 6)
+    err = np.linalg.norm(uv - truth[None], axis=2)
+    assert err.max() < 3.0, err
+    assert pick_providers(["CUDAExecutionProvider", "CPUExecutionProvider"]) == ["CUDAExecutionProvider", "CPUExecutionProvider"]
+
+
+def test_dark_decode_subpixel():
+    yy, xx = np.mgrid[0:16, 0:16]
+    hm = np.exp(-((xx - 6.3) ** 2 + (yy - 9.6) ** 2) / (2 * 2.0 ** 2))[None, None]
+    uv, conf = dark_decode(hm)
+    assert np.allclose(uv[0, 0], [6.3, 9.6], atol=0.05) and conf[0, 0] > 0.9
+
+
+def test_onnx_segmenter_splits_instances_by_depth(tmp_path, chair):
+    # 1x1 convolution: red pixels -> chair logits, the rest background.
+    w = np.zeros((4, 3, 1, 1), np.float32)
+    w[0, :, 0, 0] = [0.0, 0.5, 0.5]
+    w[1, :, 0, 0] = [1.0, -0.5, -0.5]
+    graph = helper.make_graph([helper.make_node("Conv", ["input", "W"], ["logits"])], "seg",
+                              [helper.make_tensor_value_info("input", TensorProto.FLOAT, [1, 3, 150, 200])],
+                              [helper.make_tensor_value_info("logits", TensorProto.FLOAT, [1, 4, 150, 200])],
+                              [numpy_helper.from_array(w, "W")])
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]), tmp_path / "seg.onnx")
+    (tmp_path / "seg.json").write_text(json.dumps({"classes": ["background", "chair", "table", "person"],
+                                                   "input_width": 200, "input_height": 150}))
+    poses = [(chair, np.eye(4)), (chair, geometry.make_T(np.eye(3), [0, 0.65, 0]))]
+    frame, ids = scene_frame(poses, w=200, h=150, eye=(2.0, 0.3, 1.4), target=(0, 0.3, 0.4))
+    dets = OnnxSegmenter(tmp_path / "seg.onnx", cluster_radius=0.1, min_pixels=50).detect(frame)
+    assert len(dets) == 2 and all(d.cls == "chair" for d in dets)
+    for d in dets:
+        owners = np.unique(ids[d.mask])
+        assert len(owners) == 1 and owners[0] >= 0

@@ -1,0 +1,180 @@
+"""The edge node end to end: messages, empty frames, a rendered scene and the BEHAVE fixture."""
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from edge_helpers import draw_keypoint_blobs, make_chair_folder, scene_frame, write_keypoint_onnx
+from runtime import geometry
+from runtime.config import ConfigError, load_config
+from runtime.edge import SEGMENT_MODE_MAX_CONFIDENCE, EdgeConfig, EdgeNode
+from runtime.messages import MessageError, ObjectMessage, SegmentMessage, object_id
+from runtime.objects import load_object
+from runtime.segmentation import GroundTruthDetector
+from runtime.sources import BehaveSource, gt_keypoints_2d
+from runtime.config import SHARED_DIR
+
+REPO = Path(__file__).resolve().parent.parent
+FIXTURE = SHARED_DIR / "fixtures/behave_sample"
+SEQ = FIXTURE / "sequences" / "Date05_Sub02_samplechair_hand"
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return load_config(REPO / "configs" / "runtime.yaml")
+
+
+@pytest.fixture(scope="module")
+def chair(tmp_path_factory):
+    return make_chair_folder(tmp_path_factory.mktemp("obj") / "boxchair")
+
+
+def test_message_round_trip_and_malformed():
+    m = ObjectMessage(3, 70000, 12.5, 1, object_id("chairwood"), np.array([0.5, -0.2, 3.1]),
+                      Rotation.from_euler("z", 30, degrees=True).as_quat(), 0.04,
+                      np.diag([0.01, 0.02, 0.03]), 0.875, 1234, 2)
+    data = m.encode()
+    assert len(data) == 84
+    back = ObjectMessage.decode(data)
+    assert back.seq == 70000 & 0xFFFF and back.object_id == object_id("chairwood") and back.num_points == 1234
+    assert np.allclose(back.position, m.position, atol=1e-6) and np.allclose(back.covariance, m.covariance)
+    assert back.confidence == pytest.approx(0.875, abs=1e-3)
+    with pytest.raises(MessageError, match="length 83"):
+        ObjectMessage.decode(data[:-1])
+    with pytest.raises(MessageError, match="'magic'"):
+        ObjectMessage.decode(b"\x00" + data[1:])
+    flipped = bytearray(data)
+    flipped[25] ^= 0xFF
+    with pytest.raises(MessageError, match="'crc'"):
+        ObjectMessage.decode(bytes(flipped))
+    pts = np.random.default_rng(0).normal([0, 0, 3], 0.2, (50, 3))
+    seg = SegmentMessage.decode(SegmentMessage(3, 1, 12.5, 2, pts).encode())
+    assert np.abs(seg.points - pts).max() <= 0.0006
+
+
+def test_config_section_and_errors(cfg):
+    c = EdgeConfig.from_dict(cfg)
+    assert c.tau_dist == cfg["edge"]["tau_dist"]
+    with pytest.raises(ConfigError, match="unknown keys"):
+        EdgeConfig.from_dict({"edge": {"tau": 1}})
+    with pytest.raises(ConfigError, match="edge.icp_iterations"):
+        EdgeConfig.from_dict({"edge": {"icp_iterations": "many"}})
+
+
+def test_missing_depth_and_no_objects(cfg, chair):
+    frame, _ = scene_frame([(chair, np.eye(4))], w=120, h=90)
+    node = EdgeNode(cfg, [chair], None, GroundTruthDetector({chair.name: chair.cls}))
+    node_gt = dataclasses.replace(frame, gt_objects=[])
+    assert node.process(dataclasses.replace(node_gt, depth_m=np.zeros_like(frame.depth_m))) == []
+    assert node.process(dataclasses.replace(node_gt, instance_mask=None)) == []  # no masks: no objects
+    empty = dataclasses.replace(node_gt, instance_mask=np.zeros_like(frame.instance_mask))
+    assert node.process(empty) == []
+    assert node.encode([]) == []
+
+
+def _scene(chair):
+    poses = [geometry.make_T(Rotation.from_euler("z", 25, degrees=True).as_matrix(), [0.0, -0.45, 0]),
+             geometry.make_T(Rotation.from_euler("z", -70, degrees=True).as_matrix(), [0.2, 0.45, 0])]
+    frame, ids = scene_frame([(chair, T) for T in poses], w=240, h=180, eye=(2.0, 0.2, 1.4), target=(0, 0, 0.4))
+    from runtime.sources import GtObject
+    frame.gt_objects = [GtObject(chair.name, "chair", T, i + 1,
+                                 gt_keypoints_2d(chair, frame.T_cam_world @ T, frame.K, frame.dist, frame.size))
+                        for i, T in enumerate(poses)]
+    return frame, poses
+
+
+@pytest.mark.parametrize("mode", ["gt_keypoints", "segment"])
+def test_rendered_two_chairs(cfg, chair, mode):
+    frame, poses = _scene(chair)
+    if mode == "segment":
+        for g in frame.gt_objects:
+            g.keypoints_2d = None
+    node = EdgeNode(cfg, [chair], None, GroundTruthDetector({chair.name: chair.cls}))
+    dets = node.process(frame)
+    assert len(dets) == 2
+    for d, T_gt in zip(dets, poses):
+        assert d.debug["mode"] == mode
+        T_world = frame.T_world_cam @ d.T_cam_object
+        dt, dr = geometry.symmetric_pose_error(T_world, T_gt, chair.symmetry_transforms(), chair.mesh.centroid)
+        print(f"{mode}: detection {d.debug['detection']}: {dt * 100:.1f} cm {dr:.1f} deg")
+        assert dt < 0.03 and dr < 3.0
+        assert d.message.class_id == 1 and d.message.object_id == object_id(chair.name)
+        assert d.message.assoc_distance < cfg["edge"]["tau_dist"]
+        if mode == "segment":
+            assert d.message.confidence <= SEGMENT_MODE_MAX_CONFIDENCE
+    encoded = node.encode(dets)
+    for (obj, seg), d in zip(encoded, dets):
+        m = ObjectMessage.decode(obj)
+        assert np.allclose(m.position, d.T_cam_object[:3, 3], atol=1e-5)
+        R = Rotation.from_quat(m.quaternion).as_matrix()
+        assert geometry.rotation_angle_deg(R, d.T_cam_object[:3, :3]) < 0.01
+        assert len(SegmentMessage.decode(seg).points) > 10
+
+
+def test_rendered_chair_with_onnx_keypoint_model(cfg, chair, tmp_path):
+    """Keypoint mode through real ONNX Runtime inference: a tiny network that finds coloured
+    blobs, painted at the chair's projected keypoints."""
+    colours = write_keypoint_onnx(tmp_path / "chair.onnx", w=128, h=128)
+    frame, poses = _scene(chair)
+    frame.color = np.full_like(frame.color, 0)
+    for g in frame.gt_objects:
+        frame.color = draw_keypoint_blobs(frame.color, g.keypoints_2d[:, :2], colours)
+        g.keypoints_2d = None
+    node = EdgeNode(cfg, [chair], {"chair": tmp_path / "chair.onnx"}, GroundTruthDetector({chair.name: chair.cls}))
+    dets = node.process(frame)
+    assert len(dets) == 2
+    for d, T_gt in zip(dets, poses):
+        assert d.debug["mode"] == "keypoints" and 0 < d.message.confidence <= 1
+        dt, dr = geometry.symmetric_pose_error(frame.T_world_cam @ d.T_cam_object, T_gt, [np.eye(4)],
+                                               chair.mesh.centroid)
+        print(f"keypoints: pnp {d.debug['pnp_reprojection_px']:.2f} px, final {dt * 100:.1f} cm {dr:.1f} deg")
+        assert dt < 0.03 and dr < 3.0
+
+
+def _fixture_errors(mode: str, cameras=(0, 1, 2, 3), frames=None):
+    model = load_object(FIXTURE / "object" / "samplechair")
+    gt = {f["frame"]: np.array(f["T_world_object"]).reshape(4, 4)
+          for f in json.loads((FIXTURE / "ground_truth.json").read_text())["frames"]}
+    cfg = load_config(REPO / "configs" / "runtime.yaml")
+    rows = []
+    for cam in cameras:
+        node = EdgeNode(cfg, [model], None, GroundTruthDetector({model.name: model.cls}))
+        for i, frame in enumerate(BehaveSource(SEQ, cam, [model])):
+            if frames is not None and i not in frames:
+                continue
+            if mode == "segment":
+                for g in frame.gt_objects:
+                    g.keypoints_2d = None
+            dets = node.process(frame)
+            if not dets:
+                rows.append((cam, frame.name, None, None))
+                continue
+            assert len(dets) == 1 and dets[0].debug["mode"] == mode
+            T_world = frame.T_world_cam @ dets[0].T_cam_object
+            dt, dr = geometry.symmetric_pose_error(T_world, gt[frame.name], model.symmetry_transforms(),
+                                                   model.mesh.centroid)
+            rows.append((cam, frame.name, dt, dr))
+    for cam, name, dt, dr in rows:
+        print(f"fixture {mode} k{cam} {name}: " + ("no detection" if dt is None else f"{dt * 100:.1f} cm {dr:.1f} deg"))
+    return rows
+
+
+@pytest.mark.skipif(not SEQ.is_dir(), reason="shared BEHAVE fixture not present")
+def test_fixture_gt_keypoints_mode():
+    rows = _fixture_errors("gt_keypoints")
+    found = [(dt, dr) for _, _, dt, dr in rows if dt is not None]
+    assert len(found) >= 9  # heavily occluded views fail eq. 2 and are dropped
+    assert max(dt for dt, _ in found) < 0.03 and max(dr for _, dr in found) < 2.0
+
+
+@pytest.mark.skipif(not SEQ.is_dir(), reason="shared BEHAVE fixture not present")
+def test_fixture_segment_mode():
+    rows = _fixture_errors("segment", frames={1})  # t0002.000 on every camera (about 1 s a frame)
+    found = [(dt, dr) for _, _, dt, dr in rows if dt is not None]
+    assert len(found) == 4
+    assert np.median([dt for dt, _ in found]) < 0.03 and np.median([dr for _, dr in found]) < 3.0
