@@ -1,0 +1,39 @@
+"""The accuracy gate an INT8 model must pass before the zoo publishes it.
+
+INT8 may lose at most `max_drop_points` OKS AP points (AP x 100) against the FP32 export,
+both measured with training.evaluate on the same validation split. A model that loses more
+is not published; the reason goes into the cards and the zoo README.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+MAX_AP_DROP_POINTS = 1.5
+
+
+@dataclass(frozen=True)
+class GateResult:
+    passed: bool
+    fp32_ap: float
+    int8_ap: float
+    drop_points: float  # (fp32 AP - int8 AP) x 100; negative when INT8 scored higher
+    max_drop_points: float
+    reason: str
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def int8_gate(fp32_ap: float, int8_ap: float, max_drop_points: float = MAX_AP_DROP_POINTS) -> GateResult:
+    """Pass when INT8 OKS AP is at most `max_drop_points` points below FP32 (APs in [0, 1])."""
+    for name, ap in (("fp32_ap", fp32_ap), ("int8_ap", int8_ap)):
+        if ap is None or not 0.0 <= float(ap) <= 1.0:
+            raise ValueError(f"int8 gate: {name} = {ap!r} is not an AP in [0, 1] (pycocotools' scale)")
+    drop = round((float(fp32_ap) - float(int8_ap)) * 100.0, 4)
+    passed = drop <= max_drop_points
+    verdict = "within" if passed else "more than"
+    reason = (f"INT8 OKS AP {int8_ap * 100:.2f} vs FP32 {fp32_ap * 100:.2f}: a drop of {drop:.2f} points, "
+              f"{verdict} the {max_drop_points:g}-point limit")
+    if not passed:
+        reason += "; INT8 not published"
+    return GateResult(passed, float(fp32_ap), float(int8_ap), drop, float(max_drop_points), reason)

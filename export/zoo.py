@@ -1,0 +1,433 @@
+"""The model zoo: every trained keypoint checkpoint as ONNX FP32, FP16 and INT8, with cards.
+
+    python -m export.zoo [--config configs/export.yaml] [--set key=value ...] [--force]
+    make export-jetson
+
+For each class in the config: rebuild the model from its checkpoint, export FP32 ONNX and
+check it against PyTorch on validation crops, convert to FP16, quantize INT8 (QDQ) with each
+configured calibration candidate, evaluate every file with training.evaluate on the
+validation split, gate INT8 (at most int8.max_ap_drop_points below FP32, else it is not
+published and the cards say why), measure CPU latency, and write to the zoo folder:
+
+    keypoints_<class>_<precision>.onnx + .json (model card, shared/spec/interfaces.md section 2)
+    SHA256SUMS, README.md (table of models), build_engines.sh (TensorRT engines on the Jetson),
+    export_config.yaml (the config that made it)
+
+Work happens in a hidden staging folder inside the zoo and files are moved in by rename, so
+the zoo never holds half a model. A class whose checkpoint and settings have not changed
+since its cards were written is skipped, so re-running is idempotent; --force redoes it.
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from export.card import check_card, model_card, sha256_file, training_data
+from export.engines import build_engines_script
+from export.gate import int8_gate
+from export.latency import machine_description, measure_latency
+from export.onnx_export import OPSET, compare, export_onnx
+from export.quantize import dataset_crops, inspect_qdq, quantize_int8, to_fp16
+from runtime.config import REPO_ROOT, add_config_args, load_config, save_config
+from runtime.fileio import atomic_write_text
+
+EXPORTER_VERSION = "1.0"
+EVALUATED_WITH = "training.evaluate: top-down on ground-truth boxes, no flip test, pycocotools OKS AP"
+
+
+class ZooError(RuntimeError):
+    pass
+
+
+def resolve(path: str | Path) -> Path:
+    path = Path(path)
+    return path if path.is_absolute() else REPO_ROOT / path
+
+
+def shown(path: str | Path) -> str:
+    """A path as cards print it: relative to the repository when inside it."""
+    path = Path(path)
+    try:
+        return str(path.resolve().relative_to(REPO_ROOT))
+    except ValueError:
+        return str(path)
+
+
+def make_readable(path: Path) -> None:
+    """Published files are world-readable (temporary files are created owner-only)."""
+    path.chmod(0o755 if path.suffix == ".sh" else 0o644)
+
+
+def model_stem(cls: str, precision: str) -> str:
+    return f"keypoints_{cls}_{precision}"
+
+
+# ---------------------------------------------------------------- inputs
+def data_paths(cls: str, entry: dict, ckpt: dict, calib_split: str) -> dict:
+    """Validation and calibration annotation files and image folders for a class: from the
+    config entry, else from the checkpoint's run config. Checked to exist."""
+    run = (ckpt.get("config") or {}).get("data") or {}
+    root = resolve(run["root"]) if run.get("root") else None
+
+    def pick(key: str, split: str | None, sub: str) -> Path:
+        if entry.get(key):
+            return resolve(entry[key])
+        if root is None or not split:
+            raise ZooError(f"classes.{cls}.{key}: not set and the checkpoint's run config has no data.root")
+        return root / sub / (f"{split}.json" if sub == "annotations" else split)
+
+    paths = {"val_ann": pick("val_ann", run.get("val_split", "val"), "annotations"),
+             "val_images": pick("val_images", run.get("val_split", "val"), "images"),
+             "calib_ann": pick("calib_ann", calib_split, "annotations"),
+             "calib_images": pick("calib_images", calib_split, "images")}
+    for key, path in paths.items():
+        if not path.exists():
+            raise ZooError(f"classes.{cls}.{key}: {path} not found")
+    return paths
+
+
+def train_annotations(ckpt: dict) -> Path | None:
+    """The training split's annotation file named by the checkpoint's run config, if any."""
+    run = (ckpt.get("config") or {}).get("data") or {}
+    if not run.get("root"):
+        return None
+    return resolve(run["root"]) / "annotations" / f"{run.get('train_split', 'train')}.json"
+
+
+def settings_digest(cls: str, entry: dict, cfg: dict, paths: dict) -> str:
+    """A hash of everything that shapes a class's exports, so an unchanged class can be skipped."""
+    relevant = {"exporter": EXPORTER_VERSION, "class": cls, "entry": entry, "opset": cfg.get("opset", OPSET),
+                "calibration": cfg["calibration"], "int8": cfg["int8"], "evaluation": cfg["evaluation"],
+                "latency": cfg["latency"], "paths": {k: str(v) for k, v in paths.items()}}
+    return hashlib.sha256(json.dumps(relevant, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def up_to_date(out: Path, cls: str, ckpt_sha: str, digest: str) -> bool:
+    """True when the zoo holds this class's cards for this checkpoint and these settings, and
+    every model file matches the checksum in its card."""
+    fp32_card = out / f"{model_stem(cls, 'fp32')}.json"
+    if not fp32_card.is_file():
+        return False
+    published = json.loads(fp32_card.read_text()).get("zoo", {}).get("published", [])
+    for precision in published or ["fp32"]:
+        card_path = out / f"{model_stem(cls, precision)}.json"
+        onnx_path = card_path.with_suffix(".onnx")
+        if not (card_path.is_file() and onnx_path.is_file()):
+            return False
+        card = json.loads(card_path.read_text())
+        if (card.get("source_checkpoint", {}).get("sha256") != ckpt_sha
+                or card.get("export", {}).get("settings_sha256") != digest
+                or card.get("sha256") != sha256_file(onnx_path)):
+            return False
+    return True
+
+
+# ---------------------------------------------------------------- evaluation
+def evaluate_model(model_path: str | Path, ann: str | Path, images: str | Path, batch_size: int = 16,
+                   threads: int = 0) -> dict:
+    """OKS AP and pixel metrics of a model file (.pt, or .onnx with its card beside) on a COCO
+    keypoints file, exactly as `python -m training.evaluate` computes them (same predictor,
+    same dataset crops, same pycocotools evaluation), without writing result files."""
+    from training.data import TopDownDataset
+    from training.evaluate import evaluate, load_predictor
+
+    predictor = load_predictor(model_path, threads)
+    card = predictor.card
+    dataset = TopDownDataset(ann, images, card["class"], predictor.crop, predictor.codec, augment=None,
+                             min_keypoints=0, mean=card["mean"], std=card["std"])
+    metrics, _, _ = evaluate(predictor, dataset, flip_test=False, batch_size=batch_size, workers=0, progress=False)
+    return metrics
+
+
+def card_metrics(metrics: dict, paths: dict, check: dict) -> dict:
+    return {"oks_ap": metrics["AP"], "ap50": metrics["AP50"], "ap75": metrics["AP75"], "ar": metrics["AR"],
+            "pck@0.05": metrics["PCK@0.05"], "mean_px_error": metrics["mean_px_error"],
+            "annotations": metrics["annotations"], "split": shown(paths["val_ann"]), "images": shown(paths["val_images"]),
+            "evaluated_with": EVALUATED_WITH, "vs_pytorch": check}
+
+
+# ---------------------------------------------------------------- one class
+class ClassExport:
+    """Exports, gates and measures one keypoint class into a staging folder, then publishes."""
+
+    def __init__(self, cls: str, entry: dict, cfg: dict, out: Path):
+        from training.model import checkpoint_card, load_checkpoint_model
+
+        self.cls, self.entry, self.cfg, self.out = cls, entry, cfg, out
+        self.ckpt_path = resolve(entry["checkpoint"])
+        self.model, self.ckpt = load_checkpoint_model(self.ckpt_path)
+        if self.ckpt.get("class") != cls:
+            raise ZooError(f"{self.ckpt_path}: field 'class' is {self.ckpt.get('class')!r}, config entry is {cls!r}")
+        self.base = checkpoint_card(self.ckpt)
+        self.paths = data_paths(cls, entry, self.ckpt, cfg["calibration"]["split"])
+        self.ckpt_sha = sha256_file(self.ckpt_path)
+        self.digest = settings_digest(cls, entry, cfg, self.paths)
+        self.stage = out / f".staging-{cls}"
+        self.train_data = training_data(self.ckpt, train_annotations(self.ckpt))
+
+    def source(self) -> dict:
+        return {"path": str(self.entry["checkpoint"]), "sha256": self.ckpt_sha, "step": self.ckpt.get("step"),
+                "epoch": self.ckpt.get("epoch"), "model_config": self.ckpt["model_config"],
+                "training_metrics": _plain(self.ckpt.get("metrics") or {})}
+
+    def export_info(self, extra: dict | None = None) -> dict:
+        info = {"exporter": f"export.zoo {EXPORTER_VERSION}", "torch_onnx": "classic exporter (dynamo=False)",
+                "opset": int(self.cfg.get("opset", OPSET)), "dynamic_axes": {"input": [0], "heatmaps": [0]},
+                "settings_sha256": self.digest}
+        return {**info, **(extra or {})}
+
+    def card(self, precision: str, path: Path, metrics=None, latency=None, machine=None, quantization=None,
+             extra_export=None, notes=(), zoo=None) -> dict:
+        card = model_card(self.base, precision, path.name, sha256=sha256_file(path), train_data=self.train_data,
+                          metrics=metrics, latency=latency, machine=machine, source=self.source(),
+                          export=self.export_info(extra_export), quantization=quantization, notes=notes)
+        if zoo is not None:
+            card["zoo"] = zoo
+        return card
+
+    def evaluate(self, precision: str, path: Path, **card_kw) -> dict:
+        """Write a provisional card beside `path` (training.evaluate reads it), then evaluate."""
+        atomic_write_text(path.with_suffix(".json"), json.dumps(self.card(precision, path, **card_kw), indent=1))
+        ev = self.cfg["evaluation"]
+        return evaluate_model(path, self.paths["val_ann"], self.paths["val_images"], int(ev["batch_size"]),
+                              int(ev["threads"]))
+
+    def run(self, progress: bool = True) -> dict:
+        cfg, cls = self.cfg, self.cls
+        candidates = list(cfg["int8"]["candidates"])
+        shutil.rmtree(self.stage, ignore_errors=True)
+        self.stage.mkdir(parents=True)
+        bar = tqdm(total=4 + 2 * len(candidates), desc=f"zoo {cls}", disable=not progress, leave=False)
+
+        def step(what: str):
+            bar.set_postfix_str(what)
+            bar.update(1)
+
+        h, w = self.base["input_height"], self.base["input_width"]
+        rng = np.random.default_rng(int(cfg["calibration"]["seed"]))
+        val_crops = dataset_crops(self.paths["val_ann"], self.paths["val_images"], self.base,
+                                  int(cfg["evaluation"]["compare_crops"]), rng)
+        files = {"fp32": self.stage / f"{model_stem(cls, 'fp32')}.onnx",
+                 "fp16": self.stage / f"{model_stem(cls, 'fp16')}.onnx"}
+        export_onnx(self.model, files["fp32"], (h, w), int(cfg.get("opset", OPSET)))
+        checks = {"fp32": compare(self.model, files["fp32"], val_crops)}
+        to_fp16(files["fp32"], files["fp16"])
+        checks["fp16"] = compare(self.model, files["fp16"], val_crops)
+        step("exported fp32, fp16")
+        metrics = {p: self.evaluate(p, files[p]) for p in ("fp32", "fp16")}
+        step("evaluated fp32, fp16")
+
+        calib = dataset_crops(self.paths["calib_ann"], self.paths["calib_images"], self.base,
+                              int(cfg["calibration"]["count"]), rng)
+        tried = []
+        for i, cand in enumerate(candidates):
+            path = self.stage / f"int8_candidate{i}.onnx"
+            quantize_int8(files["fp32"], path, calib, cand["calibrate"], cand["deconv"],
+                          int(cfg["calibration"]["batch_size"]))
+            qdq = inspect_qdq(path)
+            step(f"quantized {cand['calibrate']}/{cand['deconv']}")
+            quant = {**cand, "calibration_crops": int(len(calib)), "calibration_split": shown(self.paths["calib_ann"])}
+            m = self.evaluate("int8", path, quantization=quant)
+            gate = int8_gate(metrics["fp32"]["AP"], m["AP"], float(cfg["int8"]["max_ap_drop_points"]))
+            ok_zp = qdq["zero_points"]["nonzero"] == 0
+            tried.append({"file": path, "candidate": quant, "metrics": m, "gate": gate, "qdq": qdq,
+                          "check": compare(self.model, path, val_crops),
+                          "eligible": gate.passed and ok_zp,
+                          "reason": gate.reason if ok_zp else "non-zero zero points (not symmetric)"})
+            step(f"evaluated int8 {cand['calibrate']}/{cand['deconv']}: AP {m['AP']:.4f}")
+        eligible = [t for t in tried if t["eligible"]]
+        best = max(eligible, key=lambda t: t["metrics"]["AP"]) if eligible else None
+        summary = [{**t["candidate"], "oks_ap": t["metrics"]["AP"], "gate": t["gate"].to_dict(),
+                    "conv_transpose_weights": t["qdq"]["weights"].get("ConvTranspose", {})} for t in tried]
+        if best is None:
+            worst = max(tried, key=lambda t: t["metrics"]["AP"]) if tried else None
+            int8_status = {"published": False, "reason": (worst["reason"] if worst else "no INT8 candidates configured"),
+                           "candidates": summary}
+            _loud(f"{cls}: INT8 REFUSED - {int8_status['reason']}. The zoo gets no INT8 model for {cls}.")
+        else:
+            files["int8"] = self.stage / f"{model_stem(cls, 'int8')}.onnx"
+            os.replace(best["file"], files["int8"])
+            metrics["int8"], checks["int8"] = best["metrics"], best["check"]
+            int8_status = {"published": True, "reason": best["reason"], "chosen": best["candidate"],
+                           "candidates": summary}
+
+        lat_cfg = cfg["latency"]
+        machine = machine_description(int(lat_cfg["threads"]))
+        latency = {p: measure_latency(f, lat_cfg["batch_sizes"], int(lat_cfg["warmup"]), int(lat_cfg["runs"]),
+                                      int(lat_cfg["threads"])) for p, f in files.items()}
+        step("measured latency")
+        published = sorted(files, key=["fp32", "fp16", "int8"].index)
+        zoo = {"published": published, "int8": int8_status}
+        for p, f in files.items():
+            quant = None
+            extra = {}
+            notes = []
+            if p == "fp16":
+                extra = {"fp16": "onnxruntime.transformers.float16.convert_float_to_float16(keep_io_types=True)"}
+                notes = ["input and output stay float32; feed it exactly as the FP32 model"]
+            if p == "int8":
+                quant = {**best["candidate"], "format": "QDQ", "per_channel": True, "activations": "int8 symmetric",
+                         "weights": "int8 symmetric", "preprocess": "onnxruntime.quantization.quant_pre_process",
+                         "graph": best["qdq"], "gate": best["gate"].to_dict(),
+                         "tensorrt": "explicit quantization: trtexec --int8 --fp16, no calibration cache"}
+            card = self.card(p, f, metrics=card_metrics(metrics[p], self.paths, checks[p]), latency=latency[p],
+                             machine=machine, quantization=quant, extra_export=extra, notes=notes, zoo=zoo)
+            check_card(card, str(f.with_suffix(".json")))
+            atomic_write_text(f.with_suffix(".json"), json.dumps(card, indent=1) + "\n")
+        step("cards written")
+        self.publish(files)
+        bar.close()
+        for p in published:
+            lat = latency[p]["batch_1"]["median_ms"]
+            print(f"{cls} {p}: OKS AP {metrics[p]['AP']:.4f}, max |diff| vs PyTorch {checks[p]['max_abs_diff']:.3g}, "
+                  f"{lat:.1f} ms / crop on {machine['cpu']}")
+        return {"published": published, "metrics": metrics, "int8": int8_status}
+
+    def publish(self, files: dict) -> None:
+        """Move the staged models and cards into the zoo; drop an INT8 model that was refused."""
+        for f in files.values():
+            for src in (f, f.with_suffix(".json")):
+                make_readable(src)
+                os.replace(src, self.out / src.name)
+        if "int8" not in files:
+            for suffix in (".onnx", ".json"):
+                (self.out / f"{model_stem(self.cls, 'int8')}{suffix}").unlink(missing_ok=True)
+        shutil.rmtree(self.stage, ignore_errors=True)
+
+
+def _plain(obj):
+    """JSON-safe copy of checkpoint metrics (numbers, strings, lists, dicts)."""
+    return json.loads(json.dumps(obj, default=lambda o: float(o) if hasattr(o, "__float__") else str(o)))
+
+
+def _loud(message: str) -> None:
+    bar = "!" * min(100, len(message) + 4)
+    print(f"\n{bar}\n! {message}\n{bar}\n", file=sys.stderr)
+
+
+# ---------------------------------------------------------------- the zoo folder
+def zoo_cards(out: Path) -> list[dict]:
+    """The cards of the models in the zoo folder, by class, then fp32, fp16, int8."""
+    cards = []
+    for path in sorted(out.glob("*.json")):
+        card = json.loads(path.read_text())
+        if isinstance(card, dict) and "model_file" in card and (out / card["model_file"]).is_file():
+            cards.append(card)
+    order = {"fp32": 0, "fp16": 1, "int8": 2}
+    return sorted(cards, key=lambda c: (c.get("class", ""), order.get(c.get("precision"), 3), c["model_file"]))
+
+
+def readme(cards: list[dict]) -> str:
+    lines = ["# Model zoo", "",
+             "Generated by `python -m export.zoo` (`make export-jetson`); every model has its card beside it "
+             "(`MODEL.json`, fields in shared/spec/interfaces.md section 2). Trained only on synthetic images "
+             "from this project's generator. Verify files with `sha256sum -c SHA256SUMS`; build TensorRT "
+             "engines on the Jetson with `./build_engines.sh` (docs/export.md).", "",
+             "| model | class | precision | input (WxH) | OKS AP (val) | AP50 | CPU latency 1 crop | 6 crops | machine |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for c in cards:
+        lat, m = c.get("latency") or {}, c.get("metrics") or {}
+        machine = c.get("machine") if isinstance(c.get("machine"), dict) else {}
+        lines.append(f"| {c['model_file']} | {c['class']} | {c['precision']} | {c['input_width']}x{c['input_height']} "
+                     f"| {_fmt(m.get('oks_ap'))} | {_fmt(m.get('ap50'))} | {_ms(lat, 'batch_1')} | {_ms(lat, 'batch_6')} "
+                     f"| {machine.get('cpu', 'unknown')}, {machine.get('intra_op_threads', '?')} thread(s) |")
+    refusals = {c["class"]: c["zoo"]["int8"] for c in cards if c.get("zoo", {}).get("int8", {}).get("published") is False}
+    if refusals:
+        lines += ["", "## INT8 not published", ""]
+        lines += [f"- {cls}: {status['reason']}" for cls, status in sorted(refusals.items())]
+    lines += ["", "Latency: ONNX Runtime CPUExecutionProvider, median of timed runs after a warm-up, on the "
+              "machine named (not a Jetson). INT8 QDQ models are built for TensorRT; on a CPU they are often "
+              "slower than FP32.", ""]
+    return "\n".join(lines)
+
+
+def _fmt(v) -> str:
+    return f"{v:.4f}" if isinstance(v, (int, float)) else "unknown"
+
+
+def _ms(lat: dict, key: str) -> str:
+    v = lat.get(key, {}).get("median_ms") if isinstance(lat, dict) else None
+    return f"{v:.1f} ms" if isinstance(v, (int, float)) else "-"
+
+
+def write_index(out: Path, cfg: dict) -> None:
+    """README.md, build_engines.sh, export_config.yaml and SHA256SUMS from the cards present."""
+    cards = zoo_cards(out)
+    atomic_write_text(out / "README.md", readme(cards))
+    e = cfg["engines"]
+    script = out / "build_engines.sh"
+    atomic_write_text(script, build_engines_script(cards, int(e["min_batch"]), int(e["opt_batch"]),
+                                                   int(e["max_batch"]), int(e["workspace_mib"])))
+    save_config(cfg, out, "export_config.yaml")
+    sums = [f"{sha256_file(p)}  {p.name}" for p in sorted(out.iterdir())
+            if p.is_file() and not p.name.startswith(".") and p.name != "SHA256SUMS"]
+    atomic_write_text(out / "SHA256SUMS", "\n".join(sums) + "\n")
+    for name in ("README.md", "build_engines.sh", "export_config.yaml", "SHA256SUMS"):
+        make_readable(out / name)
+
+
+def segmentation_entry(cfg: dict) -> None:
+    """The detection/segmentation model joins the zoo when training produces one."""
+    path = (cfg.get("segmentation") or {}).get("checkpoint")
+    if not path:
+        print("segmentation: no checkpoint configured (segmentation.checkpoint); skipped")
+        return
+    if not resolve(path).is_file():
+        print(f"segmentation: {resolve(path)} not found; skipped")
+        return
+    raise ZooError(f"segmentation.checkpoint {resolve(path)}: training/ has no segmentation model to rebuild it "
+                   f"from yet; export supports keypoint checkpoints only")
+
+
+def get_args_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_config_args(p, "export.yaml")
+    p.add_argument("--force", action="store_true", help="re-export classes that are up to date")
+    p.add_argument("--no-progress", action="store_true")
+    return p
+
+
+def main(args) -> dict:
+    cfg = load_config(args.config, args.overrides)
+    out = resolve(cfg["out"])
+    entries = {cls: e for cls, e in (cfg.get("classes") or {}).items() if e}
+    if not entries:
+        raise ZooError(f"{args.config}: field 'classes' names no class to export")
+    for cls, entry in entries.items():
+        if not entry.get("checkpoint"):
+            raise ZooError(f"{args.config}: field 'classes.{cls}.checkpoint' missing")
+        if not resolve(entry["checkpoint"]).is_file():
+            raise ZooError(f"classes.{cls}.checkpoint: {resolve(entry['checkpoint'])} not found "
+                           f"(train it with `make train CLASS={cls}` or set the path in {args.config})")
+    out.mkdir(parents=True, exist_ok=True)
+    results = {}
+    for cls, entry in entries.items():
+        job = ClassExport(cls, entry, cfg, out)
+        if not args.force and up_to_date(out, cls, job.ckpt_sha, job.digest):
+            print(f"{cls}: up to date in {out} (checkpoint and settings unchanged); --force to redo")
+            results[cls] = {"skipped": True}
+            continue
+        results[cls] = job.run(progress=not args.no_progress)
+    segmentation_entry(cfg)
+    write_index(out, cfg)
+    print(f"zoo: {out} ({len(zoo_cards(out))} models)")
+    return results
+
+
+def cli(argv=None) -> None:
+    try:
+        main(get_args_parser().parse_args(argv))
+    except ZooError as e:
+        raise SystemExit(f"export.zoo: {e}") from None
+
+
+if __name__ == "__main__":
+    cli(sys.argv[1:])

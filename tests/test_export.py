@@ -1,0 +1,233 @@
+"""export/: ONNX FP32 / FP16 / INT8 against PyTorch, the QDQ graph, the gate, cards and the zoo."""
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from export.card import missing_fields
+from export.gate import int8_gate
+from export.onnx_export import compare, export_onnx
+from export.quantize import dataset_crops, inspect_qdq, quantize_int8, to_fp16
+from runtime.config import CONFIG_DIR
+from runtime.schema import SCHEMA_VERSION, class_schema
+from training.model import ModelConfig, SimpleBaseline, checkpoint_card
+from training.transforms import IMAGENET_MEAN, IMAGENET_STD
+
+SIZE = 64
+
+
+def tiny_checkpoint(data_root: Path, seed: int = 0) -> dict:
+    """A random-weight 64x64 chair model in a checkpoint dict shaped like training.train's.
+
+    The head's tiny initial weights are replaced by ordinary ones, and the BatchNorm statistics
+    are set from a few forward passes, so the heatmaps have a real dynamic range to compare."""
+    torch.manual_seed(seed)
+    cfg = ModelConfig(num_keypoints=6, input_width=SIZE, input_height=SIZE)
+    model = SimpleBaseline(cfg)
+    for m in list(model.head.modules()) + [model.final]:
+        if isinstance(m, (torch.nn.Conv2d, torch.nn.ConvTranspose2d)):
+            torch.nn.init.kaiming_normal_(m.weight)
+    for m in model.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.momentum = None  # cumulative average over the passes below
+    model.train()
+    with torch.no_grad():
+        for _ in range(4):
+            model(torch.randn(8, 3, SIZE, SIZE))
+    model.eval()
+    schema = class_schema("chair")
+    run_cfg = {"name": "tiny", "data": {"root": str(data_root), "cls": "chair", "train_split": "train",
+                                        "val_split": "val"}, "crop": {"padding": 1.25}}
+    return {
+        "model_config": cfg.to_dict(), "state_dict": model.state_dict(), "step": 10, "epoch": 1, "config": run_cfg,
+        "class": "chair", "keypoint_names": list(schema.keypoints), "schema_version": SCHEMA_VERSION,
+        "codec": {"stride": 4, "sigma": 1.5, "blur_kernel": 5},
+        "preprocess": {"color_order": "RGB", "mean": list(IMAGENET_MEAN), "std": list(IMAGENET_STD), "padding": 1.25},
+        "metrics": {"AP": 0.0}, "data": {"root": str(data_root), "train_annotations": 16, "train_images": 16,
+                                        "val_annotations": 8},
+    }
+
+
+@pytest.fixture(scope="module")
+def exported(tiny_coco, tmp_path_factory):
+    """The tiny model exported in every precision, with validation crops of the rendered set."""
+    out = tmp_path_factory.mktemp("export")
+    ckpt = tiny_checkpoint(tiny_coco)
+    model = SimpleBaseline(ModelConfig(**ckpt["model_config"]))
+    model.load_state_dict(ckpt["state_dict"])
+    model.eval()
+    card = checkpoint_card(ckpt)
+    rng = np.random.default_rng(0)
+    crops = dataset_crops(tiny_coco / "annotations/val.json", tiny_coco / "images/val", card, 8, rng)
+    calib = dataset_crops(tiny_coco / "annotations/train.json", tiny_coco / "images/train", card, 16, rng)
+    fp32 = export_onnx(model, out / "m_fp32.onnx", (SIZE, SIZE))
+    files = {"fp32": fp32, "fp16": to_fp16(fp32, out / "m_fp16.onnx")}
+    for mode in ("per_tensor", "per_channel", "exclude"):
+        files[f"int8_{mode}"] = quantize_int8(fp32, out / f"m_int8_{mode}.onnx", calib, "minmax", mode)
+    return {"model": model, "files": files, "crops": crops, "ckpt": ckpt}
+
+
+def test_every_precision_matches_pytorch_on_real_crops(exported):
+    crops = exported["crops"]
+    assert crops.shape == (8, 3, SIZE, SIZE) and crops.dtype == np.float32
+    res = {p: compare(exported["model"], f, crops) for p, f in exported["files"].items()}
+    scale = res["fp32"]["max_abs_reference"]
+    assert scale > 0.1  # the heatmaps have a real range, so the tolerances below mean something
+    assert res["fp32"]["max_abs_diff"] < 1e-4 * scale
+    assert res["fp16"]["max_abs_diff"] < 2e-2 * scale
+    for mode in ("per_tensor", "per_channel", "exclude"):
+        r = res[f"int8_{mode}"]
+        assert r["max_abs_diff"] < 0.5 * scale, mode
+        assert r["mean_abs_diff"] < 0.1 * scale, mode
+        assert r["max_abs_diff"] > res["fp32"]["max_abs_diff"]  # it really is quantized
+
+
+def test_dynamic_batch_axis(exported):
+    from export.onnx_export import onnx_session, run_onnx
+
+    sess = onnx_session(exported["files"]["fp32"])
+    assert sess.get_inputs()[0].name == "input" and sess.get_outputs()[0].name == "heatmaps"
+    for n in (1, 6):
+        assert run_onnx(sess, exported["crops"][:n]).shape == (n, 6, SIZE // 4, SIZE // 4)
+
+
+def test_int8_graph_is_symmetric_and_axes_are_as_documented(exported):
+    expected_deconv = {"per_tensor": "per_tensor", "per_channel": "axis_1", "exclude": "float"}
+    for mode, storage in expected_deconv.items():
+        report = inspect_qdq(exported["files"][f"int8_{mode}"])
+        assert report["zero_points"]["tensors"] > 50
+        assert report["zero_points"]["nonzero"] == 0, mode
+        assert report["op_counts"]["QuantizeLinear"] > 0 and report["op_counts"]["DequantizeLinear"] > 0
+        # Conv weights per output channel (axis 0 of (Cout, Cin/g, kh, kw)).
+        assert set(report["weights"]["Conv"]) == {"axis_0"}, mode
+        assert report["weights"]["ConvTranspose"] == {storage: 3}, mode
+        assert "BatchNormalization" not in report["op_counts"]  # folded by quant_pre_process
+
+
+def test_gate_refuses_a_drop_over_one_and_a_half_points():
+    assert int8_gate(0.700, 0.690).passed
+    assert int8_gate(0.700, 0.685).passed  # exactly 1.5 points
+    assert int8_gate(0.500, 0.520).passed  # INT8 better
+    refused = int8_gate(0.700, 0.684)
+    assert not refused.passed and refused.drop_points == pytest.approx(1.6)
+    assert "not published" in refused.reason
+    assert not int8_gate(0.7, 0.69, max_drop_points=0.5).passed
+    with pytest.raises(ValueError, match="int8_ap"):
+        int8_gate(0.7, 69.0)
+
+
+def zoo_args(config: Path, out: Path, *extra: str):
+    from export.zoo import get_args_parser
+
+    sets = [f"out={out}", "classes.table=null", "calibration.count=16",
+            "int8.candidates=[{calibrate: minmax, deconv: per_tensor}, {calibrate: minmax, deconv: exclude}]",
+            "evaluation.compare_crops=4", "latency.warmup=1", "latency.runs=3", *extra]
+    argv = ["--config", str(config), "--no-progress"]
+    for s in sets:
+        argv += ["--set", s]
+    return get_args_parser().parse_args(argv)
+
+
+@pytest.fixture(scope="module")
+def zoo(tiny_coco, tmp_path_factory):
+    from export.zoo import main
+
+    root = tmp_path_factory.mktemp("zoo")
+    ckpt_path = root / "chair.pt"
+    torch.save(tiny_checkpoint(tiny_coco), ckpt_path)
+    config = CONFIG_DIR / "export.yaml"
+    out = root / "zoo"
+    args = zoo_args(config, out, f"classes.chair.checkpoint={ckpt_path}")
+    results = main(args)
+    return {"out": out, "args": args, "results": results, "ckpt": ckpt_path, "config": config}
+
+
+def test_zoo_writes_models_cards_sums_and_engine_script(zoo):
+    from training.evaluate import load_card
+
+    out = zoo["out"]
+    assert zoo["results"]["chair"]["published"] == ["fp32", "fp16", "int8"]
+    for p in ("fp32", "fp16", "int8"):
+        onnx_path = out / f"keypoints_chair_{p}.onnx"
+        card = json.loads(onnx_path.with_suffix(".json").read_text())
+        assert missing_fields(card) == [], p
+        load_card(onnx_path.with_suffix(".json"))  # the evaluator accepts it
+        assert card["precision"] == p and card["model_file"] == onnx_path.name
+        assert card["keypoint_names"] == list(class_schema("chair").keypoints)
+        assert card["input"] == {"name": "input", "shape": ["batch", 3, SIZE, SIZE], "dtype": "float32",
+                                 "layout": "NCHW"}
+        assert card["output"]["type"] == "heatmaps" and card["output"]["stride"] == 4
+        assert card["crop"]["padding"] == 1.25 and card["crop"]["aspect_ratio"] == 1.0
+        assert 0.0 <= card["metrics"]["oks_ap"] <= 1.0
+        assert card["metrics"]["split"].endswith("val.json")
+        assert card["latency"]["batch_1"]["median_ms"] > 0 and card["latency"]["batch_6"]["median_ms"] > 0
+        assert card["machine"]["cores"] >= 1 and card["machine"]["cpu"]
+        assert card["training_data"]["image_count"] == 16
+        assert card["training_data"]["seed_range"] == "unknown"  # the fixture's images carry no scene_seed
+        assert card["sha256"] == hashlib.sha256(onnx_path.read_bytes()).hexdigest()
+    int8 = json.loads((out / "keypoints_chair_int8.json").read_text())
+    assert int8["quantization"]["graph"]["zero_points"]["nonzero"] == 0
+    assert int8["quantization"]["gate"]["passed"]
+    sums = dict(line.split("  ")[::-1] for line in (out / "SHA256SUMS").read_text().splitlines())
+    assert set(sums) >= {f"keypoints_chair_{p}.{s}" for p in ("fp32", "fp16", "int8") for s in ("onnx", "json")}
+    for name, digest in sums.items():
+        assert hashlib.sha256((out / name).read_bytes()).hexdigest() == digest
+    script = (out / "build_engines.sh").read_text()
+    assert "--saveEngine" in script and "--memPoolSize=workspace" in script and "--optShapes=input" in script
+    assert "build keypoints_chair_int8.onnx keypoints_chair_int8.engine 64 64 --int8 --fp16" in script
+    assert "build keypoints_chair_fp32.onnx keypoints_chair_fp16.engine 64 64 --fp16" in script
+    assert "keypoints_chair_int8.onnx" in (out / "README.md").read_text()
+    assert not list(out.glob(".staging*"))
+
+
+def test_zoo_rerun_is_idempotent(zoo, capsys):
+    from export.zoo import main
+
+    before = {p.name: p.read_bytes() for p in zoo["out"].iterdir()}
+    main(zoo["args"])
+    assert "up to date" in capsys.readouterr().out
+    assert {p.name: p.read_bytes() for p in zoo["out"].iterdir()} == before
+
+
+def test_zoo_refuses_int8_that_fails_the_gate(zoo, tiny_coco, tmp_path):
+    from export.zoo import main
+
+    out = tmp_path / "zoo"
+    # A limit no INT8 model can meet: it would have to beat FP32 by 100 AP points.
+    args = zoo_args(zoo["config"], out, f"classes.chair.checkpoint={zoo['ckpt']}", "int8.max_ap_drop_points=-100",
+                    "int8.candidates=[{calibrate: minmax, deconv: per_tensor}]")
+    res = main(args)
+    assert res["chair"]["published"] == ["fp32", "fp16"]
+    assert not (out / "keypoints_chair_int8.onnx").exists() and not (out / "keypoints_chair_int8.json").exists()
+    card = json.loads((out / "keypoints_chair_fp32.json").read_text())
+    assert card["zoo"]["int8"]["published"] is False and "not published" in card["zoo"]["int8"]["reason"]
+    assert "INT8 not published" in (out / "README.md").read_text()
+    assert "int8" not in (out / "build_engines.sh").read_text().split("build()")[1]
+
+
+def test_zoo_names_a_missing_checkpoint(tmp_path):
+    from export.zoo import ZooError, main
+
+    missing = tmp_path / "nowhere" / "best.pt"
+    with pytest.raises(ZooError, match=str(missing)):
+        main(zoo_args(CONFIG_DIR / "export.yaml", tmp_path / "zoo", f"classes.chair.checkpoint={missing}"))
+
+
+
+def test_training_data_reads_generator_info_and_seed_range(tmp_path):
+    from export.card import training_data
+
+    ann = tmp_path / "annotations" / "train.json"
+    ann.parent.mkdir()
+    ann.write_text(json.dumps({"info": {"generator": "scenegen", "seed": 1000, "format_version": "1.0"},
+                               "images": [{"id": i, "scene_seed": 1000 + i // 12} for i in range(1, 37)],
+                               "annotations": [], "categories": []}))
+    ckpt = {"config": {"data": {"root": str(tmp_path), "train_split": "train"}}, "step": 5}
+    td = training_data(ckpt, ann)
+    assert td["generator"] == "scenegen" and td["base_seed"] == 1000 and td["seed_range"] == [1000, 1003]
+    assert td["image_count"] == 36 and td["generator_version"] == "unknown"
