@@ -61,7 +61,7 @@ backend:
     voxel_size: 0.05          # m, object-frame voxels
     tau_occ: 3                # points a voxel needs to count as occupied
   report_coasting: true       # report confirmed tracks while unseen (views 0, predicted pose)
-  idle_exit_s: 30.0           # s without any message before the backend ends
+  idle_exit_s: null           # s without any message before the backend ends (null: run until stopped)
   viz:
     ellipsoid_sigma: 2.0
     show_mesh: true

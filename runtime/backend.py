@@ -1,0 +1,287 @@
+"""The backend: decoded sensor messages -> synchronised frame-sets -> fused, tracked objects.
+
+Backend.receive(key, payload) takes the raw bytes of one transport sample; every frame-set the
+synchroniser releases is fused (runtime.fusion), tracked (runtime.tracking), merged into the
+tracks' voxel sub-maps (runtime.submap), written as one TRACKS.jsonl line and, when a state
+file is configured, saved atomically so that a restarted backend continues the same tracks.
+Malformed bytes are logged, counted in `Backend.counters` and dropped; nothing a sensor sends
+can stop the backend.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from runtime import fusion
+from runtime.messages import MessageError, ObjectMessage, SegmentMessage, object_id
+from runtime.schema import CATEGORY_IDS
+from runtime.submap import VoxelSubmap
+from runtime.sync import FrameSet, SensorFrame, Synchronizer
+from runtime.tracking import Tracker
+from runtime.tracks_io import Camera, TracksWriter, load_state, object_record, save_state, track_record
+from runtime.transport import ALL_OBJECTS, ALL_SEGMENTS, FramePacket, SegmentPacket
+
+log = logging.getLogger(__name__)
+
+DEFAULTS = dict(
+    sync=dict(tolerance_s=0.05, max_lag_s=1.0, timeout_s=2.0, alive_s=5.0, offsets={}, estimate_offsets=False),
+    fusion=dict(cluster_distance=0.5),
+    tracking={},
+    submap=dict(voxel_size=0.05, tau_occ=3),
+    report_coasting=True,
+    idle_exit_s=None,  # live: run until stopped (Ctrl-C) or every sensor ended its stream
+)
+STATE_VERSION = 1
+_MAX_PENDING_SEGMENTS = 512
+
+
+def merged_config(config: dict | None) -> dict:
+    """The backend section with defaults filled in (one level of nesting)."""
+    cfg = {k: (dict(v) if isinstance(v, dict) else v) for k, v in DEFAULTS.items()}
+    for k, v in (config or {}).items():
+        if k not in cfg:
+            continue  # other keys (e.g. launch-only) are read by their own users
+        cfg[k] = {**cfg[k], **(v or {})} if isinstance(cfg[k], dict) else v
+    return cfg
+
+
+@dataclass
+class Counters:
+    malformed_packets: int = 0
+    malformed_messages: int = 0
+    malformed_segments: int = 0
+    unknown_object: int = 0
+    unknown_sensor: int = 0
+    frame_sets: int = 0
+    messages: int = 0
+
+    def as_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+@dataclass
+class FrameResult:
+    stamp: float
+    frame: str
+    observations: list
+    fused: list
+    records: list = field(default_factory=list)  # the TRACKS.jsonl objects
+    tracks: list = field(default_factory=list)  # (Track, T_world_object reported)
+
+
+class Backend:
+    def __init__(self, config: dict | None, objects: list, cameras: dict[int, Camera], out_path=None,
+                 state_path=None, viz=None, message_log=None, clock=time.monotonic):
+        self.cfg = merged_config(config)
+        self.cameras = cameras
+        self.models = {object_id(m.name): m for m in objects}
+        self.symmetries_of = {oid: m.symmetry_transforms() for oid, m in self.models.items()}
+        self.class_ids = {oid: CATEGORY_IDS[m.cls] for oid, m in self.models.items()}
+        self.sync = Synchronizer(sorted(cameras), clock=clock, **self.cfg["sync"])
+        self.tracker = Tracker(self.cfg["tracking"], self.symmetries_of)
+        self.submaps: dict[int, VoxelSubmap] = {}
+        self.counters = Counters()
+        self.viz = viz
+        self.message_log = message_log  # tracks_io.McapMessageLog or None
+        self.state_path = state_path
+        self._pending_segments: dict = {}
+        self._closed = False
+        resumed = self._restore()
+        self.writer = TracksWriter(out_path, append=resumed) if out_path else None
+
+    # ----- input -----
+    def receive(self, key: str, payload: bytes) -> list[FrameResult]:
+        """One transport sample -> the frame-sets it completed, processed."""
+        if self.message_log is not None:
+            self.message_log.write(key, payload, time.time_ns())
+        try:
+            if key.endswith("/segments"):
+                self._receive_segments(SegmentPacket.decode(payload))
+                return []
+            packet = FramePacket.decode(payload)
+        except MessageError as e:
+            self.counters.malformed_packets += 1
+            log.warning("backend: dropped malformed sample on %s: %s", key, e)
+            return []
+        if packet.sensor_id not in self.cameras:
+            self.counters.unknown_sensor += 1
+            log.warning("backend: sensor %d has no calibration; dropped its frame", packet.sensor_id)
+            return []
+        if packet.end_of_stream:
+            log.info("backend: sensor %d ended its stream", packet.sensor_id)
+            return self._process_all(self.sync.end_stream(packet.sensor_id))
+        frame = SensorFrame(packet.sensor_id, packet.seq, packet.stamp, self._decode_messages(packet))
+        frame.segments = self._pending_segments.pop((packet.sensor_id, packet.seq, packet.stamp), {})
+        self.sync.ended.discard(packet.sensor_id)  # a sensor that comes back is expected again
+        return self._process_all(self.sync.add(frame))
+
+    def _decode_messages(self, packet: FramePacket) -> list[ObjectMessage]:
+        out = []
+        for raw in packet.messages:
+            try:
+                msg = ObjectMessage.decode(raw)
+            except MessageError as e:
+                self.counters.malformed_messages += 1
+                log.warning("backend: sensor %d seq %d: dropped malformed object message: %s",
+                            packet.sensor_id, packet.seq, e)
+                continue
+            if msg.sensor_id != packet.sensor_id:
+                self.counters.malformed_messages += 1
+                log.warning("backend: message of sensor %d inside a frame of sensor %d; dropped",
+                            msg.sensor_id, packet.sensor_id)
+                continue
+            out.append(msg)
+        self.counters.messages += len(out)
+        return out
+
+    def _receive_segments(self, packet: SegmentPacket) -> None:
+        segs = {}
+        for raw in packet.segments:
+            try:
+                s = SegmentMessage.decode(raw)
+            except MessageError as e:
+                self.counters.malformed_segments += 1
+                log.warning("backend: sensor %d: dropped malformed segment message: %s", packet.sensor_id, e)
+                continue
+            segs[s.detection] = s.points
+        key = (packet.sensor_id, packet.seq, packet.stamp)
+        for fs in self.sync.pending:  # segments that came after their frame
+            f = fs.frames.get(packet.sensor_id)
+            if f is not None and (f.seq, f.stamp) == key[1:]:
+                f.segments.update(segs)
+                return
+        if len(self._pending_segments) >= _MAX_PENDING_SEGMENTS:
+            self._pending_segments.pop(next(iter(self._pending_segments)))
+        self._pending_segments[key] = segs
+
+    def poll(self) -> list[FrameResult]:
+        """Frame-sets released by time alone (timeouts)."""
+        return self._process_all(self.sync.poll())
+
+    def flush(self) -> list[FrameResult]:
+        return self._process_all(self.sync.flush())
+
+    # ----- processing -----
+    def _process_all(self, framesets: list[FrameSet]) -> list[FrameResult]:
+        return [self.process(fs) for fs in framesets]
+
+    def observations(self, fs: FrameSet) -> list[fusion.Observation]:
+        obs = []
+        for sid, frame in fs.frames.items():
+            T_world_cam = self.cameras[sid].T_world_cam
+            known = []
+            for msg in frame.messages:
+                if msg.object_id not in self.models or self.class_ids[msg.object_id] != msg.class_id:
+                    self.counters.unknown_object += 1
+                    log.warning("backend: sensor %d reports object id %#x class %d, not among the loaded objects",
+                                sid, msg.object_id, msg.class_id)
+                    continue
+                known.append(msg)
+            if not known:
+                continue
+            # One scipy call for the frame's rotations: per-message calls dominate otherwise.
+            R = Rotation.from_quat(np.array([m.quaternion for m in known])).as_matrix()
+            obs += [fusion.to_world(m, T_world_cam, frame.segments.get(m.detection), Ri) for m, Ri in zip(known, R)]
+        return obs
+
+    def process(self, fs: FrameSet) -> FrameResult:
+        obs = self.observations(fs)
+        fused = fusion.fuse(obs, self.symmetries_of, self.cfg["fusion"]["cluster_distance"])
+        confirmed = self.tracker.update(fs.stamp, fused)
+        result = FrameResult(fs.stamp, fs.name, obs, fused)
+        live_ids = {t.track_id for t in self.tracker.tracks}
+        self.submaps = {k: v for k, v in self.submaps.items() if k in live_ids}
+        for t in confirmed:
+            j = self.tracker.last_matches.get(t.track_id)
+            if j is None and not self.cfg["report_coasting"]:
+                continue
+            T = t.T_world_object if j is not None else self.tracker.predicted_pose(t, fs.stamp)
+            if j is not None and fused[j].points is not None:
+                sm = self.submaps.setdefault(t.track_id, VoxelSubmap(**self.cfg["submap"]))
+                sm.integrate(fused[j].points, T)
+            m = self.models[t.object_id]
+            result.records.append(object_record(t.track_id, m.cls, m.name, T, t.views))
+            result.tracks.append((t, T))
+        self.counters.frame_sets += 1
+        if self.writer:
+            self.writer.write(track_record(fs.stamp, fs.name, result.records))
+        if self.state_path:
+            save_state(self.state(), self.state_path)
+        if self.viz:
+            self.viz.log_frame(self, result)
+        return result
+
+    # ----- restart -----
+    def state(self) -> dict:
+        return dict(version=STATE_VERSION, last_emitted=self.sync.last_emitted, tracker=self.tracker.state(),
+                    submaps={str(k): v.to_dict() for k, v in self.submaps.items()},
+                    counters=self.counters.as_dict())
+
+    def _restore(self) -> bool:
+        state = load_state(self.state_path) if self.state_path else None
+        if not state:
+            return False
+        if state.get("version") != STATE_VERSION:
+            raise ValueError(f"{self.state_path}: field 'version' is {state.get('version')}, this backend reads {STATE_VERSION}")
+        self.tracker.restore(state["tracker"])
+        self.sync.last_emitted = float(state["last_emitted"])
+        self.submaps = {int(k): VoxelSubmap.from_dict(v) for k, v in state.get("submaps", {}).items()}
+        log.info("backend: restored %d tracks from %s (last frame-set %.3f)", len(self.tracker.tracks),
+                 self.state_path, self.sync.last_emitted)
+        return True
+
+    # ----- live loop -----
+    def run(self, transport, max_seconds: float | None = None, stop=None, ready=None) -> None:
+        """Receive until every sensor ended its stream, nothing came for `idle_exit_s`, the
+        optional `stop` event is set or `max_seconds` passed; then flush. `ready()` is called
+        once the subscriptions stand."""
+        transport.subscribe(ALL_OBJECTS)
+        transport.subscribe(ALL_SEGMENTS)
+        if ready is not None:
+            ready()
+        start = last = time.monotonic()
+        idle = self.cfg["idle_exit_s"]
+        try:
+            while True:
+                now = time.monotonic()
+                if stop is not None and stop.is_set():
+                    break
+                if max_seconds is not None and now - start > max_seconds:
+                    break
+                if idle is not None and now - last > idle:
+                    log.warning("backend: nothing received for %.0f s; ending", idle)
+                    break
+                sample = transport.receive(timeout=0.05)
+                if sample is None:
+                    self.poll()
+                else:
+                    last = now
+                    self.receive(*sample)
+                if self.sync.ended >= set(self.cameras) and not self.sync.pending:
+                    break
+        except KeyboardInterrupt:
+            log.info("backend: interrupted; flushing")
+        self.flush()
+        self.close()
+
+    def replay(self, samples) -> None:
+        """Feed recorded (key, payload, ...) samples (read_mcap_messages) through, then flush."""
+        for key, payload, *_ in samples:
+            self.receive(key, payload)
+        self.flush()
+        self.close()
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        if self.message_log is not None:
+            self.message_log.close()
+        if self.writer:
+            self.writer.close()
+        if self.viz:
+            self.viz.close()

@@ -1,0 +1,276 @@
+"""The runtime's nodes as functions, and `launch`, which runs them as separate processes.
+
+- run_edge: one sensor node. Reads frames from a source, runs the EdgeNode, publishes one
+  FramePacket per frame (and a SegmentPacket when the node sends segment points) on the
+  sensor's keys, then an end-of-stream packet.
+- run_backend: subscribes to every sensor, runs the Backend until every sensor ended its
+  stream (or nothing came for `idle_exit_s`), writes TRACKS.jsonl and optionally an .rrd.
+- launch: for a recording, writes the calibration beside the output, starts the backend and
+  one edge process per camera over zenoh on loopback, and ends when the recording ends.
+"""
+from __future__ import annotations
+
+import copy
+import logging
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+from runtime.config import save_config
+from runtime.objects import load_objects
+from runtime.transport import FramePacket, SegmentPacket, ZenohTransport, objects_key, segments_key
+
+log = logging.getLogger(__name__)
+READY_LINE = "EDGEMAP BACKEND READY"
+
+
+class LaunchError(RuntimeError):
+    pass
+
+
+def resolve_sequence(path: str | Path) -> Path:
+    """A BEHAVE sequence folder, given itself or a dataset root that holds exactly one."""
+    path = Path(path)
+    if (path / "info.json").is_file():
+        return path
+    seqs = sorted(p for p in (path / "sequences").glob("*") if (p / "info.json").is_file())
+    if len(seqs) == 1:
+        return seqs[0]
+    if not seqs:
+        raise LaunchError(f"{path}: --source is neither a sequence folder (no info.json) nor a BEHAVE root "
+                          "with sequences/<name>/info.json")
+    raise LaunchError(f"{path}: holds {len(seqs)} sequences ({', '.join(p.name for p in seqs[:5])}...); "
+                      "pass one sequence folder as --source")
+
+
+def cameras_from_sequence(seq_dir: Path) -> dict:
+    """The backend's cameras (runtime.tracks_io.Camera) from a BEHAVE sequence's calibration."""
+    from runtime import behave
+    from runtime.tracks_io import Camera
+
+    seq = behave.load_sequence(seq_dir)
+    return {k: Camera(k, c.K, c.T_world_cam, c.width, c.height, c.dist) for k, c in seq.cameras.items()}
+
+
+def load_cameras(path: str | Path) -> dict:
+    """--cameras: a calibration JSON (runtime.tracks_io) or a BEHAVE sequence / root."""
+    from runtime.tracks_io import load_calibration
+
+    path = Path(path)
+    return load_calibration(path) if path.is_file() else cameras_from_sequence(resolve_sequence(path))
+
+
+def free_tcp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def backend_config(cfg: dict, recording: bool) -> dict:
+    """The backend section; for recordings its `recording` overrides apply (frames come as fast
+    as the nodes run, so the synchroniser waits for every sensor instead of for wall time)."""
+    b = copy.deepcopy(cfg.get("backend", {}))
+    rec = b.pop("recording", {}) or {}
+    if recording:
+        for k, v in rec.items():
+            b[k] = {**b.get(k, {}), **v} if isinstance(v, dict) else v
+    return b
+
+
+# ----------------------------------------------------------------------------- nodes
+
+def run_edge(node, source, transport, max_frames: int | None = None, subscriber_timeout: float = 30.0) -> int:
+    """Publish every frame of `source` through `node`. Returns the number of frames sent."""
+    sent, sensor_id, seq, stamp = 0, None, 0, 0.0
+    for frame in source:
+        if max_frames is not None and sent >= max_frames:
+            break
+        if sensor_id is None:
+            sensor_id = int(frame.sensor_id)
+            keys = (objects_key(sensor_id), segments_key(sensor_id))
+            if not all(transport.wait_for_subscribers(k, subscriber_timeout) for k in keys):
+                log.warning("edge %d: no backend subscribed after %.0f s; publishing anyway", sensor_id, subscriber_timeout)
+        seq, stamp = sent, float(frame.stamp)
+        encoded = node.encode(node.process(frame))
+        segs = [s for _, s in encoded if s is not None]
+        if segs:  # segments first, so they usually wait for their frame at the backend
+            transport.publish(segments_key(sensor_id), SegmentPacket(sensor_id, seq, stamp, segs).encode())
+        transport.publish(objects_key(sensor_id), FramePacket(sensor_id, seq, stamp, [o for o, _ in encoded]).encode())
+        sent += 1
+        log.info("edge %d: frame %d stamp %.3f, %d objects", sensor_id, seq, stamp, len(encoded))
+    if sensor_id is not None:
+        transport.publish(objects_key(sensor_id), FramePacket(sensor_id, seq + 1, stamp, end_of_stream=True).encode())
+    return sent
+
+
+def run_backend(cfg_backend: dict, object_dirs, cameras, listen: list[str], out: Path, rrd: Path | None = None,
+                state: Path | None = None, floor=None, ready=None, mcap: Path | None = None,
+                replay: Path | None = None) -> dict:
+    """Run the backend on zenoh until the streams end (or on a recorded MCAP message log);
+    returns its counters."""
+    from runtime.backend import Backend
+    from runtime.tracks_io import McapMessageLog, read_mcap_messages
+
+    objects = load_objects(object_dirs)
+    viz = None
+    if rrd is not None:
+        from runtime.viz import RerunRecorder
+
+        viz = RerunRecorder(rrd, cameras, floor=floor, **cfg_backend.get("viz", {}))
+    backend = Backend(cfg_backend, objects, cameras, out_path=out, state_path=state, viz=viz,
+                      message_log=McapMessageLog(mcap) if mcap else None)
+    if replay is not None:
+        backend.replay(read_mcap_messages(replay))
+    else:
+        with ZenohTransport(listen=listen) as transport:
+            backend.run(transport, ready=ready)
+    counters = backend.counters.as_dict()
+    counters.update({f"sync_{k}": v for k, v in backend.sync.stats.__dict__.items()})
+    return counters
+
+
+# ----------------------------------------------------------------------------- launch
+
+def _forward(stream, prefix: str, ready: threading.Event) -> None:
+    for line in iter(stream.readline, ""):
+        if line.strip() == READY_LINE:
+            ready.set()
+        sys.stdout.write(f"{prefix}{line}")
+        sys.stdout.flush()
+
+
+def launch(source, object_dirs, out, rrd=None, config_path=None, overrides=(), cfg: dict | None = None,
+           extra_args=(), mcap=None, startup_timeout: float = 120.0, run_timeout: float | None = None,
+           backend_grace_s: float = 180.0) -> int:
+    """Backend + one edge process per camera of a recording, over zenoh on 127.0.0.1."""
+    seq_dir = resolve_sequence(source)
+    out = Path(out)
+    cameras = cameras_from_sequence(seq_dir)
+    from runtime.tracks_io import save_calibration
+
+    calib = save_calibration(cameras, out.with_name(out.stem + ".calibration.json"))
+    if cfg is not None:
+        save_config(cfg, out.parent, out.stem + ".config.yaml")
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    common = [a for o in object_dirs for a in ("--object", str(o))]
+    if config_path:
+        common += ["--config", str(config_path)]
+    for o in overrides:
+        common += ["--set", o]
+    common += list(extra_args)
+    if log.getEffectiveLevel() <= logging.INFO:
+        common.append("--verbose")
+    cmd_b = [sys.executable, "-m", "runtime.cli", "backend", *common, "--cameras", str(calib), "--listen", endpoint,
+             "--out", str(out), "--recording"] + (["--rrd", str(rrd)] if rrd else []) + (["--mcap", str(mcap)] if mcap else [])
+    backend = subprocess.Popen(cmd_b, stdout=subprocess.PIPE, text=True, bufsize=1)
+    ready = threading.Event()
+    fwd = threading.Thread(target=_forward, args=(backend.stdout, "[backend] ", ready), daemon=True)
+    fwd.start()
+    edges = []
+    try:
+        deadline = time.monotonic() + startup_timeout
+        while not ready.wait(0.2):
+            if backend.poll() is not None or time.monotonic() > deadline:
+                raise LaunchError(f"backend did not start (exit code {backend.poll()}); command: {' '.join(cmd_b)}")
+        for cam in sorted(cameras):
+            cmd_e = [sys.executable, "-m", "runtime.cli", "edge", *common, "--source", str(seq_dir),
+                     "--camera", str(cam), "--connect", endpoint]
+            edges.append(subprocess.Popen(cmd_e))
+        codes = [e.wait(timeout=run_timeout) for e in edges]
+        if any(c != 0 for c in codes):
+            # A failed edge never sends its end of stream: make the backend flush and end now.
+            backend.send_signal(signal.SIGINT)
+        try:
+            code_b = backend.wait(timeout=backend_grace_s)
+        except subprocess.TimeoutExpired:
+            log.warning("launch: backend still running %.0f s after the edges ended; interrupting it", backend_grace_s)
+            backend.send_signal(signal.SIGINT)
+            code_b = backend.wait(timeout=60)
+    except BaseException:
+        for p in edges + [backend]:
+            if p.poll() is None:
+                p.terminate()
+        raise
+    fwd.join(timeout=5)
+    failed = [f"edge {cam} exited with {c}" for cam, c in zip(sorted(cameras), codes) if c != 0]
+    if code_b != 0:
+        failed.append(f"backend exited with {code_b}")
+    for f in failed:
+        log.error("launch: %s", f)
+    return 1 if failed else 0
+
+
+# ----------------------------------------------------------------------------- deployments
+
+SOURCE_KINDS = ("behave", "realsense")
+
+
+def _deployment_error(path, fieldname, problem):
+    return LaunchError(f"{path}: field '{fieldname}': {problem}")
+
+
+def load_deployment(path: str | Path) -> dict:
+    """A deployment file (YAML, e.g. configs/deployment_example.yaml): the calibration, the
+    objects, where the backend listens and writes, and each sensor's source and endpoints.
+    Paths are resolved relative to the file. Errors name the file and the field."""
+    import yaml
+
+    path = Path(path)
+    try:
+        d = yaml.safe_load(path.read_text())
+    except FileNotFoundError:
+        raise LaunchError(f"{path}: deployment file not found") from None
+    except yaml.YAMLError as e:
+        raise LaunchError(f"{path}: not valid YAML: {e}") from None
+    if not isinstance(d, dict):
+        raise _deployment_error(path, "-", "top level must be a mapping")
+    rel = lambda p: None if p is None else str((path.parent / p).resolve())  # noqa: E731
+    if not isinstance(d.get("calibration"), str):
+        raise _deployment_error(path, "calibration", "missing or not a path (calibration JSON or BEHAVE sequence)")
+    objs = d.get("objects")
+    if not isinstance(objs, list) or not objs or not all(isinstance(o, str) for o in objs):
+        raise _deployment_error(path, "objects", "must be a non-empty list of object folders")
+    backend = d.get("backend") or {}
+    if not isinstance(backend, dict):
+        raise _deployment_error(path, "backend", "must be a mapping")
+    sensors = d.get("sensors") or []
+    if not isinstance(sensors, list):
+        raise _deployment_error(path, "sensors", "must be a list")
+    out_sensors = {}
+    for i, s in enumerate(sensors):
+        if not isinstance(s, dict) or not isinstance(s.get("id"), int):
+            raise _deployment_error(path, f"sensors[{i}].id", "must be an integer")
+        if s.get("source") not in SOURCE_KINDS:
+            raise _deployment_error(path, f"sensors[{i}].source", f"must be one of {SOURCE_KINDS}")
+        for key in ("path", "calibration", "recording"):
+            if key in s:
+                s[key] = rel(s[key])
+        out_sensors[s["id"]] = s
+    config = d.get("config") or {}
+    if not isinstance(config, dict):
+        raise _deployment_error(path, "config", "must be a mapping of runtime.yaml sections to override")
+    return dict(path=str(path), calibration=rel(d["calibration"]), objects=[rel(o) for o in objs],
+                backend={k: (rel(v) if k in ("out", "state", "rrd", "mcap") else v) for k, v in backend.items()},
+                sensors=out_sensors, config=config)
+
+
+def merge_config(base: dict, extra: dict) -> dict:
+    """`extra` laid over `base`, mapping by mapping (a deployment's thresholds over runtime.yaml)."""
+    out = copy.deepcopy(base)
+    for k, v in extra.items():
+        out[k] = merge_config(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else copy.deepcopy(v)
+    return out
+
+
+def sensor_source(entry: dict, objects, max_frames: int | None):
+    """The frame source of a deployment's sensor entry."""
+    from runtime.sources import BehaveSource, RealSenseSource
+
+    if entry["source"] == "behave":
+        return BehaveSource(resolve_sequence(entry["path"]), int(entry.get("camera", entry["id"])), objects,
+                            max_frames=max_frames)
+    return RealSenseSource(entry["calibration"], entry.get("recording"), max_frames=max_frames)

@@ -1,0 +1,191 @@
+"""Constant-velocity multi-object tracking of the fused objects.
+
+- Velocity: moving average over the last `velocity_window` observed positions
+  ((p_last - p_first) / (t_last - t_first), the mean of the finite differences).
+- Prediction: p + v * (t - t_last_seen), t the new frame-set's stamp.
+- Association: gated Hungarian assignment (scipy.optimize.linear_sum_assignment) on the
+  distance between fused objects and predictions, only within `tau_track` metres and for the
+  same class and object model. Unassigned objects start tentative tracks.
+  With `unique_objects`, every object model (object folder) is one physical object: the gate
+  is lifted, so an object that was carried away while hidden keeps its track.
+- Update: position and orientation are blended towards the observation (gains `position_gain`,
+  `rotation_gain`; 1 = take the observation), orientation by slerp; symmetric equivalents are
+  first aligned with the track's orientation. A turn larger than `rotation_snap_deg` between
+  two frame-sets is taken as a real turn, not noise, and not smoothed (at BEHAVE's 1 frame a
+  second, people turn chairs by tens of degrees between frames).
+- Clean-up: tracks unseen for `t_lost` seconds are removed; a tentative track is confirmed with
+  `n_min` hits within its first `n_window` frame-sets (or at once when `confirm_views` cameras
+  saw it together), else removed as noise. Only confirmed tracks are reported.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+from scipy.spatial.transform import Rotation
+
+from runtime.fusion import FusedObject, align_symmetric
+from runtime.geometry import make_T
+
+DEFAULTS = dict(tau_track=0.75, velocity_window=4, t_lost=10.0, n_min=2, n_window=3, confirm_views=2,
+                position_gain=1.0, rotation_gain=0.8, rotation_snap_deg=20.0, max_speed=2.0,
+                unique_objects=False)
+
+_BIG = 1e9
+
+
+@dataclass
+class Track:
+    track_id: int
+    class_id: int
+    object_id: int
+    T_world_object: np.ndarray  # (4, 4) latest estimate
+    covariance: np.ndarray  # (3, 3) world frame
+    last_seen: float
+    born: float
+    history: list = field(default_factory=list)  # [(stamp, x, y, z)] observed positions, newest last
+    hits: int = 1
+    age: int = 1  # frame-sets since birth, this one included
+    confirmed: bool = False
+    views: int = 0  # cameras that contributed in the latest frame-set (0 while predicted)
+
+    @property
+    def position(self) -> np.ndarray:
+        return self.T_world_object[:3, 3]
+
+    def velocity(self, window: int, max_speed: float) -> np.ndarray:
+        h = np.array(self.history[-window:])
+        if len(h) < 2 or h[-1, 0] <= h[0, 0]:
+            return np.zeros(3)
+        v = (h[-1, 1:] - h[0, 1:]) / (h[-1, 0] - h[0, 0])
+        speed = np.linalg.norm(v)
+        # A bad fusion in the window must not fling the track across the room.
+        return v * (max_speed / speed) if speed > max_speed else v
+
+    def predict(self, stamp: float, window: int, max_speed: float) -> np.ndarray:
+        """(3,) predicted position at `stamp`."""
+        return self.position + self.velocity(window, max_speed) * max(0.0, stamp - self.last_seen)
+
+    def to_dict(self) -> dict:
+        return dict(track_id=self.track_id, class_id=self.class_id, object_id=self.object_id,
+                    T_world_object=self.T_world_object.tolist(), covariance=self.covariance.tolist(),
+                    last_seen=self.last_seen, born=self.born, history=[list(h) for h in self.history],
+                    hits=self.hits, age=self.age, confirmed=self.confirmed, views=self.views)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Track":
+        return cls(int(d["track_id"]), int(d["class_id"]), int(d["object_id"]), np.array(d["T_world_object"]),
+                   np.array(d["covariance"]), float(d["last_seen"]), float(d["born"]),
+                   [tuple(h) for h in d["history"]], int(d["hits"]), int(d["age"]), bool(d["confirmed"]),
+                   int(d.get("views", 0)))
+
+
+class Tracker:
+    def __init__(self, params: dict | None = None, symmetries_of: dict | None = None):
+        unknown = set(params or {}) - set(DEFAULTS)
+        if unknown:
+            raise ValueError(f"tracking parameters: unknown keys {sorted(unknown)}; known: {sorted(DEFAULTS)}")
+        self.p = {**DEFAULTS, **(params or {})}
+        self.symmetries_of = symmetries_of or {}
+        self.tracks: list[Track] = []
+        self.next_id = 1
+        self.last_matches: dict[int, int] = {}
+
+    def cost_matrix(self, objects: list[FusedObject], stamp: float) -> np.ndarray:
+        """(T, O) distances prediction -> observation; _BIG where gated out."""
+        p = self.p
+        if not self.tracks or not objects:
+            return np.full((len(self.tracks), len(objects)), _BIG)
+        pred = np.array([t.predict(stamp, p["velocity_window"], p["max_speed"]) for t in self.tracks])
+        pos = np.array([o.position for o in objects])
+        D = np.linalg.norm(pred[:, None, :] - pos[None, :, :], axis=2)
+        same = (np.array([t.object_id for t in self.tracks])[:, None] == np.array([o.object_id for o in objects])[None]) & \
+               (np.array([t.class_id for t in self.tracks])[:, None] == np.array([o.class_id for o in objects])[None])
+        gate = np.inf if p["unique_objects"] else p["tau_track"]
+        return np.where(same & (D <= gate), D, _BIG)
+
+    def update(self, stamp: float, objects: list[FusedObject]) -> list[Track]:
+        """Advance to a frame-set: associate, update, start and clean up tracks. Returns the
+        confirmed tracks."""
+        C = self.cost_matrix(objects, stamp)
+        matched_t, matched_o = set(), set()
+        self.last_matches = {}  # track id -> index of the fused object it took this frame-set
+        pairs = []
+        if C.size:
+            pairs = [(int(i), int(j)) for i, j in zip(*linear_sum_assignment(C)) if C[i, j] < _BIG]
+        self._correct([self.tracks[i] for i, _ in pairs], [objects[j] for _, j in pairs], stamp)
+        for i, j in pairs:
+            self.last_matches[self.tracks[i].track_id] = j
+            matched_t.add(i)
+            matched_o.add(j)
+        for i, t in enumerate(self.tracks):
+            if i not in matched_t:
+                t.age += 1
+                t.views = 0
+        for j, o in enumerate(objects):
+            if j not in matched_o:
+                self.last_matches[self._start(o, stamp).track_id] = j
+        self._clean(stamp)
+        return self.confirmed()
+
+    def confirmed(self) -> list[Track]:
+        return [t for t in self.tracks if t.confirmed]
+
+    def predicted_pose(self, t: Track, stamp: float) -> np.ndarray:
+        """(4, 4) track pose moved to `stamp` with its velocity (orientation held)."""
+        T = t.T_world_object.copy()
+        T[:3, 3] = t.predict(stamp, self.p["velocity_window"], self.p["max_speed"])
+        return T
+
+    def _correct(self, tracks: list[Track], objs: list[FusedObject], stamp: float) -> None:
+        """Update the matched tracks with their observations (rotations in one batch: scipy's
+        per-call overhead dominates otherwise)."""
+        if not tracks:
+            return
+        p = self.p
+        T_obs = [align_symmetric(o.T_world_object, t.T_world_object, self.symmetries_of.get(o.object_id) or [np.eye(4)])
+                 for t, o in zip(tracks, objs)]
+        R_track = Rotation.from_matrix(np.array([t.T_world_object[:3, :3] for t in tracks]))
+        delta = (R_track.inv() * Rotation.from_matrix(np.array([T[:3, :3] for T in T_obs]))).as_rotvec()
+        turn = np.degrees(np.linalg.norm(delta, axis=1))
+        gain = np.where(turn <= p["rotation_snap_deg"], p["rotation_gain"], 1.0)
+        # Slerp from the track's orientation towards the observation by `gain`.
+        R_new = (R_track * Rotation.from_rotvec(delta * gain[:, None])).as_matrix()
+        for t, o, T, R in zip(tracks, objs, T_obs, R_new):
+            pred = t.predict(stamp, p["velocity_window"], p["max_speed"])
+            t.T_world_object = make_T(R, pred + p["position_gain"] * (T[:3, 3] - pred))
+            t.covariance = o.covariance
+            t.history = (t.history + [(stamp, *T[:3, 3])])[-max(p["velocity_window"], 2):]
+            t.last_seen = stamp
+            t.hits += 1
+            t.age += 1
+            t.views = o.views
+            if not t.confirmed and t.hits >= p["n_min"] and t.age <= p["n_window"]:
+                t.confirmed = True
+
+    def _start(self, o: FusedObject, stamp: float) -> Track:
+        t = Track(self.next_id, o.class_id, o.object_id, o.T_world_object.copy(), o.covariance, stamp, stamp,
+                  [(stamp, *o.position)], views=o.views)
+        t.confirmed = o.views >= self.p["confirm_views"] or self.p["n_min"] <= 1
+        self.next_id += 1
+        self.tracks.append(t)
+        return t
+
+    def _clean(self, stamp: float) -> None:
+        p = self.p
+        keep = []
+        for t in self.tracks:
+            if stamp - t.last_seen > p["t_lost"]:
+                continue  # lost
+            if not t.confirmed and t.age >= p["n_window"] and t.hits < p["n_min"]:
+                continue  # born from noise
+            keep.append(t)
+        self.tracks = keep
+
+    def state(self) -> dict:
+        return dict(next_id=self.next_id, tracks=[t.to_dict() for t in self.tracks])
+
+    def restore(self, state: dict) -> None:
+        self.next_id = int(state["next_id"])
+        self.tracks = [Track.from_dict(d) for d in state["tracks"]]

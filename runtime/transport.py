@@ -1,0 +1,283 @@
+"""Pub/sub between the edge sensors and the backend: Eclipse Zenoh, plus an in-process twin.
+
+Keys (one zenoh sample per camera frame, so the backend also learns of frames with no objects):
+
+| key | payload |
+|---|---|
+| `edgemap/sensors/<id>/objects` | FramePacket: header + every ObjectMessage of the frame |
+| `edgemap/sensors/<id>/segments` | SegmentPacket: header + the frame's SegmentMessages |
+
+FramePacket layout, little-endian: magic 0xB2 (u8), version (u8), flags (u8; bit 0 = end of
+stream), reserved (u8), sensor id (u16), seq (u16), stamp (f64), count (u16), CRC-32 of the
+previous 18 bytes (u32), then `count` 84-byte ObjectMessages, each with its own CRC, so one
+corrupted message costs that message and not the whole frame.
+SegmentPacket: magic 0xB3, version, reserved x2, sensor id (u16), seq (u16), stamp (f64),
+count (u16), CRC-32 (u32), then per segment a u32 length and the SegmentMessage bytes.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import struct
+import time
+import zlib
+from dataclasses import dataclass, field
+
+from runtime.messages import OBJECT_MESSAGE_SIZE, MessageError, ObjectMessage, SegmentMessage
+
+log = logging.getLogger(__name__)
+
+KEY_ROOT = "edgemap/sensors"
+FRAME_MAGIC = 0xB2
+SEGMENT_PACKET_MAGIC = 0xB3
+PACKET_VERSION = 1
+FLAG_END_OF_STREAM = 0x01
+
+_HEAD = struct.Struct("<BBBBHHdH")
+_CRC = struct.Struct("<I")
+_LEN = struct.Struct("<I")
+
+
+def objects_key(sensor_id: int) -> str:
+    return f"{KEY_ROOT}/{int(sensor_id)}/objects"
+
+
+def segments_key(sensor_id: int) -> str:
+    return f"{KEY_ROOT}/{int(sensor_id)}/segments"
+
+
+ALL_OBJECTS = f"{KEY_ROOT}/*/objects"
+ALL_SEGMENTS = f"{KEY_ROOT}/*/segments"
+
+
+@dataclass
+class FramePacket:
+    """One camera frame's object messages. `messages` holds raw 84-byte messages; `decode`
+    splits them without decoding, so the backend can count each malformed one."""
+
+    sensor_id: int
+    seq: int
+    stamp: float
+    messages: list[bytes] = field(default_factory=list)
+    end_of_stream: bool = False
+
+    def encode(self) -> bytes:
+        flags = FLAG_END_OF_STREAM if self.end_of_stream else 0
+        head = _HEAD.pack(FRAME_MAGIC, PACKET_VERSION, flags, 0, self.sensor_id & 0xFFFF,
+                          self.seq & 0xFFFF, float(self.stamp), len(self.messages))
+        for m in self.messages:
+            if len(m) != OBJECT_MESSAGE_SIZE:
+                raise MessageError(f"frame packet: an object message has {len(m)} bytes, expected {OBJECT_MESSAGE_SIZE}")
+        return head + _CRC.pack(zlib.crc32(head)) + b"".join(self.messages)
+
+    @classmethod
+    def decode(cls, data: bytes) -> "FramePacket":
+        n_head = _HEAD.size + _CRC.size
+        if len(data) < n_head:
+            raise MessageError(f"frame packet: length {len(data)} bytes is shorter than its {n_head}-byte header")
+        head = data[:_HEAD.size]
+        magic, version, flags, _, sensor, seq, stamp, count = _HEAD.unpack(head)
+        if magic != FRAME_MAGIC:
+            raise MessageError(f"frame packet: field 'magic' is {magic:#x}, expected {FRAME_MAGIC:#x}")
+        if version != PACKET_VERSION:
+            raise MessageError(f"frame packet: field 'version' is {version}, this backend reads {PACKET_VERSION}")
+        if _CRC.unpack(data[_HEAD.size:n_head])[0] != zlib.crc32(head):
+            raise MessageError("frame packet: field 'crc' does not match the header (corrupted bytes)")
+        if len(data) != n_head + count * OBJECT_MESSAGE_SIZE:
+            raise MessageError(f"frame packet: field 'count' says {count} messages but {len(data) - n_head} bytes follow the header")
+        body = data[n_head:]
+        msgs = [body[i * OBJECT_MESSAGE_SIZE:(i + 1) * OBJECT_MESSAGE_SIZE] for i in range(count)]
+        return cls(sensor, seq, stamp, msgs, bool(flags & FLAG_END_OF_STREAM))
+
+    @classmethod
+    def from_messages(cls, sensor_id: int, seq: int, stamp: float, messages: list[ObjectMessage]) -> "FramePacket":
+        return cls(sensor_id, seq, stamp, [m.encode() for m in messages])
+
+
+@dataclass
+class SegmentPacket:
+    """One camera frame's segment messages (raw bytes, decoded one by one by the backend)."""
+
+    sensor_id: int
+    seq: int
+    stamp: float
+    segments: list[bytes] = field(default_factory=list)
+
+    def encode(self) -> bytes:
+        head = _HEAD.pack(SEGMENT_PACKET_MAGIC, PACKET_VERSION, 0, 0, self.sensor_id & 0xFFFF,
+                          self.seq & 0xFFFF, float(self.stamp), len(self.segments))
+        parts = [head, _CRC.pack(zlib.crc32(head))]
+        for s in self.segments:
+            parts += [_LEN.pack(len(s)), s]
+        return b"".join(parts)
+
+    @classmethod
+    def decode(cls, data: bytes) -> "SegmentPacket":
+        n_head = _HEAD.size + _CRC.size
+        if len(data) < n_head:
+            raise MessageError(f"segment packet: length {len(data)} bytes is shorter than its header")
+        head = data[:_HEAD.size]
+        magic, version, _, _, sensor, seq, stamp, count = _HEAD.unpack(head)
+        if magic != SEGMENT_PACKET_MAGIC:
+            raise MessageError(f"segment packet: field 'magic' is {magic:#x}, expected {SEGMENT_PACKET_MAGIC:#x}")
+        if version != PACKET_VERSION:
+            raise MessageError(f"segment packet: field 'version' is {version}, this backend reads {PACKET_VERSION}")
+        if _CRC.unpack(data[_HEAD.size:n_head])[0] != zlib.crc32(head):
+            raise MessageError("segment packet: field 'crc' does not match the header (corrupted bytes)")
+        segs, pos = [], n_head
+        for _ in range(count):
+            if pos + _LEN.size > len(data):
+                raise MessageError(f"segment packet: field 'count' says {count} segments but the bytes end early")
+            (n,) = _LEN.unpack_from(data, pos)
+            pos += _LEN.size
+            if pos + n > len(data):
+                raise MessageError(f"segment packet: a segment's field 'length' ({n}) runs past the end")
+            segs.append(data[pos:pos + n])
+            pos += n
+        if pos != len(data):
+            raise MessageError(f"segment packet: {len(data) - pos} bytes after the last segment")
+        return cls(sensor, seq, stamp, segs)
+
+    @classmethod
+    def from_messages(cls, sensor_id: int, seq: int, stamp: float, segments: list[SegmentMessage]) -> "SegmentPacket":
+        return cls(sensor_id, seq, stamp, [s.encode() for s in segments])
+
+
+class Transport:
+    """The interface both transports offer: publish bytes on a key, receive from key patterns.
+
+    Received samples are (key, payload bytes) in one bounded queue; `receive` waits at most
+    `timeout` seconds, so every caller's loop stays bounded.
+    """
+
+    def __init__(self, queue_size: int = 10000):
+        self._inbox: queue.Queue = queue.Queue(maxsize=queue_size)
+        self.dropped_full = 0
+
+    def _deliver(self, key: str, payload: bytes) -> None:
+        try:
+            self._inbox.put_nowait((key, payload))
+        except queue.Full:
+            self.dropped_full += 1  # a backend that cannot keep up loses the newest samples
+
+    def receive(self, timeout: float = 0.1) -> tuple[str, bytes] | None:
+        try:
+            return self._inbox.get(timeout=timeout)
+        except queue.Empty:
+            return None
+
+    def publish(self, key: str, payload: bytes) -> None:
+        raise NotImplementedError
+
+    def subscribe(self, key_expr: str) -> None:
+        raise NotImplementedError
+
+    def wait_for_subscribers(self, key: str, timeout: float) -> bool:
+        return True
+
+    def close(self) -> None:
+        pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def _key_matches(pattern: str, key: str) -> bool:
+    """Zenoh-style match for the patterns used here: `*` stands for one key chunk."""
+    p, k = pattern.split("/"), key.split("/")
+    return len(p) == len(k) and all(a == "*" or a == b for a, b in zip(p, k))
+
+
+class InProcessBus:
+    """A shared medium for InProcessTransports in one process (unit tests only)."""
+
+    def __init__(self):
+        self.members: list[InProcessTransport] = []
+
+
+class InProcessTransport(Transport):
+    """Same interface as ZenohTransport, delivering within the process (unit tests only)."""
+
+    def __init__(self, bus: InProcessBus, queue_size: int = 10000):
+        super().__init__(queue_size)
+        self.bus, self.patterns = bus, []
+        bus.members.append(self)
+
+    def publish(self, key: str, payload: bytes) -> None:
+        for member in self.bus.members:
+            if any(_key_matches(p, key) for p in member.patterns):
+                member._deliver(key, bytes(payload))
+
+    def subscribe(self, key_expr: str) -> None:
+        self.patterns.append(key_expr)
+
+    def wait_for_subscribers(self, key: str, timeout: float) -> bool:
+        return any(any(_key_matches(p, key) for p in m.patterns) for m in self.bus.members)
+
+    def close(self) -> None:
+        if self in self.bus.members:
+            self.bus.members.remove(self)
+
+
+class ZenohTransport(Transport):
+    """Zenoh session in peer mode with explicit endpoints (e.g. `tcp/127.0.0.1:7447`).
+
+    Multicast scouting is off by default so that a deployment only talks to the endpoints it
+    names; publishers are reliable and block rather than drop when the link is congested.
+    """
+
+    def __init__(self, listen: list[str] = (), connect: list[str] = (), mode: str = "peer",
+                 multicast_scouting: bool = False, queue_size: int = 10000):
+        super().__init__(queue_size)
+        import zenoh
+
+        self._zenoh = zenoh
+        conf = zenoh.Config()
+        conf.insert_json5("mode", json.dumps(mode))
+        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+        conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast_scouting)))
+        self.session = zenoh.open(conf)
+        self._publishers: dict = {}
+        self._subscribers: list = []
+
+    def _publisher(self, key: str):
+        if key not in self._publishers:
+            z = self._zenoh
+            self._publishers[key] = self.session.declare_publisher(
+                key, congestion_control=z.CongestionControl.BLOCK, reliability=z.Reliability.RELIABLE)
+        return self._publishers[key]
+
+    def publish(self, key: str, payload: bytes) -> None:
+        self._publisher(key).put(bytes(payload))
+
+    def subscribe(self, key_expr: str) -> None:
+        def on_sample(sample):
+            self._deliver(str(sample.key_expr), sample.payload.to_bytes())
+
+        self._subscribers.append(self.session.declare_subscriber(key_expr, on_sample))
+
+    def wait_for_subscribers(self, key: str, timeout: float) -> bool:
+        """Block until a subscriber somewhere matches `key` (or the timeout passes), so that a
+        node's first frames are not published into the void before the backend connected."""
+        pub = self._publisher(key)
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if pub.matching_status.matching:
+                return True
+            time.sleep(0.02)
+        return False
+
+    def close(self) -> None:
+        for sub in self._subscribers:
+            sub.undeclare()
+        for pub in self._publishers.values():
+            pub.undeclare()
+        self._subscribers, self._publishers = [], {}
+        if not self.session.is_closed():
+            self.session.close()
+
