@@ -1,0 +1,226 @@
+"""`make bench`: every benchmark of the project, each as a subprocess, recorded with the machine.
+
+    python -m runtime.bench [--only render training latency edge backend] [--full]
+        [--zoo assets/zoo] [--timeout 600] [--md docs/benchmarks.md] [--json docs/benchmarks.json]
+
+| name | module | what |
+|---|---|---|
+| render | scenegen.bench | seconds per image of the dataset generator (Blender Cycles) |
+| training | training.bench | training throughput, crops/s (real loader and in-memory batches) |
+| latency | export.latency | ONNX Runtime latency per precision of the zoo's models, 1 thread |
+| edge | runtime.bench_edge | per-stage time of the edge node, six objects, one core |
+| backend | runtime.bench_backend | backend time per frame-set against sensors and objects |
+
+Defaults are small (the whole run within about 15 minutes on a 2-core machine); --full uses
+each module's own, bigger defaults. A benchmark whose module is missing, fails or runs past
+--timeout is recorded as failed with its error, never skipped in silence. The figures go to
+docs/benchmarks.json (machine-readable, merged with the benchmarks not run this time) and
+docs/benchmarks.md (rewritten atomically from it, one section per benchmark), each with the
+machine's description: CPU model, cores, memory, Python, package versions, date, git commit.
+"""
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import importlib.util
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from runtime.config import REPO_ROOT
+from runtime.fileio import atomic_write_text
+
+PACKAGES = ("numpy", "scipy", "opencv-python-headless", "onnx", "onnxruntime", "torch", "torchvision", "bpy",
+            "trimesh", "pyrender", "eclipse-zenoh", "rerun-sdk", "motmetrics")
+ORDER = ("render", "training", "latency", "edge", "backend")
+TITLES = {"render": "Render speed (scenegen.bench)", "training": "Training throughput (training.bench)",
+          "latency": "Inference latency per precision (export.latency)",
+          "edge": "Edge node stages (runtime.bench_edge)", "backend": "Backend scaling (runtime.bench_backend)"}
+
+
+def cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.lower().startswith(("model name", "hardware")):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def memory_gib() -> float | None:
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemTotal:"):
+                return round(int(line.split()[1]) / 2 ** 20, 1)
+    except OSError:
+        pass
+    return None
+
+
+def git_commit() -> str:
+    """HEAD's commit, with "+changes" when the working tree differs from it (read-only)."""
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO_ROOT, capture_output=True, text=True,
+                              timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain"], cwd=REPO_ROOT, capture_output=True, text=True,
+                               timeout=10).stdout.strip()
+        return (head or "unknown") + (" +changes" if dirty else "")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def machine() -> dict:
+    from importlib.metadata import PackageNotFoundError, version
+
+    versions = {}
+    for p in PACKAGES:
+        try:
+            versions[p] = version(p)
+        except PackageNotFoundError:
+            versions[p] = None
+    return {"cpu": cpu_model(), "cores": os.cpu_count(), "memory_gib": memory_gib(), "platform": platform.platform(),
+            "python": platform.python_version(), "packages": versions,
+            "date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"), "git_commit": git_commit()}
+
+
+def zoo_onnx(zoo: Path) -> list[str]:
+    return sorted(str(p) for p in Path(zoo).glob("*.onnx")) if Path(zoo).is_dir() else []
+
+
+def commands(full: bool, zoo: Path, tmp: Path) -> dict[str, tuple[str, list[str], Path | None]]:
+    """name -> (module, arguments, JSON file the module writes or None)."""
+    small = not full
+    lat = zoo_onnx(zoo)
+    return {
+        "render": ("scenegen.bench", ["--scenes", "1"] + (
+            ["--set", "scene.frames=1", "--set", "scene.width=320", "--set", "scene.height=240"] if small else []), None),
+        "training": ("training.bench", (["--steps", "5", "--warmup", "1", "--workers", "0"] if small else [])
+                     + ["--out", str(tmp / "training.json")], tmp / "training.json"),
+        "latency": ("export.latency", lat + (["--runs", "20", "--warmup", "3"] if small else [])
+                    + ["--batch-sizes", "1", "6", "--threads", "1", "--json", str(tmp / "latency.json")],
+                    tmp / "latency.json"),
+        "edge": ("runtime.bench_edge", (["--repeats", "8"] if small else ["--repeats", "30"])
+                 + ["--zoo", str(zoo), "--json", str(tmp / "edge.json")], tmp / "edge.json"),
+        "backend": ("runtime.bench_backend", ["--sensors", "4", "16", "--objects", "10", "100", "--frames", "5"]
+                    if small else [], None),
+    }
+
+
+def run_one(name: str, module: str, args: list[str], json_path: Path | None, timeout: float) -> dict:
+    """One benchmark as a subprocess (one thread for the libraries where the module does not
+    choose, so figures compare across runs); its status, output and figures."""
+    cmd = [sys.executable, "-m", module, *args]
+    rec = {"name": name, "module": module, "command": " ".join(cmd), "status": "failed", "seconds": None}
+    if importlib.util.find_spec(module.split(".")[0]) is None or importlib.util.find_spec(module) is None:
+        rec["error"] = f"module {module} is missing"
+        return rec
+    if name == "latency" and not any(a.endswith(".onnx") for a in args):
+        rec["error"] = "no ONNX models in the zoo to time (build it with make export-jetson)"
+        return rec
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    if name == "edge":
+        env["OMP_NUM_THREADS"] = "1"
+    t0 = time.monotonic()
+    try:
+        p = subprocess.run(cmd, cwd=REPO_ROOT, capture_output=True, text=True, timeout=timeout, env=env)
+    except subprocess.TimeoutExpired as e:
+        rec["seconds"] = round(time.monotonic() - t0, 1)
+        rec["error"] = f"ran past the {timeout:.0f} s timeout"
+        rec["output"] = _tail((e.stdout or b"").decode() if isinstance(e.stdout, bytes) else (e.stdout or ""))
+        return rec
+    rec["seconds"] = round(time.monotonic() - t0, 1)
+    rec["returncode"] = p.returncode
+    rec["output"] = _tail(p.stdout)
+    if p.returncode != 0:
+        rec["error"] = _tail(p.stderr or p.stdout, 3000) or f"exit code {p.returncode}"
+        return rec
+    rec["status"] = "ok"
+    if json_path is not None and json_path.is_file():
+        try:
+            rec["figures"] = json.loads(json_path.read_text())
+        except json.JSONDecodeError as e:
+            rec["figures_error"] = f"{json_path}: not valid JSON ({e})"
+    return rec
+
+
+def _tail(text: str, n: int = 6000) -> str:
+    text = text or ""
+    return text if len(text) <= n else "...\n" + text[-n:]
+
+
+def write_markdown(path: Path, data: dict) -> Path:
+    m = data["machine"]
+    pk = ", ".join(f"{k} {v}" for k, v in m["packages"].items() if v)
+    out = ["# Benchmarks", "",
+           "Written by `make bench` (`python -m runtime.bench`); rerun it to refresh. Figures are single "
+           "runs on the machine below: use them to plan, not to promise.", "",
+           f"- Machine (last run): {m['cpu']}, {m['cores']} cores, {m['memory_gib']} GiB, {m['platform']}",
+           f"- Python {m['python']}; {pk}", f"- Date {m['date']}, git commit `{m['git_commit']}`", ""]
+    for name in ORDER:
+        r = data["benchmarks"].get(name)
+        if r is None:
+            continue
+        out += [f"## {TITLES[name]}", "", f"- status: **{r['status']}**"
+                + (f", {r['seconds']} s" if r.get("seconds") is not None else "")
+                + (f", run {r['machine']['date']} at `{r['machine']['git_commit']}`" if r.get("machine") else ""),
+                f"- command: `{r['command']}`"]
+        if r["status"] != "ok":
+            out += ["- error:", "", "```text", r.get("error", "").strip(), "```"]
+        if name == "edge" and r.get("figures", {}).get("runs"):
+            from runtime.bench_edge import format_table
+
+            f = r["figures"]
+            out += ["", f"Milliseconds per frame (median of {f['repeats']}), {f['visible_objects']} of {f['objects']} "
+                    f"objects visible, {f['size'][0]}x{f['size'][1]}, one core; columns: keypoint source.", "",
+                    format_table(f)] + ([f"", f"*{f['note']}*"] if f.get("note") else [])
+        if r.get("output", "").strip():
+            out += ["", "```text", r["output"].rstrip(), "```"]
+        out.append("")
+    return atomic_write_text(path, "\n".join(out) + "\n")
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m runtime.bench", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--only", nargs="+", choices=ORDER, default=list(ORDER))
+    p.add_argument("--full", action="store_true", help="the modules' own (bigger) default sizes")
+    p.add_argument("--zoo", type=Path, default=REPO_ROOT / "assets" / "zoo")
+    p.add_argument("--timeout", type=float, default=600.0, help="seconds per benchmark")
+    p.add_argument("--md", type=Path, default=REPO_ROOT / "docs" / "benchmarks.md")
+    p.add_argument("--json", type=Path, default=REPO_ROOT / "docs" / "benchmarks.json")
+    args = p.parse_args(argv)
+    mach = machine()
+    data = {"machine": mach, "benchmarks": {}}
+    if args.json.is_file():  # keep the benchmarks not run this time
+        try:
+            data["benchmarks"] = json.loads(args.json.read_text()).get("benchmarks", {})
+        except json.JSONDecodeError:
+            print(f"bench: {args.json} is not valid JSON; starting it afresh", file=sys.stderr)
+    failed = []
+    with tempfile.TemporaryDirectory(prefix="edgemap_bench_") as tmp:
+        cmds = commands(args.full, args.zoo, Path(tmp))
+        for name in [n for n in ORDER if n in args.only]:
+            module, a, js = cmds[name]
+            print(f"bench: {name} ({module}) ...", flush=True)
+            rec = run_one(name, module, a, js, args.timeout)
+            rec["machine"] = {"date": mach["date"], "git_commit": mach["git_commit"], "cpu": mach["cpu"]}
+            data["benchmarks"][name] = rec
+            print(f"bench: {name}: {rec['status']}" + (f" in {rec['seconds']} s" if rec.get("seconds") else "")
+                  + (f": {rec['error'].strip().splitlines()[-1]}" if rec.get("error") else ""), flush=True)
+            if rec["status"] != "ok":
+                failed.append(name)
+            # Written after every benchmark, so a long run that is stopped keeps what it measured.
+            atomic_write_text(args.json, json.dumps(data, indent=1) + "\n")
+            write_markdown(args.md, data)
+    print(f"bench: wrote {args.md} and {args.json}" + (f"; failed: {', '.join(failed)}" if failed else ""))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

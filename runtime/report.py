@@ -1,0 +1,285 @@
+"""The evaluation report: markdown tables, error plots (matplotlib) and overlay pictures.
+
+`write_report(path, results)` turns the results dict of runtime.evaluate into report.md;
+`error_plots` and `overlays` write the pictures it links (PNG under REPORT_DIR/images/).
+matplotlib is a development package: it is imported inside the function that plots.
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from runtime.fileio import atomic_write_bytes, atomic_write_text
+
+STAGE_ORDER = ("pnp", "icp_sensor", "backend")
+STAGE_TITLES = {"pnp": "PnP only", "icp_sensor": "PnP + ICP on the sensor", "backend": "PnP + ICP fused on the backend"}
+# The paper's Tables I and II could not be read with the search tools available to this
+# project (only the abstract and introduction of arXiv 2211.11354 are stored), so the paper's
+# figures are not printed: no number here is invented.
+PAPER_FIGURES_NOTE = ("The paper's figures (Hau, Bultmann, Behnke, IRC 2022, Tables I and II) could not be "
+                      "retrieved here (only the paper's abstract and introduction were reachable), so the "
+                      "tables are printed without them; the paper's abstract reports pose accuracy "
+                      "\"within a few centimeters\" on BEHAVE.")
+
+
+def _fmt(mean: float, std: float, digits: int = 2) -> str:
+    return f"{mean:.{digits}f} ± {std:.{digits}f}" if np.isfinite(mean) else "n/a"
+
+
+def _table(header: list[str], rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    lines += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def pose_rows(results: dict) -> list[list[str]]:
+    rows = []
+    missed = _missed_totals(results)
+    for key, s in results["summary"].items():
+        config, stage = key.split("|")
+        m = missed.get((config, stage), (0, 0))
+        rows.append([config, STAGE_TITLES.get(stage, stage), str(s["n"]), f"{m[0]} / {m[1]}",
+                     _fmt(s["t_mean_cm"], s["t_std_cm"]), _fmt(s["r_mean_deg"], s["r_std_deg"]), "not retrieved"])
+    rows.sort(key=lambda r: (r[0], [STAGE_TITLES[s] for s in STAGE_ORDER].index(r[1])))
+    return rows
+
+
+def _missed_totals(results: dict) -> dict:
+    out = {}
+    for key, v in results["missed"].items():
+        config = key.split("|")[1]
+        for stage in STAGE_ORDER:
+            a, b = out.get((config, stage), (0, 0))
+            out[(config, stage)] = (a + v["missed"][stage], b + v["gt"][stage])
+    return out
+
+
+POSE_HEADER = ["input", "stage", "poses", "missed / GT", "translation error (cm)", "rotation error (deg)",
+               "paper"]
+
+
+def pose_table_text(results: dict) -> str:
+    """The pose-error table as plain text for a terminal."""
+    rows = pose_rows(results)
+    widths = [max(len(h), *(len(r[i]) for r in rows)) if rows else len(h) for i, h in enumerate(POSE_HEADER)]
+    line = lambda cells: "  ".join(c.ljust(w) for c, w in zip(cells, widths))  # noqa: E731
+    out = [line(POSE_HEADER), line(["-" * w for w in widths])] + [line(r) for r in rows]
+    return "\n".join(out + [f"(paper: {PAPER_FIGURES_NOTE})"] + [f"note: {n}" for n in results.get("notes", [])])
+
+
+def iou_rows(results: dict) -> list[list[str]]:
+    """Mean IoU per input configuration and camera, and the total over cameras."""
+    rows = []
+    by = {}
+    for r in results["iou"]:
+        by.setdefault(r["config"], {}).setdefault(r["camera"], []).append(r)
+    for config, cams in sorted(by.items()):
+        everything = []
+        for cam, rs in sorted(cams.items()):
+            everything += rs
+            rows.append([config, f"k{cam}", str(len(rs)), _mean(rs, "mesh_iou"), _mean(rs, "submap_iou"),
+                         _mean(rs, "mesh_iou_gt_pose")])
+        rows.append([config, "**total**", str(len(everything)), _mean(everything, "mesh_iou"),
+                     _mean(everything, "submap_iou"), _mean(everything, "mesh_iou_gt_pose")])
+    return rows
+
+
+def _mean(rows, key) -> str:
+    v = np.array([r[key] for r in rows], float)
+    v = v[np.isfinite(v)]
+    return f"{v.mean():.3f} ± {v.std():.3f}" if len(v) else "n/a"
+
+
+def bandwidth_rows(results: dict) -> list[list[str]]:
+    rows = []
+    for key, b in results["bandwidth"].items():
+        seq, config = key.split("|")
+        per_obj = b["object_message_bytes"] / b["object_messages"] if b["object_messages"] else float("nan")
+        per_fp = b["frame_packet_bytes"] / b["frame_packets"] if b["frame_packets"] else float("nan")
+        per_seg = b["segment_message_bytes"] / b["segment_messages"] if b["segment_messages"] else float("nan")
+        per_sp = b["segment_packet_bytes"] / b["segment_packets"] if b["segment_packets"] else float("nan")
+        rows.append([seq, config, f"{b['object_messages']}", f"{per_obj:.0f}", f"{per_fp:.1f}",
+                     f"{b['segment_messages']}", f"{per_seg:.0f}",
+                     f"{b['segment_points'] / b['segment_messages']:.0f}" if b["segment_messages"] else "n/a", f"{per_sp:.0f}",
+                     f"{(b['frame_packet_bytes'] + b['segment_packet_bytes']) / max(1, b['frame_packets']):.0f}"])
+    return rows
+
+
+OCCLUSION_SCENARIOS = ("chair_sit", "lab")  # the generator's scenarios with people occluding objects
+
+
+def tracking_rows(results: dict, occlusion=OCCLUSION_SCENARIOS) -> list[list[str]]:
+    rows = []
+    for key, t in results["tracking"].items():
+        seq, config = key.split("|")
+        scenario = results.get("scenarios", {}).get(key)
+        occl = ("yes" if scenario in occlusion else "no") if scenario else "unknown"
+        rows.append([seq, config, f"{scenario or '-'} ({occl})", str(t["num_frames"]), f"{t['mota']:.3f}", str(t["num_switches"]),
+                     str(t["num_fragmentations"]), str(t["num_misses"]), str(t["num_false_positives"]),
+                     str(t["num_objects"])])
+    return rows
+
+
+def write_report(path: Path, results: dict) -> Path:
+    """REPORT_DIR/report.md from the results of runtime.evaluate."""
+    path = Path(path)
+    out = ["# Evaluation report", "",
+           f"Sources: {', '.join('`' + s + '`' for s in results['sources'])}. Backend: {results['backend']}.", ""]
+    out += ["Input configurations:", ""]
+    out += [f"- `{c['name']}`: {c['note']}" for c in results["configs"]]
+    out += [f"- **{n}**" for n in results["notes"]]
+    out += ["", "## Pose errors (shaped like the paper's Table I)", "",
+            "Translation at the mesh centroid, rotation by the geodesic angle, minimum over the "
+            "object's symmetry group; mean ± std over every matched pose (sensor stages: every "
+            "camera frame; backend: every frame-set). *missed / GT*: ground-truth objects visible "
+            "in a camera (backend: in any camera) that got no pose.", "",
+            _table(POSE_HEADER, pose_rows(results)), "", f"*{PAPER_FIGURES_NOTE}*", ""]
+    by_seq = results.get("summary_by_sequence", {})
+    if len({k.split("|")[0] for k in by_seq}) > 1:
+        rows = []
+        seqs = list(dict.fromkeys(k.split("|")[0] for k in by_seq))
+        order = lambda k: (seqs.index(k.split("|")[0]), k.split("|")[1], STAGE_ORDER.index(k.split("|")[2]))  # noqa: E731
+        for key, v in sorted(by_seq.items(), key=lambda kv: order(kv[0])):
+            seq, config, stage = key.split("|")
+            rows.append([seq, config, STAGE_TITLES[stage], str(v["n"]), _fmt(v["t_mean_cm"], v["t_std_cm"]),
+                         _fmt(v["r_mean_deg"], v["r_std_deg"])])
+        out += ["Per sequence:", "", _table(["sequence", "input", "stage", "poses", "translation error (cm)",
+                                             "rotation error (deg)"], rows), ""]
+    for p in results.get("plots", []):
+        out += [f"![{Path(p).stem}]({p})", ""]
+    out += ["## IoU with the ground-truth masks (shaped like the paper's Table II)", "",
+            "Mesh at the fused track pose, rendered with pyrender (offscreen), meshes occluding "
+            "each other; sub-map: occupied voxel centres projected and dilated 10x10 px. Against the "
+            "full object silhouette (BEHAVE obj_rend_mask, or the project's instance mask).", "",
+            "*mesh IoU at GT pose*: the same rendering at the ground-truth pose, the ceiling that the "
+            "masks allow (the shared BEHAVE sample's obj_rend_mask, for one, has holes inside the seat).", "",
+            _table(["input", "camera", "views", "mesh IoU", "sub-map IoU", "mesh IoU at GT pose"], iou_rows(results)), ""]
+    out += ["## Bandwidth (bytes the backend received)", "",
+            "Object messages are the 84-byte ObjectMessage; a frame packet adds the transport's "
+            "22-byte header; segment messages carry the segment points, their packets add a 22-byte "
+            "header and 4 bytes per segment.", "",
+            _table(["sequence", "input", "object msgs", "B/object msg", "B/frame packet", "segment msgs",
+                    "B/segment msg", "points/segment", "B/segment packet", "B/camera frame (all)"], bandwidth_rows(results)), ""]
+    out += ["## Tracking (motmetrics, 0.3 m gate on mesh centroids)", "",
+            _table(["sequence", "input", "scenario (occlusion)", "frames", "MOTA", "ID switches", "fragmentations",
+                    "misses", "false positives", "GT objects"], tracking_rows(results)), ""]
+    edge = results.get("edge_ms_per_frame", {})
+    if edge:
+        out += ["## Edge time in this evaluation", "",
+                _table(["sequence | input", "ms per camera frame (all stages, this machine)"],
+                       [[k, f"{v:.0f}"] for k, v in edge.items()]), ""]
+    if results.get("overlays"):
+        out += ["## Overlays", "", "Green: ground-truth silhouette outline; coloured fill: mesh at the fused "
+                "track pose; white dots: the track's sub-map voxels.", ""]
+        out += [f"![{Path(p).stem}]({p})" for p in results["overlays"]]
+    return atomic_write_text(path, "\n".join(out) + "\n")
+
+
+def error_plots(results: dict, image_dir: Path) -> list[str]:
+    """Box plots of translation and rotation errors per stage and input; returns paths
+    relative to the report folder."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    errors = results["errors"]
+    if not errors:
+        return []
+    configs = sorted({e["config"] for e in errors})
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for ax, key, scale, unit in ((axes[0], "t_m", 100.0, "translation error (cm)"), (axes[1], "r_deg", 1.0, "rotation error (deg)")):
+        data, labels = [], []
+        for c in configs:
+            for s in STAGE_ORDER:
+                v = [e[key] * scale for e in errors if e["config"] == c and e["stage"] == s]
+                if v:
+                    data.append(v)
+                    labels.append(f"{c}\n{STAGE_TITLES[s]}".replace("PnP + ICP ", "ICP "))
+        ax.boxplot(data)
+        ax.set_xticks(range(1, len(labels) + 1), labels, rotation=30, ha="right", fontsize=7)
+        ax.set_ylabel(unit)
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    image_dir.mkdir(parents=True, exist_ok=True)
+    path = image_dir / "pose_errors.png"
+    _save_figure(fig, path)
+    plt.close(fig)
+    return [f"images/{path.name}"]
+
+
+def _save_figure(fig, path: Path) -> None:
+    import io
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def _colour(track_id: int) -> tuple[int, int, int]:
+    import colorsys
+
+    r, g, b = colorsys.hsv_to_rgb((track_id * 0.618034) % 1.0, 0.8, 1.0)
+    return int(r * 255), int(g * 255), int(b * 255)
+
+
+def overlay_image(frame, posed: list[tuple[int, object, np.ndarray]], masks: list[np.ndarray],
+                  submaps: dict, gt_masks: list[np.ndarray]) -> np.ndarray:
+    """(H, W, 3) RGB: the camera image with mesh silhouettes filled (per track colour), the GT
+    silhouettes outlined in green and the sub-map voxels as white dots."""
+    from runtime.evaluate import submap_mask
+
+    img = frame.color.astype(np.float32).copy()
+    for (tid, _, _), m in zip(posed, masks):
+        img[m] = 0.3 * img[m] + 0.7 * np.array(_colour(tid), np.float32)
+    img = img.astype(np.uint8)
+    for (tid, _, _) in posed:
+        pts = submaps.get(tid)
+        if pts is not None and len(pts):
+            img[submap_mask(pts, frame, dilate_px=1)] = (255, 255, 255)
+    for gm in gt_masks:
+        contours, _ = cv2.findContours(gm.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        cv2.drawContours(img, contours, -1, (0, 255, 0), 1)
+    cv2.putText(img, f"k{frame.sensor_id} {frame.name}", (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 0), 2)
+    return img
+
+
+def mosaic(images: list[np.ndarray], columns: int = 2) -> np.ndarray:
+    """Tile equal-size (H, W, 3) images, `columns` wide."""
+    h, w = images[0].shape[:2]
+    rows = math.ceil(len(images) / columns)
+    out = np.zeros((rows * h, columns * w, 3), np.uint8)
+    for i, im in enumerate(images):
+        im = cv2.resize(im, (w, h)) if im.shape[:2] != (h, w) else im
+        r, c = divmod(i, columns)
+        out[r * h:(r + 1) * h, c * w:(c + 1) * w] = im
+    return out
+
+
+def overlays(run, by_name: dict, renderer, image_dir: Path, count: int = 1) -> list[Path]:
+    """Overlay mosaics (all cameras) of `count` frame-sets spread over the run; returns paths."""
+    from runtime.evaluate import gt_mask, track_masks
+
+    sets = [fs for fs in run.frame_sets if fs[0] in run.gt_frames]
+    if not sets:
+        return []
+    picks = sorted({int(round(i)) for i in np.linspace(0, len(sets) - 1, min(count, len(sets)) + 2)[1:-1]}) \
+        if len(sets) > 2 else [len(sets) // 2]
+    out = []
+    for i in picks:
+        name, records, submaps = sets[i]
+        posed = [(r["track_id"], by_name[r["object"]], np.array(r["T_world_object"]).reshape(4, 4))
+                 for r in records if r["object"] in by_name and r["views"] > 0]
+        tiles = []
+        for cam, frame in sorted(run.gt_frames[name].items()):
+            masks = track_masks(renderer, [(m, T) for _, m, T in posed], frame)
+            gms = [g for g in (gt_mask(frame, g) for g in frame.gt_objects) if g is not None]
+            tiles.append(overlay_image(frame, posed, masks, submaps, gms))
+        path = image_dir / f"overlay_{run.seq}_{run.config}_{name}.png"
+        ok, png = cv2.imencode(".png", cv2.cvtColor(mosaic(tiles), cv2.COLOR_RGB2BGR))
+        atomic_write_bytes(path, png.tobytes())
+        out.append(path)
+    return out

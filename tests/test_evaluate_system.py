@@ -1,0 +1,127 @@
+"""System evaluation (runtime.evaluate, runtime.report) on the shared BEHAVE sample, and the
+benchmark runner (runtime.bench) on its fast subset."""
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from runtime.config import SHARED_DIR
+from runtime.evaluate import bandwidth, evaluate, match_by_name, submap_mask
+from runtime.messages import ObjectMessage, SegmentMessage
+from runtime.transport import FramePacket, SegmentPacket, objects_key, segments_key
+
+SAMPLE = SHARED_DIR / "fixtures/behave_sample"
+OBJ = SAMPLE / "object" / "samplechair"
+needs_sample = pytest.mark.skipif(not (SAMPLE / "ground_truth.json").is_file(), reason="shared BEHAVE sample not present")
+
+
+@pytest.fixture(scope="module")
+def fixture_report(tmp_path_factory):
+    out = tmp_path_factory.mktemp("report")
+    res = evaluate([str(SAMPLE)], [str(OBJ)], out, keypoints="none", mode="gt-masks")
+    return out, res
+
+
+@needs_sample
+def test_pose_tables_on_the_sample(fixture_report):
+    out, res = fixture_report
+    s = res["summary"]
+    assert set(s) == {"gt-masks+gt-keypoints|pnp", "gt-masks+gt-keypoints|icp_sensor", "gt-masks+gt-keypoints|backend"}
+    for v in s.values():
+        assert v["n"] > 0 and all(math.isfinite(v[k]) for k in ("t_mean_cm", "t_std_cm", "r_mean_deg", "r_std_deg"))
+    for stage in ("icp_sensor", "backend"):
+        assert s[f"gt-masks+gt-keypoints|{stage}"]["t_mean_cm"] < 5.0
+        assert s[f"gt-masks+gt-keypoints|{stage}"]["r_mean_deg"] < 5.0
+    assert s["gt-masks+gt-keypoints|backend"]["n"] == 3  # one chair, three frame-sets
+    # Cross-check the backend stage against the sample's own ground_truth.json.
+    gt = {f["frame"]: np.array(f["T_world_object"]).reshape(4, 4) for f in json.loads((SAMPLE / "ground_truth.json").read_text())["frames"]}
+    from runtime.geometry import symmetric_pose_error
+    from runtime.objects import load_object
+    from runtime.tracks_io import read_tracks
+
+    model = load_object(OBJ)
+    lines = read_tracks(next(iter(res["tracks"].values())))
+    assert [l["frame"] for l in lines] == sorted(gt)
+    for line in lines:
+        T = np.array(line["objects"][0]["T_world_object"]).reshape(4, 4)
+        dt, dr = symmetric_pose_error(T, gt[line["frame"]], model.symmetry_transforms(), model.mesh.centroid)
+        assert dt < 0.05 and dr < 5.0
+
+
+@needs_sample
+def test_iou_bandwidth_tracking_and_report(fixture_report):
+    out, res = fixture_report
+    assert len(res["iou"]) == 12  # 3 frame-sets x 4 cameras
+    for r in res["iou"]:
+        assert 0.0 < r["mesh_iou"] <= 1.0 and 0.0 < r["submap_iou"] <= 1.0
+        # A pose within a centimetre leaves the mesh IoU close to the ceiling the masks allow.
+        assert r["mesh_iou"] > 0.8 * r["mesh_iou_gt_pose"]
+    b = next(iter(res["bandwidth"].values()))
+    assert b["object_messages"] > 0 and b["object_message_bytes"] == 84 * b["object_messages"]
+    assert b["frame_packets"] == 12 and b["frame_packet_bytes"] == 22 * 12 + b["object_message_bytes"]
+    assert b["segment_messages"] == b["object_messages"] and b["segment_message_bytes"] > 0
+    t = next(iter(res["tracking"].values()))
+    assert t["num_frames"] == 3 and t["num_switches"] == 0 and t["mota"] == pytest.approx(1.0)
+    report = (out / "report.md").read_text()
+    for heading in ("Pose errors", "IoU", "Bandwidth", "Tracking", "Overlays"):
+        assert heading in report
+    assert "PnP + ICP fused on the backend" in report
+    images = [l.split("(", 1)[1].rstrip(")") for l in report.splitlines() if l.startswith("![")]
+    assert any("overlay" in i for i in images) and any("pose_errors" in i for i in images)
+    for i in images:
+        assert (out / i).is_file() and (out / i).stat().st_size > 1000
+    assert json.loads((out / "results.json").read_text())["summary"].keys() == res["summary"].keys()
+
+
+def test_input_configs_never_fake_online_models(tmp_path):
+    from runtime.evaluate import input_configs
+
+    configs, notes = input_configs(str(tmp_path), None, None)  # an empty zoo
+    assert [c.name for c in configs] == ["gt-masks+gt-keypoints"]
+    assert any("online segmentation: no model in the zoo" in n for n in notes)
+    assert any("no keypoint models" in n for n in notes)
+
+
+def test_match_by_name_uses_positions_for_duplicates():
+    est = [("a", np.array([1.0, 0, 0])), ("a", np.array([0.0, 0, 0])), ("b", np.zeros(3))]
+    gt = [("a", np.array([0.1, 0, 0])), ("a", np.array([0.9, 0, 0])), ("c", np.zeros(3))]
+    assert sorted(match_by_name(est, gt)) == [(0, 1), (1, 0)]
+
+
+def test_bandwidth_counts_payload_and_headers():
+    msg = ObjectMessage(2, 5, 1.0, 56, 7, np.zeros(3), np.array([0, 0, 0, 1.0]), 0.1, np.eye(3) * 0.01, 0.9, 100, 0)
+    seg = SegmentMessage(2, 5, 1.0, 0, np.random.default_rng(0).normal(size=(50, 3)))
+    fp = FramePacket(2, 5, 1.0, [msg.encode(), msg.encode()]).encode()
+    sp = SegmentPacket(2, 5, 1.0, [seg.encode()]).encode()
+    eos = FramePacket(2, 6, 1.0, end_of_stream=True).encode()
+    b = bandwidth([(segments_key(2), sp), (objects_key(2), fp), (objects_key(2), eos)])
+    assert b["frame_packets"] == 1 and b["object_messages"] == 2 and b["object_message_bytes"] == 168
+    assert b["frame_packet_bytes"] == len(fp) == 168 + 22
+    assert b["segment_points"] == 50
+    assert b["segment_messages"] == 1 and b["segment_packet_bytes"] == len(sp) == b["segment_message_bytes"] + 22 + 4
+
+
+def test_submap_mask_is_dilated():
+    from runtime.sources import Frame
+
+    K = np.array([[100.0, 0, 50], [0, 100.0, 40], [0, 0, 1]])
+    f = Frame(0, 0.0, np.zeros((80, 100, 3), np.uint8), np.zeros((80, 100), np.float32), K, np.zeros(0), np.eye(4))
+    m = submap_mask(np.array([[0.0, 0.0, 2.0]]), f, dilate_px=10)
+    assert m.sum() == 100 and m[40, 50]
+    assert submap_mask(np.zeros((0, 3)), f).sum() == 0
+
+
+def test_bench_records_ok_and_failed(tmp_path):
+    md, js = tmp_path / "benchmarks.md", tmp_path / "benchmarks.json"
+    r = subprocess.run([sys.executable, "-m", "runtime.bench", "--only", "backend", "latency", "--zoo", str(tmp_path / "nozoo"),
+                        "--md", str(md), "--json", str(js)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
+    data = json.loads(js.read_text())
+    assert data["benchmarks"]["backend"]["status"] == "ok" and "ms/frame-set" in data["benchmarks"]["backend"]["output"]
+    assert data["benchmarks"]["latency"]["status"] == "failed" and "no ONNX models" in data["benchmarks"]["latency"]["error"]
+    assert data["machine"]["cores"] and data["machine"]["python"] and data["machine"]["git_commit"]
+    text = md.read_text()
+    assert "## Backend scaling" in text and "## Inference latency" in text and "**failed**" in text
