@@ -13,7 +13,7 @@ DEB_PACKAGES := libosmesa6 libgl1 libegl1 libxrender1 libxi6 libxkbcommon0 libsm
 export PYOPENGL_PLATFORM ?= osmesa
 export OPENCV_IO_ENABLE_OPENEXR := 1
 
-.PHONY: help setup lock test demo objects dataset recording train export-jetson bench launch clean
+.PHONY: help setup lock test demo objects dataset recording segment train export-jetson bench launch clean
 
 help:
 	@grep -E '^## ' Makefile | sed 's/^## //'
@@ -52,11 +52,16 @@ objects: $(STAMP)
 
 ## dataset        render a keypoint dataset: make dataset CLASS=chair SIZE=small|paper SHARD=i/N
 dataset: $(STAMP)
-	$(PY) -m scenegen.dataset render --class $(CLASS) --size $(SIZE) --shard $(SHARD) --out $(CACHE)/datasets/$(CLASS) $(ARGS)
+	$(PY) -m scenegen.dataset render --class $(CLASS) --size $(SIZE) --shard $(SHARD) --out $(CACHE)/datasets/$(CLASS) --merge $(ARGS)
+	$(PY) -m scenegen.dataset validate --class $(CLASS) --out $(CACHE)/datasets/$(CLASS)
 
 ## recording      render a multi-camera RGB-D recording in the BEHAVE layout
 recording: $(STAMP)
 	$(PY) -m scenegen.recording --out $(CACHE)/recordings $(ARGS)
+
+## segment        train the per-pixel segmentation network (background, chair, table, person)
+segment: $(STAMP)
+	$(PY) -m training.segmentation train --config configs/segment.yaml $(ARGS)
 
 ## train          train a keypoint network: make train CLASS=chair
 train: $(STAMP)

@@ -107,6 +107,22 @@ class ObjectModel:
         point, axis = self.symmetry_axis
         return [geometry.rotation_about_axis(axis, 2 * np.pi * k / n, point) for k in range(n)]
 
+    def surface_distance(self, points: np.ndarray) -> np.ndarray:
+        """(N,) distance of (N, 3) mesh-frame points to the mesh surface, exact.
+
+        Brute force over all triangles with trimesh.triangles.closest_point: object meshes are
+        small, and it avoids trimesh's rtree index (libspatialindex), which is one more native
+        library on a Jetson and was seen to crash in a process that had run Blender.
+        """
+        import trimesh
+
+        tris = self.mesh.triangles
+        best = np.full(len(points), np.inf)
+        for p_i, p in enumerate(np.asarray(points, float)):
+            closest = trimesh.triangles.closest_point(tris, np.repeat(p[None], len(tris), 0))
+            best[p_i] = np.sqrt(((closest - p) ** 2).sum(1)).min()
+        return best
+
     def sample_surface(self, count: int, rng: np.random.Generator) -> np.ndarray:
         """(count, 3) points on the mesh surface, drawn with the given generator."""
         import trimesh
@@ -225,7 +241,7 @@ def validate_geometry(model: ObjectModel) -> None:
             raise ObjectModelError(path, "keypoints", "backrest top keypoints must lie above the seat")
     if model.cls == "table":
         _check_table(path, model.symmetry, kc)
-    _, dist, _ = model.mesh.nearest.on_surface(model.keypoints)
+    dist = model.surface_distance(model.keypoints)
     worst = int(np.argmax(dist))
     if dist[worst] > SURFACE_TOLERANCE_M:
         raise ObjectModelError(

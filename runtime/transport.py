@@ -16,6 +16,7 @@ count (u16), CRC-32 (u32), then per segment a u32 length and the SegmentMessage 
 """
 from __future__ import annotations
 
+import abc
 import json
 import logging
 import queue
@@ -144,7 +145,7 @@ class SegmentPacket:
         return cls(sensor_id, seq, stamp, [s.encode() for s in segments])
 
 
-class Transport:
+class Transport(abc.ABC):
     """The interface both transports offer: publish bytes on a key, receive from key patterns.
 
     Received samples are (key, payload bytes) in one bounded queue; `receive` waits at most
@@ -167,11 +168,13 @@ class Transport:
         except queue.Empty:
             return None
 
+    @abc.abstractmethod
     def publish(self, key: str, payload: bytes) -> None:
-        raise NotImplementedError
+        """Send `payload` on `key`."""
 
+    @abc.abstractmethod
     def subscribe(self, key_expr: str) -> None:
-        raise NotImplementedError
+        """Deliver samples whose key matches `key_expr` to `receive`."""
 
     def wait_for_subscribers(self, key: str, timeout: float) -> bool:
         return True

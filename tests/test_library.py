@@ -42,8 +42,7 @@ def test_every_style_generates_valid_objects(tmp_path, cls, style):
         assert (folder / "mesh.glb").stat().st_size < 300_000
         # The mesh is in the canonical frame already: footprint centred, +x forward.
         np.testing.assert_allclose(model.T_canonical_mesh, np.eye(4), atol=1e-6)
-        _, dist, _ = trimesh.proximity.closest_point(mesh, model.keypoints)
-        assert dist.max() < 0.01
+        assert model.surface_distance(model.keypoints).max() < 0.01
         _assert_spec_layout(cls, model.keypoints, data["symmetry"], data["params"])
 
 

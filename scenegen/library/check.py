@@ -165,8 +165,7 @@ def write_png(model: ObjectModel, out_png: str | Path) -> Path:
 
 
 def surface_distance_mm(model: ObjectModel) -> float:
-    _, dist, _ = model.mesh.nearest.on_surface(model.keypoints)
-    return float(dist.max() * 1000)
+    return float(model.surface_distance(model.keypoints).max() * 1000)
 
 
 def png_path(folder: Path, png: str | None, several: bool) -> Path:

@@ -1,0 +1,48 @@
+# Keypoint dataset generator (scenegen/dataset.py). Override any value with --set key=value.
+seed: 1000                # scene seed = seed + scene index (val: seed + val_seed_offset + index)
+val_seed_offset: 1000000
+sizes:                    # images per split for --size; --size N gives N train and N/5 val images
+  small: {train: 200, val: 40}
+  paper: {train: 13000, val: 2500}
+objects:
+  # Either a catalogue of the object library with train/val splits ...
+  catalogue: assets/objects/catalogue.json
+  train_split: train
+  val_split: val
+  # ... or explicit object folders (used for both splits when the catalogue is missing).
+  folders: []
+scene:
+  frames: 4               # frames per scene (objects move between frames)
+  width: 640
+  height: 480
+  room: {width: [3.5, 7.5], depth: [3.5, 7.5], height: [2.5, 3.2], l_shape_prob: 0.3}
+  window_prob: 0.6
+  targets: [3, 6]
+  distractors: [3, 8]
+  people: [0, 2]
+  pose_probs: [0.3, 0.3, 0.15, 0.25]   # stand, walk, sit, push
+  lights: [1, 4]
+  light_power: [150, 600]              # watts per area light
+  tip_prob: 0.08
+  move_distance: [0.0, 1.2]            # metres over the scene's frames
+  max_turn_deg: 60
+  cameras:
+    mounted: 2                         # like wall-mounted smart edge sensors
+    free: 1                            # freer viewpoints, lower and closer
+    mounted_height: [1.8, 2.8]
+    mounted_pitch_deg: [20, 45]
+    free_height: [0.7, 1.9]
+    free_distance: [1.5, 4.0]
+render:                   # chosen by measurement, see docs/scenegen.md
+  samples: 4
+  denoiser: oidn          # none | oidn (OpenImageDenoise with albedo + normal guides)
+  denoise_prefilter: FAST # FAST | ACCURATE | NONE
+  max_bounces: 2
+  light_threshold: 0.01
+  threads: 0              # 0: all cores; the CLI sets 1 per worker process
+labels:
+  min_pixels: 400         # at 640x480; scaled with the image area
+  min_keypoints: 2        # visible keypoints (v > 0) an annotation needs
+  depth_tolerance_m: 0.02 # a keypoint at most this far behind the rendered surface counts as visible ...
+  depth_tolerance_px: 3   # ... plus this many pixel footprints (z / f each), see scenegen/labels.py
+  mask_radius_px: 1       # a v=2 keypoint must have its own instance id within this radius

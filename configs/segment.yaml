@@ -1,0 +1,36 @@
+# Semantic segmentation (background, chair, table, person) for the edge sensors:
+# LR-ASPP on MobileNetV3-Small, whole images at 320x240, trained on the generated datasets'
+# instance masks (docs/dataset_format.md). CPU-sized defaults.
+name: seg_small
+seed: 0
+data:
+  workers: 1
+  sets:                                  # one entry per generated dataset (a class each)
+    - {root: cache/datasets/chair, cls: chair, train_split: train, val_split: val}
+    - {root: cache/datasets/table, cls: table, train_split: train, val_split: val}
+model:
+  backbone: mobilenet_v3_small
+  num_classes: 4
+  input_width: 320
+  input_height: 240
+  inter_channels: 128
+optim:
+  batch_size: 16
+  lr: 3.0e-3
+  weight_decay: 1.0e-4
+schedule:
+  epochs: 30
+  max_steps: 0
+augment:
+  flip_prob: 0.5
+  scale: 0.0
+  rotation_deg: 0.0
+  rotation_prob: 0.0
+  shift: 0.0
+  color_prob: 0.8
+  blur_prob: 0.2
+  noise_prob: 0.2
+  jpeg_prob: 0.3
+  occlusion_prob: 0.0
+output:
+  dir: cache/runs

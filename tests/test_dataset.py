@@ -1,0 +1,87 @@
+"""The dataset CLI end to end on tiny renders: files, COCO loading, determinism, resume."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("bpy")
+
+from pycocotools.coco import COCO  # noqa: E402
+
+from scenegen import coco  # noqa: E402
+from scenegen.dataset import main  # noqa: E402
+
+pytestmark = pytest.mark.slow
+REPO = Path(__file__).resolve().parent.parent
+TINY = ["--set", "scene.width=48", "--set", "scene.height=36", "--set", "render.samples=1",
+        "--set", "render.denoiser=none", "--set", "render.max_bounces=1", "--set", "scene.frames=2",
+        "--set", "scene.cameras.mounted=1", "--set", "scene.cameras.free=0", "--set", "scene.people=[1,1]",
+        "--set", "labels.min_pixels=300"]
+
+
+def run(out, *extra):
+    return main(["render", "--class", "chair", "--out", str(out), *extra, *TINY])
+
+
+def annotations(out, split):
+    doc = json.loads(coco.annotations_path(out, split).read_text())
+    return doc["images"], doc["annotations"]
+
+
+def test_render_merge_validate_and_same_seed_same_labels(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert run(a, "--size", "4", "--split", "both", "--merge") == 0
+    assert run(b, "--size", "4", "--split", "both", "--merge") == 0
+    for split in ("train", "val"):
+        assert annotations(a, split) == annotations(b, split)
+    images, anns = annotations(a, "train")
+    assert len(images) == 4 and len({i["id"] for i in images}) == 4
+    api = COCO(str(coco.annotations_path(a, "train")))
+    assert api.loadCats(1)[0]["keypoints"][0] == "seat_front_left"
+    img = images[0]
+    assert coco.read_rgb(a, "train", img["id"]).shape == (36, 48, 3)
+    depth = coco.read_depth(a, "train", img["id"])
+    assert depth.dtype == np.float32 and 0.3 < np.median(depth[depth > 0]) < 15
+    assert (a / "config_both_shard_0_of_1.yaml").exists()
+    for ann in anns:
+        assert ann["num_keypoints"] == sum(1 for v in ann["keypoints"][2::3] if v > 0)
+    assert main(["validate", "--class", "chair", "--out", str(a), "--overlays", "2", *TINY]) == 0
+    assert len(list((a / "overlays").glob("*.png"))) == 4
+
+
+def test_shards_split_the_scenes_without_overlap(tmp_path):
+    assert run(tmp_path, "--size", "6", "--split", "train", "--shard", "0/2") == 0
+    assert run(tmp_path, "--size", "6", "--split", "train", "--shard", "1/2", "--merge") == 0
+    images, _ = annotations(tmp_path, "train")
+    assert sorted(i["scene_index"] for i in images) == [0, 0, 1, 1, 2, 2]
+    assert len(list((tmp_path / "parts" / "train" / "shard_0_of_2" / "scenes").glob("*.done"))) == 2
+
+
+def test_killed_run_resumes_with_nothing_lost_or_duplicated(tmp_path):
+    ref, out = tmp_path / "ref", tmp_path / "killed"
+    assert run(ref, "--size", "8", "--split", "train", "--merge") == 0
+    cmd = [sys.executable, "-m", "scenegen.dataset", "render", "--class", "chair", "--out", str(out),
+           "--size", "8", "--split", "train", *TINY]
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            env=dict(os.environ), start_new_session=True)
+    done_dir = out / "parts" / "train" / "shard_0_of_1" / "scenes"
+    deadline = time.time() + 60
+    while time.time() < deadline and proc.poll() is None and not list(done_dir.glob("*.done")):
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    first = len(list(done_dir.glob("*.done")))
+    assert 1 <= first < 4, "the kill should land after the first scene and before the last"
+    stamps = {p.name: p.stat().st_mtime_ns for p in done_dir.glob("*.done")}
+    assert run(out, "--size", "8", "--split", "train", "--merge") == 0
+    assert {p.name: p.stat().st_mtime_ns for p in done_dir.glob("*.done") if p.name in stamps} == stamps
+    assert annotations(out, "train") == annotations(ref, "train")
+    assert len(list((out / "images" / "train").glob("*.jpg"))) == 8

@@ -1,0 +1,101 @@
+"""Evaluation: the metric code, the CLI of shared/spec/interfaces.md section 1, ONNX models."""
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from runtime.config import REPO_ROOT
+from runtime.schema import class_schema
+from training import evaluate, train
+from training.data import load_coco
+from training.model import checkpoint_card, load_checkpoint_model
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tiny_coco, tmp_path_factory):
+    out = tmp_path_factory.mktemp("runs")
+    sets = {"data.root": tiny_coco, "name": "ev", "output.dir": out, "model.input_width": 64,
+            "model.input_height": 96, "optim.batch_size": 8, "data.workers": 0, "schedule.max_steps": 3,
+            "eval.every_epochs": 100}
+    argv = ["--config", str(REPO_ROOT / "configs" / "train.yaml")]
+    for k, v in sets.items():
+        argv += ["--set", f"{k}={v}"]
+    train.main(train.get_args_parser().parse_args(argv))
+    return out / "ev" / "last.pt"
+
+
+def test_ground_truth_as_prediction_scores_one(tiny_coco):
+    coco = load_coco(tiny_coco / "annotations" / "val.json")
+    schema = class_schema("chair")
+    anns = coco.loadAnns(coco.getAnnIds())
+    results = [evaluate.result_entry(a, np.asarray(a["keypoints"], float).reshape(-1, 3), 1) for a in anns]
+    ap = evaluate.coco_keypoint_ap(coco, results, schema, 1)
+    assert ap["AP"] == pytest.approx(1.0) and ap["AP50"] == pytest.approx(1.0) and ap["AP75"] == pytest.approx(1.0)
+    preds = np.stack([np.asarray(a["keypoints"], float).reshape(-1, 3) for a in anns])
+    px = evaluate.pixel_metrics(anns, preds, schema)
+    assert px["PCK@0.05"] == 1.0 and px["mean_px_error"] == 0.0
+    # Shifting every keypoint by a box-sized amount must fail the metric.
+    far = [evaluate.result_entry(a, np.asarray(a["keypoints"], float).reshape(-1, 3) + [a["bbox"][2], 0, 0], 1)
+           for a in anns]
+    assert evaluate.coco_keypoint_ap(coco, far, schema, 1)["AP"] < 0.05
+
+
+def test_area_is_optional(tiny_coco, tmp_path):
+    data = json.loads((tiny_coco / "annotations" / "val.json").read_text())
+    for a in data["annotations"]:
+        for key in ("area", "segmentation", "T_cam_object", "instance_id", "num_keypoints"):
+            a.pop(key)
+    path = tmp_path / "plain.json"
+    path.write_text(json.dumps(data))
+    coco = load_coco(path)
+    ann = coco.loadAnns(coco.getAnnIds())[0]
+    assert ann["area"] == ann["bbox"][2] * ann["bbox"][3] and ann["num_keypoints"] > 0
+
+
+def test_cli_writes_coco_results_and_overlays(tiny_coco, checkpoint, tmp_path):
+    out = tmp_path / "results.json"
+    cmd = [sys.executable, "-m", "training.evaluate", "--model", str(checkpoint),
+           "--ann", str(tiny_coco / "annotations" / "val.json"), "--images", str(tiny_coco / "images" / "val"),
+           "--out", str(out), "--flip-test", "--overlays", str(tmp_path / "overlays"), "--workers", "0"]
+    proc = subprocess.run(cmd, cwd=REPO_ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "OKS AP" in proc.stdout and "AP50" in proc.stdout and "seat_back_left" in proc.stdout
+    results = json.loads(out.read_text())
+    assert len(results) == 8
+    assert set(results[0]) == {"image_id", "category_id", "keypoints", "score"}
+    assert all(len(r["keypoints"]) == 18 and r["category_id"] == 1 for r in results)
+    coco = load_coco(tiny_coco / "annotations" / "val.json")
+    coco.loadRes(results)  # pycocotools accepts the file
+    assert len(list((tmp_path / "overlays").glob("*.jpg"))) == 8
+
+
+def test_onnx_model_with_card_matches_checkpoint(tiny_coco, checkpoint, tmp_path):
+    model, ckpt = load_checkpoint_model(checkpoint)
+    card = checkpoint_card(ckpt) | {"precision": "fp32"}
+    onnx_path = tmp_path / "chair.onnx"
+    x = torch.zeros(1, 3, 96, 64)
+    torch.onnx.export(model, (x,), str(onnx_path), input_names=["image"], output_names=["heatmaps"],
+                      dynamic_axes={"image": {0: "batch"}, "heatmaps": {0: "batch"}}, opset_version=17, dynamo=False)
+    (tmp_path / "chair.json").write_text(json.dumps(card))
+    common = ["--ann", str(tiny_coco / "annotations" / "val.json"), "--images", str(tiny_coco / "images" / "val"),
+              "--workers", "0"]
+    parser = evaluate.get_args_parser()
+    m_onnx = evaluate.main(parser.parse_args(["--model", str(onnx_path), "--out", str(tmp_path / "a.json"), *common]))
+    m_torch = evaluate.main(parser.parse_args(["--model", str(checkpoint), "--out", str(tmp_path / "b.json"), *common]))
+    assert len(json.loads((tmp_path / "a.json").read_text())) == 8
+    assert m_onnx["AP"] == pytest.approx(m_torch["AP"], abs=1e-3)
+    # The same heatmaps from both runtimes (a barely trained net has flat maps, so compare maps).
+    crops = np.random.default_rng(0).normal(size=(2, 3, 96, 64)).astype(np.float32)
+    hm_onnx = evaluate.load_predictor(onnx_path).infer(crops)
+    hm_torch = evaluate.load_predictor(checkpoint).infer(crops)
+    assert hm_onnx.shape == (2, 6, 24, 16)
+    assert np.abs(hm_onnx - hm_torch).max() < 1e-4 * max(1.0, np.abs(hm_torch).max())
+
+
+def test_onnx_without_card_names_the_missing_file(tmp_path):
+    (tmp_path / "m.onnx").write_bytes(b"")
+    with pytest.raises(SystemExit, match="model card not found"):
+        evaluate.load_predictor(tmp_path / "m.onnx")

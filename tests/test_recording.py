@@ -1,0 +1,182 @@
+"""Multi-camera recordings (scenegen/recording.py): scenario scenes, a tiny real Cycles
+recording read back through runtime.behave and runtime.sources, its ground truth checked
+against the geometry, and resume."""
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from runtime import behave, geometry
+from runtime.config import CONFIG_DIR, load_config
+from runtime.objects import load_object
+from runtime.sources import BehaveSource
+from scenegen import recording as R
+from scenegen.scenarios import SCENARIOS, check_scenario
+
+W, H, FRAMES, CAMS = 160, 120, 2, 2
+
+
+def tiny_cfg(**extra) -> dict:
+    cfg = load_config(CONFIG_DIR / "recording.yaml",
+                      [f"frames={FRAMES}", f"width={W}", f"height={H}", f"cameras.count={CAMS}", "render.samples=1",
+                       "render.denoiser=none", "depth_noise.enabled=false", "scenario=two_chairs"])
+    cfg.update(extra)
+    return cfg
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    pytest.importorskip("bpy")
+    root = R.record(tiny_cfg(), tmp_path_factory.mktemp("rec"), "tiny")
+    seq = next((root / "sequences").iterdir())
+    return root, seq
+
+
+def _models(seq: Path) -> dict:
+    objs = json.loads((seq / "objects.json").read_text())["objects"]
+    return {o["name"]: load_object(seq / o["folder"]) for o in objs}
+
+
+def test_scenarios_sample_their_actions_in_view():
+    cfg = load_config(CONFIG_DIR / "recording.yaml", ["frames=4"])
+    for s in SCENARIOS.values():
+        check_scenario(s)
+        scenes = []
+        for _ in range(2):
+            rng = np.random.default_rng(s.seed)
+            models = R.pick_objects(rng, cfg, s)
+            scenes.append(R.sample_recording_scene(rng, cfg, s, models, s.seed))
+        assert json.dumps(scenes[0].to_dict()) == json.dumps(scenes[1].to_dict())  # deterministic
+        scene = scenes[0]
+        assert all(m.folder.name.endswith(tuple(f"_{k}" for k in range(9000, 10000))) for m in models)  # test split
+        actions = sorted({it.name.split("_")[1] for it in scene.items if it.role == "person"})
+        assert actions == sorted({p.action for p in s.people}), s.name
+        assert len(scene.targets()) == len(s.objects) and len(scene.cameras) == 4
+        for p in s.people:  # a pushed chair moves front first, the person behind its backrest
+            if p.action == "push" and models[p.target].cls == "chair":
+                it = scene.targets()[p.target]
+                step = it.pose(3)[:2, 3] - it.pose(1)[:2, 3]
+                fwd = (it.pose(2)[:3, :3] @ models[p.target].forward_mesh())[:2]
+                assert step @ fwd / np.linalg.norm(step) / np.linalg.norm(fwd) > np.cos(np.radians(25)), s.name
+        for cam in scene.cameras:
+            pos = cam.T_np[:3, 3]
+            assert 2.0 <= pos[2] <= 2.8 and cam.T_np[2, 2] < -0.2  # mounted high, looking down
+            for it in scene.targets():
+                for f in (0, scene.num_frames - 1):
+                    centre = it.pose(f)[:3, 3] + [0, 0, 0.3]
+                    uv, z = geometry.project(cam.K_np, geometry.invert_T(cam.T_np), centre[None])
+                    assert z[0] > 0 and 0 <= uv[0, 0] < cam.width and 0 <= uv[0, 1] < cam.height, (s.name, cam.name)
+
+
+def test_recording_reads_back(recording):
+    root, seq = recording
+    s = behave.load_sequence(seq)
+    assert sorted(s.cameras) == list(range(CAMS)) and [f.stamp for f in s.frames] == [1.0, 2.0]
+    assert [f.name for f in s.frames] == ["t0001.000", "t0002.000"]
+    assert np.allclose(s.floor_world, [0, 0, 1, 0])
+    assert len(s.objects) == 2 and s.object_name == s.objects[0]["name"] and "_" not in s.object_name
+    assert seq.name == f"Date01_Sub01_{s.object_name}_two"
+    assert (root / "objects" / s.object_name / f"{s.object_name}.obj").is_file()
+    assert (root / "config.yaml").is_file() and not (seq / R.PARTIAL).exists()
+    models = _models(seq)
+    for cam in range(CAMS):
+        frames = list(BehaveSource(seq, cam, list(models.values())))
+        assert len(frames) == FRAMES
+        for fr in frames:
+            assert fr.color.shape == (H, W, 3) and fr.depth_m.shape == (H, W) and fr.depth_m.max() > 1.0
+            assert fr.instance_mask is not None and fr.person_mask is not None and fr.object_mask is not None
+            assert {g.name for g in fr.gt_objects} == set(models) and fr.floor_world is not None
+            assert all(g.keypoints_2d is not None and g.keypoints_2d.shape == (6, 3) for g in fr.gt_objects)
+            primary = next(g for g in fr.gt_objects if g.name == s.object_name)
+            visible = fr.instance_mask == primary.instance_id
+            assert visible.any() and not (visible & ~fr.object_mask).any()  # the BEHAVE mask holds the visible part
+
+
+def test_pose_pickle_matches_objects_gt(recording):
+    root, seq = recording
+    s = behave.load_sequence(seq)
+    centre = behave.template_centre(root, s.object_name)
+    model = _models(seq)[s.object_name]
+    assert np.allclose(centre, np.asarray(model.mesh.vertices).mean(0), atol=1e-5)
+    for fp in s.frames:
+        T_fit = behave.fit_to_T_world_mesh(*behave.load_fit_pkl(fp.fit), centre)
+        gt = behave.load_objects_gt(fp.objects_gt)
+        T_gt = next(o["T_world_object"] for o in gt["objects"] if o["name"] == s.object_name)
+        assert np.abs(T_fit - T_gt).max() < 1e-6
+        assert abs(T_gt[:3, :3].T @ [0, 0, 1.0] @ model.up - 1) < 1e-6  # upright in the z-up world
+
+
+def test_visible_keypoints_on_own_mask_and_depth_matches_geometry(recording):
+    root, seq = recording
+    s = behave.load_sequence(seq)
+    models = _models(seq)
+    n_visible, errors = 0, []
+    for fp in s.frames:
+        gt = behave.load_objects_gt(fp.objects_gt)
+        for cam_id, cam in s.cameras.items():
+            inst = behave.load_instance_mask(fp.instance_mask[cam_id])
+            depth = behave.load_depth(fp.depth[cam_id])
+            T_cam_world = geometry.invert_T(cam.T_world_cam)
+            for o in gt["objects"]:
+                for u, v, vis in o["keypoints_2d"][cam_id]:
+                    if vis == 2:
+                        n_visible += 1
+                        r, c = int(round(v)), int(round(u))
+                        assert (inst[max(r - 1, 0):r + 2, max(c - 1, 0):c + 2] == o["instance_id"]).any()
+                # Depth (noise off) against a ray cast of the posed mesh, at interior pixels.
+                mesh = models[o["name"]].mesh.copy()
+                mesh.apply_transform(T_cam_world @ o["T_world_object"])
+                own = inst == o["instance_id"]
+                inner = own.copy()
+                for dr in (-1, 0, 1):
+                    for dc in (-1, 0, 1):
+                        inner &= np.roll(own, (dr, dc), (0, 1))
+                vs, us = np.nonzero(inner & (depth > 0))
+                if len(us) == 0:
+                    continue
+                rays = np.stack([(us - cam.K[0, 2]) / cam.K[0, 0], (vs - cam.K[1, 2]) / cam.K[1, 1], np.ones(len(us))], 1)
+                hit, idx, _ = trimesh.ray.ray_triangle.RayMeshIntersector(mesh).intersects_location(
+                    np.zeros_like(rays), rays, multiple_hits=False)
+                errors += list(np.abs(hit[:, 2] - depth[vs[idx], us[idx]]))
+    print(f"v=2 keypoints {n_visible}, depth checks {len(errors)}: median {np.median(errors) * 1000:.2f} mm, "
+          f"90th percentile {np.percentile(errors, 90) * 1000:.1f} mm")
+    assert n_visible > 0 and len(errors) > 20
+    # Planar depth at the pixel centres, stored in whole millimetres (measured: median 0.3 mm).
+    assert np.median(errors) < 0.002 and np.percentile(errors, 90) < 0.01
+
+
+def test_resume_skips_done_frame_sets(recording, tmp_path):
+    root, seq = recording
+    copy = tmp_path / "tiny"
+    shutil.copytree(root, copy)
+    cseq = copy / "sequences" / seq.name
+    kept = {p.name: p.stat().st_mtime_ns for p in (cseq / "t0001.000").iterdir()}
+    shutil.rmtree(cseq / "t0002.000")
+    (cseq / R.PARTIAL / "t0002.000").mkdir(parents=True)  # the rest of a run that was cut off
+    (cseq / R.PARTIAL / "t0002.000" / "k0.color.jpg").write_bytes(b"truncated")
+    R.record(tiny_cfg(), tmp_path, "tiny")
+    assert {p.name: p.stat().st_mtime_ns for p in (cseq / "t0001.000").iterdir()} == kept
+    assert not (cseq / R.PARTIAL).exists()
+    # Deterministic: the re-rendered frame-set equals the first run's.
+    for name in ("objects_gt.json", "k0.depth.png", "k1.instance_mask.png", "k0.obj_rend_mask.png"):
+        assert (cseq / "t0002.000" / name).read_bytes() == (seq / "t0002.000" / name).read_bytes(), name
+    with pytest.raises(SystemExit, match="other values of frames"):  # another config would mix two scenes
+        R.record(tiny_cfg(frames=3), tmp_path, "tiny")
+
+
+def test_silhouette_covers_projected_vertices(tmp_path):
+    box = trimesh.creation.box([0.4, 0.4, 0.4])
+    K = np.array([[100.0, 0, 79.5], [0, 100, 59.5], [0, 0, 1]])
+    T = geometry.make_T(np.eye(3), [0.1, 0.0, 3.0])
+    sil = R.silhouette(box, T, K, 160, 120)
+    uv, _ = geometry.project(K, T, np.asarray(box.vertices))
+    lo, hi = np.floor(uv.min(0)).astype(int), np.ceil(uv.max(0)).astype(int)
+    ys, xs = np.nonzero(sil)
+    assert abs(xs.min() - lo[0]) <= 1 and abs(xs.max() - hi[0]) <= 1 and abs(ys.min() - lo[1]) <= 1
+    assert sil[60, 83] and not sil[5, 5]
+    assert R.behave_name("chair_office_9000") == "chairoffice9000"

@@ -1,0 +1,217 @@
+"""Training: model, crops, flips and the symmetry rule, loss going down, resume, DDP on CPU."""
+import json
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from torchvision.models import mobilenet_v3_small
+
+from runtime.config import REPO_ROOT
+from runtime.geometry import canonical_label_index, make_T, rotation_about_axis
+from runtime.schema import class_schema
+from training import train
+from training.codec import HeatmapCodec
+from training.data import TopDownDataset
+from training.model import HEADS, ModelConfig, SimpleBaseline, load_checkpoint_model
+from training.transforms import (AugmentConfig, CropConfig, apply_affine, flip_keypoints, invert_affine,
+                                 labelled_frame, relabel_after_flip, rule_labelling)
+
+NO_AUG = dict(flip_prob=0.0, scale=0.0, rotation_deg=0.0, rotation_prob=0.0, shift=0.0, color_prob=0.0,
+              blur_prob=0.0, noise_prob=0.0, jpeg_prob=0.0, occlusion_prob=0.0)
+
+
+@pytest.mark.parametrize("head", HEADS)
+def test_model_gives_heatmaps_at_stride_4(head):
+    cfg = ModelConfig(num_keypoints=6, head=head, input_width=64, input_height=96)
+    out = SimpleBaseline(cfg)(torch.zeros(2, 3, 96, 64))
+    assert out.shape == (2, 6, 24, 16) and cfg.stride == 4
+
+
+def test_model_config_rejects_bad_sizes():
+    with pytest.raises(ValueError, match="input_width"):
+        ModelConfig(num_keypoints=6, input_width=100)
+
+
+def test_local_backbone_weights_load(tmp_path):
+    torchvision_model = mobilenet_v3_small()
+    path = tmp_path / "mnv3s.pth"
+    torch.save(torchvision_model.state_dict(), path)
+    model = SimpleBaseline(ModelConfig(num_keypoints=6, input_width=64, input_height=96))
+    assert model.load_backbone_weights(path) == len(torchvision_model.features.state_dict())
+    assert torch.equal(model.backbone[0][0].weight, torchvision_model.features[0][0].weight)
+
+
+def _dataset(root, split="train", cls="chair", **aug):
+    codec = HeatmapCodec(64, 96, sigma=2.0)
+    augment = AugmentConfig(**(NO_AUG | aug)) if aug else None
+    return TopDownDataset(root / "annotations" / f"{split}.json", root / "images" / split, cls,
+                          CropConfig(64, 96, 1.25), codec, augment=augment, seed=3)
+
+
+def _decoded_image_keypoints(ds, sample):
+    xy, _ = ds.codec.decode(sample["heatmaps"].numpy())
+    return apply_affine(invert_affine(sample["affine"].numpy()), xy)
+
+
+def test_crop_targets_decode_back_to_the_annotation(tiny_coco):
+    ds = _dataset(tiny_coco)
+    for i in range(4):
+        s = ds[i]
+        assert s["image"].shape == (3, 96, 64) and s["heatmaps"].shape == (6, 24, 16)
+        kp = ds.keypoints(ds.anns[i])
+        vis = (kp[:, 2] > 0) & (s["weights"].numpy() > 0)
+        assert vis.sum() >= 3
+        assert np.abs(_decoded_image_keypoints(ds, s)[vis] - kp[vis, :2]).max() < 0.1
+
+
+def test_flip_swaps_pairs_and_mirrors(tiny_coco):
+    plain, flipped = _dataset(tiny_coco), _dataset(tiny_coco, flip_prob=1.0)
+    schema = class_schema("chair")
+    for i in range(3):
+        a, b = plain[i], flipped[i]
+        assert torch.allclose(b["image"], a["image"].flip(-1))
+        xy_a, _ = plain.codec.decode(a["heatmaps"].numpy())
+        xy_b, _ = plain.codec.decode(b["heatmaps"].numpy())
+        w = a["weights"].numpy() > 0
+        perm = schema.flip_permutation()
+        mirrored = np.stack([63 - xy_b[:, 0], xy_b[:, 1]], 1)[perm]
+        assert np.abs(mirrored[w] - xy_a[w]).max() < 0.1
+        assert np.array_equal(b["weights"].numpy(), a["weights"].numpy()[perm])
+
+
+def test_flip_permutation_is_built_from_the_pairs():
+    chair, table = class_schema("chair"), class_schema("table")
+    assert chair.flip_permutation().tolist() == [1, 0, 3, 2, 5, 4]
+    assert table.flip_permutation().tolist() == [1, 0, 3, 2, 5, 4, 7, 6]
+    kp = np.array([[10.0 * i, 5.0, 2] for i in range(8)])
+    twice = flip_keypoints(flip_keypoints(kp, 96, table), 96, table)
+    assert np.allclose(twice, kp)
+
+
+def _table_pose(yaw, cam_from):
+    """T_cam_object for a table at the origin, yawed, seen from camera position `cam_from`."""
+    T_world_obj = rotation_about_axis([0, 0, 1], yaw)
+    z = -np.asarray(cam_from, float) / np.linalg.norm(cam_from)
+    x = np.cross(z, [0, 0, 1.0])
+    x /= np.linalg.norm(x)
+    T_world_cam = make_T(np.stack([x, np.cross(z, x), z], 1), cam_from)
+    return np.linalg.inv(T_world_cam) @ T_world_obj, T_world_obj
+
+
+@pytest.mark.parametrize("symmetry", ["yaw2", "yaw4"])
+def test_symmetry_rule_matches_geometry_and_survives_flips(symmetry):
+    schema = class_schema("table")
+    rng = np.random.default_rng(5)
+    n = {"yaw2": 2, "yaw4": 4}[symmetry]
+    for _ in range(30):
+        cam = np.array([*rng.uniform(-3, 3, 2), 1.5])
+        T_cam_obj, T_world_obj = _table_pose(rng.uniform(-np.pi, np.pi), cam)
+        syms = [rotation_about_axis([0, 0, 1], 2 * np.pi * k / n) for k in range(n)]
+        expected = canonical_label_index(T_world_obj, syms, np.array([1.0, 0, 0]), cam, np.array([0, 0, 1.0]))
+        assert rule_labelling(T_cam_obj[:3, :3], T_cam_obj[:3, 3], symmetry) == expected
+        # Labelled by the rule, then flipped: the flip permutation alone is still the rule's.
+        T_rule = T_cam_obj @ syms[expected]
+        kp = np.column_stack([rng.uniform(0, 64, (8, 2)), np.full(8, 2.0)])
+        flipped = flip_keypoints(kp, 64, schema)
+        frame = labelled_frame({"T_cam_object": T_rule.reshape(-1).tolist()}, schema)
+        assert np.array_equal(relabel_after_flip(flipped, schema, symmetry, frame), flipped)
+        # The same frame from 3D keypoints (independent of the mesh file's frame).
+        corners = np.array([[0.6, 0.4, 0.7], [0.6, -0.4, 0.7], [-0.6, -0.4, 0.7], [-0.6, 0.4, 0.7]])
+        kp3d = np.concatenate([corners, corners * [1, 1, 0]]) @ T_rule[:3, :3].T + T_rule[:3, 3]
+        frame3d = labelled_frame({"keypoints_3d": kp3d.reshape(-1).tolist()}, schema)
+        assert np.allclose(frame3d[0], frame[0], atol=1e-9)
+        # Labelled the other way round: the rule re-makes the labelling after the flip.
+        wrong = labelled_frame({"T_cam_object": (T_rule @ syms[1]).reshape(-1).tolist()}, schema)
+        relabelled = relabel_after_flip(flipped, schema, symmetry, wrong)
+        assert not np.array_equal(relabelled, flipped)
+        assert sorted(map(tuple, relabelled)) == sorted(map(tuple, flipped))
+
+
+def _train_args(root, out, name, **overrides):
+    sets = {"data.root": str(root), "name": name, "output.dir": str(out), "model.input_width": 64,
+            "model.input_height": 96, "optim.batch_size": 8, "data.workers": 0, "schedule.warmup_steps": 2,
+            "output.log_every": 1, "eval.every_epochs": 100, "optim.lr": 3e-3} | overrides
+    argv = ["--config", str(REPO_ROOT / "configs" / "train.yaml")]
+    for k, v in sets.items():
+        argv += ["--set", f"{k}={v}"]
+    return argv
+
+
+def _log(out, name):
+    return [json.loads(line) for line in (Path(out) / name / "log.jsonl").read_text().splitlines()]
+
+
+def test_a_few_steps_lower_the_loss(tiny_coco, tmp_path):
+    args = train.get_args_parser().parse_args(_train_args(
+        tiny_coco, tmp_path, "fit", **{"schedule.max_steps": 30, "schedule.type": "step",
+                                       **{f"augment.{k}": v for k, v in NO_AUG.items()}}))
+    metrics = train.main(args)
+    losses = [r["loss"] for r in _log(tmp_path, "fit") if r["kind"] == "train"]
+    assert len(losses) == 30
+    assert np.mean(losses[-5:]) < 0.8 * np.mean(losses[:5])
+    assert 0.0 <= metrics["AP"] <= 1.0
+    model, ckpt = load_checkpoint_model(tmp_path / "fit" / "last.pt")
+    assert ckpt["step"] == 30 and ckpt["class"] == "chair" and ckpt["keypoint_names"][0] == "seat_front_left"
+    assert (tmp_path / "fit" / "config.yaml").is_file() and (tmp_path / "fit" / "best.pt").is_file()
+
+
+def test_resume_continues_from_the_same_step(tiny_coco, tmp_path):
+    parser = train.get_args_parser()
+    train.main(parser.parse_args(_train_args(tiny_coco, tmp_path, "straight", **{"schedule.max_steps": 4})))
+    train.main(parser.parse_args(_train_args(tiny_coco, tmp_path, "resumed", **{"schedule.max_steps": 2})))
+    train.main(parser.parse_args(_train_args(tiny_coco, tmp_path, "resumed", **{"schedule.max_steps": 4})
+                                 + ["--resume"]))
+    steps = [r["step"] for r in _log(tmp_path, "resumed") if r["kind"] == "train"]
+    assert steps == [1, 2, 3, 4]
+    a = torch.load(tmp_path / "straight" / "last.pt", weights_only=False)
+    b = torch.load(tmp_path / "resumed" / "last.pt", weights_only=False)
+    assert a["step"] == b["step"] == 4
+    for k, v in a["state_dict"].items():
+        assert torch.allclose(v.float(), b["state_dict"][k].float(), atol=1e-5), k
+    losses_a = [r["loss"] for r in _log(tmp_path, "straight") if r["kind"] == "train"]
+    losses_b = [r["loss"] for r in _log(tmp_path, "resumed") if r["kind"] == "train"]
+    assert np.allclose(losses_a, losses_b, rtol=1e-4)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_two_process_ddp_on_cpu(tiny_coco, tmp_path):
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_addr", "127.0.0.1",
+           "--master_port", str(_free_port()),
+           "-m", "training.train", *_train_args(tiny_coco, tmp_path, "ddp", **{"schedule.max_steps": 2})]
+    env = os.environ | {"OMP_NUM_THREADS": "1"}
+    proc = subprocess.run(cmd, cwd=REPO_ROOT, env=env, capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "2 process(es)" in proc.stdout
+    ckpt = torch.load(tmp_path / "ddp" / "last.pt", weights_only=False)
+    assert ckpt["step"] == 2
+    assert not any(k.startswith("module.") for k in ckpt["state_dict"])
+
+
+def test_segmentation_labels_metrics_and_a_short_run(tiny_coco, tmp_path):
+    from training import segmentation as seg
+
+    ids = np.array([[0, 1, 7], [1000, 1003, 2001]], np.uint16)
+    assert seg.semantic_labels(ids, target_class=2).tolist() == [[0, 2, 2], [3, 3, 0]]
+    labels = np.array([0, 1, 1, 3, 3, 0])
+    assert seg.iou_from_confusion(seg.confusion(labels, labels, 4))["mIoU"] == 1.0
+    half = seg.iou_from_confusion(seg.confusion(np.array([0, 1, 0, 3, 3, 0]), labels, 4))
+    assert half["IoU"]["chair"] == 0.5 and half["IoU"]["table"] is None
+    sets = f"data.sets=[{{root: {tiny_coco}, cls: chair, train_split: train, val_split: val}}]"
+    common = ["--set", sets, "--set", f"output.dir={tmp_path}", "--set", "name=seg", "--set", "data.workers=0"]
+    parser = seg.get_args_parser()
+    seg.main(parser.parse_args(["train", *common, "--set", "model.input_width=128", "--set", "model.input_height=96",
+                                "--set", "optim.batch_size=4", "--set", "schedule.max_steps=4"]))
+    metrics = seg.main(parser.parse_args(["evaluate", *common]))
+    assert 0.0 <= metrics["mIoU"] <= 1.0 and metrics["IoU"]["chair"] is not None
+    _, ckpt = seg.load_seg_checkpoint(tmp_path / "seg" / "last.pt")
+    assert ckpt["step"] == 4 and ckpt["classes"] == ["background", "chair", "table", "person"]

@@ -1,0 +1,213 @@
+"""Top-down keypoint data from any standard COCO keypoints file (pycocotools).
+
+One sample is one annotation: the box is cropped with an affine warp to the network input,
+augmented (training), normalised, and encoded into heatmaps with the shared codec. Fields the
+project's generator adds (T_cam_object, symmetry, ...) are used when present, never required.
+
+Random draws: sample i of pass e draws from `np.random.default_rng([seed, e, i])`. The pass
+number reaches the worker processes through the index itself (`EpochKeyedSampler` yields
+e * N + i), which keeps persistent workers deterministic without shared state.
+"""
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from pycocotools.coco import COCO
+from torch.utils.data import Dataset, Sampler
+
+from runtime.schema import ClassSchema, class_schema
+from training.codec import HeatmapCodec
+from training.transforms import (AugmentConfig, CropConfig, apply_affine, box_to_center_size, crop_affine,
+                                 draw_geometry, flip_keypoints, labelled_frame, normalize, photometric,
+                                 relabel_after_flip)
+
+
+class DatasetError(ValueError):
+    pass
+
+
+def load_coco(ann_file: str | Path) -> COCO:
+    """Load a COCO file quietly; add `area` from the box where a file lacks it (pycocotools'
+    keypoint evaluation needs it)."""
+    path = Path(ann_file)
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise DatasetError(f"{path}: annotation file not found") from None
+    except json.JSONDecodeError as e:
+        raise DatasetError(f"{path}: not valid JSON ({e})") from None
+    for key in ("images", "annotations", "categories"):
+        if not isinstance(data.get(key), list):
+            raise DatasetError(f"{path}: field '{key}' missing or not a list")
+    for i, ann in enumerate(data["annotations"]):
+        for key in ("image_id", "category_id", "bbox", "keypoints"):
+            if key not in ann:
+                raise DatasetError(f"{path}: field 'annotations[{i}].{key}' missing")
+        if len(ann["bbox"]) != 4:
+            raise DatasetError(f"{path}: field 'annotations[{i}].bbox' must be [x, y, w, h]")
+        ann.setdefault("area", float(ann["bbox"][2] * ann["bbox"][3]))
+        ann.setdefault("iscrowd", 0)
+        ann.setdefault("num_keypoints", int(sum(v > 0 for v in ann["keypoints"][2::3])))
+        ann.setdefault("id", i + 1)
+    coco = COCO()
+    coco.dataset = data
+    with contextlib.redirect_stdout(io.StringIO()):
+        coco.createIndex()
+    return coco
+
+
+def find_category(coco: COCO, schema: ClassSchema, source: str = "annotations") -> int:
+    """The category id of `schema`'s class: by name, else the only category with K keypoints."""
+    cats = coco.loadCats(coco.getCatIds())
+    named = [c for c in cats if c.get("name") == schema.name]
+    if not named:
+        named = [c for c in cats if len(c.get("keypoints", [])) == schema.num_keypoints]
+        if len(named) != 1:
+            raise DatasetError(f"{source}: field 'categories': no category named {schema.name!r}")
+    cat = named[0]
+    names = cat.get("keypoints")
+    if names and list(names) != list(schema.keypoints):
+        raise DatasetError(f"{source}: field 'categories[{cat['id']}].keypoints' is {names}, "
+                           f"expected {list(schema.keypoints)} (spec order)")
+    return int(cat["id"])
+
+
+class TopDownDataset(Dataset):
+    """Crops (3, H, W) float32, heatmaps (K, h, w), target weights (K,) and crop metadata."""
+
+    def __init__(self, ann_file, images_dir, cls: str, crop: CropConfig, codec: HeatmapCodec,
+                 augment: AugmentConfig | None = None, seed: int = 0, min_keypoints: int = 1,
+                 mean=None, std=None):
+        self.ann_file, self.images_dir = str(ann_file), Path(images_dir)
+        self.schema = class_schema(cls)
+        self.coco = load_coco(ann_file)
+        self.category_id = find_category(self.coco, self.schema, self.ann_file)
+        ann_ids = self.coco.getAnnIds(catIds=[self.category_id], iscrowd=False)
+        self.anns = [a for a in self.coco.loadAnns(ann_ids)
+                     if a["num_keypoints"] >= min_keypoints and a["bbox"][2] > 1 and a["bbox"][3] > 1]
+        if not self.anns:
+            raise DatasetError(f"{ann_file}: field 'annotations': no usable {cls} annotations")
+        self.crop, self.codec, self.augment, self.seed = crop, codec, augment, seed
+        self.mean, self.std = mean, std
+        self._photometric = photometric(augment) if augment else None
+        self._symmetry_cache: dict[str, str | None] = {}
+
+    def __len__(self) -> int:
+        return len(self.anns)
+
+    def _symmetry(self, ann: dict) -> str:
+        """The object's symmetry: the annotation's `symmetry`, else its object folder's
+        object.json (read once per folder), else chairs none and tables yaw2."""
+        if "symmetry" in ann:
+            return ann["symmetry"]
+        folder = ann.get("object_folder")
+        if folder:
+            if folder not in self._symmetry_cache:
+                try:
+                    self._symmetry_cache[folder] = json.loads((Path(folder) / "object.json").read_text())["symmetry"]
+                except (OSError, ValueError, KeyError):
+                    self._symmetry_cache[folder] = None
+            if self._symmetry_cache[folder]:
+                return self._symmetry_cache[folder]
+        return "yaw2" if self.schema.name == "table" else "none"
+
+    def image_path(self, image_id: int) -> Path:
+        info = self.coco.imgs[image_id]
+        return self.images_dir / info["file_name"]
+
+    def read_image(self, image_id: int) -> np.ndarray:
+        """(H, W, 3) uint8 RGB."""
+        path = self.image_path(image_id)
+        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise DatasetError(f"{self.ann_file}: image {path} (image_id {image_id}) missing or unreadable")
+        return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+    def keypoints(self, ann: dict) -> np.ndarray:
+        kp = np.asarray(ann["keypoints"], np.float64).reshape(-1, 3)
+        if len(kp) != self.schema.num_keypoints:
+            raise DatasetError(f"{self.ann_file}: field 'annotations[id={ann['id']}].keypoints' has "
+                               f"{len(kp)} points, class {self.schema.name} needs {self.schema.num_keypoints}")
+        return kp
+
+    def __getitem__(self, index: int) -> dict:
+        n = len(self.anns)
+        epoch, i = divmod(int(index), n)
+        ann = self.anns[i]
+        rng = np.random.default_rng([self.seed, epoch, i])
+        image = self.read_image(ann["image_id"])
+        kp = self.keypoints(ann)
+        center, size = box_to_center_size(ann["bbox"], self.crop)
+        rotation, flip = 0.0, False
+        if self.augment:
+            g = draw_geometry(center, size, self.augment, rng)
+            center, size, rotation, flip = g.center, g.size, g.rotation_deg, g.flip
+        W, H = self.crop.input_width, self.crop.input_height
+        M = crop_affine(center, size, rotation, W, H)
+        crop = cv2.warpAffine(image, M, (W, H), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        kp_crop = kp.copy()
+        kp_crop[:, :2] = apply_affine(M, kp[:, :2])
+        kp_crop[kp[:, 2] <= 0] = 0
+        if flip:
+            crop = np.ascontiguousarray(crop[:, ::-1])
+            kp_crop = flip_keypoints(kp_crop, W, self.schema)
+            kp_crop = relabel_after_flip(kp_crop, self.schema, self._symmetry(ann), labelled_frame(ann, self.schema))
+        if self._photometric is not None:
+            self._photometric.set_random_seed(int(rng.integers(2 ** 31)))
+            crop = self._photometric(image=crop)["image"]
+        heatmaps, weights = self.codec.encode(kp_crop)
+        norm = {} if self.mean is None else {"mean": self.mean, "std": self.std}
+        return {
+            "image": torch.from_numpy(normalize(crop, **norm)),
+            "heatmaps": torch.from_numpy(heatmaps),
+            "weights": torch.from_numpy(weights),
+            "affine": torch.from_numpy(M.astype(np.float64)),
+            "ann_index": i,
+        }
+
+
+class EpochKeyedSampler(Sampler):
+    """Wraps a sampler over N items; yields epoch * N + i so workers know the pass number.
+
+    `set_epoch(e, skip)` also drops the first `skip` items of the pass, so a resumed run
+    continues mid-epoch with exactly the batches it had not seen.
+    """
+
+    def __init__(self, base: Sampler, size: int):
+        self.base, self.size, self.epoch, self.skip = base, size, 0, 0
+
+    def set_epoch(self, epoch: int, skip: int = 0) -> None:
+        self.epoch, self.skip = epoch, skip
+        if hasattr(self.base, "set_epoch"):
+            self.base.set_epoch(epoch)
+
+    def __iter__(self):
+        offset = self.epoch * self.size
+        return (offset + int(i) for n, i in enumerate(self.base) if n >= self.skip)
+
+    def __len__(self) -> int:
+        return max(len(self.base) - self.skip, 0)
+
+
+def make_loader(dataset: TopDownDataset, batch_size: int, workers: int, shuffle: bool, seed: int,
+                distributed: bool = False, drop_last: bool = True) -> torch.utils.data.DataLoader:
+    """DataLoader with persistent workers and an EpochKeyedSampler (call loader.sampler.set_epoch).
+
+    The order of pass e is a permutation drawn from (seed, e) (DistributedSampler, one replica
+    when not distributed), so a resumed run sees the same order.
+    """
+    kw = {} if distributed else {"num_replicas": 1, "rank": 0}
+    base = torch.utils.data.DistributedSampler(dataset, shuffle=shuffle, seed=seed,
+                                               drop_last=drop_last and distributed, **kw)
+    sampler = EpochKeyedSampler(base, len(dataset))
+    kwargs = dict(num_workers=workers, persistent_workers=workers > 0, pin_memory=torch.cuda.is_available())
+    if workers > 0:
+        kwargs["prefetch_factor"] = 4
+    return torch.utils.data.DataLoader(dataset, batch_size=batch_size, sampler=sampler,
+                                       drop_last=drop_last and len(dataset) >= batch_size, **kwargs)

@@ -1,0 +1,277 @@
+"""Top-down keypoint evaluation with ground-truth boxes (shared/spec/interfaces.md section 1).
+
+    python -m training.evaluate --model MODEL --ann ANN.json --images DIR --out RESULTS.json
+        [--flip-test] [--overlays DIR]
+
+MODEL is a training checkpoint (.pt) or an exported .onnx with its model card MODEL.json
+beside it (run with onnxruntime). Writes COCO results and prints OKS AP / AP50 / AP75
+(pycocotools, sigmas from runtime.schema), PCK and the mean pixel error per keypoint.
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import copy
+import io
+import json
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+from pycocotools.coco import COCO
+from pycocotools.cocoeval import COCOeval
+from tqdm import tqdm
+
+from runtime.fileio import atomic_write_text
+from runtime.schema import ClassSchema, class_schema
+from training.codec import HeatmapCodec, flip_heatmaps
+from training.data import TopDownDataset
+from training.transforms import CropConfig, apply_affine, invert_affine
+
+CARD_FIELDS = ("class", "keypoint_names", "input_width", "input_height", "color_order", "mean", "std",
+               "crop", "output")
+DEFAULT_BLUR_KERNEL = 5
+PCK_BOX_FRACTION = 0.05
+PCK_PIXELS = 10.0
+
+
+@dataclass
+class Predictor:
+    """A model as evaluation sees it: its card (input and output layout) and a function from
+    normalised crops (N, 3, H, W) float32 to heatmaps (N, K, h, w) float32."""
+
+    card: dict
+    infer: Callable[[np.ndarray], np.ndarray]
+    source: str
+
+    @property
+    def schema(self) -> ClassSchema:
+        return class_schema(self.card["class"])
+
+    @property
+    def codec(self) -> HeatmapCodec:
+        out = self.card["output"]
+        return HeatmapCodec(self.card["input_width"], self.card["input_height"], int(out.get("stride", 4)),
+                            float(out.get("sigma", 2.0)), int(out.get("blur_kernel", DEFAULT_BLUR_KERNEL)))
+
+    @property
+    def crop(self) -> CropConfig:
+        return CropConfig(self.card["input_width"], self.card["input_height"], float(self.card["crop"]["padding"]))
+
+
+def torch_predictor(model: torch.nn.Module, card: dict, source: str = "model") -> Predictor:
+    model.eval()
+    device = next(model.parameters()).device
+
+    @torch.no_grad()
+    def infer(x: np.ndarray) -> np.ndarray:
+        return model(torch.from_numpy(x).to(device)).float().cpu().numpy()
+
+    return Predictor(card, infer, source)
+
+
+def load_card(path: Path) -> dict:
+    """Read and check an ONNX model's card MODEL.json."""
+    try:
+        card = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise SystemExit(f"{path}: model card not found (an .onnx model needs MODEL.json beside it)") from None
+    except json.JSONDecodeError as e:
+        raise SystemExit(f"{path}: model card is not valid JSON ({e})") from None
+    for key in CARD_FIELDS:
+        if key not in card:
+            raise SystemExit(f"{path}: field '{key}' missing from the model card")
+    if card["output"].get("type") != "heatmaps":
+        raise SystemExit(f"{path}: field 'output.type' is {card['output'].get('type')!r}; this evaluator reads heatmaps")
+    if str(card["color_order"]).upper() not in ("RGB", "BGR"):
+        raise SystemExit(f"{path}: field 'color_order' must be RGB or BGR")
+    schema = class_schema(card["class"])
+    if list(card["keypoint_names"]) != list(schema.keypoints):
+        raise SystemExit(f"{path}: field 'keypoint_names' {card['keypoint_names']} is not the spec order "
+                         f"{list(schema.keypoints)}")
+    return card
+
+
+def onnx_predictor(path: Path, threads: int = 0) -> Predictor:
+    import onnxruntime as ort
+
+    card = load_card(path.with_suffix(".json"))
+    opts = ort.SessionOptions()
+    opts.add_session_config_entry("session.set_denormal_as_zero", "1")  # denormals are slow on CPUs
+    if threads:
+        opts.intra_op_num_threads = threads
+    sess = ort.InferenceSession(str(path), opts, providers=ort.get_available_providers())
+    inp = sess.get_inputs()[0]
+    dtype = np.float16 if inp.type == "tensor(float16)" else np.float32
+    fixed_batch = inp.shape[0] if isinstance(inp.shape[0], int) else None
+    bgr = str(card["color_order"]).upper() == "BGR"
+
+    def infer(x: np.ndarray) -> np.ndarray:
+        if bgr:  # the loader makes RGB; a BGR model wants the channels reversed
+            x = x[:, ::-1]
+        x = np.ascontiguousarray(x, dtype=dtype)
+        step = fixed_batch or len(x)
+        outs = [sess.run(None, {inp.name: x[i:i + step]})[0] for i in range(0, len(x), step)]
+        return np.concatenate(outs).astype(np.float32)
+
+    return Predictor(card, infer, str(path))
+
+
+def load_predictor(model_path: str | Path, threads: int = 0) -> Predictor:
+    path = Path(model_path)
+    if not path.is_file():
+        raise SystemExit(f"{path}: model file not found")
+    if path.suffix == ".onnx":
+        return onnx_predictor(path, threads)
+    from training.model import checkpoint_card, load_checkpoint_model
+
+    model, ckpt = load_checkpoint_model(path)
+    return torch_predictor(model, checkpoint_card(ckpt), str(path))
+
+
+def predict(predictor: Predictor, dataset: TopDownDataset, batch_size: int = 16, flip_test: bool = False,
+            workers: int = 0, progress: bool = True) -> tuple[list[dict], np.ndarray]:
+    """Top-down prediction on every annotation of `dataset` (its GT boxes, no augmentation).
+
+    Returns COCO results (one per annotation) and keypoints (N, K, 3) [x, y, score] in image pixels.
+    """
+    codec, perm = predictor.codec, predictor.schema.flip_permutation()
+    loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=workers)
+    preds = []
+    for batch in tqdm(loader, desc="evaluate", disable=not progress, leave=False):
+        x = batch["image"].numpy()
+        hm = predictor.infer(x)
+        if flip_test:
+            hm = 0.5 * (hm + flip_heatmaps(predictor.infer(np.ascontiguousarray(x[..., ::-1])), perm))
+        xy, conf = codec.decode(hm)
+        for j, M in enumerate(batch["affine"].numpy()):
+            img_xy = apply_affine(invert_affine(M), xy[j])
+            preds.append(np.concatenate([img_xy, conf[j][:, None]], 1))
+    preds = np.stack(preds) if preds else np.zeros((0, predictor.schema.num_keypoints, 3))
+    results = [result_entry(ann, kp, dataset.category_id) for ann, kp in zip(dataset.anns, preds)]
+    return results, preds
+
+
+def result_entry(ann: dict, keypoints: np.ndarray, category_id: int, score_threshold: float = 0.2) -> dict:
+    """COCO result for one annotation; score = mean confidence of the confident keypoints
+    (SimpleBaseline's rescoring), or of all keypoints when none is confident."""
+    conf = keypoints[:, 2]
+    good = conf[conf > score_threshold]
+    score = float(good.mean() if len(good) else conf.mean())
+    return {"image_id": int(ann["image_id"]), "category_id": int(category_id),
+            "keypoints": [round(float(v), 3) for v in keypoints.reshape(-1)], "score": round(score, 5)}
+
+
+def coco_keypoint_ap(coco_gt: COCO, results: list[dict], schema: ClassSchema, category_id: int) -> dict:
+    """OKS AP, AP50, AP75 and AR with pycocotools and the schema's sigmas."""
+    if not results:
+        return {"AP": 0.0, "AP50": 0.0, "AP75": 0.0, "AR": 0.0}
+    with contextlib.redirect_stdout(io.StringIO()):
+        coco_dt = coco_gt.loadRes(copy.deepcopy(results))  # loadRes adds fields in place
+        ev = COCOeval(coco_gt, coco_dt, iouType="keypoints")
+        ev.params.kpt_oks_sigmas = schema.sigmas
+        ev.params.catIds = [category_id]
+        ev.params.imgIds = sorted({r["image_id"] for r in results})
+        ev.evaluate()
+        ev.accumulate()
+        ev.summarize()
+    s = ev.stats
+    return {"AP": float(s[0]), "AP50": float(s[1]), "AP75": float(s[2]), "AR": float(s[5])}
+
+
+def pixel_metrics(anns: list[dict], preds: np.ndarray, schema: ClassSchema) -> dict:
+    """PCK (error < 5 % of the box diagonal, and < 10 px) and the mean pixel error per keypoint,
+    over ground-truth keypoints with v > 0."""
+    gt = np.stack([np.asarray(a["keypoints"], float).reshape(-1, 3) for a in anns])  # (N, K, 3)
+    vis = gt[..., 2] > 0
+    err = np.linalg.norm(preds[..., :2] - gt[..., :2], axis=-1)
+    diag = np.array([np.hypot(a["bbox"][2], a["bbox"][3]) for a in anns])[:, None]
+    count = max(int(vis.sum()), 1)
+    per_kp = {name: (float(err[vis[:, k], k].mean()) if vis[:, k].any() else None)
+              for k, name in enumerate(schema.keypoints)}
+    return {
+        "PCK@0.05": float((err < PCK_BOX_FRACTION * diag)[vis].sum() / count),
+        "PCK@10px": float((err < PCK_PIXELS)[vis].sum() / count),
+        "mean_px_error": float(err[vis].mean()) if vis.any() else None,
+        "px_error_per_keypoint": per_kp,
+        "visible_keypoints": int(vis.sum()),
+    }
+
+
+def evaluate(predictor: Predictor, dataset: TopDownDataset, flip_test: bool = False, batch_size: int = 16,
+             workers: int = 0, progress: bool = True) -> tuple[dict, list[dict], np.ndarray]:
+    """Metrics, COCO results and (N, K, 3) predictions for a dataset."""
+    results, preds = predict(predictor, dataset, batch_size, flip_test, workers, progress)
+    metrics = coco_keypoint_ap(dataset.coco, results, dataset.schema, dataset.category_id)
+    metrics.update(pixel_metrics(dataset.anns, preds, dataset.schema))
+    metrics["annotations"] = len(results)
+    return metrics, results, preds
+
+
+def write_overlays(dataset: TopDownDataset, preds: np.ndarray, out_dir: Path, count: int) -> list[Path]:
+    import cv2
+
+    from training.overlay import write_overlay
+
+    paths = []
+    step = max(1, len(dataset.anns) // max(count, 1))
+    for i in range(0, len(dataset.anns), step)[:count]:
+        ann = dataset.anns[i]
+        img = cv2.cvtColor(dataset.read_image(ann["image_id"]), cv2.COLOR_RGB2BGR)
+        gt = np.asarray(ann["keypoints"], float).reshape(-1, 3)
+        paths.append(write_overlay(out_dir / f"ann{ann['id']:08d}.jpg", img, gt, preds[i], dataset.schema, ann["bbox"]))
+    return paths
+
+
+def format_metrics(m: dict) -> str:
+    lines = [f"OKS AP {m['AP']:.4f}  AP50 {m['AP50']:.4f}  AP75 {m['AP75']:.4f}  AR {m['AR']:.4f}",
+             f"PCK@0.05 {m['PCK@0.05']:.4f}  PCK@10px {m['PCK@10px']:.4f}  "
+             f"mean pixel error {m['mean_px_error'] if m['mean_px_error'] is None else round(m['mean_px_error'], 2)}"
+             f"  ({m['visible_keypoints']} visible keypoints, {m['annotations']} annotations)",
+             "mean pixel error per keypoint:"]
+    for name, e in m["px_error_per_keypoint"].items():
+        lines.append(f"  {name:20s} {'-' if e is None else f'{e:.2f}'}")
+    return "\n".join(lines)
+
+
+def get_args_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--model", required=True, help="checkpoint .pt or exported .onnx (with MODEL.json beside it)")
+    p.add_argument("--ann", required=True, help="COCO keypoints annotation file")
+    p.add_argument("--images", required=True, help="folder the file_name entries are relative to")
+    p.add_argument("--out", required=True, help="COCO results JSON to write")
+    p.add_argument("--flip-test", action="store_true", help="average with the horizontally flipped crop")
+    p.add_argument("--overlays", default=None, help="folder for overlay pictures (GT green, prediction red)")
+    p.add_argument("--num-overlays", type=int, default=16)
+    p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--threads", type=int, default=0, help="CPU threads for inference (0: library default)")
+    p.add_argument("--metrics-out", default=None, help="also write the metrics as JSON here")
+    return p
+
+
+def main(args) -> dict:
+    torch.set_flush_denormal(True)  # denormal floats are many times slower on CPUs
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    predictor = load_predictor(args.model, args.threads)
+    card = predictor.card
+    dataset = TopDownDataset(args.ann, args.images, card["class"], predictor.crop, predictor.codec,
+                             augment=None, min_keypoints=0, mean=card["mean"], std=card["std"])
+    metrics, results, preds = evaluate(predictor, dataset, args.flip_test, args.batch_size, args.workers)
+    atomic_write_text(args.out, json.dumps(results))
+    if args.metrics_out:
+        atomic_write_text(args.metrics_out, json.dumps(metrics, indent=1))
+    if args.overlays:
+        write_overlays(dataset, preds, Path(args.overlays), args.num_overlays)
+    print(f"model {predictor.source} on {args.ann}{' (flip test)' if args.flip_test else ''}")
+    print(format_metrics(metrics))
+    print(f"results: {args.out}")
+    return metrics
+
+
+if __name__ == "__main__":
+    main(get_args_parser().parse_args(sys.argv[1:]))

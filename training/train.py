@@ -1,0 +1,276 @@
+"""Train a SimpleBaseline keypoint network on a COCO keypoints dataset.
+
+    python -m training.train --config configs/train.yaml [--set key=value ...] [--resume]
+    torchrun --nproc_per_node N -m training.train ...     # DistributedDataParallel
+
+The run folder (output.dir/name) holds config.yaml, log.jsonl (one line per logged step and
+per validation), last.pt (written atomically every output.checkpoint_every steps and at each
+epoch end) and best.pt (best validation OKS AP). `--resume` continues from last.pt at the same
+step, with the same data order and learning rate it would have had.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch import nn
+from tqdm import tqdm
+
+from runtime.config import REPO_ROOT, add_config_args, load_config, save_config
+from runtime.schema import SCHEMA_VERSION, class_schema
+from training.codec import HeatmapCodec
+from training.data import TopDownDataset, make_loader
+from training.evaluate import evaluate, torch_predictor
+from training.model import ModelConfig, SimpleBaseline, checkpoint_card
+from training.transforms import IMAGENET_MEAN, IMAGENET_STD, AugmentConfig, CropConfig
+
+
+def get_args_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_config_args(p, "train.yaml")
+    p.add_argument("--resume", action="store_true", help="continue from last.pt in the run folder")
+    return p
+
+
+# ---------------------------------------------------------------- distributed setup
+def init_distributed() -> tuple[int, int, torch.device]:
+    """(rank, world size, device); starts a process group when launched by torchrun."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    local = int(os.environ.get("LOCAL_RANK", "0"))
+    cuda = torch.cuda.is_available()
+    device = torch.device(f"cuda:{local}" if cuda else "cpu")
+    if world > 1:
+        if cuda:
+            torch.cuda.set_device(device)
+        dist.init_process_group("nccl" if cuda else "gloo")
+        return dist.get_rank(), world, device
+    return 0, 1, device
+
+
+def resolve(path: str | Path) -> Path:
+    path = Path(path)
+    return path if path.is_absolute() else REPO_ROOT / path
+
+
+# ---------------------------------------------------------------- building blocks
+def build_datasets(cfg: dict, model_cfg: ModelConfig, codec: HeatmapCodec):
+    d = cfg["data"]
+    root = resolve(d["root"])
+    crop = CropConfig(model_cfg.input_width, model_cfg.input_height, float(cfg["crop"]["padding"]))
+    aug = AugmentConfig(**cfg["augment"])
+
+    def make(split, augment):
+        return TopDownDataset(root / "annotations" / f"{split}.json", root / "images" / split, d["cls"], crop, codec,
+                              augment=augment, seed=int(cfg["seed"]), min_keypoints=1 if augment else 0)
+
+    return make(d["train_split"], aug), make(d["val_split"], None)
+
+
+def lr_lambda(cfg: dict, total_steps: int):
+    """Per-step learning-rate factor: linear warm-up, then cosine to min_factor or step decay."""
+    s = cfg["schedule"]
+    warm, kind = int(s["warmup_steps"]), s["type"]
+    milestones = [int(m * total_steps) if m < 1 else int(m) for m in s.get("milestones", [])]
+
+    def f(step: int) -> float:
+        if step < warm:
+            return (step + 1) / warm
+        if kind == "cosine":
+            t = min(1.0, (step - warm) / max(1, total_steps - warm))
+            return s["min_factor"] + (1 - s["min_factor"]) * 0.5 * (1 + math.cos(math.pi * t))
+        if kind == "step":
+            return s["gamma"] ** sum(step >= m for m in milestones)
+        raise ValueError(f"schedule.type: {kind!r} is not cosine or step")
+
+    return f
+
+
+def heatmap_loss(pred: torch.Tensor, target: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """Mean squared error over heatmap cells, keypoints weighted by visibility (SimpleBaseline's
+    JointsMSELoss, with its 0.5 factor)."""
+    return 0.5 * (((pred - target) ** 2).mean(dim=(2, 3)) * weights).mean()
+
+
+def checkpoint(model, optimizer, scheduler, step, epoch, cfg, model_cfg, codec, metrics, dataset_info) -> dict:
+    schema = class_schema(cfg["data"]["cls"])
+    return {
+        "model_config": model_cfg.to_dict(),
+        "state_dict": model.state_dict(),
+        "optimizer": optimizer.state_dict(),
+        "scheduler": scheduler.state_dict(),
+        "step": step,
+        "epoch": epoch,
+        "config": cfg,
+        "class": schema.name,
+        "keypoint_names": list(schema.keypoints),
+        "schema_version": SCHEMA_VERSION,
+        "codec": {"stride": codec.stride, "sigma": codec.sigma, "blur_kernel": int(cfg["codec"]["blur_kernel"])},
+        "preprocess": {"color_order": "RGB", "mean": list(IMAGENET_MEAN), "std": list(IMAGENET_STD),
+                       "padding": float(cfg["crop"]["padding"])},
+        "metrics": metrics,
+        "data": dataset_info,
+    }
+
+
+def save_checkpoint(state: dict, path: Path) -> None:
+    """torch.save to a temporary file, then rename: a reader never sees half a checkpoint."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+class JsonlLog:
+    def __init__(self, path: Path, enabled: bool):
+        self.path, self.enabled = path, enabled
+
+    def write(self, **record) -> None:
+        if self.enabled:
+            with open(self.path, "a") as f:
+                f.write(json.dumps(record) + "\n")
+
+
+# ---------------------------------------------------------------- loops
+def train_one_epoch(model, loader, optimizer, scheduler, device, epoch, step, stop_step, cfg, log, save_fn,
+                    bar) -> tuple[int, float]:
+    """One pass over the loader (from where the sampler starts). Returns (step, mean loss).
+    `bar` is the run's tqdm bar (steps, with the ETA of the whole run)."""
+    model.train()
+    every_log, every_ckpt = int(cfg["output"]["log_every"]), int(cfg["output"]["checkpoint_every"])
+    clip = float(cfg["optim"]["grad_clip"])
+    losses = []
+    t0 = time.perf_counter()
+    for batch in loader:
+        if step >= stop_step:
+            break
+        x = batch["image"].to(device, non_blocking=True)
+        target = batch["heatmaps"].to(device, non_blocking=True)
+        weights = batch["weights"].to(device, non_blocking=True)
+        loss = heatmap_loss(model(x), target, weights)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if clip > 0:
+            nn.utils.clip_grad_norm_(model.parameters(), clip)
+        optimizer.step()
+        scheduler.step()
+        step += 1
+        losses.append(loss.item())
+        bar.update(1)
+        bar.set_postfix(epoch=epoch, loss=f"{losses[-1]:.2e}", lr=f"{scheduler.get_last_lr()[0]:.1e}")
+        if step % every_log == 0 or step == stop_step:
+            dt = time.perf_counter() - t0
+            log.write(kind="train", step=step, epoch=epoch, loss=float(np.mean(losses[-every_log:])),
+                      lr=scheduler.get_last_lr()[0], crops_per_s=len(losses) * x.shape[0] / max(dt, 1e-9))
+        if every_ckpt and step % every_ckpt == 0:
+            save_fn(step, epoch)
+    return step, float(np.mean(losses)) if losses else float("nan")
+
+
+def expand_class(cfg: dict) -> dict:
+    """`{cls}` in data.root and name becomes data.cls, so one config serves every class
+    (`make train CLASS=table`)."""
+    cls = cfg["data"]["cls"]
+    cfg["data"]["root"] = str(cfg["data"]["root"]).replace("{cls}", cls)
+    cfg["name"] = str(cfg["name"]).replace("{cls}", cls)
+    return cfg
+
+
+def main(args) -> dict:
+    cfg = expand_class(load_config(args.config, args.overrides))
+    rank, world, device = init_distributed()
+    # Heatmaps and the head's small initial weights make denormal floats, which are many
+    # times slower on CPUs (measured: 30 tiny steps 32 s -> 11 s). Flush them to zero.
+    torch.set_flush_denormal(True)
+    if world > 1 and device.type == "cpu":
+        torch.set_num_threads(max(1, (os.cpu_count() or 1) // world))
+    torch.manual_seed(int(cfg["seed"]))
+    out_dir = resolve(cfg["output"]["dir"]) / cfg["name"]
+    if rank == 0:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        save_config(cfg, out_dir)
+    schema = class_schema(cfg["data"]["cls"])
+    m = cfg["model"]
+    model_cfg = ModelConfig(num_keypoints=schema.num_keypoints, backbone=m["backbone"], head=m["head"],
+                            head_channels=list(m["head_channels"]), input_width=int(m["input_width"]),
+                            input_height=int(m["input_height"]))
+    codec = HeatmapCodec(model_cfg.input_width, model_cfg.input_height, model_cfg.stride,
+                         float(cfg["codec"]["sigma"]), int(cfg["codec"]["blur_kernel"]))
+    train_set, val_set = build_datasets(cfg, model_cfg, codec)
+    o = cfg["optim"]
+    per_rank_batch = int(o["batch_size"]) // world
+    loader = make_loader(train_set, per_rank_batch, int(cfg["data"]["workers"]), shuffle=True,
+                         seed=int(cfg["seed"]), distributed=world > 1)
+    steps_per_epoch = len(loader)
+    # schedule.steps fixes the run's length in steps (a time budget); else it is whole epochs.
+    total_steps = int(cfg["schedule"].get("steps") or 0) or steps_per_epoch * int(cfg["schedule"]["epochs"])
+    stop_step = min(total_steps, int(cfg["schedule"]["max_steps"]) or total_steps)
+
+    model = SimpleBaseline(model_cfg)
+    if m.get("backbone_weights"):
+        n = model.load_backbone_weights(resolve(m["backbone_weights"]))
+        if rank == 0:
+            print(f"loaded {n} backbone tensors from {m['backbone_weights']}")
+    model.to(device)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=float(o["lr"]), weight_decay=float(o["weight_decay"]))
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda(cfg, total_steps))
+    step, best_ap, metrics = 0, -1.0, {}
+    last, best = out_dir / "last.pt", out_dir / "best.pt"
+    if args.resume and last.is_file():
+        ckpt = torch.load(last, map_location=device, weights_only=False)
+        model.load_state_dict(ckpt["state_dict"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        scheduler.load_state_dict(ckpt["scheduler"])
+        step, metrics = int(ckpt["step"]), ckpt.get("metrics", {})
+        best_ap = float(ckpt.get("best_ap", -1.0))
+        if rank == 0:
+            print(f"resumed from {last} at step {step}")
+    elif args.resume and rank == 0:
+        print(f"no {last} yet; starting a new run")
+    net = nn.parallel.DistributedDataParallel(model) if world > 1 else model
+    log = JsonlLog(out_dir / "log.jsonl", rank == 0)
+    dataset_info = {"root": str(cfg["data"]["root"]), "train_annotations": len(train_set),
+                    "train_images": len(train_set.coco.imgs), "val_annotations": len(val_set)}
+
+    def save(at_step: int, epoch: int, path: Path = last) -> None:
+        if rank == 0:
+            state = checkpoint(model, optimizer, scheduler, at_step, epoch, cfg, model_cfg, codec, metrics, dataset_info)
+            state["best_ap"] = best_ap
+            save_checkpoint(state, path)
+
+    if rank == 0:
+        print(f"{schema.name}: {len(train_set)} train / {len(val_set)} val crops, {world} process(es), "
+              f"{steps_per_epoch} steps/epoch, steps {step} -> {stop_step}, run folder {out_dir}")
+    eval_every = int(cfg["eval"]["every_epochs"])
+    bar = tqdm(total=stop_step, initial=step, desc="train", unit="step", disable=rank != 0, dynamic_ncols=True)
+    while step < stop_step:
+        epoch, done = divmod(step, steps_per_epoch)
+        loader.sampler.set_epoch(epoch, skip=done * per_rank_batch)
+        step, mean_loss = train_one_epoch(net, loader, optimizer, scheduler, device, epoch, step, stop_step,
+                                          cfg, log, save, bar)
+        epoch_done = step % steps_per_epoch == 0
+        if rank == 0 and ((epoch_done and (epoch + 1) % eval_every == 0) or step >= stop_step):
+            card = checkpoint_card(checkpoint(model, optimizer, scheduler, step, epoch, cfg, model_cfg, codec, {}, {}))
+            metrics, _, _ = evaluate(torch_predictor(model, card), val_set, progress=False)
+            log.write(kind="val", step=step, epoch=epoch, train_loss=mean_loss, **metrics)
+            bar.write(f"epoch {epoch} step {step}: loss {mean_loss:.3e}  val OKS AP {metrics['AP']:.4f} "
+                  f"PCK@0.05 {metrics['PCK@0.05']:.4f}  mean px error {metrics['mean_px_error']}")
+            if metrics["AP"] > best_ap:
+                best_ap = metrics["AP"]
+                save(step, epoch, best)
+        save(step, epoch + int(epoch_done))
+    bar.close()
+    if world > 1:
+        dist.barrier()
+        dist.destroy_process_group()
+    return metrics
+
+
+if __name__ == "__main__":
+    main(get_args_parser().parse_args(sys.argv[1:]))
