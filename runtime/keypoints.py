@@ -140,6 +140,8 @@ class KeypointModel:
         self.path = Path(onnx_path)
         self.card = load_card(card_path or self.path.with_suffix(".json"))
         opts = ort.SessionOptions()
+        # Tiny heatmap values become denormal floats, which are many times slower on CPUs.
+        opts.add_session_config_entry("session.set_denormal_as_zero", "1")
         if threads:
             opts.intra_op_num_threads = threads
         self.session = ort.InferenceSession(str(self.path), opts, providers=pick_providers(ort.get_available_providers()))
