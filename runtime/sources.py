@@ -140,65 +140,199 @@ class BehaveSource:
         return out
 
 
-class RealSenseSource:
-    """Live Intel RealSense frames, or a recording (.bag / .db3), depth aligned to colour.
+class RealSenseError(ValueError):
+    """A fault in a RealSense calibration file, recording or camera; names the file and field."""
 
-    calibration: a YAML or JSON file with `sensor_id` and `T_world_cam` (16 numbers, row-major);
-    intrinsics come from the device or recording itself.
+    def __init__(self, path: Path | str, fieldname: str, problem: str):
+        super().__init__(f"{path}: field '{fieldname}': {problem}")
+        self.path, self.field, self.problem = str(path), fieldname, problem
+
+
+def load_realsense_calibration(path: str | Path) -> tuple[int, np.ndarray]:
+    """(sensor_id, T_world_cam (4, 4)) from a YAML or JSON file (JSON is YAML).
+
+    sensor_id: an integer 0-65535 (the u16 of the object messages); T_world_cam: 16 numbers,
+    row-major or as 4 rows, the colour camera -> world rigid transform."""
+    import yaml
+
+    path = Path(path)
+    try:
+        calib = yaml.safe_load(path.read_text())
+    except FileNotFoundError:
+        raise RealSenseError(path, "-", "calibration file not found") from None
+    except (OSError, UnicodeDecodeError, yaml.YAMLError) as e:
+        raise RealSenseError(path, "-", f"cannot read the calibration ({e})") from None
+    if not isinstance(calib, dict):
+        raise RealSenseError(path, "-", "top level must be a mapping with sensor_id and T_world_cam")
+    sid = calib.get("sensor_id")
+    if isinstance(sid, bool) or not isinstance(sid, int) or not 0 <= sid <= 0xFFFF:
+        raise RealSenseError(path, "sensor_id", f"missing or not an integer 0-65535 (got {sid!r})")
+    try:
+        T = behave._vec(path, "T_world_cam", calib.get("T_world_cam"), 16).reshape(4, 4)
+    except behave.BehaveError as e:
+        raise RealSenseError(path, e.field, e.problem) from None
+    R = T[:3, :3]
+    if not np.allclose(T[3], [0, 0, 0, 1], atol=1e-6) or not np.allclose(R @ R.T, np.eye(3), atol=1e-4) \
+            or np.linalg.det(R) < 0:
+        raise RealSenseError(path, "T_world_cam", "not a rigid transform (rotation must be orthonormal with "
+                                                  "det +1, last row 0 0 0 1)")
+    return sid, T
+
+
+def _K_dist(intr, rs, where: str) -> tuple[np.ndarray, np.ndarray]:
+    """(K (3, 3), dist (5,)) from rs.intrinsics.
+
+    RealSense colour streams report Brown-Conrady, modified or "inverse" Brown-Conrady with
+    the coefficients in OpenCV's order (k1 k2 p1 p2 k3); the RealSense ROS driver hands the
+    same numbers on as plumb_bob, and so do we. Fisheye models have no OpenCV pinhole form."""
+    K = np.array([[intr.fx, 0.0, intr.ppx], [0.0, intr.fy, intr.ppy], [0.0, 0.0, 1.0]])
+    coeffs = np.asarray(intr.coeffs, float)
+    pinhole = (rs.distortion.none, rs.distortion.brown_conrady, rs.distortion.modified_brown_conrady,
+               rs.distortion.inverse_brown_conrady)
+    if intr.model not in pinhole and np.any(coeffs != 0):
+        raise RealSenseError(where, "color intrinsics", f"distortion model {intr.model} is not supported "
+                                                        "(needs a Brown-Conrady or undistorted colour stream)")
+    return K, (coeffs[:5] if intr.model != rs.distortion.none else np.zeros(5))
+
+
+def _same_geometry(depth_profile, color_profile) -> bool:
+    """True when depth is already in the colour camera's pixels (same intrinsics, identity extrinsics).
+
+    rs.align maps every depth pixel's footprint into colour pixels; for identical geometry
+    that mapping rounds some footprints to nothing and leaves whole rows and columns of
+    holes (measured with pyrealsense2 2.59), so such depth is taken as it is."""
+    di = depth_profile.as_video_stream_profile().intrinsics
+    ci = color_profile.as_video_stream_profile().intrinsics
+    same_k = (di.width, di.height, di.model) == (ci.width, ci.height, ci.model) and np.allclose(
+        [di.fx, di.fy, di.ppx, di.ppy, *di.coeffs], [ci.fx, ci.fy, ci.ppx, ci.ppy, *ci.coeffs], atol=1e-6)
+    ext = depth_profile.get_extrinsics_to(color_profile)
+    return bool(same_k and np.allclose(ext.rotation, np.eye(3).ravel(), atol=1e-7)
+                and np.allclose(ext.translation, 0.0, atol=1e-7))
+
+
+def _rgb(color_frame, rs, where: str) -> np.ndarray:
+    """(H, W, 3) uint8 RGB copy of a colour frame (rgb8, bgr8, rgba8, bgra8 or yuyv)."""
+    fmt = color_frame.profile.format()
+    data = np.asanyarray(color_frame.get_data())
+    if fmt == rs.format.rgb8:
+        return data.copy()
+    if fmt in (rs.format.bgr8, rs.format.bgra8):
+        return np.ascontiguousarray(data[..., 2::-1])
+    if fmt == rs.format.rgba8:
+        return np.ascontiguousarray(data[..., :3])
+    if fmt == rs.format.yuyv:
+        return cv2.cvtColor(data.reshape(color_frame.get_height(), color_frame.get_width(), 2),
+                            cv2.COLOR_YUV2RGB_YUYV)
+    raise RealSenseError(where, "color format", f"{fmt} is not one of rgb8, bgr8, rgba8, bgra8, yuyv")
+
+
+class RealSenseSource:
+    """Live Intel RealSense frames, or a recording (.db3 / .bag), depth aligned to colour.
+
+    calibration: a YAML or JSON file with `sensor_id` and `T_world_cam` (16 numbers, row-major;
+    see load_realsense_calibration); intrinsics, distortion and depth units come from the
+    device or the recording. width, height, fps: the live streams (a recording has its own).
+    Recordings play as fast as the consumer reads, every frame, once; stamps are the frames'
+    own timestamps in seconds (global time on live D400 cameras, so sensors share a clock).
+    timeout_s: how long to wait for a frame before a live camera counts as failed.
     """
 
     def __init__(self, calibration: str | Path, recording: str | Path | None = None,
-                 width: int = 640, height: int = 480, fps: int = 30, max_frames: int | None = None):
+                 width: int = 640, height: int = 480, fps: int = 30, max_frames: int | None = None,
+                 timeout_s: float = 5.0):
         try:
             import pyrealsense2 as rs
         except ImportError as e:
             raise RuntimeError("RealSenseSource needs pyrealsense2 (pip install pyrealsense2; on Debian also "
                                f"apt-get install libusb-1.0-0): {e}") from None
-        import yaml
-
         self.rs = rs
-        path = Path(calibration)
-        try:
-            calib = yaml.safe_load(path.read_text())
-        except (OSError, yaml.YAMLError) as e:
-            raise behave.BehaveError(path, "-", f"cannot read the calibration ({e})") from None
-        if not isinstance(calib, dict):
-            raise behave.BehaveError(path, "-", "top level must be a mapping")
-        self.sensor_id = int(calib.get("sensor_id", 0))
-        self.T_world_cam = behave._vec(path, "T_world_cam", calib.get("T_world_cam"), 16).reshape(4, 4)
-        self.recording, self.size, self.fps, self.max_frames = recording, (width, height), fps, max_frames
+        self.calibration = Path(calibration)
+        self.sensor_id, self.T_world_cam = load_realsense_calibration(self.calibration)
+        if recording is not None and not Path(recording).is_file():
+            raise RealSenseError(recording, "recording", "file not found")
+        self.recording = None if recording is None else Path(recording)
+        self.size, self.fps, self.max_frames, self.timeout_s = (width, height), fps, max_frames, timeout_s
 
-    def __iter__(self) -> Iterator[Frame]:
+    @property
+    def _where(self) -> str:
+        return str(self.recording) if self.recording is not None else "RealSense camera"
+
+    def _start(self):
+        """Start the pipeline: (pipeline, profile, playback device or None)."""
         rs = self.rs
-        pipeline, config = rs.pipeline(), rs.config()
+        pipeline, config = rs.pipeline(rs.context()), rs.config()
         if self.recording is not None:
             config.enable_device_from_file(str(self.recording), repeat_playback=False)
+            config.enable_stream(rs.stream.depth)
+            config.enable_stream(rs.stream.color)
         else:
             config.enable_stream(rs.stream.depth, *self.size, rs.format.z16, self.fps)
             config.enable_stream(rs.stream.color, *self.size, rs.format.rgb8, self.fps)
-        profile = pipeline.start(config)
-        if self.recording is not None:
-            profile.get_device().as_playback().set_real_time(False)
-        scale = profile.get_device().first_depth_sensor().get_depth_scale()
-        align = rs.align(rs.stream.color)
         try:
-            n = 0
-            while self.max_frames is None or n < self.max_frames:
-                ok, frames = pipeline.try_wait_for_frames(5000)
-                if not ok:
-                    break
-                frames = align.process(frames)
-                c, d = frames.get_color_frame(), frames.get_depth_frame()
-                if not c or not d:
+            resolved = config.resolve(pipeline)
+            playback = resolved.get_device().as_playback() if self.recording is not None else None
+            if playback is not None:
+                # Before start: pipeline.start() reuses this device, so playback is never in real
+                # time. Switched after start, a short recording can end before the switch.
+                playback.set_real_time(False)
+            profile = pipeline.start(config)
+        except RuntimeError as e:
+            field = "recording" if self.recording is not None else "device"
+            raise RealSenseError(self._where, field, f"cannot start depth + color streams ({e})") from None
+        if playback is not None:
+            playback = profile.get_device().as_playback()
+            playback.set_real_time(False)
+        return pipeline, profile, playback
+
+    def _framesets(self, pipeline, playback) -> Iterator:
+        """Framesets with a new depth and a new colour frame each, until a recording ends.
+
+        The pipeline hands out a frameset whenever either stream has a new frame, repeating
+        the other stream's last one; a sensor frame is a (depth, colour) pair of new frames."""
+        rs = self.rs
+        last, waited = (None, None), 0.0
+        while True:
+            ok, frames = pipeline.try_wait_for_frames(250)
+            if not ok:
+                if playback is not None and playback.current_status() == rs.playback_status.stopped:
+                    # The recording's end: frames flushed just before the stop are still queued.
+                    ok, frames = pipeline.try_wait_for_frames(50)
+                    if not ok:
+                        return
+                else:
+                    waited += 0.25
+                    if waited >= self.timeout_s:
+                        raise RealSenseError(self._where, "frames", f"no frame for {self.timeout_s:g} s")
                     continue
-                intr = c.profile.as_video_stream_profile().intrinsics
-                K = np.array([[intr.fx, 0, intr.ppx], [0, intr.fy, intr.ppy], [0, 0, 1]])
-                color = np.asanyarray(c.get_data()).copy()
-                if c.profile.format() == rs.format.bgr8:
-                    color = color[..., ::-1].copy()
-                depth = np.asanyarray(d.get_data()).astype(np.float32) * scale
-                yield Frame(self.sensor_id, c.get_timestamp() / 1000.0, color, depth, K,
-                            np.asarray(intr.coeffs, float), self.T_world_cam, n)
-                n += 1
+            waited = 0.0
+            d, c = frames.get_depth_frame(), frames.get_color_frame()
+            if not d or not c:
+                continue
+            key = (d.get_frame_number(), c.get_frame_number())
+            if key[0] == last[0] or key[1] == last[1]:
+                continue
+            last = key
+            yield frames
+
+    def __iter__(self) -> Iterator[Frame]:
+        rs = self.rs
+        pipeline, profile, playback = self._start()
+        try:
+            depth_p, color_p = profile.get_stream(rs.stream.depth), profile.get_stream(rs.stream.color)
+            align = None if _same_geometry(depth_p, color_p) else rs.align(rs.stream.color)
+            K, dist = _K_dist(color_p.as_video_stream_profile().intrinsics, rs, self._where)
+            for n, frames in enumerate(self._framesets(pipeline, playback)):
+                if self.max_frames is not None and n >= self.max_frames:
+                    return
+                yield self._frame(frames if align is None else align.process(frames), K, dist, n)
         finally:
             pipeline.stop()
+
+    def _frame(self, frames, K: np.ndarray, dist: np.ndarray, n: int) -> Frame:
+        c, d = frames.get_color_frame(), frames.get_depth_frame()
+        units = d.get_units()  # metres per z16 step: from the device or the recording
+        if not units > 0:
+            raise RealSenseError(self._where, "depth_units", f"depth units {units} are not positive")
+        depth = np.asanyarray(d.get_data()).astype(np.float32) * np.float32(units)
+        return Frame(self.sensor_id, c.get_timestamp() / 1000.0, _rgb(c, self.rs, self._where), depth, K.copy(),
+                     dist.copy(), self.T_world_cam.copy(), n)

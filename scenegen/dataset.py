@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+import scenegen
 from runtime.config import add_config_args, load_config, save_config
 from runtime.fileio import atomic_write_text
 from runtime.objects import load_object
@@ -212,6 +213,7 @@ def cmd_merge(args, cfg: dict) -> int:
         images.sort(key=lambda e: e["id"])
         anns.sort(key=lambda a: a["id"])
         info = {"description": f"edgemap synthetic {args.cls} keypoints ({split})", "generator": "scenegen",
+                "generator_version": scenegen.__version__,
                 "seed": int(cfg["seed"]), "scenes": len(seen), "split": split}
         path = coco.write_annotations(coco.annotations_path(out, split), args.cls, images, anns, info)
         print(f"{path}: {len(images)} images, {len(anns)} annotations from {len(seen)} scenes")
