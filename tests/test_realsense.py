@@ -231,3 +231,10 @@ def test_recording_without_colour_is_refused(tmp_path, calibration):
     path = record(tmp_path / "depth_only.db3", intr, intr, with_color=False)
     with pytest.raises(RealSenseError, match=r"depth_only\.db3: field 'recording'"):
         list(RealSenseSource(calibration, path))
+
+
+def test_live_without_camera_names_the_device(calibration):
+    if rs.context().query_devices().size() > 0:
+        pytest.skip("a RealSense camera is connected: this test is for machines without one")
+    with pytest.raises(RealSenseError, match="RealSense camera: field 'device'"):
+        list(RealSenseSource(calibration, width=64, height=48))
