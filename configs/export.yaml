@@ -6,12 +6,16 @@ classes:
   # checkpoint's own run config (data.root/annotations/<split>.json and data.root/images/<split>).
   chair:
     checkpoint: cache/runs/chair_small/best.pt
+    # the compute that trained the checkpoint, copied into the cards (free text)
+    compute: "2-core Intel Xeon CPU, no GPU, 1 thread; 3400 steps x batch 32 (configs/train.yaml), about 41 min wall"
     val_ann: null
     val_images: null
     calib_ann: null
     calib_images: null
   table:
     checkpoint: cache/runs/table_small/best.pt
+    # the compute that trained the checkpoint, copied into the cards (free text)
+    compute: "2-core Intel Xeon CPU, no GPU, 1 thread; 3400 steps x batch 32 (configs/train.yaml), about 41 min wall"
     val_ann: null
     val_images: null
     calib_ann: null

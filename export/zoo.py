@@ -172,6 +172,8 @@ class ClassExport:
         self.digest = settings_digest(cls, entry, cfg, self.paths)
         self.stage = out / f".staging-{cls}"
         self.train_data = training_data(self.ckpt, train_annotations(self.ckpt))
+        # What the checkpoint cannot know about itself: the machine and time that trained it.
+        self.train_data["compute"] = entry.get("compute") or "unknown"
 
     def source(self) -> dict:
         return {"path": str(self.entry["checkpoint"]), "sha256": self.ckpt_sha, "step": self.ckpt.get("step"),
