@@ -20,17 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from export.onnx_export import INPUT_NAME, OUTPUT_NAME, onnx_session
-
-
-def cpu_model() -> str:
-    """The CPU's model name from /proc/cpuinfo (Linux), else what platform reports."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.lower().startswith(("model name", "hardware")):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine() or "unknown"
+from runtime.bench import cpu_model
 
 
 def machine_description(threads: int = 1) -> dict:
