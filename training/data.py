@@ -22,29 +22,18 @@ from pycocotools.coco import COCO
 from torch.utils.data import Dataset, Sampler
 
 from runtime.schema import ClassSchema, class_schema
+from scenegen.coco import DatasetError, load_annotations  # noqa: F401  (DatasetError re-exported)
 from training.codec import HeatmapCodec
 from training.transforms import (AugmentConfig, CropConfig, apply_affine, box_to_center_size, crop_affine,
                                  draw_geometry, flip_keypoints, labelled_frame, normalize, photometric,
                                  relabel_after_flip)
 
 
-class DatasetError(ValueError):
-    pass
-
-
 def load_coco(ann_file: str | Path) -> COCO:
     """Load a COCO file quietly; add `area` from the box where a file lacks it (pycocotools'
     keypoint evaluation needs it)."""
     path = Path(ann_file)
-    try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise DatasetError(f"{path}: annotation file not found") from None
-    except json.JSONDecodeError as e:
-        raise DatasetError(f"{path}: not valid JSON ({e})") from None
-    for key in ("images", "annotations", "categories"):
-        if not isinstance(data.get(key), list):
-            raise DatasetError(f"{path}: field '{key}' missing or not a list")
+    data = load_annotations(path)  # the dataset format's one reader: file and list checks
     for i, ann in enumerate(data["annotations"]):
         for key in ("image_id", "category_id", "bbox", "keypoints"):
             if key not in ann:
