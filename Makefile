@@ -13,7 +13,7 @@ DEB_PACKAGES := libosmesa6 libgl1 libegl1 libxrender1 libxi6 libxkbcommon0 libsm
 export PYOPENGL_PLATFORM ?= osmesa
 export OPENCV_IO_ENABLE_OPENEXR := 1
 
-.PHONY: help setup lock test demo objects dataset recording segment train export-jetson bench launch clean
+.PHONY: help setup lock test demo objects dataset recording segment train qat export-jetson bench launch clean
 
 help:
 	@grep -E '^## ' Makefile | sed 's/^## //'
@@ -66,6 +66,10 @@ segment: $(STAMP)
 ## train          train a keypoint network: make train CLASS=chair
 train: $(STAMP)
 	$(PY) -m training.train --config configs/train.yaml --set data.cls=$(CLASS) $(ARGS)
+
+## qat            quantization-aware fine-tuning of a trained keypoint network, for INT8: make qat CLASS=chair
+qat: $(STAMP)
+	$(PY) -m training.train --config configs/train_qat.yaml --set data.cls=$(CLASS) $(ARGS)
 
 ## export-jetson  export ONNX FP32/FP16/INT8 models and the zoo folder
 export-jetson: $(STAMP)

@@ -6,6 +6,10 @@ classes:
   # checkpoint's own run config (data.root/annotations/<split>.json and data.root/images/<split>).
   chair:
     checkpoint: cache/runs/chair_b/best.pt
+    # Quantization-aware fine-tuned copy (configs/train_qat.yaml, `make qat`) that INT8 candidates
+    # with `from: qat` quantize; null: none. The gate still compares with this entry's FP32 model.
+    qat_checkpoint: cache/runs/chair_qat/best.pt
+    qat_compute: null
     # the compute that trained the checkpoint, copied into the cards (free text)
     compute: "2-core Intel Xeon CPU, no GPU, 1 thread: 3400 steps x batch 32 on 480 images (chair_small, about 41 min wall), then warm-started 4000 steps x batch 32 on 960 images (chair_b, about 47 min wall); configs/train.yaml"
     val_ann: null
@@ -14,6 +18,10 @@ classes:
     calib_images: null
   table:
     checkpoint: cache/runs/table_b/best.pt
+    # Quantization-aware fine-tuned copy (configs/train_qat.yaml, `make qat`) that INT8 candidates
+    # with `from: qat` quantize; null: none. The gate still compares with this entry's FP32 model.
+    qat_checkpoint: cache/runs/table_qat/best.pt
+    qat_compute: null
     # the compute that trained the checkpoint, copied into the cards (free text)
     compute: "2-core Intel Xeon CPU, no GPU, 1 thread: 3400 steps x batch 32 on 504 images at 128x192 (table_small, about 41 min wall), then warm-started 4000 steps x batch 32 on 864 images at 160x160 (table_b, about 50 min wall); configs/train.yaml"
     val_ann: null
@@ -57,12 +65,17 @@ int8:
   # Tried in order; the best OKS AP among those that pass the gate is published.
   # deconv: per_tensor (TensorRT-safe), exclude (ConvTranspose stays float), per_channel (axis 1, TensorRT risk)
   # float_ends / float_se: the stem and last convolution / the squeeze-and-excitation blocks stay float
-  # (TensorRT runs them in FP16)
+  # (TensorRT runs them in FP16); conv_only / float_conv_outputs: see export.quantize.quantize_int8;
+  # from: checkpoint (default) or qat
   candidates:
+    # Post-training quantization of the published FP32 model, onnxruntime's default Q/DQ placement
     - {calibrate: minmax, deconv: per_tensor}
-    - {calibrate: percentile, deconv: per_tensor}
-    - {calibrate: minmax, deconv: exclude}
-    - {calibrate: minmax, deconv: exclude, float_ends: true, float_se: true}
+    # ... with TensorRT's placement: only convolution inputs and weights rounded (conv_only,
+    # float_conv_outputs); Add / Mul / HardSwish / pooling and the heatmaps stay float (FP16 on TensorRT)
+    - {calibrate: percentile, deconv: per_tensor, conv_only: true, float_conv_outputs: true}
+    # from: qat - the quantization-aware fine-tuned checkpoint (classes.<c>.qat_checkpoint)
+    - {calibrate: minmax, deconv: per_tensor, conv_only: true, float_conv_outputs: true, from: qat}
+    - {calibrate: percentile, deconv: per_tensor, conv_only: true, float_conv_outputs: true, from: qat}
 evaluation:
   batch_size: 16
   threads: 0                      # onnxruntime threads while evaluating (0: library default)

@@ -48,6 +48,9 @@ augment:
   noise_prob: 0.2
   jpeg_prob: 0.3
   occlusion_prob: 0.3
+qat:                              # quantization-aware fine-tuning (training/qat.py; configs/train_qat.yaml)
+  enabled: false
+  freeze_observers_step: 0        # activation ranges stop moving after this step (0: never)
 eval:
   every_epochs: 5
 output:

@@ -46,6 +46,9 @@ augment:
   noise_prob: 0.2
   jpeg_prob: 0.3
   occlusion_prob: 0.4
+qat:                              # quantization-aware fine-tuning (training/qat.py; configs/train_qat.yaml)
+  enabled: false
+  freeze_observers_step: 0
 eval:
   every_epochs: 5
 output:

@@ -105,14 +105,26 @@ def _calibration_reader(crops: np.ndarray, batch_size: int):
 # ---------------------------------------------------------------- INT8
 def quantize_int8(src: str | Path, dst: str | Path, crops: np.ndarray, calibrate: str = "minmax",
                   deconv: str = "per_tensor", batch_size: int = 8, float_ends: bool = False,
-                  float_se: bool = False) -> Path:
+                  float_se: bool = False, float_conv_outputs: bool = False, conv_only: bool = False,
+                  input_scales: list[tuple[tuple[int, ...], float]] | None = None) -> Path:
     """FP32 ONNX -> INT8 QDQ ONNX calibrated on `crops` (N, 3, H, W). Atomic.
 
     float_ends: the first and the last convolution (the image-facing stem and the 1x1 heatmap
     layer, the two most sensitive to quantization) stay in float; TensorRT runs them in FP16
     (mixed precision with --int8 --fp16).
     float_se: MobileNetV3's squeeze-and-excitation blocks (pool, fc1, fc2, hard sigmoid, the
-    scaling Mul) stay in float: their per-channel gates are known to lose much in INT8."""
+    scaling Mul) stay in float: their per-channel gates are known to lose much in INT8.
+    float_conv_outputs: no Q/DQ on the outputs of Conv / ConvTranspose, only on their inputs
+    and weights: the placement NVIDIA recommends for TensorRT (it fuses the activation after a
+    convolution) and the one training.qat simulates; also leaves the heatmaps unrounded.
+    conv_only: quantize only Conv / ConvTranspose (their inputs and weights, and their outputs
+    unless float_conv_outputs); the element-wise operators between them (Add, Mul, HardSwish,
+    HardSigmoid, GlobalAveragePool) stay float and TensorRT fuses them in FP16. With
+    float_conv_outputs this is TensorRT's recommended Q/DQ placement, and training.qat's.
+    input_scales: the activation scale of every Conv / ConvTranspose input, in graph order, as
+    (weight shape, scale) pairs: those a quantization-aware run learned (training.qat,
+    `qat_input_scales`). They replace the calibrated ranges of those tensors, so the INT8 graph
+    rounds exactly as the fine-tuning did; the weight shapes check that the order matches."""
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quant_pre_process, quantize_static
 
     if calibrate not in CALIBRATION_METHODS:
@@ -130,12 +142,16 @@ def quantize_int8(src: str | Path, dst: str | Path, crops: np.ndarray, calibrate
         quant_pre_process(str(src), str(pre))
         deconvs = [n for n in onnx.load(str(pre)).graph.node if n.op_type == "ConvTranspose"]
         extra = {"ActivationSymmetric": True, "WeightSymmetric": True}
+        if float_conv_outputs:
+            extra["OpTypesToExcludeOutputQuantization"] = ["Conv", "ConvTranspose"]
+        if input_scales is not None:
+            extra.setdefault("TensorQuantOverrides", {}).update(_input_overrides(onnx.load(str(pre)), input_scales, src))
         # Not CalibMaxIntermediateOutputs: in onnxruntime 1.32 MinMaxCalibrater clears the held
         # activations at that count without computing their ranges first, so data is lost.
         exclude = []
         if deconv == "per_tensor":
             # A per-tensor override makes the quantizer skip per-channel for just these weights.
-            extra["TensorQuantOverrides"] = {n.input[1]: [{"symmetric": True}] for n in deconvs}
+            extra.setdefault("TensorQuantOverrides", {}).update({n.input[1]: [{"symmetric": True}] for n in deconvs})
         elif deconv == "exclude":
             exclude = [n.name for n in deconvs]
             if any(not name for name in exclude):
@@ -155,11 +171,29 @@ def quantize_int8(src: str | Path, dst: str | Path, crops: np.ndarray, calibrate
         tmp = Path(work) / "int8.onnx"
         quantize_static(str(pre), str(tmp), _calibration_reader(crops, batch_size), quant_format=QuantFormat.QDQ,
                         per_channel=True, activation_type=QuantType.QInt8, weight_type=QuantType.QInt8,
-                        calibrate_method=method, nodes_to_exclude=exclude, extra_options=extra)
+                        calibrate_method=method, nodes_to_exclude=exclude, extra_options=extra,
+                        op_types_to_quantize=["Conv", "ConvTranspose"] if conv_only else None)
         onnx.checker.check_model(str(tmp))
         os.chmod(tmp, 0o644)
         os.replace(tmp, dst)
     return dst
+
+
+def _input_overrides(model: onnx.ModelProto, input_scales, src) -> dict:
+    """TensorQuantOverrides fixing the scale (zero point 0) of every convolution's input."""
+    inits = {i.name: i for i in model.graph.initializer}
+    convs = [n for n in model.graph.node if n.op_type in ("Conv", "ConvTranspose")]
+    if len(convs) != len(input_scales):
+        raise ValueError(f"{src}: {len(convs)} convolutions, but {len(input_scales)} learned input scales")
+    overrides: dict[str, float] = {}
+    for i, (node, (shape, scale)) in enumerate(zip(convs, input_scales)):
+        got = tuple(inits[node.input[1]].dims) if node.input[1] in inits else None
+        if got != tuple(shape):
+            raise ValueError(f"{src}: convolution {i} ({node.name}) has weight shape {got}, the learned scales' "
+                             f"layer {i} {tuple(shape)}: not the same network")
+        # A tensor feeding two convolutions gets the larger range (none in MobileNetV3).
+        overrides[node.input[0]] = max(float(scale), overrides.get(node.input[0], 0.0))
+    return {name: [{"scale": np.array(s, np.float32), "zero_point": np.array(0, np.int8)}] for name, s in overrides.items()}
 
 
 def inspect_qdq(path: str | Path) -> dict:

@@ -172,13 +172,44 @@ class ClassExport:
         self.base = checkpoint_card(self.ckpt)
         self.paths = data_paths(cls, entry, self.ckpt, cfg["calibration"]["split"])
         self.ckpt_sha = sha256_file(self.ckpt_path)
-        self.digest = settings_digest(cls, entry, cfg, self.paths)
+        self.qat = self._load_qat(entry.get("qat_checkpoint"))
+        qat_sha = self.qat["sha256"] if self.qat else None
+        self.digest = settings_digest(cls, {**entry, "qat_checkpoint_sha256": qat_sha}, cfg, self.paths)
         self.stage = out / f".staging-{cls}"
         self.train_data = training_data(self.ckpt, train_annotations(self.ckpt))
         # What the checkpoint cannot know about itself: the machine and time that trained it.
         self.train_data["compute"] = entry.get("compute") or "unknown"
 
-    def source(self) -> dict:
+    def _load_qat(self, path) -> dict | None:
+        """The quantization-aware fine-tuned checkpoint (training.qat) that INT8 candidates with
+        `from: qat` quantize; it must be this class's model with the same layout."""
+        if not path:
+            return None
+        from training.model import load_checkpoint_model
+
+        ckpt_path = resolve(path)
+        if not ckpt_path.is_file():
+            # Not an error: QAT is an optional second run (`make qat`); its candidates are skipped.
+            print(f"{self.cls}: classes.{self.cls}.qat_checkpoint {ckpt_path} not found; INT8 candidates "
+                  "with from: qat are skipped")
+            return None
+        model, ckpt = load_checkpoint_model(ckpt_path)
+        if ckpt.get("class") != self.cls or ckpt["model_config"] != self.ckpt["model_config"]:
+            raise ZooError(f"{ckpt_path}: field 'model_config' or 'class' differs from classes.{self.cls}.checkpoint's; "
+                           "fine-tune the same model (configs/train_qat.yaml, model.init_from)")
+        if not (ckpt.get("qat") or {}).get("enabled"):
+            raise ZooError(f"{ckpt_path}: field 'qat.enabled' is not true; not a quantization-aware run")
+        return {"model": model, "ckpt": ckpt, "path": str(path), "sha256": sha256_file(ckpt_path),
+                "compute": self.entry.get("qat_compute") or "unknown"}
+
+    def source(self, which: str = "checkpoint") -> dict:
+        if which == "qat":
+            ck = self.qat["ckpt"]
+            return {"path": self.qat["path"], "sha256": self.qat["sha256"], "step": ck.get("step"),
+                    "epoch": ck.get("epoch"), "model_config": ck["model_config"],
+                    "training_metrics": _plain(ck.get("metrics") or {}),
+                    "fine_tuned_from": {"path": str(self.entry["checkpoint"]), "sha256": self.ckpt_sha},
+                    "quantization_aware": {**ck["qat"], "compute": self.qat["compute"]}}
         return {"path": str(self.entry["checkpoint"]), "sha256": self.ckpt_sha, "step": self.ckpt.get("step"),
                 "epoch": self.ckpt.get("epoch"), "model_config": self.ckpt["model_config"],
                 "training_metrics": _plain(self.ckpt.get("metrics") or {})}
@@ -191,8 +222,9 @@ class ClassExport:
 
     def card(self, precision: str, path: Path, metrics=None, latency=None, machine=None, quantization=None,
              extra_export=None, notes=(), zoo=None) -> dict:
+        which = (quantization or {}).get("from", "checkpoint")
         card = model_card(self.base, precision, path.name, sha256=sha256_file(path), train_data=self.train_data,
-                          metrics=metrics, latency=latency, machine=machine, source=self.source(),
+                          metrics=metrics, latency=latency, machine=machine, source=self.source(which),
                           export=self.export_info(extra_export), quantization=quantization, notes=notes)
         if zoo is not None:
             card["zoo"] = zoo
@@ -232,20 +264,39 @@ class ClassExport:
 
         calib = dataset_crops(self.paths["calib_ann"], self.paths["calib_images"], self.base,
                               int(cfg["calibration"]["count"]), rng)
+        # INT8 candidates quantize the published FP32 model, or (`from: qat`) the FP32 export of
+        # the quantization-aware fine-tuned checkpoint; either way the gate compares with the
+        # published FP32 model's AP.
+        sources = {"checkpoint": (self.model, files["fp32"])}
+        if self.qat is not None:
+            qat_fp32 = self.stage / "qat_fp32.onnx"
+            export_onnx(self.qat["model"], qat_fp32, (h, w), int(cfg.get("opset", OPSET)))
+            sources["qat"] = (self.qat["model"], qat_fp32)
         tried = []
         for i, cand in enumerate(candidates):
+            origin = cand.get("from", "checkpoint")
+            if origin not in ("checkpoint", "qat"):
+                raise ZooError(f"int8.candidates[{i}].from: {origin!r} is not checkpoint or qat")
+            if origin not in sources:
+                print(f"{cls}: int8 candidate {i} needs classes.{cls}.qat_checkpoint; skipped")
+                step(f"skipped int8 candidate {i}")
+                step(f"skipped int8 candidate {i}")
+                continue
+            source_model, source_onnx = sources[origin]
             path = self.stage / f"int8_candidate{i}.onnx"
-            quantize_int8(files["fp32"], path, calib, cand["calibrate"], cand["deconv"],
+            quantize_int8(source_onnx, path, calib, cand["calibrate"], cand["deconv"],
                           int(cfg["calibration"]["batch_size"]), float_ends=bool(cand.get("float_ends", False)),
-                          float_se=bool(cand.get("float_se", False)))
+                          float_se=bool(cand.get("float_se", False)),
+                          float_conv_outputs=bool(cand.get("float_conv_outputs", False)),
+                          conv_only=bool(cand.get("conv_only", False)))
             qdq = inspect_qdq(path)
             step(f"quantized {cand['calibrate']}/{cand['deconv']}")
-            quant = {**cand, "calibration_crops": int(len(calib)), "calibration_split": shown(self.paths["calib_ann"])}
+            quant = {**cand, "from": origin, "calibration_crops": int(len(calib)), "calibration_split": shown(self.paths["calib_ann"])}
             m = self.evaluate("int8", path, quantization=quant)
             gate = int8_gate(metrics["fp32"]["AP"], m["AP"], float(cfg["int8"]["max_ap_drop_points"]))
             ok_zp = qdq["zero_points"]["nonzero"] == 0
             tried.append({"file": path, "candidate": quant, "metrics": m, "gate": gate, "qdq": qdq,
-                          "check": compare(self.model, path, val_crops),
+                          "check": compare(source_model, path, val_crops),
                           "eligible": gate.passed and ok_zp,
                           "reason": gate.reason if ok_zp else "non-zero zero points (not symmetric)"})
             step(f"evaluated int8 {cand['calibrate']}/{cand['deconv']}: AP {m['AP']:.4f}")

@@ -71,6 +71,8 @@ def exported(tiny_coco, tmp_path_factory):
         files[f"int8_{mode}"] = quantize_int8(fp32, out / f"m_int8_{mode}.onnx", calib, "minmax", mode)
     files["int8_float_parts"] = quantize_int8(fp32, out / "m_int8_float_parts.onnx", calib, "minmax", "per_tensor",
                                               float_ends=True, float_se=True)
+    files["int8_conv_inputs"] = quantize_int8(fp32, out / "m_int8_conv_inputs.onnx", calib, "minmax", "per_tensor",
+                                              float_conv_outputs=True, conv_only=True)
     return {"model": model, "files": files, "crops": crops, "ckpt": ckpt}
 
 
@@ -124,6 +126,31 @@ def test_int8_can_keep_sensitive_parts_in_float(exported):
     assert report["weights"]["Conv"]["axis_0"] == full["weights"]["Conv"]["axis_0"] - 2 - se_convs
 
 
+def test_int8_with_tensorrt_placement_rounds_only_convolution_inputs(exported):
+    import onnx
+
+    path = exported["files"]["int8_conv_inputs"]
+    report = inspect_qdq(path)
+    assert report["zero_points"]["nonzero"] == 0
+    graph = onnx.load(str(path)).graph
+    convs = [n for n in graph.node if n.op_type in ("Conv", "ConvTranspose")]
+    producer = {o: n for n in graph.node for o in n.output}
+    # One QuantizeLinear per convolution input (activations), weights stored as INT8 + DequantizeLinear.
+    assert report["op_counts"]["QuantizeLinear"] == len(convs)
+    for n in convs:
+        assert producer[n.input[0]].op_type == "DequantizeLinear", n.name
+    # Every rounded activation is a convolution's input (a residual Add may read the same
+    # rounded tensor); the outputs of Add, Mul, HardSwish and the pools are never rounded.
+    conv_inputs = {n.input[0] for n in convs}
+    for n in graph.node:
+        if n.op_type == "DequantizeLinear" and producer.get(n.input[0], n).op_type == "QuantizeLinear":
+            assert n.output[0] in conv_inputs, n.name
+    assert producer[graph.output[0].name].op_type == "Conv"
+    assert set(report["weights"]["Conv"]) == {"axis_0"} and report["weights"]["ConvTranspose"] == {"per_tensor": 3}
+    r = compare(exported["model"], path, exported["crops"])
+    assert 1e-3 * r["max_abs_reference"] < r["mean_abs_diff"] < 0.1 * r["max_abs_reference"]  # rounded, same function
+
+
 def test_gate_refuses_a_drop_over_one_and_a_half_points():
     assert int8_gate(0.700, 0.690).passed
     assert int8_gate(0.700, 0.685).passed  # exactly 1.5 points
@@ -140,6 +167,7 @@ def zoo_args(config: Path, out: Path, *extra: str):
     from export.zoo import get_args_parser
 
     sets = [f"out={out}", "classes.table=null", "segmentation.checkpoint=null", "calibration.count=16",
+            "classes.chair.qat_checkpoint=null",
             "int8.candidates=[{calibrate: minmax, deconv: per_tensor}, {calibrate: minmax, deconv: exclude}]",
             "evaluation.compare_crops=4", "latency.warmup=1", "latency.runs=3", *extra]
     argv = ["--config", str(config), "--no-progress"]
@@ -246,3 +274,34 @@ def test_training_data_reads_generator_info_and_seed_range(tmp_path):
     td = training_data(ckpt, ann)
     assert td["generator"] == "scenegen" and td["base_seed"] == 1000 and td["seed_range"] == [1000, 1003]
     assert td["image_count"] == 36 and td["generator_version"] == "unknown"
+
+
+def test_zoo_quantizes_a_quantization_aware_checkpoint(zoo, tiny_coco, tmp_path):
+    from export.zoo import main
+    from training import qat
+
+    ckpt = tiny_checkpoint(tiny_coco)
+    model = SimpleBaseline(ModelConfig(**ckpt["model_config"]))
+    model.load_state_dict(ckpt["state_dict"])
+    qat.prepare(model.eval())
+    qat_path = tmp_path / "chair_qat.pt"
+    torch.save({**ckpt, "state_dict": qat.float_state_dict(model),
+                "qat": {"enabled": True, "freeze_observers_step": 0}}, qat_path)
+    out = tmp_path / "zoo"
+    res = main(zoo_args(zoo["config"], out, f"classes.chair.checkpoint={zoo['ckpt']}",
+                        f"classes.chair.qat_checkpoint={qat_path}", "classes.chair.qat_compute=a test",
+                        "int8.max_ap_drop_points=100",
+                        "int8.candidates=[{calibrate: minmax, deconv: per_tensor, from: qat}]"))
+    assert res["chair"]["published"] == ["fp32", "fp16", "int8"]
+    int8 = json.loads((out / "keypoints_chair_int8.json").read_text())
+    fp32 = json.loads((out / "keypoints_chair_fp32.json").read_text())
+    assert int8["quantization"]["from"] == "qat" and int8["quantization"]["graph"]["zero_points"]["nonzero"] == 0
+    src = int8["source_checkpoint"]
+    assert src["path"] == str(qat_path) and src["fine_tuned_from"]["sha256"] == fp32["source_checkpoint"]["sha256"]
+    assert src["quantization_aware"]["compute"] == "a test"
+    assert int8["quantization"]["gate"]["fp32_ap"] == fp32["metrics"]["oks_ap"]  # judged against the published FP32
+
+    missing = main(zoo_args(zoo["config"], tmp_path / "zoo2", f"classes.chair.checkpoint={zoo['ckpt']}",
+                            f"classes.chair.qat_checkpoint={tmp_path / 'none.pt'}",
+                            "int8.candidates=[{calibrate: minmax, deconv: per_tensor, from: qat}]"))
+    assert missing["chair"]["published"] == ["fp32", "fp16"]  # no QAT model: its candidate is skipped

@@ -29,6 +29,7 @@ from runtime.schema import SCHEMA_VERSION, class_schema
 from training.codec import HeatmapCodec
 from training.data import EpochConcat, TopDownDataset, make_loader
 from training.evaluate import evaluate, torch_predictor
+from training import qat
 from training.model import ModelConfig, SimpleBaseline, checkpoint_card
 from training.transforms import IMAGENET_MEAN, IMAGENET_STD, AugmentConfig, CropConfig
 
@@ -103,11 +104,23 @@ def heatmap_loss(pred: torch.Tensor, target: torch.Tensor, weights: torch.Tensor
     return 0.5 * (((pred - target) ** 2).mean(dim=(2, 3)) * weights).mean()
 
 
+def qat_settings(cfg: dict) -> dict:
+    """`qat` section (training.qat): enabled, and the step after which the activation ranges freeze."""
+    q = cfg.get("qat") or {}
+    return {"enabled": bool(q.get("enabled", False)), "freeze_observers_step": int(q.get("freeze_observers_step") or 0)}
+
+
+def model_state(model: nn.Module, cfg: dict) -> dict:
+    """The checkpoint's state_dict: SimpleBaseline's layout, also for a quantization-aware model."""
+    return qat.float_state_dict(model) if qat_settings(cfg)["enabled"] else model.state_dict()
+
+
 def checkpoint(model, optimizer, scheduler, step, epoch, cfg, model_cfg, codec, metrics, dataset_info) -> dict:
     schema = class_schema(cfg["data"]["cls"])
     return {
         "model_config": model_cfg.to_dict(),
-        "state_dict": model.state_dict(),
+        "state_dict": model_state(model, cfg),
+        "qat": qat_settings(cfg),
         "optimizer": optimizer.state_dict(),
         "scheduler": scheduler.state_dict(),
         "step": step,
@@ -149,6 +162,7 @@ def train_one_epoch(model, loader, optimizer, scheduler, device, epoch, step, st
     model.train()
     every_log, every_ckpt = int(cfg["output"]["log_every"]), int(cfg["output"]["checkpoint_every"])
     clip = float(cfg["optim"]["grad_clip"])
+    freeze_at = qat_settings(cfg)["freeze_observers_step"] if qat_settings(cfg)["enabled"] else 0
     losses = []
     t0 = time.perf_counter()
     for batch in loader:
@@ -165,6 +179,8 @@ def train_one_epoch(model, loader, optimizer, scheduler, device, epoch, step, st
         optimizer.step()
         scheduler.step()
         step += 1
+        if freeze_at and step == freeze_at:
+            qat.set_observers(model, False)
         losses.append(loss.item())
         bar.update(1)
         bar.set_postfix(epoch=epoch, loss=f"{losses[-1]:.2e}", lr=f"{scheduler.get_last_lr()[0]:.1e}")
@@ -231,14 +247,26 @@ def main(args) -> dict:
         model.load_state_dict(init["state_dict"])
         if rank == 0:
             print(f"initialised from {m['init_from']} (step {init.get('step')})")
+    last, best = out_dir / "last.pt", out_dir / "best.pt"
+    ckpt = torch.load(last, map_location="cpu", weights_only=False) if args.resume and last.is_file() else None
+    if ckpt is not None:
+        model.load_state_dict(ckpt["state_dict"])
+    q = qat_settings(cfg)
+    if q["enabled"]:
+        # After the float weights are in: BatchNorms fold into them, then INT8 rounding is simulated.
+        done = qat.prepare(model)
+        if ckpt is not None:
+            # The activation ranges estimated so far (and whether they were frozen) resume too.
+            model.load_state_dict(ckpt.get("qat_state") or {}, strict=False)
+        if rank == 0:
+            print(f"quantization-aware: {done['batchnorms_folded']} BatchNorms folded, "
+                  f"{done['convolutions']} convolutions with INT8 weights and inputs")
     model.to(device)
-    optimizer = torch.optim.AdamW(model.parameters(), lr=float(o["lr"]), weight_decay=float(o["weight_decay"]))
+    optimizer = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=float(o["lr"]),
+                                  weight_decay=float(o["weight_decay"]))
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda(cfg, total_steps))
     step, best_ap, metrics = 0, -1.0, {}
-    last, best = out_dir / "last.pt", out_dir / "best.pt"
-    if args.resume and last.is_file():
-        ckpt = torch.load(last, map_location=device, weights_only=False)
-        model.load_state_dict(ckpt["state_dict"])
+    if ckpt is not None:
         optimizer.load_state_dict(ckpt["optimizer"])
         scheduler.load_state_dict(ckpt["scheduler"])
         step, metrics = int(ckpt["step"]), ckpt.get("metrics", {})
@@ -256,6 +284,8 @@ def main(args) -> dict:
         if rank == 0:
             state = checkpoint(model, optimizer, scheduler, at_step, epoch, cfg, model_cfg, codec, metrics, dataset_info)
             state["best_ap"] = best_ap
+            if q["enabled"]:
+                state["qat_state"] = qat.quantizer_state(model)
             save_checkpoint(state, path)
 
     if rank == 0:
@@ -271,7 +301,11 @@ def main(args) -> dict:
         epoch_done = step % steps_per_epoch == 0
         if rank == 0 and ((epoch_done and (epoch + 1) % eval_every == 0) or step >= stop_step):
             card = checkpoint_card(checkpoint(model, optimizer, scheduler, step, epoch, cfg, model_cfg, codec, {}, {}))
+            if q["enabled"]:
+                qat.set_observers(model, False)  # judge the simulated INT8 model; no ranges from val
             metrics, _, _ = evaluate(torch_predictor(model, card), val_set, progress=False)
+            if q["enabled"] and not (q["freeze_observers_step"] and step >= q["freeze_observers_step"]):
+                qat.set_observers(model, True)
             log.write(kind="val", step=step, epoch=epoch, train_loss=mean_loss, **metrics)
             bar.write(f"epoch {epoch} step {step}: loss {mean_loss:.3e}  val OKS AP {metrics['AP']:.4f} "
                   f"PCK@0.05 {metrics['PCK@0.05']:.4f}  mean px error {metrics['mean_px_error']}")
