@@ -29,6 +29,9 @@ edge:
   icp_constrain_floor: true   # ICP only turns about the floor normal and slides on the floor
   icp_visible_only: true      # match only model points that face the camera
   icp_max_points: 600         # segment points the ICP iterations use, an even subset (0: all)
+  icp_tolerance: 0.0005       # m, ICP stops once a step moves no corner of the model's box this far
+  icp_coarse_stride: 2        # while the ICP radius shrinks (first half), every 2nd point of the subset
+  icp_relative_tolerance: 0.01  # at the final radius, ICP stops once its mean distance changes less than this fraction
   segment_yaw_hypotheses: 8   # segment mode: yaw starts around the segment's principal axis
   segment_fallback: false     # segment mode also where a keypoint model gave no pose
   max_segment_points: 2000    # points per SegmentMessage

@@ -20,7 +20,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from runtime import association, geometry, icp, pointcloud, pose
@@ -29,7 +28,7 @@ from runtime.keypoints import KeypointModel
 from runtime.messages import ObjectMessage, SegmentMessage, object_id
 from runtime.objects import ObjectModel
 from runtime.schema import CATEGORY_IDS
-from runtime.segmentation import Detection2D, Detector
+from runtime.segmentation import Detection2D, Detector, mask_box
 from runtime.sources import Frame
 
 SEGMENT_MODE_MAX_CONFIDENCE = 0.5
@@ -67,6 +66,9 @@ class EdgeConfig:
     icp_constrain_floor: bool = True
     icp_visible_only: bool = True
     icp_max_points: int = 600  # segment points the ICP iterations use (0: all)
+    icp_tolerance: float = 0.0005  # m, ICP stops once a step moves the model's box less
+    icp_coarse_stride: int = 2  # every n-th subset point while the ICP radius shrinks
+    icp_relative_tolerance: float = 0.01  # ICP stops once its mean distance changes less (final radius)
     segment_yaw_hypotheses: int = 8
     segment_fallback: bool = False  # segment mode also when a keypoint model found no pose
     max_segment_points: int = 2000  # points sent in a SegmentMessage
@@ -201,13 +203,24 @@ class EdgeNode:
     def segment_points(self, mask: np.ndarray, frame: Frame, plane: np.ndarray | None) -> np.ndarray:
         """(N, 3) camera-frame points of one instance mask, cleaned; empty if too few."""
         c = self.cfg
-        m = self._fill(mask)
+        box = mask_box(mask)
+        if box is None:
+            return np.zeros((0, 3))
+        # Fill, erosion and back-projection run in the mask's box with a margin wider than the
+        # erosion (zeros around the mask, or the image border as before): the same pixels at
+        # the object's cost rather than the frame's.
+        pad = c.mask_erode_px + 1
+        h, w = mask.shape
+        x0, y0 = max(0, int(box[0]) - pad), max(0, int(box[1]) - pad)
+        x1, y1 = min(w, int(box[0] + box[2]) + pad), min(h, int(box[1] + box[3]) + pad)
+        m = self._fill(mask[y0:y1, x0:x1])
         if frame.person_mask is not None:
-            m &= ~frame.person_mask
+            m &= ~frame.person_mask[y0:y1, x0:x1]
         if c.mask_erode_px > 0:
             k = 2 * c.mask_erode_px + 1
             m = cv2.erode(m.astype(np.uint8), np.ones((k, k), np.uint8)) > 0
-        pts = pointcloud.depth_points(frame.depth_m, m, frame.K, frame.pointcloud_table)
+        v, u = pointcloud.masked_pixels(m, frame.depth_m[y0:y1, x0:x1])
+        pts = pointcloud.pixel_points(frame.depth_m, v + y0, u + x0, frame.K, frame.pointcloud_table)
         if plane is not None and len(pts):
             pts = pts[pointcloud.plane_distance(plane, pts) > c.floor_margin]
         pts = pointcloud.voxel_downsample(pts, c.voxel_size)
@@ -218,9 +231,9 @@ class EdgeNode:
         # The largest cluster is the object; other big clusters close to it are parts split off
         # by occlusion (a person's arm across a chair), far ones are background seen through.
         keep = [clusters[0]]
-        tree = cKDTree(pts[clusters[0]])
+        tree = pointcloud.kdtree(pts[clusters[0]])
         for cl in clusters[1:]:
-            if tree.query(pts[cl])[0].min() < c.cluster_merge_m:
+            if np.isfinite(tree.query(pts[cl], distance_upper_bound=c.cluster_merge_m)[0]).any():
                 keep.append(cl)
         return pts[np.concatenate(keep)]
 
@@ -284,7 +297,8 @@ class EdgeNode:
     def _icp(self, model, points, T0, T_cam_floor) -> icp.IcpResult:
         c = self.cfg
         return icp.icp(self._cloud(model), points, T0, c.icp_iterations, c.icp_max_dist, c.icp_max_dist_final,
-                       T_cam_floor, c.icp_visible_only, max_points=c.icp_max_points)
+                       T_cam_floor, c.icp_visible_only, c.icp_tolerance, c.icp_max_points,
+                       c.icp_coarse_stride, c.icp_relative_tolerance)
 
     def _segment_pose(self, cand: _Candidate, plane, frame: Frame) -> tuple[ObjectModel, icp.IcpResult] | None:
         """Pose from the segment alone: footprint under the segment centroid, yaw hypotheses

@@ -14,11 +14,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from runtime import geometry
 from runtime.objects import ObjectModel
+from runtime.pointcloud import kdtree
 
 
 @dataclass
@@ -52,14 +52,24 @@ def visible_points(cloud: ModelCloud, T_cam_object: np.ndarray, min_points: int 
 
     Meshes with inconsistent winding are handled by taking |cos|: for thin parts both sides of a
     face are surfaces, so only faces seen edge-on are dropped."""
-    P = geometry.transform_points(T_cam_object, cloud.points)
-    N = cloud.normals @ T_cam_object[:3, :3].T
-    view = -P / np.linalg.norm(P, axis=1, keepdims=True)
-    facing = np.einsum("ij,ij->i", N, view)
-    sel = facing > 0.05
-    if sel.sum() < min_points:
-        return P
-    return P[sel]
+    return _visible(cloud, T_cam_object, np.zeros(3), min_points)
+
+
+def _visible(cloud: ModelCloud, T: np.ndarray, eye: np.ndarray, min_points: int = 30) -> np.ndarray:
+    """visible_points in any frame: T maps the mesh into it, eye is the camera centre there."""
+    return geometry.transform_points(T, _visible_mesh(cloud, geometry.invert_T(T) @ np.append(eye, 1.0), min_points))
+
+
+def _visible_mesh(cloud: ModelCloud, eye_h: np.ndarray, min_points: int = 30) -> np.ndarray:
+    """The visible model points in the mesh frame, for the camera centre eye_h (4,) (homogeneous,
+    mesh frame). The facing test n . (eye - p) > 0.05 |eye - p| does not depend on the frame, so
+    it runs on the mesh's own points and normals: no per-iteration rotation of 2 x M vectors."""
+    view = eye_h[:3] - cloud.points
+    facing = np.einsum("ij,ij->i", cloud.normals, view)
+    sel = facing > 0.05 * np.sqrt(np.einsum("ij,ij->i", view, view))
+    if np.count_nonzero(sel) < min_points:
+        return cloud.points
+    return cloud.points[sel]
 
 
 def _step_free(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
@@ -70,26 +80,32 @@ def _step_free(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     return geometry.make_T(R, cd - R @ cs)
 
 
-def _step_yaw(src: np.ndarray, dst: np.ndarray, T_cam_floor: np.ndarray) -> np.ndarray:
-    """(4, 4) camera-frame transform: rotation about the floor normal plus a translation along
-    the floor that best takes src onto dst (2D Procrustes in floor coordinates)."""
-    T_floor_cam = geometry.invert_T(T_cam_floor)
-    s = geometry.transform_points(T_floor_cam, src)[:, :2]
-    d = geometry.transform_points(T_floor_cam, dst)[:, :2]
+def _step_planar(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """(4, 4) rotation about z plus a translation in x, y that best takes src (N, 3) onto dst
+    (2D Procrustes on the first two coordinates): the yaw + floor step in floor coordinates."""
+    s, d = src[:, :2], dst[:, :2]
     cs, cd = s.mean(0), d.mean(0)
     a, b = s - cs, d - cd
     theta = np.arctan2(np.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]), np.sum(a * b))
     c, si = np.cos(theta), np.sin(theta)
-    R2 = np.array([[c, -si], [si, c]])
-    t2 = cd - R2 @ cs
     step = np.eye(4)
-    step[:2, :2], step[:2, 3] = R2, t2
+    step[:2, :2] = [[c, -si], [si, c]]
+    step[:2, 3] = cd - step[:2, :2] @ cs
+    return step
+
+
+def _step_yaw(src: np.ndarray, dst: np.ndarray, T_cam_floor: np.ndarray) -> np.ndarray:
+    """(4, 4) camera-frame transform: rotation about the floor normal plus a translation along
+    the floor that best takes src onto dst (2D Procrustes in floor coordinates)."""
+    T_floor_cam = geometry.invert_T(T_cam_floor)
+    step = _step_planar(geometry.transform_points(T_floor_cam, src), geometry.transform_points(T_floor_cam, dst))
     return T_cam_floor @ step @ T_floor_cam
 
 
 def icp(cloud: ModelCloud, segment: np.ndarray, T_init: np.ndarray, iterations: int = 30,
         max_dist: float = 0.15, max_dist_final: float = 0.03, T_cam_floor: np.ndarray | None = None,
-        visible_only: bool = True, tolerance: float = 1e-5, max_points: int = 0) -> IcpResult:
+        visible_only: bool = True, tolerance: float = 1e-5, max_points: int = 0,
+        coarse_stride: int = 1, relative_tolerance: float = 0.0) -> IcpResult:
     """Refine T_init (4, 4) so the model cloud matches the segment (N, 3), camera frame.
 
     The correspondence distance shrinks linearly from max_dist to max_dist_final, so a start
@@ -99,25 +115,60 @@ def icp(cloud: ModelCloud, segment: np.ndarray, T_init: np.ndarray, iterations: 
     segment of 1500 points: 20 ms -> 9 ms, pose within 0.1 mm / 0.05 degrees of the full fit.
     (A tree of the model built once, in the mesh frame, with the nearest visible of k
     neighbours, was slower: k-nearest queries cost more than rebuilding the small tree.)
+    Cost is iterations x one tree query of the subset, so two choices keep iterations cheap
+    and few (measured on 317 ICP runs of the project's recordings, configs/runtime.yaml: 12.8
+    -> 5.5 ms per run, mean errors against the ground truth no worse; docs/benchmarks.md):
+    - coarse_stride: while the radius shrinks (the first half), every coarse_stride-th point of
+      the subset: those iterations only rough the pose in, the last ones fit it;
+    - tolerance: stop once a step moves no corner of the model's bounding box by `tolerance`
+      metres, or, once the radius is final, the mean truncated correspondence distance changes
+      by less than relative_tolerance of itself: the fit has settled, and later steps only
+      jitter between neighbouring model samples (they do not converge to below a millimetre).
+    With a floor the iterations run in floor coordinates: the segment is moved there once and
+    each yaw step is a plain 2D Procrustes, instead of two changes of frame per iteration.
     """
-    T = np.array(T_init, float)
     full, segment = segment, segment
     if max_points and len(segment) > max_points:
         segment = segment[np.linspace(0, len(segment) - 1, max_points).astype(int)]
-    it = 0
+    F = np.eye(4) if T_cam_floor is None else geometry.invert_T(T_cam_floor)  # camera -> work frame
+    seg = geometry.transform_points(F, segment)
+    T = F @ np.asarray(T_init, float)  # mesh -> work frame
+    corners = _box_corners(cloud.points)
+    eye = np.append(F[:3, 3], 1.0)  # the camera centre in the work frame
+    it, cost = 0, np.inf
     for it in range(1, iterations + 1):
         radius = max_dist + (max_dist_final - max_dist) * min(1.0, (it - 1) / max(1, iterations // 2))
-        model_pts = visible_points(cloud, T) if visible_only else geometry.transform_points(T, cloud.points)
-        d, idx = cKDTree(model_pts).query(segment, distance_upper_bound=radius)
+        # While the radius shrinks the pose is only roughed in: every coarse_stride-th point.
+        pts = seg[::coarse_stride] if it <= iterations // 2 else seg
+        # Correspondences in the mesh frame: the visible model points stay where they are and
+        # only the segment subset (fewer points) is moved; distances do not change.
+        T_inv = geometry.invert_T(T)
+        model = _visible_mesh(cloud, T_inv @ eye) if visible_only else cloud.points
+        d, idx = kdtree(model).query(geometry.transform_points(T_inv, pts), distance_upper_bound=radius)
         ok = np.isfinite(d)
-        if ok.sum() < 6:
+        if np.count_nonzero(ok) < 6:
             break
-        src, dst = model_pts[idx[ok]], segment[ok]
-        step = _step_yaw(src, dst, T_cam_floor) if T_cam_floor is not None else _step_free(src, dst)
+        src, dst = geometry.transform_points(T, model[idx[ok]]), pts[ok]
+        step = _step_planar(src, dst) if T_cam_floor is not None else _step_free(src, dst)
+        before = geometry.transform_points(T, corners)
         T = step @ T
-        if np.linalg.norm(step[:3, 3]) < tolerance and np.linalg.norm(step[:3, :3] - np.eye(3)) < tolerance:
+        # Converged: the step moved no corner of the model's box by tolerance metres or more,
+        # or, at the final radius, the mean truncated distance changed by less than
+        # relative_tolerance of itself (PCL's euclidean fitness epsilon, relative).
+        if np.abs(geometry.transform_points(step, before) - before).max() < tolerance:
             break
+        if it > iterations // 2:
+            cost, last = float(np.minimum(d, radius).mean()), cost
+            if abs(cost - last) < relative_tolerance * last:
+                break
+    T = T if T_cam_floor is None else T_cam_floor @ T
     return evaluate(cloud, full, T, max_dist_final, visible_only, it)
+
+
+def _box_corners(points: np.ndarray) -> np.ndarray:
+    """(8, 3) corners of the axis-aligned bounding box of points (N, 3)."""
+    lo, hi = points.min(0), points.max(0)
+    return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
 
 
 def evaluate(cloud: ModelCloud, segment: np.ndarray, T: np.ndarray, max_dist: float,
@@ -128,8 +179,10 @@ def evaluate(cloud: ModelCloud, segment: np.ndarray, T: np.ndarray, max_dist: fl
     term tells apart poses that explain the segment equally but put model parts where the
     camera sees nothing (wrong yaw hypotheses)."""
     model_pts = visible_points(cloud, T) if visible_only else geometry.transform_points(T, cloud.points)
-    d, _ = cKDTree(model_pts).query(segment)
-    back, _ = cKDTree(segment).query(model_pts)
+    # Every distance is used truncated at max_dist: bounded queries (inf beyond) give the same
+    # figures and skip the long searches for far points.
+    d, _ = kdtree(model_pts).query(segment, distance_upper_bound=max_dist)
+    back, _ = kdtree(segment).query(model_pts, distance_upper_bound=max_dist)
     inl = d < max_dist
     rmse = float(np.sqrt(np.mean(d[inl] ** 2))) if inl.any() else float("inf")
     seg = float(np.minimum(d, max_dist).mean())

@@ -4,7 +4,7 @@ floor plane. All points are (N, 3) float64 metres in the camera frame unless sai
 from __future__ import annotations
 
 import numpy as np
-from scipy.sparse import coo_matrix
+from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
@@ -13,19 +13,47 @@ from runtime import geometry
 
 def depth_points(depth_m: np.ndarray, mask: np.ndarray, K: np.ndarray,
                  table: np.ndarray | None = None) -> np.ndarray:
-    """Camera-frame points of the masked pixels with depth > 0.
+    """Camera-frame points of the masked pixels with depth > 0, in row-major pixel order.
 
     depth_m (H, W) metres; mask (H, W) bool; table (H, W, 2): BEHAVE's per-pixel ray table
     (used instead of K when given, since it includes the lens distortion).
     """
-    sel = mask & (depth_m > 0) & np.isfinite(depth_m)
-    v, u = np.nonzero(sel)
+    v, u = masked_pixels(mask, depth_m)
+    return pixel_points(depth_m, v, u, K, table)
+
+
+def masked_pixels(mask: np.ndarray, depth_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(v, u) of the masked pixels with finite depth > 0, row-major (np.nonzero's order).
+
+    np.nonzero runs on the mask's bounding box only: an object covers a small part of the
+    frame, and nonzero over a whole 640x480 image costs more than the rest of the stage."""
+    rows = np.flatnonzero(mask.any(1))
+    if len(rows) == 0:
+        return np.zeros(0, np.intp), np.zeros(0, np.intp)
+    cols = np.flatnonzero(mask.any(0))
+    r0, r1, c0, c1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
+    d = depth_m[r0:r1, c0:c1]
+    v, u = np.nonzero(mask[r0:r1, c0:c1] & (d > 0) & np.isfinite(d))
+    return v + r0, u + c0
+
+
+def pixel_points(depth_m: np.ndarray, v: np.ndarray, u: np.ndarray, K: np.ndarray,
+                 table: np.ndarray | None = None) -> np.ndarray:
+    """(N, 3) camera-frame points of pixels (v, u) (their depth must be valid)."""
     z = depth_m[v, u].astype(np.float64)
     if table is not None:
         rays = table[v, u].astype(np.float64)
     else:
         rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1]], axis=1)
     return np.column_stack([rays * z[:, None], z])
+
+
+def kdtree(points: np.ndarray) -> cKDTree:
+    """cKDTree for one-shot use: an unbalanced tree (sliding-midpoint splits) builds about
+    twice as fast and finds neighbours at the same distances; the larger leaves suit these
+    small clouds (measured on 600-3000 point object clouds: build + query about 30 % faster).
+    Between exactly equidistant points it may pick another one than the default tree."""
+    return cKDTree(points, leafsize=32, balanced_tree=False, compact_nodes=False)
 
 
 def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
@@ -39,8 +67,8 @@ def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
     flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
     _, inverse, counts = np.unique(flat, return_inverse=True, return_counts=True)
     inverse = inverse.reshape(-1)
-    sums = np.zeros((len(counts), 3))
-    np.add.at(sums, inverse, points)
+    # bincount sums in the same order as np.add.at, an order of magnitude faster.
+    sums = np.column_stack([np.bincount(inverse, points[:, i], len(counts)) for i in range(3)])
     return sums / counts[:, None]
 
 
@@ -49,23 +77,35 @@ def statistical_outlier_filter(points: np.ndarray, k: int = 16, std_ratio: float
     mean + std_ratio * std over the cloud (PCL's StatisticalOutlierRemoval, on cKDTree)."""
     if len(points) <= k:
         return points
-    dist, _ = cKDTree(points).query(points, k=k + 1)
+    dist, _ = kdtree(points).query(points, k=k + 1)
     mean_d = dist[:, 1:].mean(1)
     keep = mean_d <= mean_d.mean() + std_ratio * mean_d.std()
     return points[keep]
 
 
+def cluster_labels(points: np.ndarray, radius: float) -> tuple[int, np.ndarray]:
+    """(count, (N,) label) of the connected components of the radius graph (pairs <= radius).
+
+    The graph goes to connected_components as a one-sided CSR matrix with connection="weak":
+    the same components (and numbering) as directed=False without building the symmetric copy."""
+    n = len(points)
+    pairs = kdtree(points).query_pairs(radius, output_type="ndarray")
+    graph = csr_matrix((np.ones(len(pairs), bool), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    return connected_components(graph, directed=True, connection="weak")
+
+
 def euclidean_clusters(points: np.ndarray, radius: float, min_points: int = 1) -> list[np.ndarray]:
-    """Connected components of the radius graph, largest first; each an index array."""
+    """Connected components of the radius graph, largest first (ties: lowest label first);
+    each an ascending index array."""
     if len(points) == 0:
         return []
-    pairs = cKDTree(points).query_pairs(radius, output_type="ndarray")
-    n = len(points)
-    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
-    count, labels = connected_components(graph, directed=False)
-    clusters = [np.flatnonzero(labels == c) for c in range(count)]
-    clusters = [c for c in clusters if len(c) >= min_points]
-    return sorted(clusters, key=len, reverse=True)
+    count, labels = cluster_labels(points, radius)
+    sizes = np.bincount(labels, minlength=count)
+    # One stable sort groups the members of every component (ascending indices), instead of a
+    # pass over all points per component (thousands of single-point components in a crop).
+    members = np.split(np.argsort(labels, kind="stable"), np.cumsum(sizes)[:-1])
+    order = np.argsort(-sizes, kind="stable")
+    return [members[c] for c in order if sizes[c] >= min_points]
 
 
 def covariance(points: np.ndarray) -> np.ndarray:

@@ -13,7 +13,6 @@ object instance with its class, COCO box, visible-pixel mask and score. Two dete
 """
 from __future__ import annotations
 
-import dataclasses
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -119,6 +118,19 @@ def _preprocess(image_rgb: np.ndarray, card: dict) -> np.ndarray:
     return np.ascontiguousarray(((img.astype(np.float32) / 255.0 - mean) / std).transpose(2, 0, 1)[None])
 
 
+def _argmax0(prob: np.ndarray) -> np.ndarray:
+    """(H, W) uint8 prob.argmax(0) of a (C, H, W) array, C < 256 (the first channel wins ties,
+    as in argmax): in-place passes over whole images, faster than argmax across the strided axis."""
+    lab = np.zeros(prob.shape[1:], np.uint8)
+    best = prob[0].copy()
+    better = np.empty(prob.shape[1:], bool)
+    for c in range(1, len(prob)):
+        np.greater(prob[c], best, out=better)
+        np.copyto(lab, c, where=better)
+        np.maximum(best, prob[c], out=best)
+    return lab
+
+
 def _softmax(logits: np.ndarray, axis: int = 0) -> np.ndarray:
     e = np.exp(logits - logits.max(axis=axis, keepdims=True))
     return e / e.sum(axis=axis, keepdims=True)
@@ -154,11 +166,11 @@ class OnnxSegmenter:
 
     def labels(self, image_rgb: np.ndarray) -> np.ndarray:
         """(H, W) uint8 class index per pixel."""
-        return self.probabilities(image_rgb).argmax(0).astype(np.uint8)
+        return _argmax0(self.probabilities(image_rgb))
 
     def detect(self, frame: Frame) -> list[Detection2D]:
         prob = self.probabilities(frame.color)
-        lab = prob.argmax(0)
+        lab = _argmax0(prob)
         out = []
         free = np.isin(lab, [i for i, c in enumerate(self.classes) if c == "background"])
         for ci, name in enumerate(self.classes):
@@ -284,8 +296,6 @@ def grow_instance(mask: np.ndarray, free: np.ndarray, frame: Frame, radius: floa
     whose joint with the top is hidden. Needs the frame's floor plane (the floor would connect
     everything); without one the mask is returned as it is. Written here: no library grows a
     depth segment from a 2D seed."""
-    from scipy.spatial import Delaunay, QhullError
-
     if frame.floor_world is None or not mask.any():
         return mask
     h, w = mask.shape
@@ -300,46 +310,66 @@ def grow_instance(mask: np.ndarray, free: np.ndarray, frame: Frame, radius: floa
     K[0, 2] -= x0
     K[1, 2] -= y0
     table = frame.pointcloud_table[y0:y1, x0:x1] if frame.pointcloud_table is not None else None
-    frame = dataclasses.replace(frame, color=frame.color[y0:y1, x0:x1], depth_m=frame.depth_m[y0:y1, x0:x1], K=K,
-                                pointcloud_table=table, object_mask=None, instance_mask=None, person_mask=None)
-    cand = (free[y0:y1, x0:x1] | mask) & (frame.depth_m > 0) & np.isfinite(frame.depth_m)
-    vv, uu = np.nonzero(cand)
-    pts = pointcloud.depth_points(frame.depth_m, cand, frame.K, frame.pointcloud_table)
+    depth = frame.depth_m[y0:y1, x0:x1]
+    # Every figure below comes from these candidate points, back-projected once: the instance's
+    # own pixels with depth, and the background pixels more than floor_margin above the floor.
+    vv, uu = np.nonzero((free[y0:y1, x0:x1] | mask) & (depth > 0) & np.isfinite(depth))
+    pts = pointcloud.pixel_points(depth, vv, uu, K, table)
     plane = pointcloud.transform_plane(frame.T_cam_world, np.asarray(frame.floor_world, float))
-    above = pointcloud.plane_distance(plane, pts) > floor_margin
-    cand[vv[~above], uu[~above]] = False
-    cand |= mask
+    in_mask = mask[vv, uu]
+    keep = in_mask | (pointcloud.plane_distance(plane, pts) > floor_margin)
+    vv, uu, pts, in_mask = vv[keep], uu[keep], pts[keep], in_mask[keep]
     # Floor coordinates (2D) of points: drop the component along the plane normal.
     n = plane[:3] / np.linalg.norm(plane[:3])
     e1 = np.cross(n, [1.0, 0, 0] if abs(n[0]) < 0.9 else [0, 1.0, 0])
     e1 /= np.linalg.norm(e1)
     e2 = np.cross(n, e1)
-
-    def floor_xy(m: np.ndarray) -> np.ndarray:
-        p = pointcloud.depth_points(frame.depth_m, m, frame.K, frame.pointcloud_table)
-        return np.stack([p @ e1, p @ e2], 1)
-
-    own = floor_xy(mask)
-    hull = None
-    if len(own) >= 10:
-        c = own.mean(0)
-        d = own - c
-        grown_xy = own + footprint_margin * d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
-        try:
-            hull = Delaunay(grown_xy)
-        except QhullError:  # all points on a line
-            hull = None
+    xy = np.stack([pts @ e1, pts @ e2], 1)
+    inside = _footprint_test(xy[in_mask], footprint_margin)
+    # The parts are split_instances' clusters of the candidates (min_pixels 1: every cluster),
+    # handled as labels: a part joins when it overlaps the instance enough, or when most of its
+    # points outside the instance stand inside the footprint.
+    labels, count = _instance_labels(vv, uu, pts, float(K[0, 0]), radius, 1, stride)
+    overlap = np.bincount(labels[in_mask] + 1, minlength=count + 1)[1:]
+    joins = overlap >= min_overlap * mask.sum()
+    if inside is not None:
+        outer = labels[~in_mask]
+        total = np.bincount(outer + 1, minlength=count + 1)[1:]
+        within = np.bincount(outer + 1, inside(xy[~in_mask]), minlength=count + 1)[1:]
+        joins |= (total > 0) & (within / np.maximum(total, 1) > 0.6)
     grown = mask.copy()
-    for part in split_instances(cand, frame, radius, 1, stride):
-        if (part & mask).sum() >= min_overlap * mask.sum():
-            grown |= part
-        elif hull is not None:
-            xy = floor_xy(part & ~mask)
-            if len(xy) and np.mean(hull.find_simplex(xy) >= 0) > 0.6:
-                grown |= part
+    sel = labels >= 0
+    sel[sel] = joins[labels[sel]]
+    grown[vv[sel], uu[sel]] = True
     out = full_mask.copy()
     out[y0:y1, x0:x1] |= grown
     return out
+
+
+def _footprint_test(own: np.ndarray, margin: float):
+    """The instance's footprint on the floor: a function (M, 2) floor points -> (M,) bool, inside
+    the convex hull of its own floor points (N, 2) moved `margin` away from their centroid;
+    None for fewer than 10 points or points on a line. Half-plane test of scipy's ConvexHull:
+    the same region as a Delaunay triangulation's find_simplex >= 0, without triangulating
+    thousands of points."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    if len(own) < 10:
+        return None
+    d = own - own.mean(0)
+    grown_xy = own + margin * d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
+    try:
+        eq = ConvexHull(grown_xy).equations  # rows (nx, ny, c): n . p + c <= 0 inside
+    except QhullError:  # all points on a line
+        return None
+    lo, hi = grown_xy.min(0), grown_xy.max(0)
+
+    def inside(xy: np.ndarray) -> np.ndarray:
+        out = np.all((xy >= lo) & (xy <= hi), axis=1)  # the hull's box first: most points are far
+        out[out] = np.all(xy[out] @ eq[:, :2].T + eq[:, 2] <= 1e-12, axis=1)
+        return out
+
+    return inside
 
 
 def _box_inside(a: np.ndarray, b: np.ndarray) -> float:
@@ -389,34 +419,50 @@ def split_instances(mask: np.ndarray, frame: Frame, radius: float, min_pixels: i
 
     Clustering runs on every `stride`-th pixel; the remaining pixels join their nearest
     clustered point's instance."""
-    valid = mask & (frame.depth_m > 0)
-    sub = np.zeros_like(valid)
-    sub[::stride, ::stride] = valid[::stride, ::stride]
-    v, u = np.nonzero(sub)
-    if len(v) == 0:
-        return []
-    pts = pointcloud.depth_points(frame.depth_m, sub, frame.K, frame.pointcloud_table)
+    v, u = pointcloud.masked_pixels(mask, frame.depth_m)
+    pts = pointcloud.pixel_points(frame.depth_m, v, u, frame.K, frame.pointcloud_table)
+    labels, count = _instance_labels(v, u, pts, float(frame.K[0, 0]), radius,
+                                     max(1, min_pixels // (stride * stride)), stride)
+    sizes = np.bincount(labels + 1, minlength=count + 1)[1:]
+    out = []
+    for i in np.flatnonzero(sizes >= min_pixels):  # only the instances kept get a full-size mask
+        m = np.zeros_like(mask)
+        sel = labels == i
+        m[v[sel], u[sel]] = True
+        out.append(m)
+    return out
+
+
+def _instance_labels(v: np.ndarray, u: np.ndarray, pts: np.ndarray, fx: float, radius: float, min_points: int,
+                     stride: int) -> tuple[np.ndarray, int]:
+    """(N,) instance label per pixel (v, u) with points pts (N, 3), -1 for none, and the count:
+    split_instances' clustering. The pixels on the stride grid are clustered (largest cluster
+    first, clusters under min_points dropped); the others take the label of the nearest grid
+    point within the radius. A grid point is its own nearest (distance 0), and one of a dropped
+    cluster has no kept point within the radius (it would be connected to it): only the
+    off-grid pixels need the tree query."""
+    labels = np.full(len(pts), -1)
+    on_grid = (v % stride == 0) & (u % stride == 0)
+    grid = pts[on_grid]
+    if len(grid) == 0:
+        return labels, 0
     # Far away, neighbouring sampled pixels are farther apart than `radius` (stride * z / f):
     # grow the radius to 1.5 sample spacings at the far end of the points, or one object would
     # fall apart into rows of pixels.
-    spacing = stride * float(np.percentile(pts[:, 2], 90)) / float(frame.K[0, 0])
+    spacing = stride * float(np.percentile(grid[:, 2], 90)) / fx
     radius = max(radius, 1.5 * spacing)
-    clusters = pointcloud.euclidean_clusters(pts, radius, max(1, min_pixels // (stride * stride)))
+    clusters = pointcloud.euclidean_clusters(grid, radius, min_points)
     if not clusters:
-        return []
-    labels = np.full(len(pts), -1)
-    for i, c in enumerate(clusters):
-        labels[c] = i
-    keep = labels >= 0
-    all_pts = pointcloud.depth_points(frame.depth_m, valid, frame.K, frame.pointcloud_table)
-    d, nn = cKDTree(pts[keep]).query(all_pts, distance_upper_bound=radius)
-    vv, uu = np.nonzero(valid)
-    out = []
-    for i in range(len(clusters)):
-        m = np.zeros_like(mask)
-        sel = np.isfinite(d)
-        sel[sel] = labels[keep][nn[sel]] == i
-        m[vv[sel], uu[sel]] = True
-        if m.sum() >= min_pixels:
-            out.append(m)
-    return out
+        return labels, 0
+    grid_labels = np.full(len(grid), -1)
+    grid_labels[np.concatenate(clusters)] = np.repeat(np.arange(len(clusters)), [len(c) for c in clusters])
+    labels[on_grid] = grid_labels
+    kept = grid_labels >= 0
+    off = np.flatnonzero(~on_grid)
+    if len(off):
+        # The default (balanced) tree, not pointcloud.kdtree: on a pixel grid an off-grid pixel
+        # is often exactly as far from two grid points, and the tree's layout decides the tie.
+        d, nn = cKDTree(grid[kept]).query(pts[off], distance_upper_bound=radius)
+        ok = np.isfinite(d)
+        labels[off[ok]] = grid_labels[kept][nn[ok]]
+    return labels, len(clusters)
