@@ -105,8 +105,7 @@ def _calibration_reader(crops: np.ndarray, batch_size: int):
 # ---------------------------------------------------------------- INT8
 def quantize_int8(src: str | Path, dst: str | Path, crops: np.ndarray, calibrate: str = "minmax",
                   deconv: str = "per_tensor", batch_size: int = 8, float_ends: bool = False,
-                  float_se: bool = False, float_conv_outputs: bool = False, conv_only: bool = False,
-                  input_scales: list[tuple[tuple[int, ...], float]] | None = None) -> Path:
+                  float_se: bool = False, float_conv_outputs: bool = False, conv_only: bool = False) -> Path:
     """FP32 ONNX -> INT8 QDQ ONNX calibrated on `crops` (N, 3, H, W). Atomic.
 
     float_ends: the first and the last convolution (the image-facing stem and the 1x1 heatmap
@@ -120,11 +119,7 @@ def quantize_int8(src: str | Path, dst: str | Path, crops: np.ndarray, calibrate
     conv_only: quantize only Conv / ConvTranspose (their inputs and weights, and their outputs
     unless float_conv_outputs); the element-wise operators between them (Add, Mul, HardSwish,
     HardSigmoid, GlobalAveragePool) stay float and TensorRT fuses them in FP16. With
-    float_conv_outputs this is TensorRT's recommended Q/DQ placement, and training.qat's.
-    input_scales: the activation scale of every Conv / ConvTranspose input, in graph order, as
-    (weight shape, scale) pairs: those a quantization-aware run learned (training.qat,
-    `qat_input_scales`). They replace the calibrated ranges of those tensors, so the INT8 graph
-    rounds exactly as the fine-tuning did; the weight shapes check that the order matches."""
+    float_conv_outputs this is TensorRT's recommended Q/DQ placement, and training.qat's."""
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quant_pre_process, quantize_static
 
     if calibrate not in CALIBRATION_METHODS:
@@ -144,8 +139,6 @@ def quantize_int8(src: str | Path, dst: str | Path, crops: np.ndarray, calibrate
         extra = {"ActivationSymmetric": True, "WeightSymmetric": True}
         if float_conv_outputs:
             extra["OpTypesToExcludeOutputQuantization"] = ["Conv", "ConvTranspose"]
-        if input_scales is not None:
-            extra.setdefault("TensorQuantOverrides", {}).update(_input_overrides(onnx.load(str(pre)), input_scales, src))
         # Not CalibMaxIntermediateOutputs: in onnxruntime 1.32 MinMaxCalibrater clears the held
         # activations at that count without computing their ranges first, so data is lost.
         exclude = []
@@ -177,23 +170,6 @@ def quantize_int8(src: str | Path, dst: str | Path, crops: np.ndarray, calibrate
         os.chmod(tmp, 0o644)
         os.replace(tmp, dst)
     return dst
-
-
-def _input_overrides(model: onnx.ModelProto, input_scales, src) -> dict:
-    """TensorQuantOverrides fixing the scale (zero point 0) of every convolution's input."""
-    inits = {i.name: i for i in model.graph.initializer}
-    convs = [n for n in model.graph.node if n.op_type in ("Conv", "ConvTranspose")]
-    if len(convs) != len(input_scales):
-        raise ValueError(f"{src}: {len(convs)} convolutions, but {len(input_scales)} learned input scales")
-    overrides: dict[str, float] = {}
-    for i, (node, (shape, scale)) in enumerate(zip(convs, input_scales)):
-        got = tuple(inits[node.input[1]].dims) if node.input[1] in inits else None
-        if got != tuple(shape):
-            raise ValueError(f"{src}: convolution {i} ({node.name}) has weight shape {got}, the learned scales' "
-                             f"layer {i} {tuple(shape)}: not the same network")
-        # A tensor feeding two convolutions gets the larger range (none in MobileNetV3).
-        overrides[node.input[0]] = max(float(scale), overrides.get(node.input[0], 0.0))
-    return {name: [{"scale": np.array(s, np.float32), "zero_point": np.array(0, np.int8)}] for name, s in overrides.items()}
 
 
 def inspect_qdq(path: str | Path) -> dict:

@@ -456,6 +456,29 @@ def write_index(out: Path, cfg: dict) -> None:
         make_readable(out / name)
 
 
+def remeasure_latency(out: Path, cfg: dict) -> list[str]:
+    """Time every model in the zoo again on this machine (`latency` settings) and rewrite the
+    cards' `latency` and `machine`, then the index; models, metrics and everything else stay.
+    For an export that ran on a busy machine, or to record a user's own machine."""
+    lat = cfg["latency"]
+    machine = machine_description(int(lat["threads"]))
+    done = []
+    for card_path in sorted(out.glob("*.json")):
+        card = json.loads(card_path.read_text())
+        model = out / str(card.get("model_file", ""))
+        if not isinstance(card.get("latency"), dict) or not model.is_file():
+            continue
+        sizes = sorted(int(k.split("_", 1)[1]) for k in card["latency"] if k.startswith("batch_"))
+        card["latency"] = measure_latency(model, sizes, int(lat["warmup"]), int(lat["runs"]), int(lat["threads"]))
+        card["machine"] = machine
+        atomic_write_text(card_path, json.dumps(card, indent=1) + "\n")
+        make_readable(card_path)
+        done.append(model.name)
+        print(f"{model.name}: " + ", ".join(f"{k} {v['median_ms']:.1f} ms" for k, v in card["latency"].items()))
+    write_index(out, cfg)
+    return done
+
+
 def segmentation_entry(cfg: dict, out: Path, force: bool = False, progress: bool = True) -> dict | None:
     """The segmentation model (`segmentation.checkpoint`, a training.segmentation checkpoint) into
     the zoo by export.segmentation; None when none is configured or the file is missing."""
@@ -476,12 +499,18 @@ def get_args_parser() -> argparse.ArgumentParser:
     add_config_args(p, "export.yaml")
     p.add_argument("--force", action="store_true", help="re-export classes that are up to date")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--remeasure-latency", action="store_true",
+                   help="only time the zoo's models again on this machine and rewrite their cards' latency")
     return p
 
 
 def main(args) -> dict:
     cfg = load_config(args.config, args.overrides)
     out = resolve(cfg["out"])
+    if args.remeasure_latency:
+        if not out.is_dir():
+            raise ZooError(f"{args.config}: field 'out': {out} is not a zoo folder")
+        return {"remeasured": remeasure_latency(out, cfg)}
     entries = {cls: e for cls, e in (cfg.get("classes") or {}).items() if e}
     if not entries and not (cfg.get("segmentation") or {}).get("checkpoint"):
         raise ZooError(f"{args.config}: field 'classes' names no class to export (and segmentation.checkpoint "

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -163,14 +164,14 @@ def test_gate_refuses_a_drop_over_one_and_a_half_points():
         int8_gate(0.7, 69.0)
 
 
-def zoo_args(config: Path, out: Path, *extra: str):
+def zoo_args(config: Path, out: Path, *extra: str, flags=()):
     from export.zoo import get_args_parser
 
     sets = [f"out={out}", "classes.table=null", "segmentation.checkpoint=null", "calibration.count=16",
             "classes.chair.qat_checkpoint=null",
             "int8.candidates=[{calibrate: minmax, deconv: per_tensor}, {calibrate: minmax, deconv: exclude}]",
             "evaluation.compare_crops=4", "latency.warmup=1", "latency.runs=3", *extra]
-    argv = ["--config", str(config), "--no-progress"]
+    argv = ["--config", str(config), "--no-progress", *flags]
     for s in sets:
         argv += ["--set", s]
     return get_args_parser().parse_args(argv)
@@ -235,6 +236,26 @@ def test_zoo_rerun_is_idempotent(zoo, capsys):
     main(zoo["args"])
     assert "up to date" in capsys.readouterr().out
     assert {p.name: p.read_bytes() for p in zoo["out"].iterdir()} == before
+
+
+def test_zoo_latency_can_be_measured_again(zoo, tmp_path):
+    from export.zoo import main
+
+    out = tmp_path / "zoo"
+    shutil.copytree(zoo["out"], out)
+    card_path = out / "keypoints_chair_fp32.json"
+    card = json.loads(card_path.read_text())
+    card["latency"]["batch_1"]["median_ms"] = 1e6  # as if timed on a very busy machine
+    card_path.write_text(json.dumps(card))
+    models = {p.name: p.read_bytes() for p in out.glob("*.onnx")}
+    res = main(zoo_args(zoo["config"], out, "latency.runs=2", flags=["--remeasure-latency"]))
+    assert sorted(res["remeasured"]) == sorted(models)
+    again = json.loads(card_path.read_text())
+    assert 0 < again["latency"]["batch_1"]["median_ms"] < 1e6 and set(again["latency"]) == {"batch_1", "batch_6"}
+    assert again["metrics"] == card["metrics"] and again["sha256"] == card["sha256"]
+    assert {p.name: p.read_bytes() for p in out.glob("*.onnx")} == models
+    sums = dict(line.split("  ")[::-1] for line in (out / "SHA256SUMS").read_text().splitlines())
+    assert sums[card_path.name] == hashlib.sha256(card_path.read_bytes()).hexdigest()
 
 
 def test_zoo_refuses_int8_that_fails_the_gate(zoo, tiny_coco, tmp_path):

@@ -134,22 +134,6 @@ def quantizer_state(model: nn.Module) -> dict:
     return {k: v for k, v in model.state_dict().items() if ".input_fq." in k}
 
 
-def qat_input_scales(ckpt: dict) -> list[tuple[tuple[int, ...], float]]:
-    """From a QAT checkpoint: (weight shape, learned input scale) of every convolution, in the
-    network's order (export.quantize's `input_scales`)."""
-    state, scales = ckpt.get("qat_state") or {}, []
-    for key, value in state.items():
-        if key.endswith(".input_fq.scale"):
-            name = key[: -len(".input_fq.scale")]
-            weight = ckpt["state_dict"].get(f"{name}.weight")
-            if weight is None:
-                raise ValueError(f"checkpoint field 'state_dict': no weight for the quantized layer {name}")
-            scales.append((tuple(weight.shape), float(value.reshape(-1)[0])))
-    if not scales:
-        raise ValueError("checkpoint field 'qat_state': no learned input scales (not a QAT run?)")
-    return scales
-
-
 def float_state_dict(model: nn.Module) -> dict:
     """The plain SimpleBaseline state of a prepared model: float (unrounded) weights, folded
     BatchNorms as identities with bias, no quantizer state. Loads into SimpleBaseline."""
