@@ -64,12 +64,17 @@ def _visible_mesh(cloud: ModelCloud, eye_h: np.ndarray, min_points: int = 30) ->
     """The visible model points in the mesh frame, for the camera centre eye_h (4,) (homogeneous,
     mesh frame). The facing test n . (eye - p) > 0.05 |eye - p| does not depend on the frame, so
     it runs on the mesh's own points and normals: no per-iteration rotation of 2 x M vectors."""
+    sel = _visible_mask(cloud, eye_h, min_points)
+    return cloud.points if sel is None else cloud.points[sel]
+
+
+def _visible_mask(cloud: ModelCloud, eye_h: np.ndarray, min_points: int = 30) -> np.ndarray | None:
+    """_visible_mesh's selection: (M,) bool, or None for all points (fewer than min_points face
+    the camera)."""
     view = eye_h[:3] - cloud.points
     facing = np.einsum("ij,ij->i", cloud.normals, view)
     sel = facing > 0.05 * np.sqrt(np.einsum("ij,ij->i", view, view))
-    if np.count_nonzero(sel) < min_points:
-        return cloud.points
-    return cloud.points[sel]
+    return None if np.count_nonzero(sel) < min_points else sel
 
 
 def _step_free(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
@@ -136,6 +141,7 @@ def icp(cloud: ModelCloud, segment: np.ndarray, T_init: np.ndarray, iterations: 
     corners = _box_corners(cloud.points)
     eye = np.append(F[:3, 3], 1.0)  # the camera centre in the work frame
     it, cost = 0, np.inf
+    sel, tree = False, None  # the visible selection the tree was built on
     for it in range(1, iterations + 1):
         radius = max_dist + (max_dist_final - max_dist) * min(1.0, (it - 1) / max(1, iterations // 2))
         # While the radius shrinks the pose is only roughed in: every coarse_stride-th point.
@@ -143,8 +149,13 @@ def icp(cloud: ModelCloud, segment: np.ndarray, T_init: np.ndarray, iterations: 
         # Correspondences in the mesh frame: the visible model points stay where they are and
         # only the segment subset (fewer points) is moved; distances do not change.
         T_inv = geometry.invert_T(T)
-        model = _visible_mesh(cloud, T_inv @ eye) if visible_only else cloud.points
-        d, idx = kdtree(model).query(geometry.transform_points(T_inv, pts), distance_upper_bound=radius)
+        visible = _visible_mask(cloud, T_inv @ eye) if visible_only else None
+        # Near convergence the visible selection stops changing: the same points give the
+        # same tree, so it is kept.
+        if tree is None or not _same_selection(visible, sel):
+            sel, model = visible, cloud.points if visible is None else cloud.points[visible]
+            tree = kdtree(model)
+        d, idx = tree.query(geometry.transform_points(T_inv, pts), distance_upper_bound=radius)
         ok = np.isfinite(d)
         if np.count_nonzero(ok) < 6:
             break
@@ -163,6 +174,10 @@ def icp(cloud: ModelCloud, segment: np.ndarray, T_init: np.ndarray, iterations: 
                 break
     T = T if T_cam_floor is None else T_cam_floor @ T
     return evaluate(cloud, full, T, max_dist_final, visible_only, it)
+
+
+def _same_selection(a: np.ndarray | None, b: np.ndarray | None) -> bool:
+    return a is None and b is None or a is not None and b is not None and np.array_equal(a, b)
 
 
 def _box_corners(points: np.ndarray) -> np.ndarray:

@@ -87,10 +87,17 @@ def cluster_labels(points: np.ndarray, radius: float) -> tuple[int, np.ndarray]:
     """(count, (N,) label) of the connected components of the radius graph (pairs <= radius).
 
     The graph goes to connected_components as a one-sided CSR matrix with connection="weak":
-    the same components (and numbering) as directed=False without building the symmetric copy."""
+    the same components as directed=False without building the symmetric copy, numbered by
+    their lowest point index (the traversal starts at each unlabelled point in turn), so the
+    order of the pairs and of each row's columns does not matter."""
     n = len(points)
-    pairs = kdtree(points).query_pairs(radius, output_type="ndarray")
-    graph = csr_matrix((np.ones(len(pairs), bool), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    i, j = kdtree(points).query_pairs(radius, output_type="ndarray").T
+    # The CSR arrays directly (rows grouped by a stable sort of the first index, which numpy
+    # does as a linear radix sort on 16-bit keys): csr_matrix((data, (i, j))) would sort every
+    # row's columns too, which the components do not need. float64 data: no conversion there.
+    order = np.argsort(i.astype(np.uint16) if n <= 1 << 16 else i, kind="stable")
+    indptr = np.concatenate([[0], np.cumsum(np.bincount(i, minlength=n))])
+    graph = csr_matrix((np.ones(len(i)), j[order], indptr), shape=(n, n))
     return connected_components(graph, directed=True, connection="weak")
 
 

@@ -113,9 +113,12 @@ def _preprocess(image_rgb: np.ndarray, card: dict) -> np.ndarray:
     """Whole image resized to the card's input, scaled to 0-1, normalised: (1, 3, h, w) float32."""
     img = image_rgb[..., ::-1] if card.get("color_order", "RGB") == "BGR" else image_rgb
     img = cv2.resize(img, (card["input_width"], card["input_height"]), interpolation=cv2.INTER_AREA)
-    mean = np.asarray(card.get("mean", [0.0, 0.0, 0.0]), np.float32)
-    std = np.asarray(card.get("std", [1.0, 1.0, 1.0]), np.float32)
-    return np.ascontiguousarray(((img.astype(np.float32) / 255.0 - mean) / std).transpose(2, 0, 1)[None])
+    mean = np.asarray(card.get("mean", [0.0, 0.0, 0.0]), np.float32)[:, None, None]
+    std = np.asarray(card.get("std", [1.0, 1.0, 1.0]), np.float32)[:, None, None]
+    # Channels first while still uint8 (a quarter of the bytes to move), then the same float32
+    # operations per element.
+    chw = np.ascontiguousarray(img.transpose(2, 0, 1)).astype(np.float32)
+    return ((chw / 255.0 - mean) / std)[None]
 
 
 def _argmax0(prob: np.ndarray) -> np.ndarray:
@@ -172,7 +175,9 @@ class OnnxSegmenter:
         prob = self.probabilities(frame.color)
         lab = _argmax0(prob)
         out = []
-        free = np.isin(lab, [i for i, c in enumerate(self.classes) if c == "background"])
+        free = np.zeros(lab.shape, bool)
+        for i in (i for i, c in enumerate(self.classes) if c == "background"):
+            free |= lab == i  # np.isin sorts the whole image; an equality per class is linear
         for ci, name in enumerate(self.classes):
             if name not in CLASSES:
                 continue
@@ -298,21 +303,41 @@ def grow_instance(mask: np.ndarray, free: np.ndarray, frame: Frame, radius: floa
     depth segment from a 2D seed."""
     if frame.floor_world is None or not mask.any():
         return mask
+    y0, y1, x0, x1 = _grow_region(mask, reach)
+    # Work inside the region only, which keeps the cost to the object's size rather than the
+    # image's.
+    vv, uu, pts, in_mask, xy = _candidates(frame, free, mask, (y0, y1, x0, x1), floor_margin)
+    # The parts are split_instances' clusters of the candidates (min_pixels 1: every cluster).
+    labels, count = _instance_labels(vv, uu, pts, float(frame.K[0, 0]), radius, 1, stride)
+    sel = _joining(labels, count, in_mask, xy, int(mask[y0:y1, x0:x1].sum()), min_overlap, footprint_margin)
+    out = mask.copy()
+    out[vv[sel] + y0, uu[sel] + x0] = True
+    return out
+
+
+def _grow_region(mask: np.ndarray, reach: tuple[float, float, float]) -> tuple[int, int, int, int]:
+    """(y0, y1, x0, x1): the mask's box enlarged by reach (fractions of its longer side: to each
+    side, above, below), clipped to the image."""
     h, w = mask.shape
     x, y, bw, bh = mask_box(mask)
     side = max(bw, bh)  # a seed may be a thin strip (a seat seen edge-on): reach by the longer side
     x0, x1 = int(max(0, x - reach[0] * side)), int(min(w, np.ceil(x + bw + reach[0] * side)))
     y0, y1 = int(max(0, y - reach[1] * side)), int(min(h, np.ceil(y + bh + reach[2] * side)))
-    # Work inside the region only (a crop of the frame with K shifted to it: the same rays),
-    # which keeps the cost to the object's size rather than the image's.
-    full_mask, mask = mask, mask[y0:y1, x0:x1]
+    return y0, y1, x0, x1
+
+
+def _candidates(frame: Frame, free: np.ndarray, seed: np.ndarray, region: tuple[int, int, int, int],
+                floor_margin: float):
+    """The growing candidates of a region (y0, y1, x0, x1): the seed's pixels with depth and the
+    `free` pixels more than floor_margin above the floor, as (v, u) in the region, camera
+    points (back-projected once; a crop of the frame with K shifted to it: the same rays),
+    whether in the seed, and floor coordinates (N, 2)."""
+    y0, y1, x0, x1 = region
     K = np.array(frame.K, float)
     K[0, 2] -= x0
     K[1, 2] -= y0
     table = frame.pointcloud_table[y0:y1, x0:x1] if frame.pointcloud_table is not None else None
-    depth = frame.depth_m[y0:y1, x0:x1]
-    # Every figure below comes from these candidate points, back-projected once: the instance's
-    # own pixels with depth, and the background pixels more than floor_margin above the floor.
+    depth, mask = frame.depth_m[y0:y1, x0:x1], seed[y0:y1, x0:x1]
     vv, uu = np.nonzero((free[y0:y1, x0:x1] | mask) & (depth > 0) & np.isfinite(depth))
     pts = pointcloud.pixel_points(depth, vv, uu, K, table)
     plane = pointcloud.transform_plane(frame.T_cam_world, np.asarray(frame.floor_world, float))
@@ -324,26 +349,25 @@ def grow_instance(mask: np.ndarray, free: np.ndarray, frame: Frame, radius: floa
     e1 = np.cross(n, [1.0, 0, 0] if abs(n[0]) < 0.9 else [0, 1.0, 0])
     e1 /= np.linalg.norm(e1)
     e2 = np.cross(n, e1)
-    xy = np.stack([pts @ e1, pts @ e2], 1)
+    return vv, uu, pts, in_mask, np.stack([pts @ e1, pts @ e2], 1)
+
+
+def _joining(labels: np.ndarray, count: int, in_mask: np.ndarray, xy: np.ndarray, mask_pixels: int,
+             min_overlap: float, footprint_margin: float) -> np.ndarray:
+    """(N,) bool: candidates whose part joins the instance (in_mask: its own pixels): the part
+    overlaps at least min_overlap of the instance's mask_pixels, or most of its points outside
+    the instance stand inside the instance's footprint on the floor."""
     inside = _footprint_test(xy[in_mask], footprint_margin)
-    # The parts are split_instances' clusters of the candidates (min_pixels 1: every cluster),
-    # handled as labels: a part joins when it overlaps the instance enough, or when most of its
-    # points outside the instance stand inside the footprint.
-    labels, count = _instance_labels(vv, uu, pts, float(K[0, 0]), radius, 1, stride)
     overlap = np.bincount(labels[in_mask] + 1, minlength=count + 1)[1:]
-    joins = overlap >= min_overlap * mask.sum()
+    joins = overlap >= min_overlap * mask_pixels
     if inside is not None:
         outer = labels[~in_mask]
         total = np.bincount(outer + 1, minlength=count + 1)[1:]
         within = np.bincount(outer + 1, inside(xy[~in_mask]), minlength=count + 1)[1:]
         joins |= (total > 0) & (within / np.maximum(total, 1) > 0.6)
-    grown = mask.copy()
     sel = labels >= 0
     sel[sel] = joins[labels[sel]]
-    grown[vv[sel], uu[sel]] = True
-    out = full_mask.copy()
-    out[y0:y1, x0:x1] |= grown
-    return out
+    return sel
 
 
 def _footprint_test(own: np.ndarray, margin: float):
@@ -365,7 +389,9 @@ def _footprint_test(own: np.ndarray, margin: float):
     lo, hi = grown_xy.min(0), grown_xy.max(0)
 
     def inside(xy: np.ndarray) -> np.ndarray:
-        out = np.all((xy >= lo) & (xy <= hi), axis=1)  # the hull's box first: most points are far
+        # The hull's box first (most points are far), one coordinate column at a time.
+        x, y = xy[:, 0], xy[:, 1]
+        out = (x >= lo[0]) & (x <= hi[0]) & (y >= lo[1]) & (y <= hi[1])
         out[out] = np.all(xy[out] @ eq[:, :2].T + eq[:, 2] <= 1e-12, axis=1)
         return out
 
@@ -389,18 +415,24 @@ def grow_detections(dets: list[Detection2D], free: np.ndarray, frame: Frame, rad
     more than merge_overlap inside an earlier (larger) one of its class, or whose box lies for
     more than 80 % inside that one's box, joins it."""
     plane = pointcloud.transform_plane(frame.T_cam_world, np.asarray(frame.floor_world, float))
-    grown = []
+    seeds = []
     for d in dets:
         pts = pointcloud.depth_points(frame.depth_m, d.mask, frame.K, frame.pointcloud_table)
         if len(pts) and np.mean(pointcloud.plane_distance(plane, pts) < floor_margin) > 0.8:
             continue
-        own = free | class_pixels[d.cls] if class_pixels and d.cls in class_pixels else free
-        grown.append(Detection2D(d.cls, d.box, grow_instance(d.mask, own, frame, radius, stride, floor_margin),
-                                 d.score, d.object_name, d.keypoints_2d))
-    grown.sort(key=lambda d: -int(d.mask.sum()))
+        seeds.append(d)
+    masks = [None] * len(seeds)
+    for cls in dict.fromkeys(d.cls for d in seeds):
+        own = free | class_pixels[cls] if class_pixels and cls in class_pixels else free
+        idx = [i for i, d in enumerate(seeds) if d.cls == cls]
+        for i in idx:
+            masks[i] = grow_instance(seeds[i].mask, own, frame, radius, stride, floor_margin)
+    grown = [Detection2D(d.cls, d.box, m, d.score, d.object_name, d.keypoints_2d) for d, m in zip(seeds, masks)]
+    sizes = {id(d): int(d.mask.sum()) for d in grown}  # counted once: the sort and the merge test
+    grown.sort(key=lambda d: -sizes[id(d)])
     kept: list[Detection2D] = []
     for d in grown:
-        n = int(d.mask.sum())
+        n = sizes[id(d)]
         box = mask_box(d.mask)
         host = next((k for k in kept if k.cls == d.cls and ((k.mask & d.mask).sum() > merge_overlap * n
                                                             or _box_inside(box, mask_box(k.mask)) > 0.8)), None)
@@ -459,6 +491,8 @@ def _instance_labels(v: np.ndarray, u: np.ndarray, pts: np.ndarray, fx: float, r
     labels[on_grid] = grid_labels
     kept = grid_labels >= 0
     off = np.flatnonzero(~on_grid)
+    # Most off-grid pixels settle without a search (_adjacent_labels); the rest query a tree.
+    off = off[~_adjacent_labels(v, u, pts, on_grid, labels, off, stride, radius)]
     if len(off):
         # The default (balanced) tree, not pointcloud.kdtree: on a pixel grid an off-grid pixel
         # is often exactly as far from two grid points, and the tree's layout decides the tie.
@@ -466,3 +500,38 @@ def _instance_labels(v: np.ndarray, u: np.ndarray, pts: np.ndarray, fx: float, r
         ok = np.isfinite(d)
         labels[off[ok]] = grid_labels[kept][nn[ok]]
     return labels, len(clusters)
+
+
+def _adjacent_labels(v: np.ndarray, u: np.ndarray, pts: np.ndarray, on_grid: np.ndarray, labels: np.ndarray,
+                     off: np.ndarray, stride: int, radius: float) -> np.ndarray:
+    """Labels the off-grid pixels `off` (indices into v, u, pts) that one of the four grid pixels
+    around them (rows and columns at multiples of stride) settles, in place in `labels`; returns
+    which of `off` were labelled.
+
+    Exactly the nearest-labelled-grid-point rule, without a search: a labelled grid point g at
+    distance d < radius / 2 from a pixel p is within the radius, and every grid point of another
+    cluster lies more than `radius` from g (else the two would be connected), so more than
+    radius - d > d from p: the nearest labelled grid point (and every tie) has g's label. (0.49
+    instead of 1/2 keeps rounding out of the argument.) On smooth surfaces that is nearly every
+    pixel; those at depth edges are left to the tree query."""
+    # Pixel -> index of its labelled grid point; the origin one stride before the first pixel
+    # so that every pixel's grid rows and columns fall inside.
+    v0, u0 = v.min() - stride, u.min() - stride
+    index = np.full((v.max() - v0 + stride + 1, u.max() - u0 + stride + 1), -1, np.intp)
+    grid = np.flatnonzero(on_grid & (labels >= 0))
+    index[v[grid] - v0, u[grid] - u0] = grid
+    r0, c0 = v[off] - v[off] % stride - v0, u[off] - u[off] % stride - u0
+    xyz = np.ascontiguousarray(pts.T)  # one contiguous array per coordinate: cheap gathers
+    limit = (0.49 * radius) ** 2
+    done = np.zeros(len(off), bool)
+    todo = np.arange(len(off))
+    for dr, dc in ((0, 0), (0, stride), (stride, 0), (stride, stride)):
+        g = index[r0[todo] + dr, c0[todo] + dc]
+        todo, g = todo[g >= 0], g[g >= 0]
+        p = off[todo]
+        d2 = (xyz[0, g] - xyz[0, p]) ** 2 + (xyz[1, g] - xyz[1, p]) ** 2 + (xyz[2, g] - xyz[2, p]) ** 2
+        ok = d2 < limit
+        labels[p[ok]] = labels[g[ok]]
+        done[todo[ok]] = True
+        todo = np.flatnonzero(~done)
+    return done

@@ -281,3 +281,39 @@ def test_grown_instances_recover_the_parts_the_network_missed(chair):
                            class_pixels={"chair": found})
     assert len(dets) == 1
     assert np.allclose(dets[0].box, mask_box(ids == 0), atol=2)
+
+
+def test_instance_labels_match_tree_query_everywhere():
+    """The off-grid pixels settled by their neighbouring grid pixels (segmentation.
+    _adjacent_labels) get the label the nearest-grid-point query gives; the radius graph's
+    components (pointcloud.cluster_labels) are those of the symmetric graph."""
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    from runtime import pointcloud, segmentation
+
+    rng = np.random.default_rng(3)
+    h, w, f = 90, 120, 300.0
+    v, u = np.mgrid[0:h, 0:w]
+    depth = np.where(u < 60, 2.0, 2.3) + 0.002 * rng.standard_normal((h, w))  # a step: depth edges
+    depth[rng.random((h, w)) < 0.1] = 0  # holes: grid pixels missing
+    v, u = np.nonzero(depth > 0)
+    z = depth[v, u]
+    pts = np.column_stack([(u - w / 2) / f * z, (v - h / 2) / f * z, z])
+    for min_points in (1, 400):
+        labels, count = segmentation._instance_labels(v, u, pts, f, 0.05, min_points, 2)
+        on = (v % 2 == 0) & (u % 2 == 0)
+        assert count >= 1 and np.all(labels[on] >= -1)
+        kept = on & (labels >= 0)
+        radius = max(0.05, 1.5 * 2 * np.percentile(pts[on, 2], 90) / f)  # as _instance_labels grows it
+        d, nn = cKDTree(pts[kept]).query(pts[~on], distance_upper_bound=radius)
+        ref = np.where(np.isfinite(d), labels[kept][np.minimum(nn, kept.sum() - 1)], -1)
+        assert np.array_equal(labels[~on], ref)
+    cloud = rng.random((500, 3))
+    pairs = cKDTree(cloud).query_pairs(0.08, output_type="ndarray")
+    sym = csr_matrix((np.ones(2 * len(pairs)), (np.r_[pairs[:, 0], pairs[:, 1]], np.r_[pairs[:, 1], pairs[:, 0]])),
+                     shape=(500, 500))
+    n, ref = connected_components(sym, directed=False)
+    got = pointcloud.cluster_labels(cloud, 0.08)
+    assert got[0] == n and np.array_equal(got[1], ref)
