@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import gc
 import json
+import time
 
 import numpy as np
 import pytest
@@ -87,6 +88,16 @@ def record(path, depth_intr, color_intr, units=0.001, translation=(0.0, 0.0, 0.0
             c = color(i) if color_fmt == "rgb8" else np.ascontiguousarray(color(i)[..., ::-1])
             kept.append(c)
             push(cs, cp, c, 3, i)
+    # The sensors hand frames on (through the recorder) from their own threads; stopping them
+    # drops what they have not dispatched yet, which on a busy machine left recordings of one
+    # frame. Wait until every frame has come out at the far end of the recorder.
+    expected, got, deadline = len(STAMPS_MS) * len(sensors), 0, time.monotonic() + 20.0
+    while got < expected and time.monotonic() < deadline:
+        if queue.poll_for_frame():
+            got += 1
+        else:
+            time.sleep(0.005)
+    assert got == expected, f"the software sensors delivered {got} of {expected} frames"
     for s in sensors:
         s.stop()
         s.close()
