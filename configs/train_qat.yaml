@@ -1,7 +1,9 @@
 # Quantization-aware fine-tuning (training/qat.py) of a trained keypoint model, so that its INT8
 # export passes the zoo's accuracy gate: `make qat CLASS=chair` after `make train CLASS=chair`.
 # Same data, crops and augmentation as the float run; small learning rate, short run (about
-# 15 min on one CPU core). model.* must match the float run's (input size included).
+# 32 min on one CPU core). model.* must match the float run's (input size included).
+# Measured (docs/export.md): the zoo's chair passed the INT8 gate after 1200 steps at lr 1e-4
+# (ranges frozen at 600); the table needed these defaults (1200 steps left a 2-point drop).
 name: "{cls}_qat"
 seed: 0
 data:
@@ -26,12 +28,12 @@ crop:
   padding: 1.25
 optim:
   batch_size: 32                  # total over all processes
-  lr: 1.0e-4
+  lr: 2.0e-4
   weight_decay: 1.0e-4
   grad_clip: 0.0
 schedule:
   type: cosine                    # cosine or step
-  steps: 1200                     # run length in steps; 0: use epochs
+  steps: 2400                     # run length in steps; 0: use epochs
   epochs: 40
   warmup_steps: 50
   min_factor: 0.01
@@ -51,7 +53,7 @@ augment:
   occlusion_prob: 0.3
 qat:                              # quantization-aware fine-tuning (training/qat.py; configs/train_qat.yaml)
   enabled: true
-  freeze_observers_step: 600      # activation ranges stop moving after this step (0: never)
+  freeze_observers_step: 1600     # activation ranges stop moving after this step (0: never)
 eval:
   every_epochs: 1000              # validate at the end only
 output:

@@ -126,7 +126,10 @@ def up_to_date(out: Path, cls: str, ckpt_sha: str, digest: str, stem=model_stem)
         if not (card_path.is_file() and onnx_path.is_file()):
             return False
         card = json.loads(card_path.read_text())
-        if (card.get("source_checkpoint", {}).get("sha256") != ckpt_sha
+        source = card.get("source_checkpoint", {})
+        # An INT8 model from the QAT copy names that copy and, as fine_tuned_from, this checkpoint
+        # (the copy's own checksum is in the settings digest).
+        if ((source.get("fine_tuned_from") or source).get("sha256") != ckpt_sha
                 or card.get("export", {}).get("settings_sha256") != digest
                 or card.get("sha256") != sha256_file(onnx_path)):
             return False

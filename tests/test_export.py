@@ -321,6 +321,11 @@ def test_zoo_quantizes_a_quantization_aware_checkpoint(zoo, tiny_coco, tmp_path)
     assert src["path"] == str(qat_path) and src["fine_tuned_from"]["sha256"] == fp32["source_checkpoint"]["sha256"]
     assert src["quantization_aware"]["compute"] == "a test"
     assert int8["quantization"]["gate"]["fp32_ap"] == fp32["metrics"]["oks_ap"]  # judged against the published FP32
+    again = main(zoo_args(zoo["config"], out, f"classes.chair.checkpoint={zoo['ckpt']}",
+                          f"classes.chair.qat_checkpoint={qat_path}", "classes.chair.qat_compute=a test",
+                          "int8.max_ap_drop_points=100",
+                          "int8.candidates=[{calibrate: minmax, deconv: per_tensor, from: qat}]"))
+    assert again["chair"] == {"skipped": True}  # up to date, INT8 from the QAT copy included
 
     missing = main(zoo_args(zoo["config"], tmp_path / "zoo2", f"classes.chair.checkpoint={zoo['ckpt']}",
                             f"classes.chair.qat_checkpoint={tmp_path / 'none.pt'}",

@@ -3,6 +3,10 @@ opset: 17
 classes:
   chair:
     checkpoint: cache/runs/chair_b/best.pt
+    qat_checkpoint: cache/runs/chair_qat/best.pt
+    qat_compute: '2-core Intel Xeon CPU, no GPU, 1 thread: 1200 quantization-aware
+      steps x batch 32 on the same 960 images, from chair_b (chair_qat, about 17 min
+      wall); configs/train_qat.yaml'
     compute: '2-core Intel Xeon CPU, no GPU, 1 thread: 3400 steps x batch 32 on 480
       images (chair_small, about 41 min wall), then warm-started 4000 steps x batch
       32 on 960 images (chair_b, about 47 min wall); configs/train.yaml'
@@ -12,6 +16,10 @@ classes:
     calib_images: null
   table:
     checkpoint: cache/runs/table_b/best.pt
+    qat_checkpoint: cache/runs/table_qat2/best.pt
+    qat_compute: '2-core Intel Xeon CPU, no GPU, 1 thread: 2400 quantization-aware
+      steps x batch 32 (lr 2e-4, ranges frozen at step 1600) on the same 864 images
+      at 160x160, from table_b (table_qat2, about 32 min wall); configs/train_qat.yaml'
     compute: '2-core Intel Xeon CPU, no GPU, 1 thread: 3400 steps x batch 32 on 504
       images at 128x192 (table_small, about 41 min wall), then warm-started 4000 steps
       x batch 32 on 864 images at 160x160 (table_b, about 50 min wall); configs/train.yaml'
@@ -48,12 +56,18 @@ int8:
     deconv: per_tensor
   - calibrate: percentile
     deconv: per_tensor
+    conv_only: true
+    float_conv_outputs: true
   - calibrate: minmax
-    deconv: exclude
-  - calibrate: minmax
-    deconv: exclude
-    float_ends: true
-    float_se: true
+    deconv: per_tensor
+    conv_only: true
+    float_conv_outputs: true
+    from: qat
+  - calibrate: percentile
+    deconv: per_tensor
+    conv_only: true
+    float_conv_outputs: true
+    from: qat
 evaluation:
   batch_size: 16
   threads: 0
