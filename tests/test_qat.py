@@ -109,3 +109,11 @@ def test_qat_run_resumes_and_exports_symmetric_int8(tiny_coco, tmp_path):
     assert graph["zero_points"]["tensors"] > 0 and graph["zero_points"]["nonzero"] == 0
     assert graph["weights"]["ConvTranspose"] == {"per_tensor": 3}
     assert (REPO_ROOT / "configs" / "train_qat.yaml").is_file()
+
+
+def test_a_missing_float_model_is_named(tiny_coco, tmp_path):
+    import pytest
+
+    args = _train_args(tiny_coco, tmp_path, "qat", **{"qat.enabled": "true", "model.init_from": str(tmp_path / "no.pt")})
+    with pytest.raises(SystemExit, match="model.init_from: .*no.pt not found"):
+        train.main(train.get_args_parser().parse_args(args))

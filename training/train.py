@@ -243,6 +243,9 @@ def main(args) -> dict:
     if m.get("init_from") and not (args.resume and (out_dir / "last.pt").is_file()):
         # Warm start: all weights from an earlier run of this class (any input size: the
         # network is fully convolutional); optimizer and schedule start afresh.
+        if not resolve(m["init_from"]).is_file():
+            raise SystemExit(f"{args.config}: model.init_from: {resolve(m['init_from'])} not found (train that run "
+                             f"first, e.g. `make train CLASS={cfg['data']['cls']}`, or set the path)")
         init = torch.load(resolve(m["init_from"]), map_location="cpu", weights_only=False)
         model.load_state_dict(init["state_dict"])
         if rank == 0:
