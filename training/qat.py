@@ -19,10 +19,10 @@ bias: weight 1, mean 0, variance 1 - eps), so `float_state_dict` is an ordinary 
 that training.model, export.zoo and export.quantize read as any other. Used by training.train
 when `qat.enabled` is true (configs/train_qat.yaml).
 
-Written here rather than with torch.ao's FX flow: FX's convert step and its ONNX export give
-reference-quantized graphs whose QDQ layout onnxruntime's quantizer and TensorRT do not share;
-the simulation needs only FakeQuantize modules, a weight parametrization and BN folding, all
-library pieces.
+Not torch.ao's FX prepare/convert flow: the INT8 graph is still made by export.quantize from
+the fine-tuned float weights (the tested QDQ path with the zoo's gate), so only the simulation
+is needed here, and it is built from library pieces (FakeQuantize, a weight parametrization,
+fuse_conv_bn_weights) wired by hand onto the convolutions.
 """
 from __future__ import annotations
 
