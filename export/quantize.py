@@ -135,7 +135,8 @@ def quantize_int8(src: str | Path, dst: str | Path, crops: np.ndarray, calibrate
     with tempfile.TemporaryDirectory(dir=dst.parent, prefix=".quantize.") as work:
         pre = Path(work) / "preprocessed.onnx"
         quant_pre_process(str(src), str(pre))
-        deconvs = [n for n in onnx.load(str(pre)).graph.node if n.op_type == "ConvTranspose"]
+        nodes = onnx.load(str(pre)).graph.node
+        deconvs = [n for n in nodes if n.op_type == "ConvTranspose"]
         extra = {"ActivationSymmetric": True, "WeightSymmetric": True}
         if float_conv_outputs:
             extra["OpTypesToExcludeOutputQuantization"] = ["Conv", "ConvTranspose"]
@@ -144,19 +145,18 @@ def quantize_int8(src: str | Path, dst: str | Path, crops: np.ndarray, calibrate
         exclude = []
         if deconv == "per_tensor":
             # A per-tensor override makes the quantizer skip per-channel for just these weights.
-            extra.setdefault("TensorQuantOverrides", {}).update({n.input[1]: [{"symmetric": True}] for n in deconvs})
+            extra["TensorQuantOverrides"] = {n.input[1]: [{"symmetric": True}] for n in deconvs}
         elif deconv == "exclude":
             exclude = [n.name for n in deconvs]
             if any(not name for name in exclude):
                 raise ValueError(f"{src}: a ConvTranspose node has no name; cannot exclude it")
         if float_ends:
-            convs = [n for n in onnx.load(str(pre)).graph.node if n.op_type in ("Conv", "ConvTranspose")]
+            convs = [n for n in nodes if n.op_type in ("Conv", "ConvTranspose")]
             ends = [convs[0].name, convs[-1].name] if convs else []
             if any(not name for name in ends):
                 raise ValueError(f"{src}: the first or last convolution has no name; cannot keep it in float")
             exclude += [e for e in ends if e not in exclude]
         if float_se:
-            nodes = onnx.load(str(pre)).graph.node
             gates = {n.output[0] for n in nodes if n.op_type == "HardSigmoid"}
             exclude += [n.name for n in nodes if n.name and (
                 n.op_type in ("GlobalAveragePool", "HardSigmoid") or "/fc1/" in n.name or "/fc2/" in n.name

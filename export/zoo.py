@@ -247,9 +247,9 @@ class ClassExport:
         self.stage.mkdir(parents=True)
         bar = tqdm(total=4 + 2 * len(candidates), desc=f"zoo {cls}", disable=not progress, leave=False)
 
-        def step(what: str):
+        def step(what: str, n: int = 1):
             bar.set_postfix_str(what)
-            bar.update(1)
+            bar.update(n)
 
         h, w = self.base["input_height"], self.base["input_width"]
         rng = np.random.default_rng(int(cfg["calibration"]["seed"]))
@@ -282,8 +282,7 @@ class ClassExport:
                 raise ZooError(f"int8.candidates[{i}].from: {origin!r} is not checkpoint or qat")
             if origin not in sources:
                 print(f"{cls}: int8 candidate {i} needs classes.{cls}.qat_checkpoint; skipped")
-                step(f"skipped int8 candidate {i}")
-                step(f"skipped int8 candidate {i}")
+                step(f"skipped int8 candidate {i}", 2)  # its quantize and evaluate steps
                 continue
             source_model, source_onnx = sources[origin]
             path = self.stage / f"int8_candidate{i}.onnx"

@@ -48,29 +48,18 @@ def sample_model(model: ObjectModel, count: int, rng: np.random.Generator) -> Mo
 
 
 def visible_points(cloud: ModelCloud, T_cam_object: np.ndarray, min_points: int = 30) -> np.ndarray:
-    """(V, 3) model points in the camera frame whose normals face the camera (at the origin).
-
-    Meshes with inconsistent winding are handled by taking |cos|: for thin parts both sides of a
-    face are surfaces, so only faces seen edge-on are dropped."""
-    return _visible(cloud, T_cam_object, np.zeros(3), min_points)
-
-
-def _visible(cloud: ModelCloud, T: np.ndarray, eye: np.ndarray, min_points: int = 30) -> np.ndarray:
-    """visible_points in any frame: T maps the mesh into it, eye is the camera centre there."""
-    return geometry.transform_points(T, _visible_mesh(cloud, geometry.invert_T(T) @ np.append(eye, 1.0), min_points))
-
-
-def _visible_mesh(cloud: ModelCloud, eye_h: np.ndarray, min_points: int = 30) -> np.ndarray:
-    """The visible model points in the mesh frame, for the camera centre eye_h (4,) (homogeneous,
-    mesh frame). The facing test n . (eye - p) > 0.05 |eye - p| does not depend on the frame, so
-    it runs on the mesh's own points and normals: no per-iteration rotation of 2 x M vectors."""
-    sel = _visible_mask(cloud, eye_h, min_points)
-    return cloud.points if sel is None else cloud.points[sel]
+    """(V, 3) model points in the camera frame whose normals face the camera (at the origin):
+    cos(normal, view ray) > 0.05; all points when fewer than min_points do."""
+    # The facing test runs in the mesh frame (the camera centre moved there), see _visible_mask.
+    sel = _visible_mask(cloud, geometry.invert_T(T_cam_object) @ np.array([0.0, 0.0, 0.0, 1.0]), min_points)
+    return geometry.transform_points(T_cam_object, cloud.points if sel is None else cloud.points[sel])
 
 
 def _visible_mask(cloud: ModelCloud, eye_h: np.ndarray, min_points: int = 30) -> np.ndarray | None:
-    """_visible_mesh's selection: (M,) bool, or None for all points (fewer than min_points face
-    the camera)."""
+    """Which model points face the camera centre eye_h (4,) (homogeneous, mesh frame): (M,) bool,
+    or None for all points (fewer than min_points face it). The test n . (eye - p) > 0.05 |eye - p|
+    does not depend on the frame, so it runs on the mesh's own points and normals: no
+    per-iteration rotation of 2 x M vectors."""
     view = eye_h[:3] - cloud.points
     facing = np.einsum("ij,ij->i", cloud.normals, view)
     sel = facing > 0.05 * np.sqrt(np.einsum("ij,ij->i", view, view))
@@ -97,14 +86,6 @@ def _step_planar(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     step[:2, :2] = [[c, -si], [si, c]]
     step[:2, 3] = cd - step[:2, :2] @ cs
     return step
-
-
-def _step_yaw(src: np.ndarray, dst: np.ndarray, T_cam_floor: np.ndarray) -> np.ndarray:
-    """(4, 4) camera-frame transform: rotation about the floor normal plus a translation along
-    the floor that best takes src onto dst (2D Procrustes in floor coordinates)."""
-    T_floor_cam = geometry.invert_T(T_cam_floor)
-    step = _step_planar(geometry.transform_points(T_floor_cam, src), geometry.transform_points(T_floor_cam, dst))
-    return T_cam_floor @ step @ T_floor_cam
 
 
 def icp(cloud: ModelCloud, segment: np.ndarray, T_init: np.ndarray, iterations: int = 30,

@@ -421,13 +421,10 @@ def grow_detections(dets: list[Detection2D], free: np.ndarray, frame: Frame, rad
         if len(pts) and np.mean(pointcloud.plane_distance(plane, pts) < floor_margin) > 0.8:
             continue
         seeds.append(d)
-    masks = [None] * len(seeds)
-    for cls in dict.fromkeys(d.cls for d in seeds):
-        own = free | class_pixels[cls] if class_pixels and cls in class_pixels else free
-        idx = [i for i, d in enumerate(seeds) if d.cls == cls]
-        for i in idx:
-            masks[i] = grow_instance(seeds[i].mask, own, frame, radius, stride, floor_margin)
-    grown = [Detection2D(d.cls, d.box, m, d.score, d.object_name, d.keypoints_2d) for d, m in zip(seeds, masks)]
+    # The pixels an instance may take (free plus its class's): one whole-image OR per class.
+    own = {c: free | class_pixels[c] if class_pixels and c in class_pixels else free for c in {d.cls for d in seeds}}
+    grown = [Detection2D(d.cls, d.box, grow_instance(d.mask, own[d.cls], frame, radius, stride, floor_margin),
+                         d.score, d.object_name, d.keypoints_2d) for d in seeds]
     sizes = {id(d): int(d.mask.sum()) for d in grown}  # counted once: the sort and the merge test
     grown.sort(key=lambda d: -sizes[id(d)])
     kept: list[Detection2D] = []

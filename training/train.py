@@ -162,7 +162,8 @@ def train_one_epoch(model, loader, optimizer, scheduler, device, epoch, step, st
     model.train()
     every_log, every_ckpt = int(cfg["output"]["log_every"]), int(cfg["output"]["checkpoint_every"])
     clip = float(cfg["optim"]["grad_clip"])
-    freeze_at = qat_settings(cfg)["freeze_observers_step"] if qat_settings(cfg)["enabled"] else 0
+    q = qat_settings(cfg)
+    freeze_at = q["freeze_observers_step"] if q["enabled"] else 0
     losses = []
     t0 = time.perf_counter()
     for batch in loader:
