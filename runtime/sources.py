@@ -295,8 +295,9 @@ class RealSenseSource:
             ok, frames = pipeline.try_wait_for_frames(250)
             if not ok:
                 if playback is not None and playback.current_status() == rs.playback_status.stopped:
-                    # The recording's end: frames flushed just before the stop are still queued.
-                    ok, frames = pipeline.try_wait_for_frames(50)
+                    # The recording's end: frames read just before the stop may still be on their
+                    # way through the pipeline's syncer, which on a busy machine takes a while.
+                    ok, frames = pipeline.try_wait_for_frames(500)
                     if not ok:
                         return
                 else:

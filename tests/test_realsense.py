@@ -3,8 +3,10 @@ sensors (depth z16, colour), rs.recorder writing a ROS 2 .db3 file, played back 
 the source and compared with what was written."""
 from __future__ import annotations
 
+import contextlib
 import gc
 import json
+import sqlite3
 import time
 
 import numpy as np
@@ -105,7 +107,29 @@ def record(path, depth_intr, color_intr, units=0.001, translation=(0.0, 0.0, 0.0
     if with_color:
         del cs, cp
     gc.collect()  # the recorder writes the file out when it is destroyed
+    wait_for_file(path, len(STAMPS_MS), with_color)
     return path
+
+
+def wait_for_file(path, n, with_color, timeout_s=20.0):
+    """Wait until the .db3 (rosbag2 sqlite) holds n image messages per stream.
+
+    The recorder writes from its own thread; on a busy machine a test read a file that held one
+    frame. Counting the rows tells a short file from a playback that loses frames."""
+    want = {"Depth_0": n, **({"Color_0": n} if with_color else {})}
+    deadline, got = time.monotonic() + timeout_s, {}
+    while time.monotonic() < deadline:
+        try:
+            with contextlib.closing(sqlite3.connect(f"file:{path}?mode=ro", uri=True)) as con:
+                rows = con.execute("select t.name, count(*) from messages m join topics t on m.topic_id = t.id "
+                                   "where t.name like '%/image/data/%' group by t.name").fetchall()
+            got = {s: sum(c for name, c in rows if f"/{s}/" in name) for s in want}
+        except sqlite3.Error:
+            got = {}
+        if got == want:
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"{path} holds {got} image messages, expected {want}")
 
 
 @pytest.fixture
