@@ -15,14 +15,16 @@ classes:
     calib_ann: null
     calib_images: null
   table:
-    checkpoint: cache/runs/table_b/best.pt
-    qat_checkpoint: cache/runs/table_qat2/best.pt
+    checkpoint: cache/runs/table_c/best.pt
+    qat_checkpoint: cache/runs/table_qat_c/best.pt
     qat_compute: '2-core Intel Xeon CPU, no GPU, 1 thread: 2400 quantization-aware
-      steps x batch 32 (lr 2e-4, ranges frozen at step 1600) on the same 864 images
-      at 160x160, from table_b (table_qat2, about 32 min wall); configs/train_qat.yaml'
+      steps x batch 32 (lr 2e-4, ranges frozen at step 1600) on the same 1344 images
+      at 160x160, from table_c (table_qat_c, about 56 min wall beside two other trainings);
+      configs/train_qat.yaml'
     compute: '2-core Intel Xeon CPU, no GPU, 1 thread: 3400 steps x batch 32 on 504
       images at 128x192 (table_small, about 41 min wall), then warm-started 4000 steps
-      x batch 32 on 864 images at 160x160 (table_b, about 50 min wall); configs/train.yaml'
+      x batch 32 on 864 images at 160x160 (table_b, about 50 min wall), then 4000
+      steps x batch 32 on 1344 images at 160x160 (table_c, about 45 min wall); configs/train.yaml'
     val_ann: null
     val_images: null
     calib_ann: null
