@@ -5,13 +5,13 @@ classes:
   # One entry per keypoint class; its checkpoint must exist. Data paths left null come from the
   # checkpoint's own run config (data.root/annotations/<split>.json and data.root/images/<split>).
   chair:
-    checkpoint: cache/runs/chair_b/best.pt
+    checkpoint: cache/runs/chair_c/best.pt
     # Quantization-aware fine-tuned copy (configs/train_qat.yaml, `make qat`) that INT8 candidates
     # with `from: qat` quantize; null: none. The gate still compares with this entry's FP32 model.
-    qat_checkpoint: cache/runs/chair_qat/best.pt
-    qat_compute: "2-core Intel Xeon CPU, no GPU, 1 thread: 1200 quantization-aware steps x batch 32 on the same 960 images, from chair_b (chair_qat, about 17 min wall); configs/train_qat.yaml"
+    qat_checkpoint: cache/runs/chair_qat_c/best.pt
+    qat_compute: "2-core Intel Xeon CPU, no GPU, 1 thread: 2400 quantization-aware steps x batch 32 (lr 2e-4, ranges frozen at step 1600) on the same 1920 images, from chair_c (chair_qat_c, about 59 min wall beside two other trainings); configs/train_qat.yaml"
     # the compute that trained the checkpoint, copied into the cards (free text)
-    compute: "2-core Intel Xeon CPU, no GPU, 1 thread: 3400 steps x batch 32 on 480 images (chair_small, about 41 min wall), then warm-started 4000 steps x batch 32 on 960 images (chair_b, about 47 min wall); configs/train.yaml"
+    compute: "2-core Intel Xeon CPU, no GPU, 1 thread: 3400 steps x batch 32 on 480 images (chair_small, about 41 min wall), then warm-started 4000 steps x batch 32 on 960 images (chair_b, about 47 min wall), then 4000 steps x batch 32 on 1920 images (chair_c, about 50 min wall); configs/train.yaml"
     val_ann: null
     val_images: null
     calib_ann: null
@@ -33,9 +33,9 @@ segmentation:
   # null (or a missing file) skips it with a message. Its run writes last.pt only, e.g.
   # --set segmentation.checkpoint=cache/runs/seg_small/last.pt once that run has finished.
   # Validation and calibration images come from the data.sets of the checkpoint's run config.
-  checkpoint: cache/runs/seg_b/last.pt
+  checkpoint: cache/runs/seg_c/last.pt
   # the compute that trained the checkpoint, copied into the cards (free text)
-  compute: "2-core Intel Xeon CPU, no GPU, 1 thread: 30 epochs x batch 16 on 984 images (seg_small, about 41 min wall), then warm-started 8 epochs on 1824 images with random zoom (seg_b, about 20 min wall); configs/segment.yaml"
+  compute: "2-core Intel Xeon CPU, no GPU, 1 thread: 30 epochs x batch 16 on 984 images (seg_small, about 41 min wall), then warm-started 8 epochs on 1824 images with random zoom (seg_b, about 20 min wall), then 6 epochs at lr 1e-3 on 3264 images (seg_c, about 48 min wall beside two other trainings); configs/segment.yaml"
   # Export for another input size than training's (fully convolutional); null: the checkpoint's.
   # Measured on the first 40 validation images of each set: box AP of the grown instances 0.337 at
   # the training size 320x240, 0.447 at 480x352 (small far objects keep more pixels).
@@ -53,7 +53,7 @@ segmentation:
   # INT8 candidates tried; the best mIoU among those that pass the gate is published; [] skips INT8.
   # Each: a calibration method (minmax, percentile, entropy) or {calibrate: M, float_ends: bool,
   # float_se: bool} (export.quantize: stem and last conv / squeeze-and-excitation blocks left float).
-  int8_candidates: [minmax]
+  int8_candidates: [minmax, percentile, {calibrate: minmax, float_ends: true}]
   int8_max_miou_drop_points: 1.5  # the gate: INT8 validation mIoU at most this many points below FP32
 calibration:
   split: train                    # calibrate on training crops, judge on validation crops

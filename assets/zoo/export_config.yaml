@@ -2,14 +2,15 @@ out: assets/zoo
 opset: 17
 classes:
   chair:
-    checkpoint: cache/runs/chair_b/best.pt
-    qat_checkpoint: cache/runs/chair_qat/best.pt
-    qat_compute: '2-core Intel Xeon CPU, no GPU, 1 thread: 1200 quantization-aware
-      steps x batch 32 on the same 960 images, from chair_b (chair_qat, about 17 min
-      wall); configs/train_qat.yaml'
+    checkpoint: cache/runs/chair_c/best.pt
+    qat_checkpoint: cache/runs/chair_qat_c/best.pt
+    qat_compute: '2-core Intel Xeon CPU, no GPU, 1 thread: 2400 quantization-aware
+      steps x batch 32 (lr 2e-4, ranges frozen at step 1600) on the same 1920 images,
+      from chair_c (chair_qat_c, about 59 min wall beside two other trainings); configs/train_qat.yaml'
     compute: '2-core Intel Xeon CPU, no GPU, 1 thread: 3400 steps x batch 32 on 480
       images (chair_small, about 41 min wall), then warm-started 4000 steps x batch
-      32 on 960 images (chair_b, about 47 min wall); configs/train.yaml'
+      32 on 960 images (chair_b, about 47 min wall), then 4000 steps x batch 32 on
+      1920 images (chair_c, about 50 min wall); configs/train.yaml'
     val_ann: null
     val_images: null
     calib_ann: null
@@ -30,10 +31,11 @@ classes:
     calib_ann: null
     calib_images: null
 segmentation:
-  checkpoint: cache/runs/seg_b/last.pt
+  checkpoint: cache/runs/seg_c/last.pt
   compute: '2-core Intel Xeon CPU, no GPU, 1 thread: 30 epochs x batch 16 on 984 images
     (seg_small, about 41 min wall), then warm-started 8 epochs on 1824 images with
-    random zoom (seg_b, about 20 min wall); configs/segment.yaml'
+    random zoom (seg_b, about 20 min wall), then 6 epochs at lr 1e-3 on 3264 images
+    (seg_c, about 48 min wall beside two other trainings); configs/segment.yaml'
   input_width: 480
   input_height: 352
   compare_images: 8
@@ -45,6 +47,9 @@ segmentation:
   calibration_seed: 0
   int8_candidates:
   - minmax
+  - percentile
+  - calibrate: minmax
+    float_ends: true
   int8_max_miou_drop_points: 1.5
 calibration:
   split: train
