@@ -26,23 +26,25 @@ def skeleton_distance(keypoints_cam: np.ndarray, tree: cKDTree) -> float:
     return float(np.mean(d))
 
 
-def distance_matrix(skeletons: list[np.ndarray], segments: list[np.ndarray]) -> np.ndarray:
-    """(S, K) eq. 1 distances, segments by skeletons (inf where a segment is empty)."""
+def distance_matrix(skeletons: list[np.ndarray], segments: list[np.ndarray],
+                    trees: list[cKDTree] | None = None) -> np.ndarray:
+    """(S, K) eq. 1 distances, segments by skeletons (inf where a segment is empty). trees: a
+    cKDTree per segment if the caller has them (any layout: nearest distances are the same)."""
     out = np.full((len(segments), len(skeletons)), np.inf)
     for i, seg in enumerate(segments):
         if len(seg) == 0:
             continue
-        tree = cKDTree(seg)
+        tree = cKDTree(seg) if trees is None else trees[i]
         for j, skel in enumerate(skeletons):
             out[i, j] = skeleton_distance(skel, tree)
     return out
 
 
 def associate(skeletons: list[np.ndarray], segments: list[np.ndarray], tau_dist: float,
-              allowed: np.ndarray | None = None) -> list[Association]:
+              allowed: np.ndarray | None = None, trees: list[cKDTree] | None = None) -> list[Association]:
     """Eq. 2, greedy from the largest segment. allowed (S, K) bool: pairs that may match at all
-    (e.g. the same class); default all."""
-    dist = distance_matrix(skeletons, segments)
+    (e.g. the same class); default all. trees: see distance_matrix."""
+    dist = distance_matrix(skeletons, segments, trees)
     if allowed is not None:
         dist = np.where(allowed, dist, np.inf)
     used = np.zeros(len(skeletons), bool)

@@ -15,11 +15,13 @@ Pose modes, written to Detection3D.debug["mode"] and to the message confidence:
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping, MutableMapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
 import numpy as np
+from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from runtime import association, geometry, icp, pointcloud, pose
@@ -101,7 +103,51 @@ class Detection3D:
     points: np.ndarray  # (N, 3) segment points, camera frame
     model: ObjectModel
     T_cam_object: np.ndarray  # (4, 4) final pose, mesh -> camera
-    debug: dict = field(default_factory=dict)  # mode, pnp/icp poses, keypoints, fit figures
+    debug: Mapping = field(default_factory=dict)  # mode, pnp/icp poses, keypoints, fit figures
+
+
+ICP_FIGURES = ("icp_fitness", "icp_rmse", "icp_cost")
+
+
+class _Debug(MutableMapping):
+    """Detection3D.debug of a keypoint-mode detection: a mapping whose ICP fit figures
+    (ICP_FIGURES) are computed when first read. Nothing on the node's path reads them in that
+    mode (only segment mode scores hypotheses by them, and computes them anyway), and they
+    take two tree searches of the whole segment, about a millisecond per detection. The
+    values are those of icp.evaluate, as before; a copy or pickle is a plain dict."""
+
+    def __init__(self, items: dict, figures):
+        self._items, self._figures = dict(items), figures  # figures: () -> {key: value}
+
+    def _resolve(self) -> dict:
+        if self._figures is not None:
+            self._items.update(self._figures())
+            self._figures = None
+        return self._items
+
+    def __getitem__(self, key):
+        return (self._resolve() if key in ICP_FIGURES else self._items)[key]
+
+    def __contains__(self, key) -> bool:
+        return key in self._items or (self._figures is not None and key in ICP_FIGURES)
+
+    def __iter__(self):
+        return iter(self._resolve())
+
+    def __len__(self) -> int:
+        return len(self._resolve())
+
+    def __setitem__(self, key, value):
+        self._resolve()[key] = value
+
+    def __delitem__(self, key):
+        del self._resolve()[key]
+
+    def __repr__(self) -> str:
+        return repr(self._resolve())
+
+    def __reduce__(self):
+        return dict, (self._resolve(),)
 
 
 @dataclass
@@ -116,6 +162,12 @@ class _Candidate:
     keypoints: np.ndarray | None = None  # (K, 2)
     confidences: np.ndarray | None = None  # (K,)
     T_init: np.ndarray | None = None
+    tree: cKDTree | None = None  # of `points`, built once for association and every ICP run
+
+    def segment_tree(self) -> cKDTree:
+        if self.tree is None:
+            self.tree = pointcloud.kdtree(self.points)
+        return self.tree
 
 
 class EdgeNode:
@@ -139,7 +191,7 @@ class EdgeNode:
     def process(self, frame: Frame) -> list[Detection3D]:
         """All objects of one frame; an empty list for a frame without depth or objects."""
         depth = np.where((frame.depth_m >= self.cfg.min_depth_m) & (frame.depth_m <= self.cfg.max_depth_m),
-                         frame.depth_m, 0).astype(np.float32)
+                         frame.depth_m, 0).astype(np.float32, copy=False)
         if not np.any(depth > 0):
             return []
         frame = dataclasses.replace(frame, depth_m=depth)
@@ -219,13 +271,11 @@ class EdgeNode:
         if c.mask_erode_px > 0:
             k = 2 * c.mask_erode_px + 1
             m = cv2.erode(m.astype(np.uint8), np.ones((k, k), np.uint8)) > 0
-        v, u = pointcloud.masked_pixels(m, frame.depth_m[y0:y1, x0:x1])
-        pts = pointcloud.pixel_points(frame.depth_m, v + y0, u + x0, frame.K, frame.pointcloud_table)
+        pts = pointcloud.masked_points(m, frame.depth_m[y0:y1, x0:x1], frame.K, frame.pointcloud_table, (y0, x0))[2]
         if plane is not None and len(pts):
             pts = pts[pointcloud.plane_distance(plane, pts) > c.floor_margin]
         pts = pointcloud.voxel_downsample(pts, c.voxel_size)
-        pts = pointcloud.statistical_outlier_filter(pts, c.outlier_k, c.outlier_std)
-        clusters = pointcloud.euclidean_clusters(pts, c.cluster_radius, c.min_points)
+        pts, clusters = pointcloud.filtered_clusters(pts, c.outlier_k, c.outlier_std, c.cluster_radius, c.min_points)
         if not clusters:
             return np.zeros((0, 3))
         # The largest cluster is the object; other big clusters close to it are parts split off
@@ -277,11 +327,12 @@ class EdgeNode:
         segments = [k.points for k in with_pose]
         allowed = np.array([[a.det.cls == b.det.cls for b in with_pose] for a in with_pose], bool)
         allowed = allowed.reshape(len(with_pose), len(with_pose))
+        trees = [k.segment_tree() for k in with_pose]
         out = []
-        for a in association.associate(skeletons, segments, self.cfg.tau_dist, allowed):
+        for a in association.associate(skeletons, segments, self.cfg.tau_dist, allowed, trees):
             seg, skel = with_pose[a.segment], with_pose[a.skeleton]
             # The segment carries the points; the skeleton carries the pose and keypoints.
-            merged = dataclasses.replace(skel, points=seg.points, index=seg.index, det=seg.det)
+            merged = dataclasses.replace(skel, points=seg.points, index=seg.index, det=seg.det, tree=seg.tree)
             out.append((merged, a.distance))
         for k in cands:
             if k.keypoints is None or (k.pnp is None and self.cfg.segment_fallback):
@@ -294,11 +345,19 @@ class EdgeNode:
             self._clouds[model.name] = icp.sample_model(model, self.cfg.icp_model_points, self.rng)
         return self._clouds[model.name]
 
-    def _icp(self, model, points, T0, T_cam_floor) -> icp.IcpResult:
+    def _icp(self, model, cand: _Candidate, T0, T_cam_floor, figures: bool = True) -> icp.IcpResult:
         c = self.cfg
-        return icp.icp(self._cloud(model), points, T0, c.icp_iterations, c.icp_max_dist, c.icp_max_dist_final,
+        return icp.icp(self._cloud(model), cand.points, T0, c.icp_iterations, c.icp_max_dist, c.icp_max_dist_final,
                        T_cam_floor, c.icp_visible_only, c.icp_tolerance, c.icp_max_points,
-                       c.icp_coarse_stride, c.icp_relative_tolerance)
+                       c.icp_coarse_stride, c.icp_relative_tolerance, segment_tree=cand.segment_tree(),
+                       figures=figures)
+
+    def _figures(self, model: ObjectModel, cand: _Candidate, r: icp.IcpResult) -> dict:
+        """The debug fit figures of a pose from icp(..., figures=False): icp.evaluate's."""
+        c = self.cfg
+        e = icp.evaluate(self._cloud(model), cand.points, r.T_cam_object, c.icp_max_dist_final, c.icp_visible_only,
+                         r.iterations, cand.segment_tree())
+        return {"icp_fitness": e.fitness, "icp_rmse": e.rmse, "icp_cost": e.cost}
 
     def _segment_pose(self, cand: _Candidate, plane, frame: Frame) -> tuple[ObjectModel, icp.IcpResult] | None:
         """Pose from the segment alone: footprint under the segment centroid, yaw hypotheses
@@ -319,7 +378,7 @@ class EdgeNode:
             start = centre + away * 0.25 * float(np.min(ext))
             for yaw in major + 2 * np.pi * np.arange(n) / n:
                 T0 = pose.pose_on_floor(model, T_cam_floor, yaw, start)
-                best = self._better(best, model, self._icp(model, cand.points, T0, T_cam_floor), frame)
+                best = self._better(best, model, self._icp(model, cand, T0, T_cam_floor), frame)
         # ICP with a yaw right can still stop a leg's width off: try the winner shifted along
         # the floor by a third of the object's footprint in four directions.
         model, r = best
@@ -328,7 +387,7 @@ class EdgeNode:
         for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1)):
             shift = pose.yaw_rotation(yaw)[:2, :2] @ np.array([dx, dy]) * step
             T0 = pose.pose_on_floor(model, T_cam_floor, yaw, xy + shift)
-            best = self._better(best, model, self._icp(model, cand.points, T0, T_cam_floor), frame)
+            best = self._better(best, model, self._icp(model, cand, T0, T_cam_floor), frame)
         return best
 
     def _better(self, best, model, r: icp.IcpResult, frame: Frame):
@@ -364,13 +423,13 @@ class EdgeNode:
             confidence = min(SEGMENT_MODE_MAX_CONFIDENCE, r.fitness)
         else:
             model = cand.pnp.model
-            r = self._icp(model, cand.points, cand.T_init, T_cam_floor)
+            r = self._icp(model, cand, cand.T_init, T_cam_floor, figures=False)  # fit figures: when read
             inl = cand.pnp.inliers
             confidence = float(np.mean(cand.confidences[inl])) if cand.mode == "keypoints" else 1.0
         T = r.T_cam_object
         if not np.isfinite(dist):  # segment mode: eq. 1 distance of the final pose's keypoints
             skel = geometry.transform_points(T, model.keypoints)
-            dist = association.distance_matrix([skel], [cand.points])[0, 0]
+            dist = association.distance_matrix([skel], [cand.points], [cand.segment_tree()])[0, 0]
         msg = ObjectMessage(
             sensor_id=int(frame.sensor_id), seq=int(frame.seq), stamp=float(frame.stamp),
             class_id=CATEGORY_IDS[model.cls], object_id=object_id(model.name), position=T[:3, 3].copy(),
@@ -382,5 +441,9 @@ class EdgeNode:
                  "upright_pose": cand.T_init, "icp_pose": T, "keypoints_2d": cand.keypoints,
                  "keypoint_confidences": cand.confidences,
                  "pnp_reprojection_px": None if cand.pnp is None else cand.pnp.reprojection_px,
-                 "icp_fitness": r.fitness, "icp_rmse": r.rmse, "icp_cost": r.cost, "floor_plane": plane}
+                 "floor_plane": plane}
+        if cand.mode == "segment":
+            debug.update({"icp_fitness": r.fitness, "icp_rmse": r.rmse, "icp_cost": r.cost})
+        else:
+            debug = _Debug(debug, lambda: self._figures(model, cand, r))
         return Detection3D(msg, cand.points, model, T, debug)

@@ -11,9 +11,10 @@ yaw-only mode. Two choices make it work with one-sided depth:
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from runtime import geometry
@@ -27,6 +28,10 @@ class ModelCloud:
 
     points: np.ndarray  # (M, 3)
     normals: np.ndarray  # (M, 3)
+    corners: np.ndarray = field(init=False, repr=False)  # (8, 3) of the points' box, for ICP's stop test
+
+    def __post_init__(self):
+        self.corners = _box_corners(self.points)
 
 
 @dataclass
@@ -60,10 +65,45 @@ def _visible_mask(cloud: ModelCloud, eye_h: np.ndarray, min_points: int = 30) ->
     or None for all points (fewer than min_points face it). The test n . (eye - p) > 0.05 |eye - p|
     does not depend on the frame, so it runs on the mesh's own points and normals: no
     per-iteration rotation of 2 x M vectors."""
-    view = eye_h[:3] - cloud.points
-    facing = np.einsum("ij,ij->i", cloud.normals, view)
-    sel = facing > 0.05 * np.sqrt(np.einsum("ij,ij->i", view, view))
+    sel = _facing(cloud.points, cloud.normals, eye_h[:3])[0]
     return None if np.count_nonzero(sel) < min_points else sel
+
+
+class _Visibility:
+    """_visible_mask for a camera centre that moves a little at a time (ICP iterations), with
+    the same result: n . (eye - p) - 0.05 |eye - p| changes by at most (|n| + 0.05) |shift|
+    when the eye shifts, so a point whose margin at the last full test exceeds that (with a
+    rounding allowance far above float64 error at metre scale) keeps its answer, and only
+    the few near the limit (grazing surfaces) are tested again, with the same arithmetic."""
+
+    def __init__(self, cloud: ModelCloud, min_points: int = 30):
+        self.cloud, self.min_points = cloud, min_points
+        self.slope = float(np.sqrt(np.einsum("ij,ij->i", cloud.normals, cloud.normals).max())) + 0.05
+        self.eye = self.margin = self.facing = None
+
+    def mask(self, eye_h: np.ndarray) -> np.ndarray | None:
+        eye = eye_h[:3]
+        if self.eye is not None:
+            shift = float(np.sqrt(np.sum((eye - self.eye) ** 2)))
+            near = np.flatnonzero(np.abs(self.margin) <= self.slope * shift * (1 + 1e-6) + 1e-9)
+            if len(near) <= len(self.margin) // 8:
+                sel = self.facing.copy()
+                sel[near] = _facing(self.cloud.points[near], self.cloud.normals[near], eye)[0]
+                return None if np.count_nonzero(sel) < self.min_points else sel
+        sel, self.margin = _facing(self.cloud.points, self.cloud.normals, eye)
+        self.eye, self.facing = eye.copy(), sel
+        return None if np.count_nonzero(sel) < self.min_points else sel
+
+
+def _facing(points: np.ndarray, normals: np.ndarray, eye: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(M,) bool n . (eye - p) > 0.05 |eye - p| (_visible_mask's test, row by row the same
+    figures for any subset of rows) and (M,) the margin, left minus right."""
+    view = eye - points
+    facing = np.einsum("ij,ij->i", normals, view)
+    bound = np.einsum("ij,ij->i", view, view)
+    np.sqrt(bound, out=bound)
+    bound *= 0.05
+    return facing > bound, np.subtract(facing, bound, out=facing)
 
 
 def _step_free(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
@@ -78,9 +118,11 @@ def _step_planar(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     """(4, 4) rotation about z plus a translation in x, y that best takes src (N, 3) onto dst
     (2D Procrustes on the first two coordinates): the yaw + floor step in floor coordinates."""
     s, d = src[:, :2], dst[:, :2]
-    cs, cd = s.mean(0), d.mean(0)
+    # np.add.reduce is what mean and sum run, without their Python wrappers (called every
+    # ICP iteration): the same sums.
+    cs, cd = np.add.reduce(s, 0) / len(s), np.add.reduce(d, 0) / len(d)
     a, b = s - cs, d - cd
-    theta = np.arctan2(np.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]), np.sum(a * b))
+    theta = np.arctan2(np.add.reduce(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]), np.add.reduce(a * b, axis=None))
     c, si = np.cos(theta), np.sin(theta)
     step = np.eye(4)
     step[:2, :2] = [[c, -si], [si, c]]
@@ -91,7 +133,8 @@ def _step_planar(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
 def icp(cloud: ModelCloud, segment: np.ndarray, T_init: np.ndarray, iterations: int = 30,
         max_dist: float = 0.15, max_dist_final: float = 0.03, T_cam_floor: np.ndarray | None = None,
         visible_only: bool = True, tolerance: float = 1e-5, max_points: int = 0,
-        coarse_stride: int = 1, relative_tolerance: float = 0.0) -> IcpResult:
+        coarse_stride: int = 1, relative_tolerance: float = 0.0, segment_tree: cKDTree | None = None,
+        figures: bool = True) -> IcpResult:
     """Refine T_init (4, 4) so the model cloud matches the segment (N, 3), camera frame.
 
     The correspondence distance shrinks linearly from max_dist to max_dist_final, so a start
@@ -112,6 +155,10 @@ def icp(cloud: ModelCloud, segment: np.ndarray, T_init: np.ndarray, iterations: 
       jitter between neighbouring model samples (they do not converge to below a millimetre).
     With a floor the iterations run in floor coordinates: the segment is moved there once and
     each yaw step is a plain 2D Procrustes, instead of two changes of frame per iteration.
+    segment_tree: a cKDTree of the segment for the final figures, when the caller keeps one
+    (several ICP runs on one segment). figures=False: fitness, rmse and costs are left NaN (two
+    tree searches of the whole segment saved); evaluate(cloud, segment, result.T_cam_object,
+    max_dist_final, visible_only, result.iterations) gives them, the same figures, when needed.
     """
     full, segment = segment, segment
     if max_points and len(segment) > max_points:
@@ -119,10 +166,11 @@ def icp(cloud: ModelCloud, segment: np.ndarray, T_init: np.ndarray, iterations: 
     F = np.eye(4) if T_cam_floor is None else geometry.invert_T(T_cam_floor)  # camera -> work frame
     seg = geometry.transform_points(F, segment)
     T = F @ np.asarray(T_init, float)  # mesh -> work frame
-    corners = _box_corners(cloud.points)
+    corners = cloud.corners
     eye = np.append(F[:3, 3], 1.0)  # the camera centre in the work frame
     it, cost = 0, np.inf
     sel, tree = False, None  # the visible selection the tree was built on
+    visibility = _Visibility(cloud) if visible_only else None
     for it in range(1, iterations + 1):
         radius = max_dist + (max_dist_final - max_dist) * min(1.0, (it - 1) / max(1, iterations // 2))
         # While the radius shrinks the pose is only roughed in: every coarse_stride-th point.
@@ -130,7 +178,7 @@ def icp(cloud: ModelCloud, segment: np.ndarray, T_init: np.ndarray, iterations: 
         # Correspondences in the mesh frame: the visible model points stay where they are and
         # only the segment subset (fewer points) is moved; distances do not change.
         T_inv = geometry.invert_T(T)
-        visible = _visible_mask(cloud, T_inv @ eye) if visible_only else None
+        visible = visibility.mask(T_inv @ eye) if visible_only else None
         # Near convergence the visible selection stops changing: the same points give the
         # same tree, so it is kept.
         if tree is None or not _same_selection(visible, sel):
@@ -154,7 +202,9 @@ def icp(cloud: ModelCloud, segment: np.ndarray, T_init: np.ndarray, iterations: 
             if abs(cost - last) < relative_tolerance * last:
                 break
     T = T if T_cam_floor is None else T_cam_floor @ T
-    return evaluate(cloud, full, T, max_dist_final, visible_only, it)
+    if not figures:
+        return IcpResult(T, np.nan, np.nan, np.nan, it, np.nan)
+    return evaluate(cloud, full, T, max_dist_final, visible_only, it, segment_tree)
 
 
 def _same_selection(a: np.ndarray | None, b: np.ndarray | None) -> bool:
@@ -168,7 +218,7 @@ def _box_corners(points: np.ndarray) -> np.ndarray:
 
 
 def evaluate(cloud: ModelCloud, segment: np.ndarray, T: np.ndarray, max_dist: float,
-             visible_only: bool = True, iterations: int = 0) -> IcpResult:
+             visible_only: bool = True, iterations: int = 0, segment_tree: cKDTree | None = None) -> IcpResult:
     """Fitness, RMSE and cost of a pose against a segment.
 
     cost = mean truncated distance segment -> model plus visible model -> segment: the second
@@ -178,7 +228,9 @@ def evaluate(cloud: ModelCloud, segment: np.ndarray, T: np.ndarray, max_dist: fl
     # Every distance is used truncated at max_dist: bounded queries (inf beyond) give the same
     # figures and skip the long searches for far points.
     d, _ = kdtree(model_pts).query(segment, distance_upper_bound=max_dist)
-    back, _ = kdtree(segment).query(model_pts, distance_upper_bound=max_dist)
+    # Distances only: any tree of the segment (a caller's) gives the same figures.
+    tree = kdtree(segment) if segment_tree is None else segment_tree
+    back, _ = tree.query(model_pts, distance_upper_bound=max_dist)
     inl = d < max_dist
     rmse = float(np.sqrt(np.mean(d[inl] ** 2))) if inl.any() else float("inf")
     seg = float(np.minimum(d, max_dist).mean())

@@ -159,14 +159,18 @@ class KeypointModel:
         img = image_rgb if c.color_order == "RGB" else image_rgb[..., ::-1]
         batch = np.empty((len(boxes), 3, c.input_height, c.input_width), np.float32)
         affines = np.empty((len(boxes), 2, 3))
+        mean, std = (np.asarray(v, np.float32)[:, None, None] for v in (c.mean, c.std))
         for i, box in enumerate(boxes):
             center, size = box_center_size(box, c)
             M = crop_affine(center, size, c.input_width, c.input_height)
             crop = cv2.warpAffine(img, M, (c.input_width, c.input_height), flags=cv2.INTER_LINEAR,
                                   borderMode=cv2.BORDER_CONSTANT)
-            x = (crop.astype(np.float32) / 255.0 - c.mean.astype(np.float32)) / c.std.astype(np.float32)
-            batch[i] = x.transpose(2, 0, 1)
             affines[i] = M
+            batch[i] = crop.transpose(2, 0, 1)  # channels first, then /255, -mean, /std in place
+        # The same float32 operations per element as on each crop, once over the whole batch.
+        batch /= np.float32(255.0)
+        batch -= mean
+        batch /= std
         return batch, affines
 
     def predict(self, image_rgb: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -177,7 +181,7 @@ class KeypointModel:
         if len(boxes) == 0:
             return np.zeros((0, k, 2)), np.zeros((0, k))
         batch, affines = self.crops(image_rgb, boxes)
-        heatmaps = self.session.run(None, {self.input_name: batch.astype(self.input_dtype)})[0]
+        heatmaps = self.session.run(None, {self.input_name: np.asarray(batch, self.input_dtype)})[0]
         uv, conf = dark_decode(np.asarray(heatmaps, np.float32))
         xy_crop = (uv + 0.5) * self.card.stride - 0.5
         out = np.empty_like(xy_crop)

@@ -32,32 +32,44 @@ def solve_pnp(uv: np.ndarray, conf: np.ndarray, points_3d: np.ndarray, K: np.nda
     points a hypothesis, so 6 keypoints with 2 wrong still hold outlier-free samples); the
     inlier set is then solved with SQPnP and refined with solvePnPRefineLM.
     """
-    use = np.flatnonzero((conf >= min_confidence) & np.all(np.isfinite(uv), axis=1))
-    if len(use) < 4:
-        return None
-    obj = np.ascontiguousarray(points_3d[use], np.float64)
-    img = np.ascontiguousarray(uv[use], np.float64)
-    d = np.asarray(dist, np.float64) if len(dist) else None
-    ok, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, K, d, iterationsCount=iterations,
-                                              reprojectionError=reproj_px, confidence=0.999,
-                                              flags=cv2.SOLVEPNP_AP3P)
-    if not ok or inl is None or len(inl) < 4:
-        return None
-    inl = inl.reshape(-1)
-    ok, rvec, tvec = cv2.solvePnP(obj[inl], img[inl], K, d, flags=cv2.SOLVEPNP_SQPNP)
-    if not ok:
-        return None
-    rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], K, d, rvec, tvec)
-    R, _ = cv2.Rodrigues(rvec)
-    T = geometry.make_T(R, tvec.reshape(3))
-    proj, _ = cv2.projectPoints(obj, rvec, tvec, K, d)
-    err = np.linalg.norm(proj.reshape(-1, 2) - img, axis=1)
-    inliers_sel = err < reproj_px
-    if inliers_sel.sum() < 4 or geometry.transform_points(T, obj)[:, 2].min() <= 0:
-        return None
-    inliers = np.zeros(len(uv), bool)
-    inliers[use[inliers_sel]] = True
-    return PnPResult(T, float(err[inliers_sel].mean()), inliers)
+    return _Keypoints(uv, conf, dist, min_confidence).solve(points_3d, K, reproj_px, iterations)
+
+
+class _Keypoints:
+    """The image side of solve_pnp, prepared once for every model and labelling it is tried
+    against: the keypoints used (confidence, finite) and OpenCV's arrays."""
+
+    def __init__(self, uv: np.ndarray, conf: np.ndarray, dist: np.ndarray, min_confidence: float):
+        self.count = len(uv)
+        self.use = np.flatnonzero((conf >= min_confidence) & np.all(np.isfinite(uv), axis=1))
+        self.img = np.ascontiguousarray(uv[self.use], np.float64)
+        self.dist = np.asarray(dist, np.float64) if len(dist) else None
+
+    def solve(self, points_3d: np.ndarray, K: np.ndarray, reproj_px: float, iterations: int) -> PnPResult | None:
+        use, img, d = self.use, self.img, self.dist
+        if len(use) < 4:
+            return None
+        obj = np.ascontiguousarray(points_3d[use], np.float64)
+        ok, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, K, d, iterationsCount=iterations,
+                                                  reprojectionError=reproj_px, confidence=0.999,
+                                                  flags=cv2.SOLVEPNP_AP3P)
+        if not ok or inl is None or len(inl) < 4:
+            return None
+        inl = inl.reshape(-1)
+        ok, rvec, tvec = cv2.solvePnP(obj[inl], img[inl], K, d, flags=cv2.SOLVEPNP_SQPNP)
+        if not ok:
+            return None
+        rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], K, d, rvec, tvec)
+        R, _ = cv2.Rodrigues(rvec)
+        T = geometry.make_T(R, tvec.reshape(3))
+        proj, _ = cv2.projectPoints(obj, rvec, tvec, K, d)
+        err = np.linalg.norm(proj.reshape(-1, 2) - img, axis=1)
+        inliers_sel = err < reproj_px
+        if inliers_sel.sum() < 4 or geometry.transform_points(T, obj)[:, 2].min() <= 0:
+            return None
+        inliers = np.zeros(self.count, bool)
+        inliers[use[inliers_sel]] = True
+        return PnPResult(T, float(err[inliers_sel].mean()), inliers)
 
 
 def labellings(model: ObjectModel) -> list[np.ndarray]:
@@ -68,13 +80,15 @@ def labellings(model: ObjectModel) -> list[np.ndarray]:
 
 
 def pnp_best_model(uv: np.ndarray, conf: np.ndarray, models: list[ObjectModel], K: np.ndarray,
-                   dist: np.ndarray, **kw) -> PnPResult | None:
-    """PnP against every model of the class and every symmetric labelling; the result with the
-    lowest mean reprojection error wins (ties: more inliers)."""
+                   dist: np.ndarray, min_confidence: float = 0.3, reproj_px: float = 8.0,
+                   iterations: int = 300) -> PnPResult | None:
+    """PnP (solve_pnp) against every model of the class and every symmetric labelling; the
+    result with the lowest mean reprojection error wins (ties: more inliers)."""
     best = None
+    image = _Keypoints(uv, conf, dist, min_confidence)  # the same for every model
     for model in models:
         for i, pts in enumerate(labellings(model)):
-            r = solve_pnp(uv, conf, pts, K, dist, **kw)
+            r = image.solve(pts, K, reproj_px, iterations)
             if r is None:
                 continue
             r.model, r.labelling = model, i

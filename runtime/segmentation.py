@@ -115,10 +115,15 @@ def _preprocess(image_rgb: np.ndarray, card: dict) -> np.ndarray:
     img = cv2.resize(img, (card["input_width"], card["input_height"]), interpolation=cv2.INTER_AREA)
     mean = np.asarray(card.get("mean", [0.0, 0.0, 0.0]), np.float32)[:, None, None]
     std = np.asarray(card.get("std", [1.0, 1.0, 1.0]), np.float32)[:, None, None]
-    # Channels first while still uint8 (a quarter of the bytes to move), then the same float32
-    # operations per element.
-    chw = np.ascontiguousarray(img.transpose(2, 0, 1)).astype(np.float32)
-    return ((chw / 255.0 - mean) / std)[None]
+    # Channels first into the float32 batch, then the same float32 operations per element, in
+    # place (no temporaries of the whole image).
+    batch = np.empty((1, 3) + img.shape[:2], np.float32)
+    chw = batch[0]
+    chw[...] = img.transpose(2, 0, 1)
+    chw /= np.float32(255.0)
+    chw -= mean
+    chw /= std
+    return batch
 
 
 def _argmax0(prob: np.ndarray) -> np.ndarray:
@@ -135,8 +140,11 @@ def _argmax0(prob: np.ndarray) -> np.ndarray:
 
 
 def _softmax(logits: np.ndarray, axis: int = 0) -> np.ndarray:
-    e = np.exp(logits - logits.max(axis=axis, keepdims=True))
-    return e / e.sum(axis=axis, keepdims=True)
+    """float32 softmax along `axis`; exp and the division in place on one array."""
+    e = np.subtract(logits, logits.max(axis=axis, keepdims=True), dtype=np.float32)
+    np.exp(e, out=e)
+    e /= e.sum(axis=axis, keepdims=True)
+    return e
 
 
 class OnnxSegmenter:
@@ -164,8 +172,11 @@ class OnnxSegmenter:
         resized bilinearly, as in training.segmentation)."""
         h, w = image_rgb.shape[:2]
         logits = self.session.run(None, {self.input_name: _preprocess(image_rgb, self.card)})[0][0]
-        prob = _softmax(logits.astype(np.float32))
-        return np.stack([cv2.resize(p, (w, h), interpolation=cv2.INTER_LINEAR) for p in prob])
+        prob = _softmax(logits)
+        out = np.empty((len(prob), h, w), np.float32)
+        for p, o in zip(prob, out):  # each channel resized straight into the output (no stack copy)
+            cv2.resize(p, (w, h), dst=o, interpolation=cv2.INTER_LINEAR)
+        return out
 
     def labels(self, image_rgb: np.ndarray) -> np.ndarray:
         """(H, W) uint8 class index per pixel."""
@@ -183,11 +194,19 @@ class OnnxSegmenter:
                 continue
             for mask in split_instances(lab == ci, frame, self.cluster_radius, self.min_pixels, self.stride):
                 # Score: the mean class probability over the instance (ranks detections for box AP).
-                out.append(Detection2D(name, mask_box(mask), mask, float(prob[ci][mask].mean())))
+                box = mask_box(mask)
+                out.append(Detection2D(name, box, mask, _mean_in_box(prob[ci], mask, box)))
         if self.grow and frame.floor_world is not None:
             pixels = {c: lab == i for i, c in enumerate(self.classes) if c in CLASSES}
             out = grow_detections(out, free, frame, self.cluster_radius, self.stride, class_pixels=pixels)
         return out
+
+
+def _mean_in_box(values: np.ndarray, mask: np.ndarray, box: np.ndarray) -> float:
+    """values[mask].mean() of a mask with COCO box `box`: the same elements in the same order,
+    selected inside the box instead of over the whole image."""
+    x, y, w, h = (int(b) for b in box)
+    return float(values[y:y + h, x:x + w][mask[y:y + h, x:x + w]].mean())
 
 
 class OnnxDetector:
@@ -338,18 +357,26 @@ def _candidates(frame: Frame, free: np.ndarray, seed: np.ndarray, region: tuple[
     K[1, 2] -= y0
     table = frame.pointcloud_table[y0:y1, x0:x1] if frame.pointcloud_table is not None else None
     depth, mask = frame.depth_m[y0:y1, x0:x1], seed[y0:y1, x0:x1]
-    vv, uu = np.nonzero((free[y0:y1, x0:x1] | mask) & (depth > 0) & np.isfinite(depth))
-    pts = pointcloud.pixel_points(depth, vv, uu, K, table)
+    sel = (free[y0:y1, x0:x1] | mask) & (depth > 0) & np.isfinite(depth)
+    vv, uu = np.nonzero(sel)
+    # Depth and seed flags by the same boolean selection (nonzero's order), not gathered by index.
+    pts = pointcloud.ray_points(vv, uu, depth[sel], K, None if table is None else table[vv, uu])
     plane = pointcloud.transform_plane(frame.T_cam_world, np.asarray(frame.floor_world, float))
-    in_mask = mask[vv, uu]
+    in_mask = mask[sel]
     keep = in_mask | (pointcloud.plane_distance(plane, pts) > floor_margin)
     vv, uu, pts, in_mask = vv[keep], uu[keep], pts[keep], in_mask[keep]
     # Floor coordinates (2D) of points: drop the component along the plane normal.
     n = plane[:3] / np.linalg.norm(plane[:3])
-    e1 = np.cross(n, [1.0, 0, 0] if abs(n[0]) < 0.9 else [0, 1.0, 0])
+    e1 = _cross(n, [1.0, 0, 0] if abs(n[0]) < 0.9 else [0, 1.0, 0])
     e1 /= np.linalg.norm(e1)
-    e2 = np.cross(n, e1)
+    e2 = _cross(n, e1)
     return vv, uu, pts, in_mask, np.stack([pts @ e1, pts @ e2], 1)
+
+
+def _cross(a, b) -> np.ndarray:
+    """np.cross of two 3-vectors (the same products and differences), without its general
+    broadcasting machinery (tens of microseconds a call)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]], float)
 
 
 def _joining(labels: np.ndarray, count: int, in_mask: np.ndarray, xy: np.ndarray, mask_pixels: int,
@@ -357,13 +384,18 @@ def _joining(labels: np.ndarray, count: int, in_mask: np.ndarray, xy: np.ndarray
     """(N,) bool: candidates whose part joins the instance (in_mask: its own pixels): the part
     overlaps at least min_overlap of the instance's mask_pixels, or most of its points outside
     the instance stand inside the instance's footprint on the floor."""
-    inside = _footprint_test(xy[in_mask], footprint_margin)
     overlap = np.bincount(labels[in_mask] + 1, minlength=count + 1)[1:]
     joins = overlap >= min_overlap * mask_pixels
+    # The footprint test only for the points outside the instance whose part does not join
+    # already (and has one): the others' results would not change `joins`.
+    outer = np.flatnonzero(~in_mask)
+    outer = outer[labels[outer] >= 0]
+    outer = outer[~joins[labels[outer]]]
+    inside = _footprint_test(xy[in_mask], footprint_margin) if len(outer) else None
     if inside is not None:
-        outer = labels[~in_mask]
-        total = np.bincount(outer + 1, minlength=count + 1)[1:]
-        within = np.bincount(outer + 1, inside(xy[~in_mask]), minlength=count + 1)[1:]
+        part = labels[outer]
+        total = np.bincount(part, minlength=count)
+        within = np.bincount(part, inside(xy[outer]), minlength=count)
         joins |= (total > 0) & (within / np.maximum(total, 1) > 0.6)
     sel = labels >= 0
     sel[sel] = joins[labels[sel]]
@@ -380,13 +412,17 @@ def _footprint_test(own: np.ndarray, margin: float):
 
     if len(own) < 10:
         return None
-    d = own - own.mean(0)
-    grown_xy = own + margin * d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
+    # Column by column (the same arithmetic as on the (N, 2) array, where numpy would loop
+    # over two-element rows): own + margin * d / max(|d|, 1e-9), d = own - centroid.
+    centre = own.mean(0)
+    dx, dy = own[:, 0] - centre[0], own[:, 1] - centre[1]
+    length = np.maximum(np.sqrt(dx ** 2 + dy ** 2), 1e-9)
+    gx, gy = own[:, 0] + margin * dx / length, own[:, 1] + margin * dy / length
     try:
-        eq = ConvexHull(grown_xy).equations  # rows (nx, ny, c): n . p + c <= 0 inside
+        eq = ConvexHull(np.column_stack([gx, gy])).equations  # rows (nx, ny, c): n . p + c <= 0 inside
     except QhullError:  # all points on a line
         return None
-    lo, hi = grown_xy.min(0), grown_xy.max(0)
+    lo, hi = (gx.min(), gy.min()), (gx.max(), gy.max())
 
     def inside(xy: np.ndarray) -> np.ndarray:
         # The hull's box first (most points are far), one coordinate column at a time.
@@ -425,22 +461,33 @@ def grow_detections(dets: list[Detection2D], free: np.ndarray, frame: Frame, rad
     own = {c: free | class_pixels[c] if class_pixels and c in class_pixels else free for c in {d.cls for d in seeds}}
     grown = [Detection2D(d.cls, d.box, grow_instance(d.mask, own[d.cls], frame, radius, stride, floor_margin),
                          d.score, d.object_name, d.keypoints_2d) for d in seeds]
-    sizes = {id(d): int(d.mask.sum()) for d in grown}  # counted once: the sort and the merge test
+    sizes = {id(d): np.count_nonzero(d.mask) for d in grown}  # counted once: the sort and the merge test
     grown.sort(key=lambda d: -sizes[id(d)])
+    boxes = {id(d): mask_box(d.mask) for d in grown}  # kept up to date as masks merge
     kept: list[Detection2D] = []
     for d in grown:
-        n = sizes[id(d)]
-        box = mask_box(d.mask)
-        host = next((k for k in kept if k.cls == d.cls and ((k.mask & d.mask).sum() > merge_overlap * n
-                                                            or _box_inside(box, mask_box(k.mask)) > 0.8)), None)
+        n, box = sizes[id(d)], boxes[id(d)]
+        host = next((k for k in kept if k.cls == d.cls and (_overlap(k.mask, boxes[id(k)], d.mask, box) > merge_overlap * n
+                                                            or _box_inside(box, boxes[id(k)]) > 0.8)), None)
         if host is None:
             kept.append(d)
         else:
             host.mask = host.mask | d.mask
             host.score = max(host.score, d.score)
+            boxes[id(host)] = mask_box(host.mask)
     for d in kept:
-        d.box = mask_box(d.mask)
+        d.box = boxes[id(d)]
     return kept
+
+
+def _overlap(a: np.ndarray, box_a: np.ndarray, b: np.ndarray, box_b: np.ndarray) -> int:
+    """Pixels in both masks (COCO boxes given), counted in the boxes' intersection only."""
+    x0, y0 = int(max(box_a[0], box_b[0])), int(max(box_a[1], box_b[1]))
+    x1 = int(min(box_a[0] + box_a[2], box_b[0] + box_b[2]))
+    y1 = int(min(box_a[1] + box_a[3], box_b[1] + box_b[3]))
+    if x1 <= x0 or y1 <= y0:
+        return 0
+    return np.count_nonzero(a[y0:y1, x0:x1] & b[y0:y1, x0:x1])
 
 
 def split_instances(mask: np.ndarray, frame: Frame, radius: float, min_pixels: int, stride: int = 2) -> list[np.ndarray]:
@@ -448,8 +495,7 @@ def split_instances(mask: np.ndarray, frame: Frame, radius: float, min_pixels: i
 
     Clustering runs on every `stride`-th pixel; the remaining pixels join their nearest
     clustered point's instance."""
-    v, u = pointcloud.masked_pixels(mask, frame.depth_m)
-    pts = pointcloud.pixel_points(frame.depth_m, v, u, frame.K, frame.pointcloud_table)
+    v, u, pts = pointcloud.masked_points(mask, frame.depth_m, frame.K, frame.pointcloud_table)
     labels, count = _instance_labels(v, u, pts, float(frame.K[0, 0]), radius,
                                      max(1, min_pixels // (stride * stride)), stride)
     sizes = np.bincount(labels + 1, minlength=count + 1)[1:]
@@ -478,25 +524,50 @@ def _instance_labels(v: np.ndarray, u: np.ndarray, pts: np.ndarray, fx: float, r
     # Far away, neighbouring sampled pixels are farther apart than `radius` (stride * z / f):
     # grow the radius to 1.5 sample spacings at the far end of the points, or one object would
     # fall apart into rows of pixels.
-    spacing = stride * float(np.percentile(grid[:, 2], 90)) / fx
-    radius = max(radius, 1.5 * spacing)
-    clusters = pointcloud.euclidean_clusters(grid, radius, min_points)
-    if not clusters:
+    radius = _grid_radius(grid[:, 2], fx, radius, stride)
+    tree = pointcloud.kdtree(grid)
+    count, grid_labels = pointcloud.cluster_ranks(grid, radius, min_points, tree)
+    if count == 0:
         return labels, 0
-    grid_labels = np.full(len(grid), -1)
-    grid_labels[np.concatenate(clusters)] = np.repeat(np.arange(len(clusters)), [len(c) for c in clusters])
     labels[on_grid] = grid_labels
     kept = grid_labels >= 0
     off = np.flatnonzero(~on_grid)
     # Most off-grid pixels settle without a search (_adjacent_labels); the rest query a tree.
     off = off[~_adjacent_labels(v, u, pts, on_grid, labels, off, stride, radius)]
     if len(off):
-        # The default (balanced) tree, not pointcloud.kdtree: on a pixel grid an off-grid pixel
-        # is often exactly as far from two grid points, and the tree's layout decides the tie.
-        d, nn = cKDTree(grid[kept]).query(pts[off], distance_upper_bound=radius)
-        ok = np.isfinite(d)
-        labels[off[ok]] = grid_labels[kept][nn[ok]]
-    return labels, len(clusters)
+        labels[off] = _nearest_labels(grid[kept], grid_labels[kept], pts[off], radius,
+                                      tree if kept.all() else None)
+    return labels, count
+
+
+def _nearest_labels(grid: np.ndarray, grid_labels: np.ndarray, query: np.ndarray, radius: float,
+                    tree: cKDTree | None = None) -> np.ndarray:
+    """(M,) label of the nearest grid point (N, 3) within the radius of each query point, -1 for
+    none; tree: a pointcloud.kdtree of the grid if one was built.
+
+    The labels are those of the default (balanced) tree's nearest point: on a pixel grid a
+    pixel can be exactly as far from two grid points, and that tree's layout decided the tie.
+    Where the nearest point is unique any tree finds it, so the (cheaper, or already built)
+    unbalanced tree answers with its two nearest and only exact ties ask the balanced one."""
+    d, nn = (pointcloud.kdtree(grid) if tree is None else tree).query(query, k=2, distance_upper_bound=radius)
+    out = np.full(len(query), -1)
+    ok = np.isfinite(d[:, 0])
+    out[ok] = grid_labels[nn[ok, 0]]
+    tie = np.flatnonzero(ok & (d[:, 0] == d[:, 1]))
+    if len(tie):
+        _, nn = cKDTree(grid).query(query[tie], distance_upper_bound=radius)
+        out[tie] = grid_labels[nn]
+    return out
+
+
+def _grid_radius(z: np.ndarray, fx: float, radius: float, stride: int) -> float:
+    """The clustering radius for grid points at depths z (N,): `radius`, grown to 1.5 sample
+    spacings at the 90th percentile depth. The percentile (a partial sort) is only needed
+    when even the farthest point would grow it (rounding is monotonic: a smaller depth gives
+    a spacing no larger)."""
+    if 1.5 * (stride * float(z.max()) / fx) <= radius:
+        return radius
+    return max(radius, 1.5 * (stride * float(np.percentile(z, 90)) / fx))
 
 
 def _adjacent_labels(v: np.ndarray, u: np.ndarray, pts: np.ndarray, on_grid: np.ndarray, labels: np.ndarray,
@@ -513,18 +584,22 @@ def _adjacent_labels(v: np.ndarray, u: np.ndarray, pts: np.ndarray, on_grid: np.
     pixel; those at depth edges are left to the tree query."""
     # Pixel -> index of its labelled grid point; the origin one stride before the first pixel
     # so that every pixel's grid rows and columns fall inside.
+    # A flat index image (one gather per look-up instead of a row and a column).
     v0, u0 = v.min() - stride, u.min() - stride
-    index = np.full((v.max() - v0 + stride + 1, u.max() - u0 + stride + 1), -1, np.intp)
+    width = u.max() - u0 + stride + 1
+    index = np.full((v.max() - v0 + stride + 1) * width, -1, np.intp)
     grid = np.flatnonzero(on_grid & (labels >= 0))
-    index[v[grid] - v0, u[grid] - u0] = grid
-    r0, c0 = v[off] - v[off] % stride - v0, u[off] - u[off] % stride - u0
+    index[(v[grid] - v0) * width + (u[grid] - u0)] = grid
+    vo, uo = v[off], u[off]
+    cell = (vo - vo % stride - v0) * width + (uo - uo % stride - u0)
     xyz = np.ascontiguousarray(pts.T)  # one contiguous array per coordinate: cheap gathers
     limit = (0.49 * radius) ** 2
     done = np.zeros(len(off), bool)
     todo = np.arange(len(off))
-    for dr, dc in ((0, 0), (0, stride), (stride, 0), (stride, stride)):
-        g = index[r0[todo] + dr, c0[todo] + dc]
-        todo, g = todo[g >= 0], g[g >= 0]
+    for step in (0, stride, stride * width, stride * width + stride):  # (0, 0), (0, s), (s, 0), (s, s)
+        g = index[cell[todo] + step]
+        has = g >= 0
+        todo, g = todo[has], g[has]
         p = off[todo]
         d2 = (xyz[0, g] - xyz[0, p]) ** 2 + (xyz[1, g] - xyz[1, p]) ** 2 + (xyz[2, g] - xyz[2, p]) ** 2
         ok = d2 < limit
