@@ -237,6 +237,8 @@ class RealSenseSource:
     timeout_s: how long to wait for a frame before a live camera counts as failed.
     """
 
+    END_GRACE_S = 2.0  # a recording ends after this long without frames once its reader stopped
+
     def __init__(self, calibration: str | Path, recording: str | Path | None = None,
                  width: int = 640, height: int = 480, fps: int = 30, max_frames: int | None = None,
                  timeout_s: float = 5.0):
@@ -290,21 +292,23 @@ class RealSenseSource:
         The pipeline hands out a frameset whenever either stream has a new frame, repeating
         the other stream's last one; a sensor frame is a (depth, colour) pair of new frames."""
         rs = self.rs
-        last, waited = (None, None), 0.0
+        last, waited, silent_after_end = (None, None), 0.0, 0.0
         while True:
             ok, frames = pipeline.try_wait_for_frames(250)
             if not ok:
                 if playback is not None and playback.current_status() == rs.playback_status.stopped:
-                    # The recording's end: frames read just before the stop may still be on their
-                    # way through the pipeline's syncer, which on a busy machine takes a while.
-                    ok, frames = pipeline.try_wait_for_frames(500)
-                    if not ok:
+                    # The reader has reached the recording's end, but frames it read just before
+                    # may still be on their way through the sensors' dispatchers and the syncer;
+                    # on a busy machine that took more than 0.75 s (a test read 1 of 5 frames).
+                    silent_after_end += 0.25
+                    if silent_after_end >= self.END_GRACE_S:
                         return
                 else:
                     waited += 0.25
                     if waited >= self.timeout_s:
                         raise RealSenseError(self._where, "frames", f"no frame for {self.timeout_s:g} s")
-                    continue
+                continue
+            silent_after_end = 0.0
             waited = 0.0
             d, c = frames.get_depth_frame(), frames.get_color_frame()
             if not d or not c:
