@@ -80,6 +80,7 @@ evaluation:
   batch_size: 16
   threads: 0                      # onnxruntime threads while evaluating (0: library default)
   compare_crops: 32               # validation crops for the PyTorch vs onnxruntime check
+  flip_test: true                 # also measure OKS AP with the flip test (cards: metrics.flip_test; gated too)
 latency:
   threads: 1
   batch_sizes: [1, 6]

@@ -19,6 +19,7 @@ edge:
   floor_stride: 4             # px, depth subsampling for the floor fit
   floor_refresh_frames: 30    # re-estimate the floor every N frames (static cameras)
   upright: true               # make PnP poses upright on the floor
+  keypoint_flip_test: false   # also run the mirrored crops and average the heatmaps (2x keypoint time)
   pnp_min_confidence: 0.3     # keypoints below this heatmap maximum are not used
   pnp_reproj_px: 8.0          # RANSAC inlier threshold, px
   pnp_iterations: 300

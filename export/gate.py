@@ -19,6 +19,7 @@ class GateResult:
     drop_points: float  # (fp32 AP - int8 AP) x 100; negative when INT8 scored higher
     max_drop_points: float
     reason: str
+    flip_test: dict | None = None  # the same gate on the flip-test APs, where measured
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -45,3 +46,15 @@ def int8_gate(fp32_ap: float, int8_ap: float, max_drop_points: float = MAX_AP_DR
     """Pass when INT8 OKS AP is at most `max_drop_points` points below FP32 (APs in [0, 1])."""
     drop, passed, reason = accuracy_drop(fp32_ap, int8_ap, max_drop_points, "OKS AP", ("fp32_ap", "int8_ap"))
     return GateResult(passed, float(fp32_ap), float(int8_ap), drop, float(max_drop_points), reason)
+
+
+def gate_both(plain: GateResult, flip_test: GateResult) -> GateResult:
+    """One gate from the plain evaluation's and the flip test's: INT8 passes only when both
+    drops are within the limit (the runtime can run either way)."""
+    passed = plain.passed and flip_test.passed
+    strip = "; INT8 not published"
+    reason = f"{plain.reason.replace(strip, '')}; with the flip test: {flip_test.reason.replace(strip, '')}"
+    if not passed:
+        reason += strip
+    return GateResult(passed, plain.fp32_ap, plain.int8_ap, plain.drop_points, plain.max_drop_points, reason,
+                      flip_test.to_dict())

@@ -33,7 +33,7 @@ from tqdm import tqdm
 
 from export.card import check_card, model_card, sha256_file, training_data
 from export.engines import build_engines_script
-from export.gate import int8_gate
+from export.gate import gate_both, int8_gate
 from export.latency import machine_description, measure_latency
 from export.onnx_export import OPSET, compare, export_onnx
 from export.quantize import dataset_crops, inspect_qdq, quantize_int8, to_fp16
@@ -42,7 +42,10 @@ from runtime.fileio import atomic_write_text
 
 EXPORTER_VERSION = "1.0"
 SEG_TASK = "semantic_segmentation"  # the `task` of the segmentation model's cards (export.segmentation)
-EVALUATED_WITH = "training.evaluate: top-down on ground-truth boxes, no flip test, pycocotools OKS AP"
+EVALUATED_WITH = ("training.evaluate: top-down on ground-truth boxes, no flip test, pycocotools OKS AP; "
+                  "flip_test: the same with the mirrored crop's heatmaps averaged in (training.evaluate "
+                  "--flip-test; the runtime's edge.keypoint_flip_test)")
+FLIP_KEYS = ("AP", "AP50", "AP75", "AR", "mean_px_error")
 
 
 class ZooError(RuntimeError):
@@ -138,10 +141,12 @@ def up_to_date(out: Path, cls: str, ckpt_sha: str, digest: str, stem=model_stem)
 
 # ---------------------------------------------------------------- evaluation
 def evaluate_model(model_path: str | Path, ann: str | Path, images: str | Path, batch_size: int = 16,
-                   threads: int = 0) -> dict:
+                   threads: int = 0, flip_test: bool = False) -> dict:
     """OKS AP and pixel metrics of a model file (.pt, or .onnx with its card beside) on a COCO
     keypoints file, exactly as `python -m training.evaluate` computes them (same predictor,
-    same dataset crops, same pycocotools evaluation), without writing result files."""
+    same dataset crops, same pycocotools evaluation), without writing result files.
+
+    flip_test: also evaluate with the flip test, into metrics["flip_test"] (FLIP_KEYS)."""
     from training.data import TopDownDataset
     from training.evaluate import evaluate, load_predictor
 
@@ -150,6 +155,9 @@ def evaluate_model(model_path: str | Path, ann: str | Path, images: str | Path, 
     dataset = TopDownDataset(ann, images, card["class"], predictor.crop, predictor.codec, augment=None,
                              min_keypoints=0, mean=card["mean"], std=card["std"])
     metrics, _, _ = evaluate(predictor, dataset, flip_test=False, batch_size=batch_size, workers=0, progress=False)
+    if flip_test:
+        flipped, _, _ = evaluate(predictor, dataset, flip_test=True, batch_size=batch_size, workers=0, progress=False)
+        metrics["flip_test"] = {k: flipped[k] for k in FLIP_KEYS}
     return metrics
 
 
@@ -157,7 +165,9 @@ def card_metrics(metrics: dict, paths: dict, check: dict) -> dict:
     return {"oks_ap": metrics["AP"], "ap50": metrics["AP50"], "ap75": metrics["AP75"], "ar": metrics["AR"],
             "pck@0.05": metrics["PCK@0.05"], "mean_px_error": metrics["mean_px_error"],
             "annotations": metrics["annotations"], "split": shown(paths["val_ann"]), "images": shown(paths["val_images"]),
-            "evaluated_with": EVALUATED_WITH, "vs_pytorch": check}
+            "evaluated_with": EVALUATED_WITH, "vs_pytorch": check,
+            **({"flip_test": {"oks_ap": f["AP"], "ap50": f["AP50"], "ap75": f["AP75"], "ar": f["AR"],
+                              "mean_px_error": f["mean_px_error"]}} if (f := metrics.get("flip_test")) else {})}
 
 
 # ---------------------------------------------------------------- one class
@@ -238,7 +248,7 @@ class ClassExport:
         atomic_write_text(path.with_suffix(".json"), json.dumps(self.card(precision, path, **card_kw), indent=1))
         ev = self.cfg["evaluation"]
         return evaluate_model(path, self.paths["val_ann"], self.paths["val_images"], int(ev["batch_size"]),
-                              int(ev["threads"]))
+                              int(ev["threads"]), bool(ev.get("flip_test", True)))
 
     def run(self, progress: bool = True) -> dict:
         cfg, cls = self.cfg, self.cls
@@ -296,6 +306,10 @@ class ClassExport:
             quant = {**cand, "from": origin, "calibration_crops": int(len(calib)), "calibration_split": shown(self.paths["calib_ann"])}
             m = self.evaluate("int8", path, quantization=quant)
             gate = int8_gate(metrics["fp32"]["AP"], m["AP"], float(cfg["int8"]["max_ap_drop_points"]))
+            if "flip_test" in m:
+                # The runtime may run with the flip test, so INT8 must keep within the limit there too.
+                gate = gate_both(gate, int8_gate(metrics["fp32"]["flip_test"]["AP"], m["flip_test"]["AP"],
+                                                 float(cfg["int8"]["max_ap_drop_points"])))
             ok_zp = qdq["zero_points"]["nonzero"] == 0
             tried.append({"file": path, "candidate": quant, "metrics": m, "gate": gate, "qdq": qdq,
                           "check": compare(source_model, path, val_crops),
@@ -304,7 +318,9 @@ class ClassExport:
             step(f"evaluated int8 {cand['calibrate']}/{cand['deconv']}: AP {m['AP']:.4f}")
         eligible = [t for t in tried if t["eligible"]]
         best = max(eligible, key=lambda t: t["metrics"]["AP"]) if eligible else None
-        summary = [{**t["candidate"], "oks_ap": t["metrics"]["AP"], "gate": t["gate"].to_dict(),
+        summary = [{**t["candidate"], "oks_ap": t["metrics"]["AP"],
+                    **({"oks_ap_flip_test": t["metrics"]["flip_test"]["AP"]} if "flip_test" in t["metrics"] else {}),
+                    "gate": t["gate"].to_dict(),
                     "conv_transpose_weights": t["qdq"]["weights"].get("ConvTranspose", {})} for t in tried]
         if best is None:
             worst = max(tried, key=lambda t: t["metrics"]["AP"]) if tried else None
@@ -346,7 +362,8 @@ class ClassExport:
         bar.close()
         for p in published:
             lat = latency[p]["batch_1"]["median_ms"]
-            print(f"{cls} {p}: OKS AP {metrics[p]['AP']:.4f}, max |diff| vs PyTorch {checks[p]['max_abs_diff']:.3g}, "
+            flip = f" (flip test {metrics[p]['flip_test']['AP']:.4f})" if "flip_test" in metrics[p] else ""
+            print(f"{cls} {p}: OKS AP {metrics[p]['AP']:.4f}{flip}, max |diff| vs PyTorch {checks[p]['max_abs_diff']:.3g}, "
                   f"{lat:.1f} ms / crop on {machine['cpu']}")
         return {"published": published, "metrics": metrics, "int8": int8_status}
 
@@ -398,13 +415,13 @@ def readme(cards: list[dict]) -> str:
     seg = [c for c in cards if c.get("task") == SEG_TASK]
     keypoints = [c for c in cards if c.get("task") != SEG_TASK]
     if keypoints or not seg:
-        lines += ["| model | class | precision | input (WxH) | OKS AP (val) | AP50 | CPU latency 1 crop | 6 crops "
-                  "| machine |", "|---|---|---|---|---|---|---|---|---|"]
+        lines += ["| model | class | precision | input (WxH) | OKS AP (val) | AP50 | OKS AP, flip test "
+                  "| CPU latency 1 crop | 6 crops | machine |", "|---|---|---|---|---|---|---|---|---|---|"]
     for c in keypoints:
         lat, m = c.get("latency") or {}, c.get("metrics") or {}
         lines.append(f"| {c['model_file']} | {c['class']} | {c['precision']} | {c['input_width']}x{c['input_height']} "
-                     f"| {_fmt(m.get('oks_ap'))} | {_fmt(m.get('ap50'))} | {_ms(lat, 'batch_1')} | {_ms(lat, 'batch_6')} "
-                     f"| {_machine(c)} |")
+                     f"| {_fmt(m.get('oks_ap'))} | {_fmt(m.get('ap50'))} | {_fmt((m.get('flip_test') or {}).get('oks_ap'))} "
+                     f"| {_ms(lat, 'batch_1')} | {_ms(lat, 'batch_6')} | {_machine(c)} |")
     if seg:
         lines += ([""] if keypoints else []) + [
                   "Segmentation (whole image; `classes` in the card, index = output channel; mIoU over the "

@@ -58,6 +58,7 @@ class EdgeConfig:
     floor_stride: int = 4
     floor_refresh_frames: int = 30  # re-estimate the floor every N frames (cameras are static)
     upright: bool = True
+    keypoint_flip_test: bool = False  # also run mirrored crops and average (2x network time)
     pnp_min_confidence: float = 0.3
     pnp_reproj_px: float = 8.0
     pnp_iterations: int = 300
@@ -304,7 +305,8 @@ class EdgeNode:
         for cls, model in self.keypoint_models.items():
             group = [k for k in cands if k.det.cls == cls]
             if group:
-                uv, conf = model.predict(frame.color, np.stack([k.det.box for k in group]))
+                uv, conf = model.predict(frame.color, np.stack([k.det.box for k in group]),
+                                         flip_test=c.keypoint_flip_test)
                 for k, u, cf in zip(group, uv, conf):
                     k.mode, k.keypoints, k.confidences = "keypoints", u, cf
         for k in cands:

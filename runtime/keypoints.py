@@ -11,6 +11,8 @@ Card fields read here (shared/spec/interfaces.md, section 2):
 Crops and decoding follow the project's codec (training/codec.py), re-written here in numpy so
 the runtime needs no torch: a box [x, y, w, h] has its centre at (x + w/2 - 0.5, y + h/2 - 0.5);
 heatmap cell u maps to input pixel (u + 0.5) * stride - 0.5; sub-pixel refinement is DARK.
+With that convention a horizontally mirrored crop's heatmaps, mirrored back and with left and
+right keypoints swapped, line up exactly with the original's: the flip test averages the two.
 """
 from __future__ import annotations
 
@@ -20,6 +22,8 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+
+from runtime.schema import class_schema
 
 PROVIDER_ORDER = ("TensorrtExecutionProvider", "CUDAExecutionProvider", "CPUExecutionProvider")
 
@@ -42,6 +46,7 @@ class KeypointCard:
     aspect_ratio: float
     stride: int
     precision: str
+    blur_kernel: int = 0  # DARK's Gaussian modulation before the Taylor step (0: none)
 
 
 def load_card(path: str | Path) -> KeypointCard:
@@ -74,7 +79,14 @@ def load_card(path: str | Path) -> KeypointCard:
     names = need("keypoint_names", list)
     return KeypointCard(need("class", str), names, w, h, order, mean, std,
                         float(crop.get("padding", 1.25)), float(crop.get("aspect_ratio", w / h)),
-                        int(output.get("stride", 4)), str(c.get("precision", "fp32")))
+                        int(output.get("stride", 4)), str(c.get("precision", "fp32")),
+                        _blur_kernel(path, output.get("blur_kernel", 0)))
+
+
+def _blur_kernel(path: Path, v) -> int:
+    if isinstance(v, bool) or not isinstance(v, int) or v < 0 or (v and v % 2 == 0):
+        raise ModelCardError(path, "output.blur_kernel", f"{v!r} is not 0 or an odd kernel size")
+    return v
 
 
 def box_center_size(box: np.ndarray, card: KeypointCard) -> tuple[np.ndarray, np.ndarray]:
@@ -96,18 +108,20 @@ def crop_affine(center: np.ndarray, size: np.ndarray, out_w: int, out_h: int) ->
     return np.array([[s, 0, out_center[0] - s * center[0]], [0, s, out_center[1] - s * center[1]]])
 
 
-def dark_decode(heatmaps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def dark_decode(heatmaps: np.ndarray, blur_kernel: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """(N, K, h, w) heatmaps -> (N, K, 2) heatmap coordinates and (N, K) maxima.
 
     Argmax, then DARK's Newton step on the log-heatmap (kept only where the Hessian is
-    negative definite, clipped to one cell)."""
+    negative definite, clipped to one cell); with `blur_kernel`, the step is taken on the
+    heatmap blurred and rescaled to its maximum first (DARK's modulation), as the card says."""
     hm = np.asarray(heatmaps, np.float32)
     n, k, h, w = hm.shape
     flat = hm.reshape(n, k, -1)
     idx = flat.argmax(-1)
     conf = np.take_along_axis(flat, idx[..., None], -1)[..., 0]
     py, px = idx // w, idx % w
-    logh = np.pad(np.log(np.maximum(hm, 1e-10)).reshape(n * k, h, w), ((0, 0), (1, 1), (1, 1)), mode="edge")
+    taylor = _modulate(hm, blur_kernel) if blur_kernel else hm
+    logh = np.pad(np.log(np.maximum(taylor, 1e-10)).reshape(n * k, h, w), ((0, 0), (1, 1), (1, 1)), mode="edge")
     b, y, x = np.arange(n * k), py.reshape(-1) + 1, px.reshape(-1) + 1
 
     def at(dy, dx):
@@ -123,6 +137,21 @@ def dark_decode(heatmaps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     oy = np.where(ok, -(dxx * dy - dxy * dx) / safe, 0.0)
     off = np.clip(np.stack([ox, oy], -1), -1.0, 1.0).reshape(n, k, 2)
     return np.stack([px, py], -1) + off, conf
+
+
+def _modulate(hm: np.ndarray, kernel: int) -> np.ndarray:
+    """Each map Gaussian-blurred (zero border) and rescaled to its own maximum: training/codec.py's
+    modulation, with all N x K maps in one cv2 call as channels (cv2 takes up to 512)."""
+    n, k, h, w = hm.shape
+    maps = hm.reshape(n * k, h, w)
+    out = np.empty_like(maps)
+    for start in range(0, n * k, 512):
+        part = maps[start:start + 512]
+        blurred = cv2.GaussianBlur(np.ascontiguousarray(part.transpose(1, 2, 0)), (kernel, kernel), 0,
+                                   borderType=cv2.BORDER_CONSTANT).reshape(h, w, -1).transpose(2, 0, 1)
+        scale = part.reshape(len(part), -1).max(1) / np.maximum(blurred.reshape(len(part), -1).max(1), 1e-10)
+        out[start:start + 512] = blurred * scale[:, None, None]
+    return np.maximum(out, 1e-10).reshape(n, k, h, w)
 
 
 def pick_providers(available: list[str]) -> list[str]:
@@ -153,6 +182,11 @@ class KeypointModel:
     def cls(self) -> str:
         return self.card.cls
 
+    @property
+    def flip_permutation(self) -> np.ndarray:
+        """Output channel i of a mirrored crop is keypoint perm[i] of the original."""
+        return class_schema(self.card.cls).flip_permutation()
+
     def crops(self, image_rgb: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(N, 3, H, W) normalised input batch and (N, 2, 3) image -> crop affines."""
         c = self.card
@@ -173,16 +207,28 @@ class KeypointModel:
         batch /= std
         return batch, affines
 
-    def predict(self, image_rgb: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def predict(self, image_rgb: np.ndarray, boxes: np.ndarray,
+                flip_test: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """image (H, W, 3) uint8 RGB, boxes (N, 4) COCO [x, y, w, h] -> keypoints (N, K, 2) in
-        image pixels and confidences (N, K) (heatmap maxima)."""
+        image pixels and confidences (N, K) (heatmap maxima).
+
+        flip_test: also run the mirrored crops (one batch of 2N) and average the heatmaps, as
+        training.evaluate --flip-test does (SimpleBaseline's test-time flip); twice the network
+        time for a few OKS AP points (the zoo cards give both figures).
+        """
         boxes = np.asarray(boxes, float).reshape(-1, 4)
         k = len(self.card.keypoint_names)
         if len(boxes) == 0:
             return np.zeros((0, k, 2)), np.zeros((0, k))
         batch, affines = self.crops(image_rgb, boxes)
+        if flip_test:
+            batch = np.concatenate([batch, batch[..., ::-1]])
         heatmaps = self.session.run(None, {self.input_name: np.asarray(batch, self.input_dtype)})[0]
-        uv, conf = dark_decode(np.asarray(heatmaps, np.float32))
+        heatmaps = np.asarray(heatmaps, np.float32)
+        if flip_test:
+            n, perm = len(boxes), self.flip_permutation
+            heatmaps = 0.5 * (heatmaps[:n] + heatmaps[n:, perm, :, ::-1])
+        uv, conf = dark_decode(heatmaps, self.card.blur_kernel)
         xy_crop = (uv + 0.5) * self.card.stride - 0.5
         out = np.empty_like(xy_crop)
         for i, M in enumerate(affines):

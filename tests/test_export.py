@@ -331,3 +331,44 @@ def test_zoo_quantizes_a_quantization_aware_checkpoint(zoo, tiny_coco, tmp_path)
                             f"classes.chair.qat_checkpoint={tmp_path / 'none.pt'}",
                             "int8.candidates=[{calibrate: minmax, deconv: per_tensor, from: qat}]"))
     assert missing["chair"]["published"] == ["fp32", "fp16"]  # no QAT model: its candidate is skipped
+
+
+@pytest.mark.parametrize("flip", [False, True])
+def test_runtime_keypoints_match_the_evaluator(zoo, tiny_coco, flip):
+    """The runtime's numpy crops and decoding (and its flip test) give the keypoints that
+    training.evaluate scores, so the cards' OKS AP is what the edge node gets."""
+    import cv2
+
+    from runtime.keypoints import KeypointModel
+    from training.data import TopDownDataset
+    from training.evaluate import load_predictor, predict
+
+    path = zoo["out"] / "keypoints_chair_fp32.onnx"
+    predictor = load_predictor(path)
+    card = predictor.card
+    dataset = TopDownDataset(tiny_coco / "annotations/val.json", tiny_coco / "images/val", "chair", predictor.crop,
+                             predictor.codec, augment=None, min_keypoints=0, mean=card["mean"], std=card["std"])
+    _, expected = predict(predictor, dataset, flip_test=flip, progress=False)
+    runtime = KeypointModel(path)
+    by_image: dict[int, list[int]] = {}
+    for i, ann in enumerate(dataset.anns):
+        by_image.setdefault(ann["image_id"], []).append(i)
+    for image_id, idx in by_image.items():
+        info = dataset.coco.imgs[image_id]
+        rgb = cv2.cvtColor(cv2.imread(str(tiny_coco / "images/val" / info["file_name"])), cv2.COLOR_BGR2RGB)
+        uv, conf = runtime.predict(rgb, np.array([dataset.anns[i]["bbox"] for i in idx]), flip_test=flip)
+        assert np.abs(uv - expected[idx, :, :2]).max() < 0.05
+        assert np.abs(conf - expected[idx, :, 2]).max() < 1e-3
+
+
+def test_zoo_cards_give_the_flip_test_too(zoo):
+    from export.gate import gate_both, int8_gate
+
+    for p in ("fp32", "fp16", "int8"):
+        m = json.loads((zoo["out"] / f"keypoints_chair_{p}.json").read_text())["metrics"]
+        assert 0.0 <= m["flip_test"]["oks_ap"] <= 1.0 and "flip test" in m["evaluated_with"]
+    gate = json.loads((zoo["out"] / "keypoints_chair_int8.json").read_text())["quantization"]["gate"]
+    assert "with the flip test" in gate["reason"] and gate["flip_test"]["fp32_ap"] >= 0.0
+    both = gate_both(int8_gate(0.70, 0.695), int8_gate(0.72, 0.70))
+    assert not both.passed and both.reason.endswith("INT8 not published") and both.drop_points == pytest.approx(0.5)
+    assert gate_both(int8_gate(0.70, 0.695), int8_gate(0.72, 0.715)).passed
