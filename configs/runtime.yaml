@@ -19,7 +19,8 @@ edge:
   floor_stride: 4             # px, depth subsampling for the floor fit
   floor_refresh_frames: 30    # re-estimate the floor every N frames (static cameras)
   upright: true               # make PnP poses upright on the floor
-  keypoint_flip_test: false   # also run the mirrored crops and average the heatmaps (2x keypoint time)
+  keypoint_flip_test: true    # also run mirrored crops, average the heatmaps (2x keypoint network time;
+                              #   models whose card has output.flip_pairs, as the zoo's; docs/edge.md)
   pnp_min_confidence: 0.3     # keypoints below this heatmap maximum are not used
   pnp_reproj_px: 8.0          # RANSAC inlier threshold, px
   pnp_iterations: 300

@@ -15,6 +15,7 @@ Pose modes, written to Detection3D.debug["mode"] and to the message confidence:
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from collections.abc import Mapping, MutableMapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -181,6 +182,11 @@ class EdgeNode:
             self.by_class.setdefault(m.cls, []).append(m)
         self.keypoint_models = {c: (m if isinstance(m, KeypointModel) else KeypointModel(m))
                                 for c, m in (keypoint_models or {}).items()}
+        if self.cfg.keypoint_flip_test:
+            for m in self.keypoint_models.values():
+                if m.flip_permutation is None:
+                    warnings.warn(f"edge.keypoint_flip_test: {m.path} has no output.flip_pairs in its card (not "
+                                  "trained on mirrored crops); its keypoints are predicted without the flip test")
         self.detector = detector
         self.rng = np.random.default_rng(self.cfg.seed)
         self._clouds: dict[str, icp.ModelCloud] = {}

@@ -23,8 +23,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from runtime.schema import class_schema
-
 PROVIDER_ORDER = ("TensorrtExecutionProvider", "CUDAExecutionProvider", "CPUExecutionProvider")
 
 
@@ -47,6 +45,7 @@ class KeypointCard:
     stride: int
     precision: str
     blur_kernel: int = 0  # DARK's Gaussian modulation before the Taylor step (0: none)
+    flip_pairs: tuple[tuple[int, int], ...] | None = None  # given: trained on mirrored crops (flip test valid)
 
 
 def load_card(path: str | Path) -> KeypointCard:
@@ -80,7 +79,17 @@ def load_card(path: str | Path) -> KeypointCard:
     return KeypointCard(need("class", str), names, w, h, order, mean, std,
                         float(crop.get("padding", 1.25)), float(crop.get("aspect_ratio", w / h)),
                         int(output.get("stride", 4)), str(c.get("precision", "fp32")),
-                        _blur_kernel(path, output.get("blur_kernel", 0)))
+                        _blur_kernel(path, output.get("blur_kernel", 0)), _flip_pairs(path, output.get("flip_pairs"), len(names)))
+
+
+def _flip_pairs(path: Path, v, k: int) -> tuple[tuple[int, int], ...] | None:
+    if v is None:
+        return None
+    ok = isinstance(v, list) and all(isinstance(p, list) and len(p) == 2 and all(
+        isinstance(i, int) and not isinstance(i, bool) and 0 <= i < k for i in p) for p in v)
+    if not ok or len({i for p in v for i in p}) != 2 * len(v):
+        raise ModelCardError(path, "output.flip_pairs", f"{v!r} is not a list of disjoint [i, j] keypoint index pairs")
+    return tuple((a, b) for a, b in v)
 
 
 def _blur_kernel(path: Path, v) -> int:
@@ -183,9 +192,15 @@ class KeypointModel:
         return self.card.cls
 
     @property
-    def flip_permutation(self) -> np.ndarray:
-        """Output channel i of a mirrored crop is keypoint perm[i] of the original."""
-        return class_schema(self.card.cls).flip_permutation()
+    def flip_permutation(self) -> np.ndarray | None:
+        """Output channel i of a mirrored crop is keypoint perm[i] of the original; None when
+        the card gives no flip_pairs (a model not trained on mirrored crops)."""
+        if self.card.flip_pairs is None:
+            return None
+        perm = np.arange(len(self.card.keypoint_names))
+        for a, b in self.card.flip_pairs:
+            perm[a], perm[b] = b, a
+        return perm
 
     def crops(self, image_rgb: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(N, 3, H, W) normalised input batch and (N, 2, 3) image -> crop affines."""
@@ -214,19 +229,21 @@ class KeypointModel:
 
         flip_test: also run the mirrored crops (one batch of 2N) and average the heatmaps, as
         training.evaluate --flip-test does (SimpleBaseline's test-time flip); twice the network
-        time for a few OKS AP points (the zoo cards give both figures).
+        time for a few OKS AP points (the zoo cards give both figures). Only for models whose
+        card has output.flip_pairs; for others it is ignored.
         """
         boxes = np.asarray(boxes, float).reshape(-1, 4)
         k = len(self.card.keypoint_names)
         if len(boxes) == 0:
             return np.zeros((0, k, 2)), np.zeros((0, k))
         batch, affines = self.crops(image_rgb, boxes)
-        if flip_test:
+        perm = self.flip_permutation if flip_test else None
+        if perm is not None:
             batch = np.concatenate([batch, batch[..., ::-1]])
         heatmaps = self.session.run(None, {self.input_name: np.asarray(batch, self.input_dtype)})[0]
         heatmaps = np.asarray(heatmaps, np.float32)
-        if flip_test:
-            n, perm = len(boxes), self.flip_permutation
+        if perm is not None:
+            n = len(boxes)
             heatmaps = 0.5 * (heatmaps[:n] + heatmaps[n:, perm, :, ::-1])
         uv, conf = dark_decode(heatmaps, self.card.blur_kernel)
         xy_crop = (uv + 0.5) * self.card.stride - 0.5

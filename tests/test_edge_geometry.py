@@ -170,6 +170,27 @@ def test_keypoint_model_onnx_crop_decode(tmp_path):
     assert pick_providers(["CUDAExecutionProvider", "CPUExecutionProvider"]) == ["CUDAExecutionProvider", "CPUExecutionProvider"]
 
 
+def test_keypoint_card_flip_pairs_decide_the_flip_test(tmp_path):
+    from runtime.keypoints import ModelCardError, load_card
+
+    write_keypoint_onnx(tmp_path / "kp.onnx")
+    card = json.loads((tmp_path / "kp.json").read_text())
+    img = np.full((96, 96, 3), 40, np.uint8)
+    boxes = np.array([[10.0, 10, 60, 60]])
+    plain = KeypointModel(tmp_path / "kp.onnx")
+    assert plain.flip_permutation is None  # no flip_pairs: the flip test is not valid, so not run
+    assert np.array_equal(plain.predict(img, boxes, flip_test=True)[0], plain.predict(img, boxes)[0])
+    card["output"] = {**card["output"], "flip_pairs": [[0, 1], [2, 3], [4, 5]], "blur_kernel": 5}
+    (tmp_path / "kp.json").write_text(json.dumps(card))
+    model = KeypointModel(tmp_path / "kp.onnx")
+    assert model.flip_permutation.tolist() == [1, 0, 3, 2, 5, 4] and model.card.blur_kernel == 5
+    for bad, field in (([[0, 1], [1, 2]], "flip_pairs"), ([[0, 9]], "flip_pairs"), (4, "blur_kernel")):
+        key = field
+        (tmp_path / "kp.json").write_text(json.dumps({**card, "output": {**card["output"], key: bad}}))
+        with pytest.raises(ModelCardError, match=f"output.{field}"):
+            load_card(tmp_path / "kp.json")
+
+
 def test_dark_decode_subpixel():
     yy, xx = np.mgrid[0:16, 0:16]
     hm = np.exp(-((xx - 6.3) ** 2 + (yy - 9.6) ** 2) / (2 * 2.0 ** 2))[None, None]

@@ -43,7 +43,8 @@ def tiny_checkpoint(data_root: Path, seed: int = 0) -> dict:
     model.eval()
     schema = class_schema("chair")
     run_cfg = {"name": "tiny", "data": {"root": str(data_root), "cls": "chair", "train_split": "train",
-                                        "val_split": "val"}, "crop": {"padding": 1.25}}
+                                        "val_split": "val"}, "crop": {"padding": 1.25},
+               "augment": {"flip_prob": 0.5}}
     return {
         "model_config": cfg.to_dict(), "state_dict": model.state_dict(), "step": 10, "epoch": 1, "config": run_cfg,
         "class": "chair", "keypoint_names": list(schema.keypoints), "schema_version": SCHEMA_VERSION,
@@ -365,8 +366,10 @@ def test_zoo_cards_give_the_flip_test_too(zoo):
     from export.gate import gate_both, int8_gate
 
     for p in ("fp32", "fp16", "int8"):
-        m = json.loads((zoo["out"] / f"keypoints_chair_{p}.json").read_text())["metrics"]
+        card = json.loads((zoo["out"] / f"keypoints_chair_{p}.json").read_text())
+        m = card["metrics"]
         assert 0.0 <= m["flip_test"]["oks_ap"] <= 1.0 and "flip test" in m["evaluated_with"]
+        assert card["output"]["flip_pairs"] == [list(p) for p in class_schema("chair").flip_pairs]
     gate = json.loads((zoo["out"] / "keypoints_chair_int8.json").read_text())["quantization"]["gate"]
     assert "with the flip test" in gate["reason"] and gate["flip_test"]["fp32_ap"] >= 0.0
     both = gate_both(int8_gate(0.70, 0.695), int8_gate(0.72, 0.70))

@@ -134,5 +134,17 @@ def checkpoint_card(ckpt: dict) -> dict:
         "pixel_scale": "pixel / 255 then (x - mean) / std",
         "crop": {"padding": pre["padding"], "aspect_ratio": mc["input_width"] / mc["input_height"]},
         "output": {"type": "heatmaps", "stride": ckpt["codec"]["stride"], "sigma": ckpt["codec"]["sigma"],
-                   "decode": "argmax + DARK", "blur_kernel": ckpt["codec"]["blur_kernel"]},
+                   "decode": "argmax + DARK", "blur_kernel": ckpt["codec"]["blur_kernel"],
+                   **flip_fields(ckpt)},
     }
+
+
+def flip_fields(ckpt: dict) -> dict:
+    """`flip_pairs` (keypoints a mirrored crop swaps) for a model trained on mirrored crops:
+    only such a model may be run with the flip test, so the card says it only then."""
+    flip_prob = ((ckpt.get("config") or {}).get("augment") or {}).get("flip_prob", 0.0)
+    if not flip_prob:
+        return {}
+    from runtime.schema import class_schema
+
+    return {"flip_pairs": [list(p) for p in class_schema(ckpt["class"]).flip_pairs]}
