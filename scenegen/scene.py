@@ -338,18 +338,23 @@ def sample_targets(rng, floor: Floor, cfg: dict, pool: list[ObjectModel], F: int
     for j in range(n):
         model = pool[int(rng.integers(len(pool)))]
         material = sample_of(rng, OBJECT_KINDS)
-        for _ in range(40):
-            tipped = rng.random() < cfg.get("tip_prob", 0.0)
-            if tipped:  # lying on a side, the back or the front: still, since nobody pushes it
-                axis = [np.array([1.0, 0, 0]), np.array([0, 1.0, 0])][int(rng.integers(2))]
-                from scipy.spatial.transform import Rotation
+        # Tipped or not is drawn once per item, before the placement tries: drawn anew on every
+        # try, the still (tipped) items fit far more often than the moving ones, and large tables
+        # came out tipped 3 to 4 times more often than tip_prob.
+        tipped = rng.random() < cfg.get("tip_prob", 0.0)
+        if tipped:  # lying on a side, the back or the front: still, since nobody pushes it
+            axis = [np.array([1.0, 0, 0]), np.array([0, 1.0, 0])][int(rng.integers(2))]
+            from scipy.spatial.transform import Rotation
 
-                R_tip = Rotation.from_rotvec(axis * rng.choice([-1, 1]) * np.pi / 2).as_matrix()
-            else:
-                R_tip = np.eye(3)
-            r, lift, c = _footprint(model, R_tip)
+            R_tip = Rotation.from_rotvec(axis * rng.choice([-1, 1]) * np.pi / 2).as_matrix()
+        else:
+            R_tip = np.eye(3)
+        r, lift, c = _footprint(model, R_tip)
+        for attempt in range(40):
             p0 = floor.random_point(rng, r)
-            dist = 0.0 if tipped else rng.uniform(*cfg["move_distance"])
+            # The last tries place a moving item still: skipping the items whose path does not
+            # fit would again leave more of the (still) tipped ones.
+            dist = 0.0 if tipped or attempt >= 30 else rng.uniform(*cfg["move_distance"])
             ang = rng.uniform(-np.pi, np.pi)
             p2 = p0 + dist * np.array([np.cos(ang), np.sin(ang)])
             p1 = (p0 + p2) / 2 + rng.uniform(-0.3, 0.3) * dist * np.array([-np.sin(ang), np.cos(ang)])

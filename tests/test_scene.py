@@ -146,3 +146,20 @@ def test_visibility_flags_follow_depth_and_mask():
     # on its own surface: 2; behind its own surface: 1; another id at the pixel: 1;
     # outside the image: 0; behind the camera: 0
     assert v.tolist() == [2, 1, 1, 0, 0]
+
+
+def test_large_tables_are_tipped_as_often_as_configured(tmp_path):
+    """Tipping is drawn once per item: drawn on every placement try, the still (tipped) tables
+    fitted where moving ones did not, and 25-30 % of the generated tables lay on their side
+    with tip_prob 0.08."""
+    cfg = scene_cfg()
+    model = load_object(make_box_table(tmp_path / "bigtable", size=(1.6, 0.9, 0.75)))
+    tipped = total = 0
+    for seed in range(80):
+        scene = sample_scene(np.random.default_rng(seed), cfg, [model], seed=seed)
+        for t in scene.targets():
+            up = np.asarray(t.pose(0), float).reshape(4, 4)[:3, :3] @ model.up
+            tipped += int(up[2] < 0.5)
+            total += 1
+    assert total > 150
+    assert tipped / total < 0.08 + 0.06, (tipped, total)
