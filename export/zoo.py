@@ -45,7 +45,7 @@ SEG_TASK = "semantic_segmentation"  # the `task` of the segmentation model's car
 EVALUATED_WITH = ("training.evaluate: top-down on ground-truth boxes, no flip test, pycocotools OKS AP; "
                   "flip_test: the same with the mirrored crop's heatmaps averaged in (training.evaluate "
                   "--flip-test; the runtime's edge.keypoint_flip_test)")
-FLIP_KEYS = ("AP", "AP50", "AP75", "AR", "mean_px_error")
+FLIP_KEYS = ("AP", "AP50", "AP75", "AR", "mean_px_error", "upright")
 
 
 class ZooError(RuntimeError):
@@ -157,7 +157,7 @@ def evaluate_model(model_path: str | Path, ann: str | Path, images: str | Path, 
     metrics, _, _ = evaluate(predictor, dataset, flip_test=False, batch_size=batch_size, workers=0, progress=False)
     if flip_test:
         flipped, _, _ = evaluate(predictor, dataset, flip_test=True, batch_size=batch_size, workers=0, progress=False)
-        metrics["flip_test"] = {k: flipped[k] for k in FLIP_KEYS}
+        metrics["flip_test"] = {k: flipped[k] for k in FLIP_KEYS if k in flipped}
     return metrics
 
 
@@ -166,8 +166,17 @@ def card_metrics(metrics: dict, paths: dict, check: dict) -> dict:
             "pck@0.05": metrics["PCK@0.05"], "mean_px_error": metrics["mean_px_error"],
             "annotations": metrics["annotations"], "split": shown(paths["val_ann"]), "images": shown(paths["val_images"]),
             "evaluated_with": EVALUATED_WITH, "vs_pytorch": check,
+            **({"upright": _upright(u)} if (u := metrics.get("upright")) else {}),
             **({"flip_test": {"oks_ap": f["AP"], "ap50": f["AP50"], "ap75": f["AP75"], "ar": f["AR"],
-                              "mean_px_error": f["mean_px_error"]}} if (f := metrics.get("flip_test")) else {})}
+                              "mean_px_error": f["mean_px_error"],
+                              **({"upright": _upright(f["upright"])} if f.get("upright") else {})}}
+               if (f := metrics.get("flip_test")) else {})}
+
+
+def _upright(u: dict) -> dict:
+    """Card form of training.evaluate's upright-only metrics."""
+    return {"oks_ap": u.get("AP"), "ap50": u.get("AP50"), "mean_px_error": u.get("mean_px_error"),
+            "annotations": u["annotations"], "of": u["of"], "max_tilt_deg": u.get("max_tilt_deg")}
 
 
 # ---------------------------------------------------------------- one class

@@ -99,3 +99,28 @@ def test_onnx_without_card_names_the_missing_file(tmp_path):
     (tmp_path / "m.onnx").write_bytes(b"")
     with pytest.raises(SystemExit, match="model card not found"):
         evaluate.load_predictor(tmp_path / "m.onnx")
+
+
+def test_upright_subset_keeps_the_level_objects(tiny_coco):
+    from scipy.spatial.transform import Rotation
+
+    from training.codec import HeatmapCodec
+    from training.data import TopDownDataset
+    from training.transforms import CropConfig
+
+    ds = TopDownDataset(tiny_coco / "annotations" / "val.json", tiny_coco / "images" / "val", "chair",
+                        CropConfig(64, 96), HeatmapCodec(64, 96), augment=None, min_keypoints=0)
+    a = ds.anns[0]
+    image = ds.coco.imgs[a["image_id"]]
+    assert evaluate.tilt_deg(a, image) < 5.0  # the generator's chairs stand on the floor
+    # The same chair laid on its back: its seat normal turns horizontal.
+    T = np.asarray(image["T_world_cam"], float).reshape(4, 4)
+    kp_world = np.asarray(a["keypoints_3d"], float).reshape(-1, 3) @ T[:3, :3].T
+    tipped = kp_world @ Rotation.from_euler("y", 90, degrees=True).as_matrix().T @ T[:3, :3]  # back to camera axes
+    assert evaluate.tilt_deg({**a, "keypoints_3d": tipped.reshape(-1).tolist()}, image) == pytest.approx(90.0, abs=1e-6)
+    assert evaluate.tilt_deg({k: v for k, v in a.items() if k != "keypoints_3d"}, image) is None
+    # Ground truth as the prediction: the upright subset scores one as well.
+    results = [evaluate.result_entry(x, np.asarray(x["keypoints"], float).reshape(-1, 3), ds.category_id) for x in ds.anns]
+    preds = np.stack([np.asarray(x["keypoints"], float).reshape(-1, 3) for x in ds.anns])
+    u = evaluate.upright_metrics(ds, results, preds)
+    assert u["annotations"] == u["of"] == len(ds.anns) and u["AP"] == pytest.approx(1.0) and u["mean_px_error"] == 0.0

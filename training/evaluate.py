@@ -36,6 +36,7 @@ CARD_FIELDS = ("class", "keypoint_names", "input_width", "input_height", "color_
 DEFAULT_BLUR_KERNEL = 5
 PCK_BOX_FRACTION = 0.05
 PCK_PIXELS = 10.0
+MAX_UPRIGHT_TILT_DEG = 20.0  # "upright": the object's up axis within this of the world's +z
 
 
 @dataclass
@@ -201,6 +202,42 @@ def pixel_metrics(anns: list[dict], preds: np.ndarray, schema: ClassSchema) -> d
     }
 
 
+def tilt_deg(ann: dict, image: dict) -> float | None:
+    """Angle (degrees, 0-90) between the object's up axis and the world's +z, from the
+    annotation's keypoints_3d (camera frame): the normal of the first four keypoints (the seat
+    or the top quadrant; level on an upright object) turned into the world by the image's
+    T_world_cam. None when the annotation or image lacks those fields."""
+    kp, T = ann.get("keypoints_3d"), image.get("T_world_cam")
+    if kp is None or T is None:
+        return None
+    q = np.asarray(kp, float).reshape(-1, 3)[:4]
+    n = np.cross(q[2] - q[0], q[3] - q[1])
+    n = np.asarray(T, float).reshape(4, 4)[:3, :3] @ n
+    norm = np.linalg.norm(n)
+    return float(np.degrees(np.arccos(min(1.0, abs(n[2]) / norm)))) if norm > 1e-9 else None
+
+
+def upright_metrics(dataset: TopDownDataset, results: list[dict], preds: np.ndarray) -> dict | None:
+    """OKS AP and pixel error on the upright objects only (MAX_UPRIGHT_TILT_DEG): the runtime
+    makes every pose upright on the floor, so these are the instances it is built for; the
+    generator also lays some objects on their side (scene.tip_prob). None without 3D labels."""
+    tilts = [tilt_deg(a, dataset.coco.imgs[a["image_id"]]) for a in dataset.anns]
+    if not tilts or any(t is None for t in tilts):
+        return None
+    keep = [i for i, t in enumerate(tilts) if t <= MAX_UPRIGHT_TILT_DEG]
+    if not keep:
+        return {"annotations": 0, "of": len(tilts)}
+    gt = COCO()
+    gt.dataset = {"images": list(dataset.coco.imgs.values()), "categories": list(dataset.coco.cats.values()),
+                  "annotations": [dataset.anns[i] for i in keep]}
+    with contextlib.redirect_stdout(io.StringIO()):
+        gt.createIndex()
+    ap = coco_keypoint_ap(gt, [results[i] for i in keep], dataset.schema, dataset.category_id)
+    px = pixel_metrics([dataset.anns[i] for i in keep], preds[keep], dataset.schema)
+    return {**ap, "mean_px_error": px["mean_px_error"], "annotations": len(keep), "of": len(tilts),
+            "max_tilt_deg": MAX_UPRIGHT_TILT_DEG}
+
+
 def evaluate(predictor: Predictor, dataset: TopDownDataset, flip_test: bool = False, batch_size: int = 16,
              workers: int = 0, progress: bool = True) -> tuple[dict, list[dict], np.ndarray]:
     """Metrics, COCO results and (N, K, 3) predictions for a dataset."""
@@ -208,6 +245,9 @@ def evaluate(predictor: Predictor, dataset: TopDownDataset, flip_test: bool = Fa
     metrics = coco_keypoint_ap(dataset.coco, results, dataset.schema, dataset.category_id)
     metrics.update(pixel_metrics(dataset.anns, preds, dataset.schema))
     metrics["annotations"] = len(results)
+    upright = upright_metrics(dataset, results, preds)
+    if upright is not None:
+        metrics["upright"] = upright
     return metrics, results, preds
 
 
@@ -234,6 +274,10 @@ def format_metrics(m: dict) -> str:
              "mean pixel error per keypoint:"]
     for name, e in m["px_error_per_keypoint"].items():
         lines.append(f"  {name:20s} {'-' if e is None else f'{e:.2f}'}")
+    u = m.get("upright")
+    if u and u.get("annotations"):
+        lines.append(f"upright objects only (tilt <= {u['max_tilt_deg']:g} deg, {u['annotations']} of {u['of']}): "
+                     f"OKS AP {u['AP']:.4f}  AP50 {u['AP50']:.4f}  mean pixel error {u['mean_px_error']:.2f}")
     return "\n".join(lines)
 
 
