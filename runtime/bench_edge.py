@@ -217,6 +217,12 @@ def run(objects: int, repeats: int, zoo: Path, size, seed: int = 0) -> dict:
         kms = {c: KeypointModel(p, threads=1) for c, p in fp32.items() if c in {m.cls for m in models}}
         name = f"online {seg.stem.split('_', 1)[1]} seg + fp32"
         result["runs"][name] = bench_node(frame, models, kms, repeats, cfg, OnnxSegmenter(seg, threads=1))
+        if seg.stem.endswith("fp32") and cfg.get("edge", {}).get("keypoint_flip_test"):
+            # The flip test doubles the keypoint network's time: the same run without it.
+            plain = {**cfg, "edge": {**cfg["edge"], "keypoint_flip_test": False}}
+            result["runs"][name + ", no flip test"] = bench_node(frame, models, kms, repeats, plain,
+                                                                 OnnxSegmenter(seg, threads=1))
+    result["keypoint_flip_test"] = bool(cfg.get("edge", {}).get("keypoint_flip_test"))
     return result
 
 
@@ -242,7 +248,8 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     res = run(args.objects, args.repeats, args.zoo, args.size, args.seed)
     print(f"edge stages, ms per frame (median of {args.repeats}), {res['visible_objects']} of {args.objects} objects "
-          f"visible, {args.size[0]}x{args.size[1]}, OMP_NUM_THREADS={res['omp_num_threads']}")
+          f"visible, {args.size[0]}x{args.size[1]}, OMP_NUM_THREADS={res['omp_num_threads']}, keypoint flip test "
+          f"{'on' if res['keypoint_flip_test'] else 'off'} (configs/runtime.yaml) unless a column says otherwise")
     if "note" in res:
         print(f"note: {res['note']}")
     print(format_table(res))
