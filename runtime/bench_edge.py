@@ -186,17 +186,51 @@ def zoo_keypoint_models(zoo: Path) -> dict[str, dict[str, Path]]:
     return out
 
 
-def run(objects: int, repeats: int, zoo: Path, size, seed: int = 0) -> dict:
+def recorded_frame(seq_dir: Path, camera: int | None, index: int) -> tuple[Frame, list[ObjectModel], int]:
+    """Frame `index` of a BEHAVE-layout sequence (its objects from objects.json); camera None:
+    the camera that sees the most objects in that frame (ground-truth instance masks > 200 px).
+    Returns the frame, the models and the camera."""
+    from runtime import behave
+    from runtime.evaluate import sequence_objects
+    from runtime.sources import BehaveSource
+
+    models = sequence_objects(seq_dir, [])
+    cams = sorted(behave.load_sequence(seq_dir).cameras) if camera is None else [camera]
+    best = None
+    for k in cams:
+        src = BehaveSource(seq_dir, k, models)
+        frame = src.read(index, src.sequence.frames[index])
+        n = visible_objects(frame)
+        if best is None or n > best[0]:
+            best = (n, frame, k)
+    return best[1], models, best[2]
+
+
+def visible_objects(frame: Frame) -> int:
+    if frame.instance_mask is None:
+        return 0
+    return sum(int((frame.instance_mask == g.instance_id).sum() > 200) for g in frame.gt_objects
+               if g.instance_id is not None)
+
+
+def run(objects: int, repeats: int, zoo: Path, size, seed: int = 0, source: Path | None = None,
+        camera: int | None = None, frame_index: int = 0) -> dict:
     from runtime.keypoints import KeypointModel
 
     cv2.setNumThreads(1)
     cfg = load_config(REPO_ROOT / "configs" / "runtime.yaml")
-    models = pick_objects(objects)
-    frame = six_object_frame(models, tuple(size), seed)
-    visible = sum(int((frame.instance_mask == g.instance_id).sum() > 200) for g in frame.gt_objects)
+    if source is None:
+        models = pick_objects(objects)
+        frame = six_object_frame(models, tuple(size), seed)
+        what = "rendered with pyrender: chairs of assets/objects on a floor, one camera"
+    else:
+        frame, models, camera = recorded_frame(Path(source), camera, frame_index)
+        objects, size = len(models), [frame.depth_m.shape[1], frame.depth_m.shape[0]]
+        what = f"{source}, camera {camera}, frame {frame_index} ({frame.name}): a Blender render"
+    visible = visible_objects(frame)
     result = {"objects": objects, "visible_objects": visible, "size": list(size), "repeats": repeats,
               "omp_num_threads": os.environ.get("OMP_NUM_THREADS"), "python": platform.python_version(),
-              "frame": "rendered with pyrender: chairs of assets/objects on a floor, one camera", "runs": {}}
+              "frame": what, "runs": {}}
     zoo_models = zoo_keypoint_models(zoo)
     if not zoo_models:
         result["note"] = f"no keypoint models in {zoo}: keypoints are the frame's ground truth (no network time)"
@@ -245,9 +279,14 @@ def main(argv=None) -> int:
     p.add_argument("--size", type=int, nargs=2, default=[640, 480], metavar=("W", "H"))
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", type=Path, default=None, help="write the figures as JSON")
+    p.add_argument("--source", type=Path, default=None,
+                   help="a BEHAVE-layout sequence folder: bench on its frame instead of the pyrender frame")
+    p.add_argument("--camera", type=int, default=None, help="--source camera (default: the one seeing the most objects)")
+    p.add_argument("--frame", type=int, default=0, help="--source frame index")
     args = p.parse_args(argv)
-    res = run(args.objects, args.repeats, args.zoo, args.size, args.seed)
-    print(f"edge stages, ms per frame (median of {args.repeats}), {res['visible_objects']} of {args.objects} objects "
+    res = run(args.objects, args.repeats, args.zoo, args.size, args.seed, args.source, args.camera, args.frame)
+    print(f"frame: {res['frame']}")
+    print(f"edge stages, ms per frame (median of {args.repeats}), {res['visible_objects']} of {res['objects']} objects "
           f"visible, {args.size[0]}x{args.size[1]}, OMP_NUM_THREADS={res['omp_num_threads']}, keypoint flip test "
           f"{'on' if res['keypoint_flip_test'] else 'off'} (configs/runtime.yaml) unless a column says otherwise")
     if "note" in res:
