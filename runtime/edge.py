@@ -61,6 +61,7 @@ class EdgeConfig:
     upright: bool = True
     keypoint_flip_test: bool = False  # also run mirrored crops and average (2x network time)
     pnp_min_confidence: float = 0.3
+    pnp_slide_m: float = 0.0  # slide the upright PnP pose along the camera's line of sight to the segment, +- m (0: off)
     pnp_reproj_px: float = 8.0
     pnp_iterations: int = 300
     icp_iterations: int = 30
@@ -327,6 +328,8 @@ class EdgeNode:
             if k.pnp is not None:
                 T = k.pnp.T_cam_object
                 k.T_init = pose.make_upright(k.pnp.model, T, plane) if (plane is not None and c.upright) else T
+                if c.pnp_slide_m > 0 and plane is not None and c.upright and len(k.points):
+                    k.T_init, _ = pose.slide_to_segment(k.pnp.model, k.T_init, plane, k.segment_tree(), c.pnp_slide_m)
 
     def _associate(self, cands: list[_Candidate]) -> list[tuple[_Candidate, float]]:
         """Eq. 2 for candidates with a keypoint pose; segment-mode candidates pass through."""

@@ -140,3 +140,33 @@ def make_upright(model: ObjectModel, T_cam_object: np.ndarray, plane_cam: np.nda
     T_cam_floor = floor_frame(plane_cam)
     yaw, xy = floor_coordinates(model, T_cam_floor, T_cam_object)
     return pose_on_floor(model, T_cam_floor, yaw, xy)
+
+
+def slide_to_segment(model: ObjectModel, T_cam_object: np.ndarray, plane_cam: np.ndarray, segment_tree,
+                     search_m: float = 1.0, step_m: float = 0.05, min_range_m: float = 0.3) -> tuple[np.ndarray, float]:
+    """An upright pose moved along the floor, on the line from the camera's foot through the
+    object, to where its keypoints lie closest to the object's segment (the mean distance of
+    eq. 1), within +-search_m; returns (pose, the shift in m).
+
+    Depth is what PnP from a small, far crop gets worst (a few pixels of keypoint error move a
+    chair 4 m away by tens of centimetres along the ray), and it is what the RGB-D segment
+    measures; the other degrees of freedom stay PnP's. A grid of step_m, then one of step_m / 5
+    around the best. Written here: no library searches a pose along one line against a cloud."""
+    T_cam_floor = floor_frame(plane_cam)
+    yaw, xy = floor_coordinates(model, T_cam_floor, T_cam_object)
+    r = float(np.hypot(xy[0], xy[1]))
+    if r < 1e-6:
+        return T_cam_object, 0.0
+    upright = pose_on_floor(model, T_cam_floor, yaw, xy)
+    kp = geometry.transform_points(upright, model.keypoints)  # (K, 3) camera frame
+    along = T_cam_floor[:3, :3] @ np.array([xy[0] / r, xy[1] / r, 0.0])  # floor direction, camera frame
+
+    def best(shifts: np.ndarray) -> float:
+        shifts = shifts[r + shifts >= min_range_m]
+        d, _ = segment_tree.query((kp[None] + shifts[:, None, None] * along).reshape(-1, 3))
+        return float(shifts[np.argmin(d.reshape(len(shifts), -1).mean(1))])
+
+    s = best(np.arange(-search_m, search_m + 1e-9, step_m)) if search_m > 0 else 0.0
+    fine = step_m / 5
+    s = best(s + np.arange(-step_m, step_m + 1e-9, fine))
+    return pose_on_floor(model, T_cam_floor, yaw, xy + s * np.array([xy[0] / r, xy[1] / r])), s

@@ -109,6 +109,19 @@ def test_icp_converges_from_10cm_10deg(chair, ychair, constrained):
     assert r.fitness > 0.9
 
 
+def test_slide_to_segment_recovers_the_depth_pnp_got_wrong(ychair):
+    model = ychair
+    T_world = geometry.make_T(Rotation.from_euler("z", 30, degrees=True).as_matrix(), [0.1, -0.1, 0]) @ model.T_canonical_mesh
+    seg, T_true, plane = _one_sided_segment(model, T_world)
+    T_cam_floor = pose.floor_frame(plane)
+    yaw, xy = pose.floor_coordinates(model, T_cam_floor, T_true)
+    away = xy / np.linalg.norm(xy)
+    T_far = pose.pose_on_floor(model, T_cam_floor, yaw, xy + 0.45 * away)  # 45 cm too far along the line of sight
+    T, shift = pose.slide_to_segment(model, T_far, plane, pointcloud.kdtree(seg), search_m=1.0)
+    dt, dr = geometry.symmetric_pose_error(T, T_true, [np.eye(4)], model.mesh.centroid)
+    assert shift == pytest.approx(-0.45, abs=0.03) and dt < 0.03 and dr < 1e-6
+
+
 def test_clustering_separates_two_chairs_20cm_apart(chair):
     # Seats 0.45 m wide, centres 0.65 m apart along y: a 20 cm gap between the chairs.
     poses = [(chair, np.eye(4)), (chair, geometry.make_T(np.eye(3), [0, 0.65, 0]))]
