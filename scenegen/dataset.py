@@ -210,6 +210,7 @@ def cmd_merge(args, cfg: dict) -> int:
             seen.add(rec["scene_index"])
             images += rec["images"]
             anns += rec["annotations"]
+            args.cls = _scene_class(f, rec, args.cls)
         images.sort(key=lambda e: e["id"])
         anns.sort(key=lambda a: a["id"])
         info = {"description": f"edgemap synthetic {args.cls} keypoints ({split})", "generator": "scenegen",
@@ -218,6 +219,17 @@ def cmd_merge(args, cfg: dict) -> int:
         path = coco.write_annotations(coco.annotations_path(out, split), args.cls, images, anns, info)
         print(f"{path}: {len(images)} images, {len(anns)} annotations from {len(seen)} scenes")
     return 0
+
+
+def _scene_class(path: Path, rec: dict, expected: str | None) -> str | None:
+    """The class of a rendered scene's annotations; a DatasetError naming the file when it is
+    not `expected` (the --class given, or the class of the scenes merged before it)."""
+    names = {c: class_schema(c).category_id for c in CLASSES}
+    found = {c for c, cid in names.items() for a in rec["annotations"] if a["category_id"] == cid}
+    if len(found) > 1 or (expected and found and found != {expected}):
+        raise coco.DatasetError(f"{path}: field 'annotations[].category_id': class {sorted(found)}, "
+                                f"expected {expected!r} (--class, or the scenes merged before)")
+    return next(iter(found)) if found else expected
 
 
 # ---------------------------------------------------------------- validate
@@ -335,7 +347,9 @@ def get_args_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m scenegen.dataset", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("command", choices=("render", "merge", "validate"))
-    p.add_argument("--class", dest="cls", default="chair", choices=CLASSES)
+    p.add_argument("--class", dest="cls", default=None, choices=CLASSES,
+                   help="render: the class (default chair); merge: checked against the rendered scenes' class, "
+                        "which it takes when not given")
     p.add_argument("--size", default="small", help="small | paper | number of train images")
     p.add_argument("--split", default="both", choices=("train", "val", "both"))
     p.add_argument("--shard", default="0/1", help="i/N: this process renders scenes i, i+N, ...")
@@ -350,6 +364,8 @@ def get_args_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     args = get_args_parser().parse_args(argv)
     cfg = load_config(args.config, args.overrides)
+    if args.command != "merge" and args.cls is None:
+        args.cls = "chair"
     if args.command == "render":
         rc = cmd_render(args, cfg)
         return cmd_merge(args, cfg) if args.merge and rc == 0 else rc

@@ -85,3 +85,22 @@ def test_killed_run_resumes_with_nothing_lost_or_duplicated(tmp_path):
     assert {p.name: p.stat().st_mtime_ns for p in done_dir.glob("*.done") if p.name in stamps} == stamps
     assert annotations(out, "train") == annotations(ref, "train")
     assert len(list((out / "images" / "train").glob("*.jpg"))) == 8
+
+
+def test_merge_takes_the_class_of_the_rendered_scenes(tmp_path):
+    """`merge --out DIR` without --class once wrote a table set as chairs (the render default)."""
+    from scenegen import dataset
+    from scenegen.coco import DatasetError
+
+    scenes = tmp_path / "parts" / "train" / "shard_0_of_1" / "scenes"
+    scenes.mkdir(parents=True)
+    for i in range(2):
+        rec = {"scene_index": i, "images": [{"id": i + 1, "file_name": f"{i:08d}.jpg", "width": 8, "height": 8}],
+               "annotations": [{"id": i + 1, "image_id": i + 1, "category_id": 2}]}
+        (scenes / f"{i:06d}.json").write_text(json.dumps(rec))
+        (scenes / f"{i:06d}.done").write_text("")
+    assert dataset.main(["merge", "--out", str(tmp_path)]) == 0
+    doc = json.loads((tmp_path / "annotations" / "train.json").read_text())
+    assert [c["name"] for c in doc["categories"]] == ["table"] and len(doc["annotations"]) == 2
+    with pytest.raises(DatasetError, match="000000.json: field 'annotations\\[\\].category_id'"):
+        dataset.main(["merge", "--out", str(tmp_path), "--class", "chair"])
