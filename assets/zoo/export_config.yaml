@@ -2,30 +2,35 @@ out: assets/zoo
 opset: 17
 classes:
   chair:
-    checkpoint: cache/runs/chair_c/best.pt
-    qat_checkpoint: cache/runs/chair_qat_c/best.pt
-    qat_compute: '2-core Intel Xeon CPU, no GPU, 1 thread: 2400 quantization-aware
-      steps x batch 32 (lr 2e-4, ranges frozen at step 1600) on the same 1920 images,
-      from chair_c (chair_qat_c, about 59 min wall beside two other trainings); configs/train_qat.yaml'
+    checkpoint: cache/runs/chair_d/best.pt
+    qat_checkpoint: cache/runs/chair_qat_d2/best.pt
+    qat_compute: '2-core Intel Xeon CPU, no GPU, 1 thread: 1600 quantization-aware
+      steps x batch 32 (lr 2e-4, ranges frozen at step 1000) on the same 2760 images,
+      from chair_d (chair_qat_d2, about 21 min wall beside other work; a 1000-step
+      copy lost 2.0 points and was refused); configs/train_qat.yaml'
     compute: '2-core Intel Xeon CPU, no GPU, 1 thread: 3400 steps x batch 32 on 480
       images (chair_small, about 41 min wall), then warm-started 4000 steps x batch
       32 on 960 images (chair_b, about 47 min wall), then 4000 steps x batch 32 on
-      1920 images (chair_c, about 50 min wall); configs/train.yaml'
+      1920 images (chair_c, about 50 min wall), then 3500 steps x batch 32 on 2760
+      images (chair_d, round d adds 840 images of seed 9000, about 39 min wall beside
+      another training); configs/train.yaml'
     val_ann: null
     val_images: null
     calib_ann: null
     calib_images: null
   table:
-    checkpoint: cache/runs/table_c/best.pt
-    qat_checkpoint: cache/runs/table_qat_c/best.pt
-    qat_compute: '2-core Intel Xeon CPU, no GPU, 1 thread: 2400 quantization-aware
-      steps x batch 32 (lr 2e-4, ranges frozen at step 1600) on the same 1344 images
-      at 160x160, from table_c (table_qat_c, about 56 min wall beside two other trainings);
+    checkpoint: cache/runs/table_d/best.pt
+    qat_checkpoint: cache/runs/table_qat_d/best.pt
+    qat_compute: '2-core Intel Xeon CPU, no GPU, 1 thread: 1000 quantization-aware
+      steps x batch 32 (lr 2e-4, ranges frozen at step 600) on the same 2196 images
+      at 160x160, from table_d (table_qat_d, about 14 min wall beside another training);
       configs/train_qat.yaml'
     compute: '2-core Intel Xeon CPU, no GPU, 1 thread: 3400 steps x batch 32 on 504
       images at 128x192 (table_small, about 41 min wall), then warm-started 4000 steps
       x batch 32 on 864 images at 160x160 (table_b, about 50 min wall), then 4000
-      steps x batch 32 on 1344 images at 160x160 (table_c, about 45 min wall); configs/train.yaml'
+      steps x batch 32 on 1344 images at 160x160 (table_c, about 45 min wall), then
+      2500 steps x batch 32 on 2196 images at 160x160 (table_d, round d adds 852 images
+      of seed 9000, about 28 min wall beside another training); configs/train.yaml'
     val_ann: null
     val_images: null
     calib_ann: null
@@ -79,6 +84,7 @@ evaluation:
   batch_size: 16
   threads: 0
   compare_crops: 32
+  flip_test: true
 latency:
   threads: 1
   batch_sizes:
