@@ -162,15 +162,20 @@ def evaluate_model(model_path: str | Path, ann: str | Path, images: str | Path, 
 
 
 def card_metrics(metrics: dict, paths: dict, check: dict) -> dict:
-    return {"oks_ap": metrics["AP"], "ap50": metrics["AP50"], "ap75": metrics["AP75"], "ar": metrics["AR"],
-            "pck@0.05": metrics["PCK@0.05"], "mean_px_error": metrics["mean_px_error"],
-            "annotations": metrics["annotations"], "split": shown(paths["val_ann"]), "images": shown(paths["val_images"]),
-            "evaluated_with": EVALUATED_WITH, "vs_pytorch": check,
-            **({"upright": _upright(u)} if (u := metrics.get("upright")) else {}),
-            **({"flip_test": {"oks_ap": f["AP"], "ap50": f["AP50"], "ap75": f["AP75"], "ar": f["AR"],
-                              "mean_px_error": f["mean_px_error"],
-                              **({"upright": _upright(f["upright"])} if f.get("upright") else {})}}
-               if (f := metrics.get("flip_test")) else {})}
+    out = {**_scores(metrics), "pck@0.05": metrics["PCK@0.05"], "annotations": metrics["annotations"],
+           "split": shown(paths["val_ann"]), "images": shown(paths["val_images"]),
+           "evaluated_with": EVALUATED_WITH, "vs_pytorch": check}
+    if metrics.get("flip_test"):
+        out["flip_test"] = _scores(metrics["flip_test"])
+    return out
+
+
+def _scores(m: dict) -> dict:
+    """Card form of training.evaluate's OKS figures, with the upright-only ones where measured."""
+    out = {"oks_ap": m["AP"], "ap50": m["AP50"], "ap75": m["AP75"], "ar": m["AR"], "mean_px_error": m["mean_px_error"]}
+    if m.get("upright"):
+        out["upright"] = _upright(m["upright"])
+    return out
 
 
 def _upright(u: dict) -> dict:

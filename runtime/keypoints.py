@@ -23,6 +23,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from runtime.schema import pair_permutation
+
 PROVIDER_ORDER = ("TensorrtExecutionProvider", "CUDAExecutionProvider", "CPUExecutionProvider")
 
 
@@ -186,21 +188,15 @@ class KeypointModel:
         inp = self.session.get_inputs()[0]
         self.input_name = inp.name
         self.input_dtype = np.float16 if "float16" in inp.type else np.float32
+        # Output channel i of a mirrored crop is keypoint flip_permutation[i] of the original;
+        # None when the card gives no flip_pairs (a model not trained on mirrored crops).
+        pairs = self.card.flip_pairs
+        self.flip_permutation = None if pairs is None else pair_permutation(len(self.card.keypoint_names), pairs)
 
     @property
     def cls(self) -> str:
         return self.card.cls
 
-    @property
-    def flip_permutation(self) -> np.ndarray | None:
-        """Output channel i of a mirrored crop is keypoint perm[i] of the original; None when
-        the card gives no flip_pairs (a model not trained on mirrored crops)."""
-        if self.card.flip_pairs is None:
-            return None
-        perm = np.arange(len(self.card.keypoint_names))
-        for a, b in self.card.flip_pairs:
-            perm[a], perm[b] = b, a
-        return perm
 
     def crops(self, image_rgb: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(N, 3, H, W) normalised input batch and (N, 2, 3) image -> crop affines."""

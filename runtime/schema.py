@@ -76,10 +76,7 @@ class ClassSchema:
 
     def flip_permutation(self) -> np.ndarray:
         """Index array `perm` with `flipped[i] = original[perm[i]]`, from the flip pairs."""
-        perm = np.arange(self.num_keypoints)
-        for a, b in self.flip_pairs:
-            perm[a], perm[b] = b, a
-        return perm
+        return pair_permutation(self.num_keypoints, self.flip_pairs)
 
     def yaw_permutation(self, quarter_turns: int) -> np.ndarray:
         """Where keypoints go when the object turns by `quarter_turns` x 90 degrees about up.
@@ -106,6 +103,14 @@ class ClassSchema:
             "keypoints": list(self.keypoints),
             "skeleton": [[a + 1, b + 1] for a, b in self.skeleton],
         }
+
+
+def pair_permutation(k: int, pairs) -> np.ndarray:
+    """Index array of k keypoints with each (a, b) of `pairs` swapped (a flip permutation)."""
+    perm = np.arange(k)
+    for a, b in pairs:
+        perm[a], perm[b] = b, a
+    return perm
 
 
 def class_schema(name: str) -> ClassSchema:
