@@ -29,7 +29,7 @@ from runtime.schema import SCHEMA_VERSION, class_schema
 from training.codec import HeatmapCodec
 from training.data import EpochConcat, TopDownDataset, make_loader
 from training.evaluate import evaluate, torch_predictor
-from training import qat
+from training import onnx_import, qat
 from training.model import ModelConfig, SimpleBaseline, checkpoint_card
 from training.transforms import IMAGENET_MEAN, IMAGENET_STD, AugmentConfig, CropConfig
 
@@ -194,6 +194,26 @@ def train_one_epoch(model, loader, optimizer, scheduler, device, epoch, step, st
     return step, float(np.mean(losses)) if losses else float("nan")
 
 
+def warm_start_from_onnx(model, path: Path, loader, model_cfg: ModelConfig, rank: int,
+                         calibration_batches: int = 8) -> None:
+    """model.init_from an exported FP32 model (the zoo's): its weights, with the BatchNorms
+    the exporter folded given back a scale from the first training batches
+    (training.onnx_import)."""
+    arch = onnx_import.architecture(path)
+    ours = {"backbone": model_cfg.backbone, "head": model_cfg.head, "head_channels": model_cfg.head_channels,
+            "num_keypoints": model_cfg.num_keypoints}
+    wrong = [f"model.{k}: {ours[k]} (the file has {arch[k]})" for k in ours if ours[k] != arch[k]]
+    if wrong:
+        raise SystemExit(f"model.init_from: {path} was built differently: " + "; ".join(wrong))
+    example = torch.zeros(1, 3, model_cfg.input_height, model_cfg.input_width)
+    done = onnx_import.load_onnx_weights(model, path, example)
+    batches = (b["image"] for _, b in zip(range(calibration_batches), loader))
+    seen = onnx_import.calibrate_folded_batchnorms(model, done["folded"], batches)
+    if rank == 0:
+        print(f"initialised from {path}: {done['loaded']} convolutions, {len(done['folded'])} folded "
+              f"BatchNorms re-scaled on {seen} training crops")
+
+
 def expand_class(cfg: dict) -> dict:
     """`{cls}` in data.root and name becomes data.cls, so one config serves every class
     (`make train CLASS=table`)."""
@@ -247,10 +267,13 @@ def main(args) -> dict:
         if not resolve(m["init_from"]).is_file():
             raise SystemExit(f"{args.config}: model.init_from: {resolve(m['init_from'])} not found (train that run "
                              f"first, e.g. `make train CLASS={cfg['data']['cls']}`, or set the path)")
-        init = torch.load(resolve(m["init_from"]), map_location="cpu", weights_only=False)
-        model.load_state_dict(init["state_dict"])
-        if rank == 0:
-            print(f"initialised from {m['init_from']} (step {init.get('step')})")
+        if str(m["init_from"]).endswith(".onnx"):
+            warm_start_from_onnx(model, resolve(m["init_from"]), loader, model_cfg, rank)
+        else:
+            init = torch.load(resolve(m["init_from"]), map_location="cpu", weights_only=False)
+            model.load_state_dict(init["state_dict"])
+            if rank == 0:
+                print(f"initialised from {m['init_from']} (step {init.get('step')})")
     last, best = out_dir / "last.pt", out_dir / "best.pt"
     ckpt = torch.load(last, map_location="cpu", weights_only=False) if args.resume and last.is_file() else None
     if ckpt is not None:

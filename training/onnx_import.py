@@ -1,0 +1,208 @@
+"""Warm-start PyTorch models from exported ONNX files (the zoo's FP32 models).
+
+The zoo ships ONNX, not PyTorch checkpoints, so a user who wants to fine-tune a zoo model on
+their own data (or a session whose run folders are gone) starts from the .onnx file:
+
+    python -m training.train --set model.init_from=assets/zoo/keypoints_chair_fp32.onnx ...
+
+Written here because no maintained library loads ONNX weights back into a *given* PyTorch
+module: onnx2torch builds a new module graph of its own, which the trainer, the QAT pass and
+the exporter do not know. The mapping is by execution order:
+
+- The exporter (torch.onnx, TorchScript) writes Conv / ConvTranspose nodes in the order the
+  modules ran, and in eval mode folds a BatchNorm that follows a Conv into that Conv's weight
+  and bias (it leaves those after a ConvTranspose as BatchNormalization nodes).
+- So the module's convolutions, recorded in the order a forward pass calls them, pair one to
+  one with the graph's convolution nodes (shapes are checked), and a module BatchNorm either
+  has its own node (loaded as is) or was folded (the Conv gets the folded weight and the
+  BatchNorm becomes an identity plus the folded bias).
+
+A folded BatchNorm loses its scale: in training mode it would normalise by batch statistics
+and multiply by 1, a different function. `calibrate_folded_batchnorms` restores it from data:
+with the channel mean m and variance v of the BatchNorm's input, weight sqrt(v + eps),
+bias m + b, running stats (m, v) give exactly the folded function in eval mode and about it on
+batches in training mode.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+CONVS = (nn.Conv2d, nn.ConvTranspose2d)
+ONNX_OP = {nn.Conv2d: "Conv", nn.ConvTranspose2d: "ConvTranspose"}
+
+
+def _execution_order(model: nn.Module, example: torch.Tensor) -> list[tuple[str, nn.Module, int]]:
+    """(name, module, name of the conv or BatchNorm whose output it takes, or None) of every
+    conv and BatchNorm, in call order."""
+    names = {m: n for n, m in model.named_modules()}
+    calls, outputs = [], {}
+    hooks = []
+
+    def hook(mod, inputs, output):
+        # Resolved now, while the input tensor is alive (ids are reused once tensors are freed).
+        calls.append((names[mod], mod, outputs.get(id(inputs[0]))))
+        outputs[id(output)] = names[mod]
+
+    for m in model.modules():
+        if isinstance(m, CONVS + (nn.BatchNorm2d,)):
+            hooks.append(m.register_forward_hook(hook))
+    was_training = model.training
+    model.eval()
+    try:
+        with torch.no_grad():
+            model(example)
+    finally:
+        for h in hooks:
+            h.remove()
+        model.train(was_training)
+    return calls
+
+
+def _onnx_layers(path: Path) -> tuple[list, dict]:
+    import onnx
+    from onnx import numpy_helper
+
+    graph = onnx.load(str(path)).graph
+    init = {t.name: numpy_helper.to_array(t) for t in graph.initializer}
+    for node in graph.node:
+        # Weights can also come from Constant nodes, and the exporter writes equal tensors once
+        # and passes the copies through Identity nodes.
+        if node.op_type == "Constant" and node.attribute and node.attribute[0].HasField("t"):
+            init[node.output[0]] = numpy_helper.to_array(node.attribute[0].t)
+        elif node.op_type == "Identity" and node.input[0] in init:
+            init[node.output[0]] = init[node.input[0]]
+    producer = {o: n for n in graph.node for o in n.output}
+    layers = [n for n in graph.node if n.op_type in ("Conv", "ConvTranspose", "BatchNormalization")]
+    return layers, {"init": init, "producer": producer}
+
+
+def load_onnx_weights(model: nn.Module, path: str | Path, example: torch.Tensor) -> dict:
+    """Copy the weights of the ONNX file at `path` into `model` (same architecture, any input
+    size). `example` is one input batch to trace the call order. Returns {"loaded": n convs,
+    "folded": [names of BatchNorms that were folded into their conv]}; pass "folded" to
+    `calibrate_folded_batchnorms` before training. Raises ValueError naming the file and the
+    node when the architectures differ."""
+    path = Path(path)
+    layers, g = _onnx_layers(path)
+    init = g["init"]
+    calls = _execution_order(model, example)
+    convs = [(n, m) for n, m, _ in calls if isinstance(m, CONVS)]
+    nodes = [n for n in layers if n.op_type != "BatchNormalization"]
+    bn_nodes = {n.input[0]: n for n in layers if n.op_type == "BatchNormalization"}
+    if len(convs) != len(nodes):
+        raise ValueError(f"{path}: {len(nodes)} convolution nodes, the model has {len(convs)} convolutions; "
+                         f"the architecture differs (model.backbone / model.head / model.head_channels)")
+    conv_node = {}
+    for (name, mod), node in zip(convs, nodes):
+        if node.op_type != ONNX_OP[type(mod)] or node.input[1] not in init:
+            raise ValueError(f"{path}: node {node.name or node.output[0]} is a {node.op_type}, module {name} "
+                             f"a {type(mod).__name__}; the architecture differs")
+        w = init[node.input[1]]
+        if tuple(w.shape) != tuple(mod.weight.shape):
+            raise ValueError(f"{path}: node {node.name or node.output[0]} has weight shape {tuple(w.shape)}, "
+                             f"module {name} {tuple(mod.weight.shape)}; the architecture differs "
+                             f"(model.backbone / model.head / model.head_channels / keypoint count)")
+        conv_node[name] = node
+    modules = dict(model.named_modules())
+    folded = []
+    with torch.no_grad():
+        for name, mod in convs:
+            node = conv_node[name]
+            mod.weight.copy_(torch.from_numpy(init[node.input[1]].copy()))
+            bias = init[node.input[2]] if len(node.input) > 2 and node.input[2] else None
+            if mod.bias is not None:
+                mod.bias.copy_(torch.from_numpy(bias.copy()) if bias is not None else torch.zeros_like(mod.bias))
+        for name, mod, producer in calls:
+            if not isinstance(mod, nn.BatchNorm2d):
+                continue
+            if producer not in conv_node:
+                raise ValueError(f"{path}: module {name} is a BatchNorm that does not follow a convolution; "
+                                 "not supported")
+            node = conv_node[producer]
+            bn = bn_nodes.get(node.output[0])
+            if bn is not None:  # kept as its own node: scale, bias, mean, var
+                for attr, key in zip(("weight", "bias", "running_mean", "running_var"), bn.input[1:5]):
+                    getattr(mod, attr).copy_(torch.from_numpy(init[key].copy()))
+                eps = next((a.f for a in bn.attribute if a.name == "epsilon"), None)
+                if eps is not None:
+                    mod.eps = float(eps)
+                continue
+            conv = modules[producer]
+            if conv.bias is not None:
+                raise ValueError(f"{path}: convolution {producer} has a bias and a BatchNorm; not supported")
+            bias = init[node.input[2]] if len(node.input) > 2 and node.input[2] else np.zeros(mod.num_features, np.float32)
+            # Identity plus the folded bias, exactly, in eval mode (var + eps = 1).
+            mod.weight.fill_(1.0)
+            mod.bias.copy_(torch.from_numpy(bias.copy()))
+            mod.running_mean.zero_()
+            mod.running_var.fill_(1.0 - mod.eps)
+            folded.append(name)
+    return {"loaded": len(convs), "folded": folded}
+
+
+def calibrate_folded_batchnorms(model: nn.Module, folded: list[str], batches) -> int:
+    """Give the folded BatchNorms back a scale: channel statistics of their inputs over
+    `batches` (iterable of input tensors, eval mode). Keeps the eval-mode function exact.
+    Returns the number of inputs seen."""
+    modules = dict(model.named_modules())
+    sums: dict[str, list] = {n: [0.0, 0.0, 0] for n in folded}
+    hooks = []
+
+    def make_hook(name):
+        def hook(mod, inputs, output):
+            x = inputs[0].detach().double().transpose(0, 1).reshape(mod.num_features, -1)
+            s = sums[name]
+            s[0] = s[0] + x.sum(1)
+            s[1] = s[1] + (x * x).sum(1)
+            s[2] += x.shape[1]
+        return hook
+
+    for n in folded:
+        hooks.append(modules[n].register_forward_hook(make_hook(n)))
+    was_training = model.training
+    model.eval()
+    seen = 0
+    try:
+        with torch.no_grad():
+            for x in batches:
+                model(x)
+                seen += len(x)
+    finally:
+        for h in hooks:
+            h.remove()
+        model.train(was_training)
+    if not seen:
+        raise ValueError("calibrate_folded_batchnorms: no batches")
+    with torch.no_grad():
+        for n in folded:
+            bn = modules[n]
+            total, total_sq, count = sums[n]
+            mean = total / count
+            var = (total_sq / count - mean * mean).clamp_min(0.0)
+            bias = bn.bias.double()  # the folded bias: the BatchNorm is identity + bias now
+            bn.running_mean.copy_(mean.float())
+            bn.running_var.copy_(var.float())
+            bn.weight.copy_(torch.sqrt(var + bn.eps).float())
+            bn.bias.copy_((bias + mean).float())
+    return seen
+
+
+def architecture(path: str | Path) -> dict:
+    """The SimpleBaseline settings an exported keypoint model was built with, read from its
+    graph (the cards before card 1.1 do not say): backbone, head, head_channels, num_keypoints."""
+    layers, g = _onnx_layers(Path(path))
+    convs = [n for n in layers if n.op_type != "BatchNormalization"]
+    up = [n for n in convs if n.op_type == "ConvTranspose"]
+    head = "deconv" if up else "upsample"
+    head_nodes = up if up else convs[-4:-1]
+    shape = lambda n: g["init"][n.input[1]].shape
+    head_channels = [int(shape(n)[1] if n.op_type == "ConvTranspose" else shape(n)[0]) for n in head_nodes]
+    last_backbone = convs[-1 - len(head_nodes) - 1]
+    width = int(shape(last_backbone)[0])
+    backbone = {576: "mobilenet_v3_small", 960: "mobilenet_v3_large"}.get(width, f"unknown ({width} channels)")
+    return {"backbone": backbone, "head": head, "head_channels": head_channels,
+            "num_keypoints": int(shape(convs[-1])[0])}
