@@ -90,3 +90,26 @@ def test_training_warm_starts_from_an_onnx_model(tiny_coco, tmp_path):
     with pytest.raises(SystemExit, match="model.head_channels"):
         train.main(parser.parse_args(_train_args(tiny_coco, tmp_path, "wrong", **{
             "schedule.max_steps": 1, "model.init_from": str(path), "model.head_channels": "[64, 64, 64]"})))
+
+
+def test_segmentation_warm_starts_from_its_onnx_model(tiny_coco, tmp_path):
+    from export.segmentation import OUTPUT_NAME
+    from training import segmentation as seg
+
+    cfg = seg.SegModelConfig(input_width=128, input_height=96)
+    torch.manual_seed(0)
+    model = seg.SegNet(cfg).eval()
+    path = export_onnx(model, tmp_path / "seg.onnx", (96, 128), output_name=OUTPUT_NAME)
+    fresh = seg.SegNet(cfg)
+    done = onnx_import.load_onnx_weights(fresh, path, torch.zeros(1, 3, 96, 128))
+    x = torch.randn(2, 3, 96, 128)
+    ref = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]).run(None, {"input": x.numpy()})[0]
+    with torch.no_grad():
+        assert np.abs(fresh.eval()(x).numpy() - ref).max() < 1e-4
+    one = f"{{root: {tiny_coco}, cls: chair, train_split: train, val_split: val}}"
+    seg.main(seg.get_args_parser().parse_args([
+        "train", "--set", f"data.sets=[{one}]", "--set", f"output.dir={tmp_path}", "--set", "name=s",
+        "--set", "data.workers=0", "--set", "model.input_width=128", "--set", "model.input_height=96",
+        "--set", "optim.batch_size=4", "--set", "schedule.max_steps=1", "--set", f"model.init_from={path}"]))
+    _, ck = seg.load_seg_checkpoint(tmp_path / "s" / "last.pt")
+    assert ck["step"] == 1 and ck["config"]["model"]["init_from"] == str(path)

@@ -133,6 +133,8 @@ def checkpoint_card(ckpt: dict) -> dict:
         "std": list(pre["std"]),
         "pixel_scale": "pixel / 255 then (x - mean) / std",
         "crop": {"padding": pre["padding"], "aspect_ratio": mc["input_width"] / mc["input_height"]},
+        # What training.onnx_import needs to warm-start a run from the exported file.
+        "architecture": {k: mc[k] for k in ("backbone", "head", "head_channels", "num_keypoints")},
         "output": {"type": "heatmaps", "stride": ckpt["codec"]["stride"], "sigma": ckpt["codec"]["sigma"],
                    "decode": "argmax + DARK", "blur_kernel": ckpt["codec"]["blur_kernel"],
                    **flip_fields(ckpt)},

@@ -193,7 +193,7 @@ def calibrate_folded_batchnorms(model: nn.Module, folded: list[str], batches) ->
 
 def architecture(path: str | Path) -> dict:
     """The SimpleBaseline settings an exported keypoint model was built with, read from its
-    graph (the cards before card 1.1 do not say): backbone, head, head_channels, num_keypoints."""
+    graph (the zoo's cards say it under `architecture` since session 6; older ones do not): backbone, head, head_channels, num_keypoints."""
     layers, g = _onnx_layers(Path(path))
     convs = [n for n in layers if n.op_type != "BatchNormalization"]
     up = [n for n in convs if n.op_type == "ConvTranspose"]

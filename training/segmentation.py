@@ -332,8 +332,18 @@ def train(args) -> dict:
     if cfg["model"].get("init_from") and not (args.resume and (out / "last.pt").is_file()):
         # Warm start from an earlier run (e.g. before more data was rendered); optimizer and
         # schedule start afresh.
-        model.load_state_dict(torch.load(resolve(cfg["model"]["init_from"]), map_location="cpu", weights_only=False)["state_dict"])
-        print(f"initialised from {cfg['model']['init_from']}")
+        src = resolve(cfg["model"]["init_from"])
+        if src.suffix == ".onnx":  # the zoo's exported model (training.onnx_import)
+            from training import onnx_import
+
+            done = onnx_import.load_onnx_weights(model, src, torch.zeros(1, 3, mc.input_height, mc.input_width))
+            seen = onnx_import.calibrate_folded_batchnorms(
+                model, done["folded"], (b["image"] for _, b in zip(range(8), loader)))
+            print(f"initialised from {src}: {done['loaded']} convolutions, {len(done['folded'])} folded "
+                  f"BatchNorms re-scaled on {seen} training images")
+        else:
+            model.load_state_dict(torch.load(src, map_location="cpu", weights_only=False)["state_dict"])
+            print(f"initialised from {cfg['model']['init_from']}")
     opt = torch.optim.AdamW(model.parameters(), lr=float(o["lr"]), weight_decay=float(o["weight_decay"]))
     steps_per_epoch = max(len(loader), 1)
     total = steps_per_epoch * int(s["epochs"])
