@@ -202,6 +202,10 @@ def test_zoo_writes_models_cards_sums_and_engine_script(zoo):
         card = json.loads(onnx_path.with_suffix(".json").read_text())
         assert missing_fields(card) == [], p
         load_card(onnx_path.with_suffix(".json"))  # the evaluator accepts it
+        if p == "fp32":  # what a warm start from the file needs, and what its graph says
+            from training.onnx_import import architecture
+
+            assert card["architecture"] == architecture(onnx_path)
         assert card["precision"] == p and card["model_file"] == onnx_path.name
         assert card["keypoint_names"] == list(class_schema("chair").keypoints)
         assert card["input"] == {"name": "input", "shape": ["batch", 3, SIZE, SIZE], "dtype": "float32",
