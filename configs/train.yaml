@@ -6,6 +6,7 @@ seed: 0
 data:
   root: cache/datasets/{cls}      # DIR with images/<split>/, annotations/<split>.json
   extra_roots: []                 # more datasets whose train split joins the training set
+  val_root: null                  # validation from this dataset instead of root's (e.g. rendered on its own)
   cls: chair
   train_split: train
   val_split: val

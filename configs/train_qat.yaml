@@ -9,6 +9,7 @@ seed: 0
 data:
   root: cache/datasets/{cls}      # DIR with images/<split>/, annotations/<split>.json
   extra_roots: []                 # more datasets whose train split joins the training set
+  val_root: null                  # validation from this dataset instead of root's
   cls: chair
   train_split: train
   val_split: val

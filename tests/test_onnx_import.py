@@ -78,9 +78,10 @@ def test_training_warm_starts_from_an_onnx_model(tiny_coco, tmp_path):
     path = export_onnx(_trained_looking(cfg), tmp_path / "zoo.onnx", (96, 64))
     parser = train.get_args_parser()
     train.main(parser.parse_args(_train_args(tiny_coco, tmp_path, "from_onnx", **{
-        "schedule.max_steps": 1, "model.init_from": str(path), "optim.lr": 1e-9, "schedule.warmup_steps": 0})))
+        "schedule.max_steps": 1, "model.init_from": str(path), "optim.lr": 1e-9, "schedule.warmup_steps": 0,
+        "data.val_root": str(tiny_coco)})))
     ck = torch.load(tmp_path / "from_onnx" / "last.pt", weights_only=False)
-    assert ck["config"]["model"]["init_from"] == str(path)
+    assert ck["config"]["model"]["init_from"] == str(path) and ck["config"]["data"]["val_root"] == str(tiny_coco)
     # One step at a tiny learning rate: the convolutions are still the file's.
     w = ck["state_dict"]["final.weight"].numpy()
     import onnx

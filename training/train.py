@@ -64,7 +64,8 @@ def resolve(path: str | Path) -> Path:
 # ---------------------------------------------------------------- building blocks
 def build_datasets(cfg: dict, model_cfg: ModelConfig, codec: HeatmapCodec):
     """Train set from data.root plus data.extra_roots (datasets rendered separately, e.g. with
-    other object pools), validation from data.root alone."""
+    other object pools), validation from data.val_root when set (a validation set rendered on
+    its own), else from data.root."""
     d = cfg["data"]
     roots = [resolve(d["root"])] + [resolve(r) for r in d.get("extra_roots") or []]
     crop = CropConfig(model_cfg.input_width, model_cfg.input_height, float(cfg["crop"]["padding"]))
@@ -76,7 +77,8 @@ def build_datasets(cfg: dict, model_cfg: ModelConfig, codec: HeatmapCodec):
 
     parts = [make(r, d["train_split"], aug) for r in roots]
     train_set = parts[0] if len(parts) == 1 else EpochConcat(parts)
-    return train_set, make(roots[0], d["val_split"], None)
+    val_root = resolve(d["val_root"]) if d.get("val_root") else roots[0]
+    return train_set, make(val_root, d["val_split"], None)
 
 
 def lr_lambda(cfg: dict, total_steps: int):
@@ -220,6 +222,8 @@ def expand_class(cfg: dict) -> dict:
     cls = cfg["data"]["cls"]
     cfg["data"]["root"] = str(cfg["data"]["root"]).replace("{cls}", cls)
     cfg["data"]["extra_roots"] = [str(r).replace("{cls}", cls) for r in cfg["data"].get("extra_roots") or []]
+    if cfg["data"].get("val_root"):
+        cfg["data"]["val_root"] = str(cfg["data"]["val_root"]).replace("{cls}", cls)
     if cfg["model"].get("init_from"):
         cfg["model"]["init_from"] = str(cfg["model"]["init_from"]).replace("{cls}", cls)
     cfg["name"] = str(cfg["name"]).replace("{cls}", cls)
