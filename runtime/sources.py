@@ -226,6 +226,25 @@ def _rgb(color_frame, rs, where: str) -> np.ndarray:
     raise RealSenseError(where, "color format", f"{fmt} is not one of rgb8, bgr8, rgba8, bgra8, yuyv")
 
 
+def recorded_frame_count(path: Path) -> int | None:
+    """Frames a ROS 2 (.db3, sqlite) RealSense recording holds: the fewer of its depth and
+    colour image messages. None for other files (ROS 1 .bag) or when it cannot be read."""
+    import contextlib
+    import sqlite3
+
+    if Path(path).suffix != ".db3":
+        return None
+    try:
+        with contextlib.closing(sqlite3.connect(f"file:{path}?mode=ro", uri=True)) as con:
+            rows = con.execute("select t.name, count(*) from messages m join topics t on m.topic_id = t.id "
+                               "where t.name like '%/image/data%' group by t.name").fetchall()
+    except sqlite3.Error:
+        return None
+    depth = sum(c for name, c in rows if "/Depth_" in name)
+    color = sum(c for name, c in rows if "/Color_" in name)
+    return min(depth, color) if depth and color else None
+
+
 class RealSenseSource:
     """Live Intel RealSense frames, or a recording (.db3 / .bag), depth aligned to colour.
 
@@ -319,17 +338,40 @@ class RealSenseSource:
             last = key
             yield frames
 
+    PLAYBACK_PASSES = 4  # a recording that came out short is played again this often at most
+
     def __iter__(self) -> Iterator[Frame]:
+        # librealsense stops a playback's sensors when its reader reaches the end of the file,
+        # and frames still queued in the sensors' dispatchers are dropped then: on a busy
+        # machine 1 of 5 frames of a short recording came out (measured with the pipeline
+        # and with sensor callbacks alike). Where the file says how many frames it holds (the
+        # ROS 2 .db3 recordings), a short pass is followed by another that skips the frames
+        # already handed out (by depth frame number) and delivers the rest.
+        expected = recorded_frame_count(self.recording) if self.recording is not None else None
+        n, last_number = 0, -1
+        for _ in range(self.PLAYBACK_PASSES if expected else 1):
+            for frame, number in self._play(skip_through=last_number):
+                if self.max_frames is not None and n >= self.max_frames:
+                    return
+                frame.seq = n
+                yield frame
+                n, last_number = n + 1, number
+            if expected is None or n >= expected:
+                return
+
+    def _play(self, skip_through: int) -> Iterator[tuple[Frame, int]]:
+        """One pass: (frame, depth frame number) for the frames numbered above skip_through."""
         rs = self.rs
         pipeline, profile, playback = self._start()
         try:
             depth_p, color_p = profile.get_stream(rs.stream.depth), profile.get_stream(rs.stream.color)
             align = None if _same_geometry(depth_p, color_p) else rs.align(rs.stream.color)
             K, dist = _K_dist(color_p.as_video_stream_profile().intrinsics, rs, self._where)
-            for n, frames in enumerate(self._framesets(pipeline, playback)):
-                if self.max_frames is not None and n >= self.max_frames:
-                    return
-                yield self._frame(frames if align is None else align.process(frames), K, dist, n)
+            for frames in self._framesets(pipeline, playback):
+                number = frames.get_depth_frame().get_frame_number()
+                if number <= skip_through:
+                    continue
+                yield self._frame(frames if align is None else align.process(frames), K, dist, 0), number
         finally:
             pipeline.stop()
 

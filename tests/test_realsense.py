@@ -273,3 +273,28 @@ def test_live_without_camera_names_the_device(calibration):
         pytest.skip("a RealSense camera is connected: this test is for machines without one")
     with pytest.raises(RealSenseError, match="RealSense camera: field 'device'"):
         list(RealSenseSource(calibration, width=64, height=48))
+
+
+def test_a_short_playback_is_completed_by_another_pass(shared_geometry, calibration, monkeypatch):
+    """librealsense drops the frames still queued when its reader reaches the end of a file
+    (seen on a busy machine). A pass that comes out short, as forced here by ending the first
+    pass after two frames, is followed by another that hands out the rest, in order, once."""
+    from runtime import sources
+
+    assert sources.recorded_frame_count(shared_geometry) == len(STAMPS_MS)
+    original, passes = RealSenseSource._framesets, []
+
+    def lossy(self, pipeline, playback):
+        passes.append(0)
+        for i, frames in enumerate(original(self, pipeline, playback)):
+            if len(passes) == 1 and i == 2:
+                return  # the first pass "loses" its last three frames
+            yield frames
+
+    monkeypatch.setattr(RealSenseSource, "_framesets", lossy)
+    frames = list(RealSenseSource(calibration, shared_geometry))
+    assert len(passes) == 2
+    assert [f.seq for f in frames] == list(range(len(STAMPS_MS)))
+    for i, f in enumerate(frames):
+        np.testing.assert_array_equal(f.color, color(i))
+    np.testing.assert_allclose([f.stamp for f in frames], np.array(STAMPS_MS) / 1000.0, atol=1e-9)
