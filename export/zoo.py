@@ -81,18 +81,20 @@ def data_paths(cls: str, entry: dict, ckpt: dict, calib_split: str) -> dict:
     config entry, else from the checkpoint's run config. Checked to exist."""
     run = (ckpt.get("config") or {}).get("data") or {}
     root = resolve(run["root"]) if run.get("root") else None
+    # Validation from the run's data.val_root when it had one (training.train does the same).
+    val_root = resolve(run["val_root"]) if run.get("val_root") else root
 
-    def pick(key: str, split: str | None, sub: str) -> Path:
+    def pick(key: str, split: str | None, sub: str, base: Path | None) -> Path:
         if entry.get(key):
             return resolve(entry[key])
-        if root is None or not split:
+        if base is None or not split:
             raise ZooError(f"classes.{cls}.{key}: not set and the checkpoint's run config has no data.root")
-        return root / sub / (f"{split}.json" if sub == "annotations" else split)
+        return base / sub / (f"{split}.json" if sub == "annotations" else split)
 
-    paths = {"val_ann": pick("val_ann", run.get("val_split", "val"), "annotations"),
-             "val_images": pick("val_images", run.get("val_split", "val"), "images"),
-             "calib_ann": pick("calib_ann", calib_split, "annotations"),
-             "calib_images": pick("calib_images", calib_split, "images")}
+    paths = {"val_ann": pick("val_ann", run.get("val_split", "val"), "annotations", val_root),
+             "val_images": pick("val_images", run.get("val_split", "val"), "images", val_root),
+             "calib_ann": pick("calib_ann", calib_split, "annotations", root),
+             "calib_images": pick("calib_images", calib_split, "images", root)}
     for key, path in paths.items():
         if not path.exists():
             raise ZooError(f"classes.{cls}.{key}: {path} not found")
