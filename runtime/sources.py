@@ -5,7 +5,6 @@ camera's calibration and, from recordings, the ground truth the recording carrie
 """
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator
@@ -279,13 +278,12 @@ class RealSenseSource:
     def _where(self) -> str:
         return str(self.recording) if self.recording is not None else "RealSense camera"
 
-    def _start(self, loop: bool = False):
-        """Start the pipeline: (pipeline, profile, playback device or None); loop: a recording
-        plays on from its start when it ends."""
+    def _start(self):
+        """Start the pipeline: (pipeline, profile, playback device or None)."""
         rs = self.rs
         pipeline, config = rs.pipeline(rs.context()), rs.config()
         if self.recording is not None:
-            config.enable_device_from_file(str(self.recording), repeat_playback=loop)
+            config.enable_device_from_file(str(self.recording), repeat_playback=False)
             config.enable_stream(rs.stream.depth)
             config.enable_stream(rs.stream.color)
         else:
@@ -307,19 +305,14 @@ class RealSenseSource:
             playback.set_real_time(False)
         return pipeline, profile, playback
 
-    def _framesets(self, pipeline, playback, loop: bool = False) -> Iterator:
+    def _framesets(self, pipeline, playback) -> Iterator:
         """Framesets with a new depth and a new colour frame each, until a recording ends.
 
         The pipeline hands out a frameset whenever either stream has a new frame, repeating
-        the other stream's last one; a sensor frame is a (depth, colour) pair of new frames.
-        loop (a recording played in a loop): also ends after END_GRACE_S without a new pair,
-        which a one-frame recording's loop never gives."""
+        the other stream's last one; a sensor frame is a (depth, colour) pair of new frames."""
         rs = self.rs
         last, waited, silent_after_end = (None, None), 0.0, 0.0
-        newest = time.monotonic()
         while True:
-            if loop and time.monotonic() - newest > self.END_GRACE_S:
-                return
             ok, frames = pipeline.try_wait_for_frames(250)
             if not ok:
                 if playback is not None and playback.current_status() == rs.playback_status.stopped:
@@ -342,7 +335,7 @@ class RealSenseSource:
             key = (d.get_frame_number(), c.get_frame_number())
             if key[0] == last[0] or key[1] == last[1]:
                 continue
-            last, newest = key, time.monotonic()
+            last = key
             yield frames
 
     PLAYBACK_PASSES = 4  # a recording that came out short is played again this often at most
@@ -353,13 +346,11 @@ class RealSenseSource:
         # machine 1 of 5 frames of a short recording came out (measured with the pipeline
         # and with sensor callbacks alike). Where the file says how many frames it holds (the
         # ROS 2 .db3 recordings), a short pass is followed by another that skips the frames
-        # already handed out (by depth frame number) and delivers the rest. That pass plays
-        # the file in a loop, so that its end does not stop the sensors, and ends itself where
-        # the frame numbers start again.
+        # already handed out (by depth frame number) and delivers the rest.
         expected = recorded_frame_count(self.recording) if self.recording is not None else None
         n, last_number = 0, -1
-        for attempt in range(self.PLAYBACK_PASSES if expected else 1):
-            for frame, number in self._play(skip_through=last_number, loop=attempt > 0):
+        for _ in range(self.PLAYBACK_PASSES if expected else 1):
+            for frame, number in self._play(skip_through=last_number):
                 if self.max_frames is not None and n >= self.max_frames:
                     return
                 frame.seq = n
@@ -368,24 +359,18 @@ class RealSenseSource:
             if expected is None or n >= expected:
                 return
 
-    def _play(self, skip_through: int, loop: bool = False) -> Iterator[tuple[Frame, int]]:
-        """One pass: (frame, depth frame number) for the frames numbered above skip_through;
-        loop: the file plays in a loop and the pass ends where the numbers go back."""
+    def _play(self, skip_through: int) -> Iterator[tuple[Frame, int]]:
+        """One pass: (frame, depth frame number) for the frames numbered above skip_through."""
         rs = self.rs
-        pipeline, profile, playback = self._start(loop)
+        pipeline, profile, playback = self._start()
         try:
             depth_p, color_p = profile.get_stream(rs.stream.depth), profile.get_stream(rs.stream.color)
             align = None if _same_geometry(depth_p, color_p) else rs.align(rs.stream.color)
             K, dist = _K_dist(color_p.as_video_stream_profile().intrinsics, rs, self._where)
-            previous, handed = -1, False
-            for frames in self._framesets(pipeline, playback, loop):
+            for frames in self._framesets(pipeline, playback):
                 number = frames.get_depth_frame().get_frame_number()
-                if loop and (number < previous or (handed and number <= previous)):
-                    return  # the recording started again
-                previous = number
                 if number <= skip_through:
                     continue
-                handed = True
                 yield self._frame(frames if align is None else align.process(frames), K, dist, 0), number
         finally:
             pipeline.stop()

@@ -284,16 +284,16 @@ def test_a_short_playback_is_completed_by_another_pass(shared_geometry, calibrat
     assert sources.recorded_frame_count(shared_geometry) == len(STAMPS_MS)
     original, passes = RealSenseSource._framesets, []
 
-    def lossy(self, pipeline, playback, loop=False):
-        passes.append(loop)
-        for i, frames in enumerate(original(self, pipeline, playback, loop)):
+    def lossy(self, pipeline, playback):
+        passes.append(0)
+        for i, frames in enumerate(original(self, pipeline, playback)):
             if len(passes) == 1 and i == 2:
                 return  # the first pass "loses" its last three frames
             yield frames
 
     monkeypatch.setattr(RealSenseSource, "_framesets", lossy)
     frames = list(RealSenseSource(calibration, shared_geometry))
-    assert passes == [False, True]  # the second pass plays the file in a loop
+    assert len(passes) == 2
     assert [f.seq for f in frames] == list(range(len(STAMPS_MS)))
     for i, f in enumerate(frames):
         np.testing.assert_array_equal(f.color, color(i))
