@@ -43,9 +43,10 @@ def _execution_order(model: nn.Module, example: torch.Tensor) -> list[tuple[str,
     hooks = []
 
     def hook(mod, inputs, output):
-        # Resolved now, while the input tensor is alive (ids are reused once tensors are freed).
-        calls.append((names[mod], mod, outputs.get(id(inputs[0]))))
-        outputs[id(output)] = names[mod]
+        # The outputs are kept (one example's worth) so that no id is reused during the pass.
+        producer = outputs.get(id(inputs[0]))
+        calls.append((names[mod], mod, producer[0] if producer and producer[1] is inputs[0] else None))
+        outputs[id(output)] = (names[mod], output)
 
     for m in model.modules():
         if isinstance(m, CONVS + (nn.BatchNorm2d,)):
