@@ -54,12 +54,13 @@ def test_weights_round_trip_through_onnx(tmp_path, head):
         fresh(torch.cat(batches))
     for h in hooks:
         h.remove()
-    for name in done["folded"]:
-        bn, z = modules[name], seen[name]
-        assert float(bn.weight.detach().min()) > 0
-        stored = torch.nn.functional.batch_norm(z, bn.running_mean, bn.running_var, bn.weight, bn.bias, False, 0.0, bn.eps)
-        batch = torch.nn.functional.batch_norm(z, None, None, bn.weight, bn.bias, True, 0.0, bn.eps)
-        assert (stored - batch).abs().max() < 1e-3 * max(1.0, float(stored.abs().max()))
+    with torch.no_grad():
+        for name in done["folded"]:
+            bn, z = modules[name], seen[name]
+            assert float(bn.weight.min()) > 0
+            stored = torch.nn.functional.batch_norm(z, bn.running_mean, bn.running_var, bn.weight, bn.bias, False, 0.0, bn.eps)
+            batch = torch.nn.functional.batch_norm(z, None, None, bn.weight, bn.bias, True, 0.0, bn.eps)
+            assert (stored - batch).abs().max() < 1e-3 * max(1.0, float(stored.abs().max()))
 
 
 def test_a_different_architecture_is_refused(tmp_path):
