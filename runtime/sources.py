@@ -347,16 +347,23 @@ class RealSenseSource:
         # and with sensor callbacks alike). Where the file says how many frames it holds (the
         # ROS 2 .db3 recordings), a short pass is followed by another that skips the frames
         # already handed out (by depth frame number) and delivers the rest.
+        # A pass that brings nothing new ends it too (frames lost in the middle of a file
+        # cannot be handed out later without breaking time order).
         expected = recorded_frame_count(self.recording) if self.recording is not None else None
         n, last_number = 0, -1
         for _ in range(self.PLAYBACK_PASSES if expected else 1):
-            for frame, number in self._play(skip_through=last_number):
-                if self.max_frames is not None and n >= self.max_frames:
-                    return
-                frame.seq = n
-                yield frame
-                n, last_number = n + 1, number
-            if expected is None or n >= expected:
+            before = n
+            passes = self._play(skip_through=last_number)
+            try:  # closed here, so the pipeline stops when the caller stops early too
+                for frame, number in passes:
+                    if self.max_frames is not None and n >= self.max_frames:
+                        return
+                    frame.seq = n
+                    yield frame
+                    n, last_number = n + 1, number
+            finally:
+                passes.close()
+            if expected is None or n >= expected or n == before:
                 return
 
     def _play(self, skip_through: int) -> Iterator[tuple[Frame, int]]:
