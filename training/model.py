@@ -19,6 +19,8 @@ from torchvision.models import mobilenet_v3_large, mobilenet_v3_small
 
 BACKBONES = {"mobilenet_v3_small": mobilenet_v3_small, "mobilenet_v3_large": mobilenet_v3_large}
 HEADS = ("deconv", "upsample")
+# The settings that fix the network's weights (input size aside): in every card as `architecture`.
+ARCHITECTURE_FIELDS = ("backbone", "head", "head_channels", "num_keypoints")
 BACKBONE_STRIDE = 32
 
 
@@ -134,7 +136,7 @@ def checkpoint_card(ckpt: dict) -> dict:
         "pixel_scale": "pixel / 255 then (x - mean) / std",
         "crop": {"padding": pre["padding"], "aspect_ratio": mc["input_width"] / mc["input_height"]},
         # What training.onnx_import needs to warm-start a run from the exported file.
-        "architecture": {k: mc[k] for k in ("backbone", "head", "head_channels", "num_keypoints")},
+        "architecture": {k: mc[k] for k in ARCHITECTURE_FIELDS},
         "output": {"type": "heatmaps", "stride": ckpt["codec"]["stride"], "sigma": ckpt["codec"]["sigma"],
                    "decode": "argmax + DARK", "blur_kernel": ckpt["codec"]["blur_kernel"],
                    **flip_fields(ckpt)},

@@ -35,7 +35,7 @@ CONVS = (nn.Conv2d, nn.ConvTranspose2d)
 ONNX_OP = {nn.Conv2d: "Conv", nn.ConvTranspose2d: "ConvTranspose"}
 
 
-def _execution_order(model: nn.Module, example: torch.Tensor) -> list[tuple[str, nn.Module, int]]:
+def _execution_order(model: nn.Module, example: torch.Tensor) -> list[tuple[str, nn.Module, str | None]]:
     """(name, module, name of the conv or BatchNorm whose output it takes, or None) of every
     conv and BatchNorm, in call order."""
     names = {m: n for n, m in model.named_modules()}
@@ -64,6 +64,8 @@ def _execution_order(model: nn.Module, example: torch.Tensor) -> list[tuple[str,
 
 
 def _onnx_layers(path: Path) -> tuple[list, dict]:
+    """(the Conv, ConvTranspose and BatchNormalization nodes in graph order, {tensor name: array}
+    of the weights)."""
     import onnx
     from onnx import numpy_helper
 
@@ -76,9 +78,13 @@ def _onnx_layers(path: Path) -> tuple[list, dict]:
             init[node.output[0]] = numpy_helper.to_array(node.attribute[0].t)
         elif node.op_type == "Identity" and node.input[0] in init:
             init[node.output[0]] = init[node.input[0]]
-    producer = {o: n for n in graph.node for o in n.output}
     layers = [n for n in graph.node if n.op_type in ("Conv", "ConvTranspose", "BatchNormalization")]
-    return layers, {"init": init, "producer": producer}
+    return layers, init
+
+
+def _bias(node, init: dict) -> np.ndarray | None:
+    """A Conv / ConvTranspose node's bias, None when it has none."""
+    return init[node.input[2]] if len(node.input) > 2 and node.input[2] else None
 
 
 def load_onnx_weights(model: nn.Module, path: str | Path, example: torch.Tensor) -> dict:
@@ -88,8 +94,7 @@ def load_onnx_weights(model: nn.Module, path: str | Path, example: torch.Tensor)
     `calibrate_folded_batchnorms` before training. Raises ValueError naming the file and the
     node when the architectures differ."""
     path = Path(path)
-    layers, g = _onnx_layers(path)
-    init = g["init"]
+    layers, init = _onnx_layers(path)
     calls = _execution_order(model, example)
     convs = [(n, m) for n, m, _ in calls if isinstance(m, CONVS)]
     nodes = [n for n in layers if n.op_type != "BatchNormalization"]
@@ -114,7 +119,7 @@ def load_onnx_weights(model: nn.Module, path: str | Path, example: torch.Tensor)
         for name, mod in convs:
             node = conv_node[name]
             mod.weight.copy_(torch.from_numpy(init[node.input[1]].copy()))
-            bias = init[node.input[2]] if len(node.input) > 2 and node.input[2] else None
+            bias = _bias(node, init)
             if mod.bias is not None:
                 mod.bias.copy_(torch.from_numpy(bias.copy()) if bias is not None else torch.zeros_like(mod.bias))
         for name, mod, producer in calls:
@@ -135,7 +140,9 @@ def load_onnx_weights(model: nn.Module, path: str | Path, example: torch.Tensor)
             conv = modules[producer]
             if conv.bias is not None:
                 raise ValueError(f"{path}: convolution {producer} has a bias and a BatchNorm; not supported")
-            bias = init[node.input[2]] if len(node.input) > 2 and node.input[2] else np.zeros(mod.num_features, np.float32)
+            bias = _bias(node, init)
+            if bias is None:
+                bias = np.zeros(mod.num_features, np.float32)
             # Identity plus the folded bias, exactly, in eval mode (var + eps = 1).
             mod.weight.fill_(1.0)
             mod.bias.copy_(torch.from_numpy(bias.copy()))
@@ -192,18 +199,31 @@ def calibrate_folded_batchnorms(model: nn.Module, folded: list[str], batches) ->
     return seen
 
 
+def warm_start(model: nn.Module, path: str | Path, input_hw: tuple[int, int], batches) -> str:
+    """load_onnx_weights, then calibrate_folded_batchnorms on `batches` (input tensors, e.g. the
+    first training batches): what the trainers do for `model.init_from: FILE.onnx`. Returns a
+    line for the log."""
+    done = load_onnx_weights(model, path, torch.zeros(1, 3, *input_hw))
+    seen = calibrate_folded_batchnorms(model, done["folded"], batches)
+    return (f"initialised from {path}: {done['loaded']} convolutions, {len(done['folded'])} folded "
+            f"BatchNorms re-scaled on {seen} training inputs")
+
+
 def architecture(path: str | Path) -> dict:
-    """The SimpleBaseline settings an exported keypoint model was built with, read from its
-    graph (the zoo's cards say it under `architecture` since session 6; older ones do not): backbone, head, head_channels, num_keypoints."""
-    layers, g = _onnx_layers(Path(path))
+    """The SimpleBaseline settings (training.model.ARCHITECTURE_FIELDS) an exported keypoint
+    model was built with, read from its graph; the cards say it too (`architecture`), those
+    written before session 6 do not."""
+    layers, init = _onnx_layers(Path(path))
     convs = [n for n in layers if n.op_type != "BatchNormalization"]
     up = [n for n in convs if n.op_type == "ConvTranspose"]
-    head = "deconv" if up else "upsample"
     head_nodes = up if up else convs[-4:-1]
-    shape = lambda n: g["init"][n.input[1]].shape
+
+    def shape(n):
+        return init[n.input[1]].shape
+
+    # ConvTranspose weights are (in, out, k, k), Conv weights (out, in, k, k).
     head_channels = [int(shape(n)[1] if n.op_type == "ConvTranspose" else shape(n)[0]) for n in head_nodes]
-    last_backbone = convs[-1 - len(head_nodes) - 1]
-    width = int(shape(last_backbone)[0])
+    width = int(shape(convs[-1 - len(head_nodes) - 1])[0])  # the backbone's last convolution
     backbone = {576: "mobilenet_v3_small", 960: "mobilenet_v3_large"}.get(width, f"unknown ({width} channels)")
-    return {"backbone": backbone, "head": head, "head_channels": head_channels,
+    return {"backbone": backbone, "head": "deconv" if up else "upsample", "head_channels": head_channels,
             "num_keypoints": int(shape(convs[-1])[0])}

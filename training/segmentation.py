@@ -336,11 +336,8 @@ def train(args) -> dict:
         if src.suffix == ".onnx":  # the zoo's exported model (training.onnx_import)
             from training import onnx_import
 
-            done = onnx_import.load_onnx_weights(model, src, torch.zeros(1, 3, mc.input_height, mc.input_width))
-            seen = onnx_import.calibrate_folded_batchnorms(
-                model, done["folded"], (b["image"] for _, b in zip(range(8), loader)))
-            print(f"initialised from {src}: {done['loaded']} convolutions, {len(done['folded'])} folded "
-                  f"BatchNorms re-scaled on {seen} training images")
+            batches = (b["image"] for _, b in zip(range(8), loader))
+            print(onnx_import.warm_start(model, src, (mc.input_height, mc.input_width), batches))
         else:
             model.load_state_dict(torch.load(src, map_location="cpu", weights_only=False)["state_dict"])
             print(f"initialised from {cfg['model']['init_from']}")

@@ -30,7 +30,7 @@ from training.codec import HeatmapCodec
 from training.data import EpochConcat, TopDownDataset, make_loader
 from training.evaluate import evaluate, torch_predictor
 from training import onnx_import, qat
-from training.model import ModelConfig, SimpleBaseline, checkpoint_card
+from training.model import ARCHITECTURE_FIELDS, ModelConfig, SimpleBaseline, checkpoint_card
 from training.transforms import IMAGENET_MEAN, IMAGENET_STD, AugmentConfig, CropConfig
 
 
@@ -201,19 +201,14 @@ def warm_start_from_onnx(model, path: Path, loader, model_cfg: ModelConfig, rank
     """model.init_from an exported FP32 model (the zoo's): its weights, with the BatchNorms
     the exporter folded given back a scale from the first training batches
     (training.onnx_import)."""
-    arch = onnx_import.architecture(path)
-    ours = {"backbone": model_cfg.backbone, "head": model_cfg.head, "head_channels": model_cfg.head_channels,
-            "num_keypoints": model_cfg.num_keypoints}
-    wrong = [f"model.{k}: {ours[k]} (the file has {arch[k]})" for k in ours if ours[k] != arch[k]]
+    arch, ours = onnx_import.architecture(path), model_cfg.to_dict()
+    wrong = [f"model.{k}: {ours[k]} (the file has {arch[k]})" for k in ARCHITECTURE_FIELDS if ours[k] != arch[k]]
     if wrong:
         raise SystemExit(f"model.init_from: {path} was built differently: " + "; ".join(wrong))
-    example = torch.zeros(1, 3, model_cfg.input_height, model_cfg.input_width)
-    done = onnx_import.load_onnx_weights(model, path, example)
     batches = (b["image"] for _, b in zip(range(calibration_batches), loader))
-    seen = onnx_import.calibrate_folded_batchnorms(model, done["folded"], batches)
+    line = onnx_import.warm_start(model, path, (model_cfg.input_height, model_cfg.input_width), batches)
     if rank == 0:
-        print(f"initialised from {path}: {done['loaded']} convolutions, {len(done['folded'])} folded "
-              f"BatchNorms re-scaled on {seen} training crops")
+        print(line)
 
 
 def expand_class(cfg: dict) -> dict:
