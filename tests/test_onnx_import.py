@@ -115,3 +115,11 @@ def test_segmentation_warm_starts_from_its_onnx_model(tiny_coco, tmp_path):
         "--set", "optim.batch_size=4", "--set", "schedule.max_steps=1", "--set", f"model.init_from={path}"]))
     _, ck = seg.load_seg_checkpoint(tmp_path / "s" / "last.pt")
     assert ck["step"] == 1 and ck["config"]["model"]["init_from"] == str(path)
+    # `evaluate --checkpoint X.onnx` scores the exported model as the checkpoint it came from.
+    trained, _ = seg.load_seg_checkpoint(tmp_path / "s" / "last.pt")
+    onnx_path = export_onnx(trained, tmp_path / "s.onnx", (96, 128), output_name=OUTPUT_NAME)
+    common = ["evaluate", "--set", f"data.sets=[{one}]", "--set", f"output.dir={tmp_path}", "--set", "name=s",
+              "--set", "model.input_width=128", "--set", "model.input_height=96", "--no-instances"]
+    from_pt = seg.main(seg.get_args_parser().parse_args(common))
+    from_onnx = seg.main(seg.get_args_parser().parse_args(common + ["--checkpoint", str(onnx_path)]))
+    assert from_onnx["mIoU"] == pytest.approx(from_pt["mIoU"], abs=1e-6)

@@ -393,12 +393,33 @@ def load_seg_checkpoint(path) -> tuple[SegNet, dict]:
     return model.eval(), ck
 
 
+def load_seg_onnx(path: Path, model_cfg: dict) -> tuple[SegNet, dict]:
+    """An exported FP32 segmentation model (the zoo's) as a SegNet in eval mode: its weights by
+    training.onnx_import (eval mode is exact: folded BatchNorms become identity plus bias), the
+    architecture from model_cfg (the config's model.*), the input size from the model's card
+    when it has one (the zoo exports at another size than training's)."""
+    from training import onnx_import
+
+    fields = {k: v for k, v in model_cfg.items() if k in SegModelConfig.__dataclass_fields__}
+    card = path.with_suffix(".json")
+    if card.is_file():
+        c = json.loads(card.read_text())
+        fields.update({k: int(c[k]) for k in ("input_width", "input_height") if k in c})
+    mc = SegModelConfig(**fields)
+    model = SegNet(mc)
+    onnx_import.load_onnx_weights(model, path, torch.zeros(1, 3, mc.input_height, mc.input_width))
+    return model.eval(), {"model_config": asdict(mc)}
+
+
 def evaluate_cli(args) -> dict:
     cfg = load_config(args.config, args.overrides)
     ckpt = Path(args.checkpoint) if args.checkpoint else resolve(cfg["output"]["dir"]) / cfg["name"] / "last.pt"
     if not ckpt.is_file():
         raise SystemExit(f"{ckpt}: checkpoint not found")
-    model, ck = load_seg_checkpoint(ckpt)
+    if ckpt.suffix == ".onnx":
+        model, ck = load_seg_onnx(ckpt, cfg["model"])
+    else:
+        model, ck = load_seg_checkpoint(ckpt)
     cfg["model"] = ck["model_config"]
     _, val_set = build(cfg, "val_split", augment=False)
     metrics = evaluate(model, val_set)
@@ -423,7 +444,7 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("command", choices=["train", "evaluate"])
     add_config_args(p, "segment.yaml")
     p.add_argument("--resume", action="store_true")
-    p.add_argument("--checkpoint", default=None, help="evaluate: checkpoint (default: the run's last.pt)")
+    p.add_argument("--checkpoint", default=None, help="evaluate: checkpoint, or an exported FP32 .onnx (default: the run's last.pt)")
     p.add_argument("--out", default=None, help="evaluate: write the metrics JSON here")
     p.add_argument("--no-instances", action="store_true", help="evaluate: skip the instance box AP")
     p.add_argument("--max-images", type=int, default=0, help="evaluate: box AP on the first N images of each set")
