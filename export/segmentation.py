@@ -237,8 +237,11 @@ def seg_training_data(ckpt: dict, compute: str | None) -> dict:
     cfg = ckpt.get("config") or {}
     sets = []
     for d in (cfg.get("data") or {}).get("sets") or []:
-        ann = data_path(d["root"]) / "annotations" / f"{d.get('train_split', 'train')}.json"
-        entry = {"root": str(d["root"]), "cls": d.get("cls"), "split": d.get("train_split", "train")}
+        split = d.get("train_split", "train")
+        if not split:  # a validation-only set (train_split: null) did not train the model
+            continue
+        ann = data_path(d["root"]) / "annotations" / f"{split}.json"
+        entry = {"root": str(d["root"]), "cls": d.get("cls"), "split": split}
         if ann.is_file():
             desc = describe_dataset(ann)
             entry.update({"image_count": desc["images"], "annotation_count": desc["annotations"],
@@ -254,6 +257,7 @@ def seg_training_data(ckpt: dict, compute: str | None) -> dict:
             "generator_version": sorted({str(s.get("generator_version", UNKNOWN)) for s in sets}) or UNKNOWN,
             "labels": "generator instance masks (ids 1..999 the set's class, 1000..1999 person), else COCO "
                       "segmentations",
+            "initialised_from": (cfg.get("model") or {}).get("init_from"),
             "synthetic_only": True, "training_steps": ckpt.get("step", UNKNOWN), "epochs": ckpt.get("epoch", UNKNOWN),
             "seed": cfg.get("seed", UNKNOWN), "compute": compute or UNKNOWN}
 

@@ -251,3 +251,17 @@ def test_export_for_a_larger_input_than_training(seg_zoo, tmp_path):
 
     sess = ort.InferenceSession(str(out / "segmentation_fp32.onnx"), providers=["CPUExecutionProvider"])
     assert sess.get_inputs()[0].shape[2:] == [64, 96]
+
+
+def test_training_data_leaves_out_validation_only_sets(tiny_coco):
+    """A set with train_split: null only validated the model: the card's training data is the
+    other sets, and the warm start it came from is named."""
+    from export.segmentation import seg_training_data
+
+    ckpt = tiny_seg_checkpoint(tiny_coco)
+    ckpt["config"]["data"]["sets"].append({"root": "elsewhere/val_only", "cls": "chair", "train_split": None,
+                                           "val_split": "val"})
+    ckpt["config"]["model"]["init_from"] = "assets/zoo/segmentation_fp32.onnx"
+    td = seg_training_data(ckpt, "tiny")
+    assert td["roots"] == [str(tiny_coco)] and td["image_count"] == 16
+    assert td["initialised_from"] == "assets/zoo/segmentation_fp32.onnx"
