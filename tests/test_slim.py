@@ -50,3 +50,11 @@ def test_slimmed_zoo_model_warm_starts_training(tiny_coco, tmp_path):
     assert np.abs(trained["final.weight"].numpy() - ck["state_dict"]["final.weight"].numpy()).max() < 1e-5
     with pytest.raises(SystemExit, match="not found"):
         slim.main(["--checkpoint", str(tmp_path / "none.pt"), "--head-channels", "8", "8", "8", "--out", str(out)])
+    # A training checkpoint slimmed again describes itself like one: evaluation reads it.
+    again = tmp_path / "again.pt"
+    slim.main(["--checkpoint", str(tmp_path / "slim64" / "last.pt"), "--head-channels", "8", "8", "8", "--out", str(again)])
+    from training.evaluate import load_predictor
+
+    predictor = load_predictor(again)
+    assert predictor.card["class"] == "chair" and predictor.card["architecture"]["head_channels"] == [8, 8, 8]
+    assert predictor.card["output"]["flip_pairs"]

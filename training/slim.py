@@ -114,6 +114,25 @@ def load_any(path: Path) -> tuple[SimpleBaseline, dict]:
     return load_checkpoint_model(path)
 
 
+def describing_fields(src: dict) -> dict:
+    """What makes the slimmed checkpoint self-describing like a trained one (class, keypoint
+    names, preprocessing, heatmap codec, the run config), so that training.evaluate and the
+    exporter read it: a checkpoint's own fields, or an ONNX model's card turned into them."""
+    if "card" not in src:
+        return {k: v for k, v in src.items() if k not in ("model_config", "state_dict", "optimizer", "scheduler",
+                                                          "step", "epoch", "metrics", "scaler", "qat")}
+    card = src["card"]
+    if not card:
+        return {}
+    out = card.get("output", {})
+    return {"class": card["class"], "keypoint_names": list(card["keypoint_names"]),
+            "preprocess": {"color_order": card["color_order"], "mean": card["mean"], "std": card["std"],
+                           "padding": card["crop"]["padding"]},
+            "codec": {"stride": out["stride"], "sigma": out["sigma"], "blur_kernel": out["blur_kernel"]},
+            # The card lists flip_pairs only for a model trained on mirrored crops.
+            "config": {"augment": {"flip_prob": 0.5 if out.get("flip_pairs") else 0.0}}}
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m training.slim", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -128,11 +147,8 @@ def main(argv=None) -> int:
         small, kept = slim(model, args.head_channels)
     except ValueError as e:
         raise SystemExit(f"{args.checkpoint}: {e}")
-    ckpt = {"model_config": small.cfg.to_dict(), "state_dict": small.state_dict(), "step": 0,
-            "slimmed_from": str(args.checkpoint), "kept_channels": kept}
-    for key in ("card", "flip_pairs", "keypoint_names", "cls"):
-        if key in src:
-            ckpt[key] = src[key]
+    ckpt = {**describing_fields(src), "model_config": small.cfg.to_dict(), "state_dict": small.state_dict(),
+            "step": 0, "slimmed_from": str(args.checkpoint), "kept_channels": kept}
     import io
 
     buf = io.BytesIO()
