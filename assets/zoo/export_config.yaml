@@ -36,11 +36,15 @@ classes:
     calib_ann: null
     calib_images: null
 segmentation:
-  checkpoint: cache/runs/seg_c/last.pt
+  checkpoint: cache/runs/seg_f/last.pt
   compute: '2-core Intel Xeon CPU, no GPU, 1 thread: 30 epochs x batch 16 on 984 images
     (seg_small, about 41 min wall), then warm-started 8 epochs on 1824 images with
     random zoom (seg_b, about 20 min wall), then 6 epochs at lr 1e-3 on 3264 images
-    (seg_c, about 48 min wall beside two other trainings); configs/segment.yaml'
+    (seg_c, about 48 min wall beside two other trainings), all at 320x240; then warm-started
+    from seg_c''s 480x352 FP32 export (the zoo''s previous model, model.init_from=...onnx)
+    for 4 epochs x batch 16 at lr 5e-4 on 1008 images of generator 0.1.1 at 480x352
+    with random zoom 0.5 (seg_f, session 7, about 17 min wall beside two renders);
+    configs/segment.yaml, docs/training.md item 7'
   input_width: 480
   input_height: 352
   compare_images: 8
