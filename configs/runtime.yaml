@@ -2,7 +2,7 @@
 # Override any value with --set edge.KEY=VALUE.
 edge:
   tau_dist: 0.25              # m, eq. 2: max skeleton-to-segment distance for an association
-  mask_erode_px: 1            # px, masks shrink so edge pixels do not pull in background depth
+  mask_erode_px: 0            # px, masks shrink by this (0: not; 1 px removed thin legs, docs/edge.md)
   mask_fill: true             # fill each mask's outer contour (wire-frame or holed masks)
   min_depth_m: 0.2            # depth outside [min, max] counts as missing
   max_depth_m: 8.0

@@ -42,7 +42,7 @@ class EdgeConfig:
     """The `edge:` section of configs/runtime.yaml (metres, pixels, counts)."""
 
     tau_dist: float = 0.25  # eq. 2 threshold on the skeleton-to-segment distance
-    mask_erode_px: int = 1  # shrink masks so edge pixels do not pull in background depth
+    mask_erode_px: int = 0  # shrink masks by this; 1 px removed thin legs (docs/edge.md)
     mask_fill: bool = True  # fill the outer contour of masks (wire-frame or holed masks)
     min_depth_m: float = 0.2
     max_depth_m: float = 8.0
