@@ -55,10 +55,10 @@ segmentation:
   calibration_batch_size: 4
   calibration_seed: 0
   int8_candidates:
-  - minmax
-  - percentile
-  - calibrate: minmax
+  - calibrate: percentile
     float_ends: true
+  - calibrate: percentile
+    float_se: true
   int8_max_miou_drop_points: 1.5
 calibration:
   split: train
