@@ -2,41 +2,26 @@ out: assets/zoo
 opset: 17
 classes:
   chair:
-    checkpoint: cache/runs/chair_d/best.pt
-    qat_checkpoint: cache/runs/chair_qat_d2/best.pt
-    qat_compute: '2-core Intel Xeon CPU, no GPU, 1 thread: 1600 quantization-aware
-      steps x batch 32 (lr 2e-4, ranges frozen at step 1000) on the same 2760 images,
-      from chair_d (chair_qat_d2, about 21 min wall beside other work; a 1000-step
-      copy lost 2.0 points and was refused); configs/train_qat.yaml'
-    compute: '2-core Intel Xeon CPU, no GPU, 1 thread: 3400 steps x batch 32 on 480
-      images (chair_small, about 41 min wall), then warm-started 4000 steps x batch
-      32 on 960 images (chair_b, about 47 min wall), then 4000 steps x batch 32 on
-      1920 images (chair_c, about 50 min wall), then 3500 steps x batch 32 on 2760
-      images (chair_d, round d adds 840 images of seed 9000, about 39 min wall beside
-      another training); configs/train.yaml'
-    val_ann: null
-    val_images: null
-    calib_ann: null
-    calib_images: null
-  table:
-    checkpoint: cache/runs/table_d/best.pt
-    qat_checkpoint: cache/runs/table_qat_d/best.pt
-    qat_compute: '2-core Intel Xeon CPU, no GPU, 1 thread: 1000 quantization-aware
-      steps x batch 32 (lr 2e-4, ranges frozen at step 600) on the same 2196 images
-      at 160x160, from table_d (table_qat_d, about 14 min wall beside another training);
+    checkpoint: cache/runs/chair_f/best.pt
+    qat_checkpoint: cache/runs/chair_qat_f/best.pt
+    qat_compute: '2-core Intel Xeon CPU, no GPU, 1 thread: 1200 quantization-aware
+      steps x batch 32 (lr 2e-4, ranges frozen at step 800) on the same 840 images,
+      from chair_f (chair_qat_f, session 7, about 37 min wall beside other work);
       configs/train_qat.yaml'
-    compute: '2-core Intel Xeon CPU, no GPU, 1 thread: 3400 steps x batch 32 on 504
-      images at 128x192 (table_small, about 41 min wall), then warm-started 4000 steps
-      x batch 32 on 864 images at 160x160 (table_b, about 50 min wall), then 4000
-      steps x batch 32 on 1344 images at 160x160 (table_c, about 45 min wall), then
-      2500 steps x batch 32 on 2196 images at 160x160 (table_d, round d adds 852 images
-      of seed 9000, about 28 min wall beside another training); configs/train.yaml'
+    compute: '2-core Intel Xeon CPU, no GPU, 1 thread: rounds a-d (3400, 4000, 4000
+      and 3500 steps x batch 32 on 480, 960, 1920 and 2760 images, about 3 h in all:
+      the zoo''s round-d model), then warm-started from that model''s FP32 ONNX file
+      for 1000 steps at lr 1e-4 on 576 images of generator 0.1.1 (chair_e_lowlr, session
+      6, about 17 min), then 1200 steps x batch 32 at lr 2e-4 on 840 images (rounds
+      e and f, chair_f, session 7, about 35 min wall beside other work); configs/train.yaml,
+      docs/training.md items 1-7'
     val_ann: null
     val_images: null
     calib_ann: null
     calib_images: null
+  table: null
 segmentation:
-  checkpoint: cache/runs/seg_f/last.pt
+  checkpoint: null
   compute: '2-core Intel Xeon CPU, no GPU, 1 thread: 30 epochs x batch 16 on 984 images
     (seg_small, about 41 min wall), then warm-started 8 epochs on 1824 images with
     random zoom (seg_b, about 20 min wall), then 6 epochs at lr 1e-3 on 3264 images
@@ -55,10 +40,10 @@ segmentation:
   calibration_batch_size: 4
   calibration_seed: 0
   int8_candidates:
-  - calibrate: percentile
+  - minmax
+  - percentile
+  - calibrate: minmax
     float_ends: true
-  - calibrate: percentile
-    float_se: true
   int8_max_miou_drop_points: 1.5
 calibration:
   split: train
