@@ -1,7 +1,24 @@
 out: assets/zoo
 opset: 17
 classes:
-  chair: null
+  chair:
+    checkpoint: cache/runs/chair_f/best.pt
+    qat_checkpoint: cache/runs/chair_qat_f/best.pt
+    qat_compute: '2-core Intel Xeon CPU, no GPU, 1 thread: 1200 quantization-aware
+      steps x batch 32 (lr 2e-4, ranges frozen at step 800) on the same 840 images,
+      from chair_f (chair_qat_f, session 7, about 37 min wall beside other work);
+      configs/train_qat.yaml'
+    compute: '2-core Intel Xeon CPU, no GPU, 1 thread: rounds a-d (3400, 4000, 4000
+      and 3500 steps x batch 32 on 480, 960, 1920 and 2760 images, about 3 h in all:
+      the zoo''s round-d model), then warm-started from that model''s FP32 ONNX file
+      for 1000 steps at lr 1e-4 on 576 images of generator 0.1.1 (chair_e_lowlr, session
+      6, about 17 min), then 1200 steps x batch 32 at lr 2e-4 on 840 images (rounds
+      e and f, chair_f, session 7, about 35 min wall beside other work); configs/train.yaml,
+      docs/training.md items 1-7'
+    val_ann: null
+    val_images: null
+    calib_ann: null
+    calib_images: null
   table:
     checkpoint: cache/runs/table_f/best.pt
     qat_checkpoint: cache/runs/table_qat_f/best.pt
@@ -21,7 +38,7 @@ classes:
     calib_ann: null
     calib_images: null
 segmentation:
-  checkpoint: null
+  checkpoint: cache/runs/seg_f/last.pt
   compute: '2-core Intel Xeon CPU, no GPU, 1 thread: 30 epochs x batch 16 on 984 images
     (seg_small, about 41 min wall), then warm-started 8 epochs on 1824 images with
     random zoom (seg_b, about 20 min wall), then 6 epochs at lr 1e-3 on 3264 images
