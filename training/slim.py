@@ -21,14 +21,15 @@ Written here: torch.nn.utils.prune zeroes weights in place but never makes a lay
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
 import torch
 from torch import nn
 
-from runtime.fileio import atomic_write_bytes
-from training.model import ModelConfig, SimpleBaseline
+from training.model import ModelConfig, SimpleBaseline, load_checkpoint_model
+from training.train import save_checkpoint
 
 
 def _up(stage: nn.Sequential) -> tuple[nn.Module, nn.BatchNorm2d]:
@@ -97,8 +98,6 @@ def slim(model: SimpleBaseline, head_channels: list[int]) -> tuple[SimpleBaselin
 def load_any(path: Path) -> tuple[SimpleBaseline, dict]:
     """(model, checkpoint-like dict) from a training.train checkpoint or an exported FP32 .onnx."""
     if path.suffix == ".onnx":
-        import json
-
         from training import onnx_import
 
         arch = onnx_import.architecture(path)
@@ -109,8 +108,6 @@ def load_any(path: Path) -> tuple[SimpleBaseline, dict]:
         model = SimpleBaseline(cfg)
         onnx_import.load_onnx_weights(model, path, torch.zeros(1, 3, cfg.input_height, cfg.input_width))
         return model.eval(), {"model_config": cfg.to_dict(), "card": card}
-    from training.model import load_checkpoint_model
-
     return load_checkpoint_model(path)
 
 
@@ -149,11 +146,8 @@ def main(argv=None) -> int:
         raise SystemExit(f"{args.checkpoint}: {e}")
     ckpt = {**describing_fields(src), "model_config": small.cfg.to_dict(), "state_dict": small.state_dict(),
             "step": 0, "slimmed_from": str(args.checkpoint), "kept_channels": kept}
-    import io
-
-    buf = io.BytesIO()
-    torch.save(ckpt, buf)
-    atomic_write_bytes(args.out, buf.getvalue())
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    save_checkpoint(ckpt, args.out)
     print(f"{args.out}: head {model.cfg.head_channels} -> {small.cfg.head_channels}; train it with "
           f"--set \"model.head_channels={list(small.cfg.head_channels)}\" --set model.init_from={args.out}")
     return 0
