@@ -180,3 +180,26 @@ def test_silhouette_covers_projected_vertices(tmp_path):
     assert abs(xs.min() - lo[0]) <= 1 and abs(xs.max() - hi[0]) <= 1 and abs(ys.min() - lo[1]) <= 1
     assert sil[60, 83] and not sil[5, 5]
     assert R.behave_name("chair_office_9000") == "chairoffice9000"
+
+
+def test_recordings_train_the_segmentation(recording, tmp_path):
+    """training.segmentation reads recordings (format behave): every camera frame, the classes
+    from objects_gt.json's instances, persons from the person mask; a short run on them."""
+    from training import segmentation as seg
+
+    root, seq = recording
+    mc = seg.SegModelConfig(input_width=64, input_height=48, inter_channels=16)
+    ds = seg.RecordingSegDataset(root.parent, mc)  # a folder of recordings, as --out fills
+    assert len(ds) == FRAMES * CAMS
+    rgb, labels = ds.read(0)
+    fr = next(iter(BehaveSource(seq, 0)))
+    assert rgb.shape == (H, W, 3) and np.array_equal(labels == seg.SEG_CLASSES.index("person"), fr.person_mask)
+    chairs = np.isin(fr.instance_mask, [g.instance_id for g in fr.gt_objects]) & ~fr.person_mask
+    assert np.array_equal(labels == seg.SEG_CLASSES.index("chair"), chairs) and chairs.any()
+    assert seg.prepare(ds, 0)["labels"].shape == (48, 64)
+    sets = f"[{{root: {root}, format: behave, train_split: all, val_split: all}}]"
+    metrics = seg.main(seg.get_args_parser().parse_args(
+        ["train", "--set", f"data.sets={sets}", "--set", f"output.dir={tmp_path}", "--set", "name=seg",
+         "--set", "data.workers=0", "--set", "model.input_width=64", "--set", "model.input_height=48",
+         "--set", "optim.batch_size=2", "--set", "schedule.max_steps=2"]))
+    assert 0.0 <= metrics["mIoU"] <= 1.0 and metrics["IoU"]["chair"] is not None

@@ -289,3 +289,23 @@ def test_training_on_several_datasets_with_a_warm_start(tiny_coco, tmp_path):
     for index in (0, n // 2, n - 1, n, 3 * n + n // 2):  # indices of later passes too
         item = both[index]
         assert item["image"].shape == (3, 64, 64) and item["ann_index"] == index % n
+
+
+def test_segmentation_reads_the_public_behave_layout():
+    """The shared BEHAVE sample (another writer, no instance masks): the object mask labelled
+    with the class from the root's object folder, the person's pixels over it."""
+    from runtime import behave
+    from runtime.config import SHARED_DIR
+    from training import segmentation as seg
+
+    root = SHARED_DIR / "fixtures/behave_sample"
+    ds = seg.RecordingSegDataset(root, seg.SegModelConfig(input_width=64, input_height=48))
+    s = behave.load_sequence(seg.recording_sequences(root)[0])
+    assert len(ds) == len(s.frames) * len(s.cameras) and seg.sequence_class(s) == "chair"
+    _, labels = ds.read(0)
+    fp, k = ds.items[0][1], ds.items[0][2]
+    obj, person = behave.load_mask(fp.object_mask[k]), behave.load_mask(fp.person_mask[k])
+    assert np.array_equal(labels == seg.SEG_CLASSES.index("chair"), obj & ~person)
+    assert np.array_equal(labels == seg.SEG_CLASSES.index("person"), person)
+    with pytest.raises(ValueError, match="no BEHAVE sequence"):
+        seg.RecordingSegDataset(root / "calibs", seg.SegModelConfig())

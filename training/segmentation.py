@@ -111,27 +111,113 @@ class SegDataset(Dataset):
                 out[self.coco.annToMask(ann) > 0] = self.target_class
         return out
 
-    def __getitem__(self, index: int) -> dict:
-        epoch, i = divmod(int(index), len(self))
-        rng = np.random.default_rng([self.seed, epoch, i])
+    def read(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """Image i: RGB (H, W, 3) uint8 and class labels (H, W) uint8."""
         image_id = self.image_ids[i]
         path = self.root / "images" / self.split / self.coco.imgs[image_id]["file_name"]
         bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
         if bgr is None:
             raise ValueError(f"{self.ann_file}: image {path} (image_id {image_id}) missing or unreadable")
         rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-        labels = self.labels(image_id, rgb.shape[:2])
-        size = (self.cfg.input_width, self.cfg.input_height)
-        rgb = cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
-        labels = cv2.resize(labels, size, interpolation=cv2.INTER_NEAREST)
-        if self.augment:
-            if self.augment.scale > 0:
-                rgb, labels = random_zoom(rgb, labels, 1.0 + rng.uniform(0.0, self.augment.scale), rng)
-            if rng.random() < self.augment.flip_prob:
-                rgb, labels = np.ascontiguousarray(rgb[:, ::-1]), np.ascontiguousarray(labels[:, ::-1])
-            self._photometric.set_random_seed(int(rng.integers(2 ** 31)))
-            rgb = self._photometric(image=rgb)["image"]
-        return {"image": torch.from_numpy(normalize(rgb)), "labels": torch.from_numpy(labels.astype(np.int64))}
+        return rgb, self.labels(image_id, rgb.shape[:2])
+
+    def __getitem__(self, index: int) -> dict:
+        return prepare(self, index)
+
+
+def prepare(ds, index: int) -> dict:
+    """Item `index` (epoch * len + i) of a segmentation dataset with .read(i), .cfg, .augment,
+    .seed: resized to the network input, augmented reproducibly per (seed, epoch, i)."""
+    epoch, i = divmod(int(index), len(ds))
+    rng = np.random.default_rng([ds.seed, epoch, i])
+    rgb, labels = ds.read(i)
+    size = (ds.cfg.input_width, ds.cfg.input_height)
+    rgb = cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
+    labels = cv2.resize(labels, size, interpolation=cv2.INTER_NEAREST)
+    if ds.augment:
+        if ds.augment.scale > 0:
+            rgb, labels = random_zoom(rgb, labels, 1.0 + rng.uniform(0.0, ds.augment.scale), rng)
+        if rng.random() < ds.augment.flip_prob:
+            rgb, labels = np.ascontiguousarray(rgb[:, ::-1]), np.ascontiguousarray(labels[:, ::-1])
+        ds._photometric.set_random_seed(int(rng.integers(2 ** 31)))
+        rgb = ds._photometric(image=rgb)["image"]
+    return {"image": torch.from_numpy(normalize(rgb)), "labels": torch.from_numpy(labels.astype(np.int64))}
+
+
+def recording_sequences(root: Path) -> list[Path]:
+    """The BEHAVE sequence folders (info.json) at root: root itself, root/sequences/*, or
+    root/*/sequences/* (a folder of recordings, as scenegen.recording --out fills)."""
+    for pattern in ("", "sequences/*", "*/sequences/*"):
+        seqs = sorted(q for q in (root.glob(pattern) if pattern else [root]) if (q / "info.json").is_file())
+        if seqs:
+            return seqs
+    raise ValueError(f"{root}: data.sets root with format behave holds no BEHAVE sequence (no info.json found)")
+
+
+def sequence_class(seq) -> str | None:
+    """The class of a BEHAVE sequence's object: its object folder's object.json (objects.json's
+    folder, else <root>/object/<name>/, shared/spec/objects.md), else BEHAVE's category table."""
+    folders = [seq.folder / o["folder"] for o in seq.objects if o.get("name") == seq.object_name and o.get("folder")]
+    for folder in folders + [seq.root / "object" / seq.object_name]:
+        if (folder / "object.json").is_file():
+            return json.loads((folder / "object.json").read_text()).get("class")
+    return behave_category(seq.object_name)
+
+
+def behave_category(name: str) -> str | None:
+    from runtime import behave
+
+    return behave.CATEGORY_OF_OBJECT.get(name, name if name in SEG_CLASSES else None)
+
+
+class RecordingSegDataset(Dataset):
+    """Every camera frame of BEHAVE sequences (scenegen recordings or the public dataset) with
+    per-pixel class labels: recording-like views (corner cameras, several classes and seated
+    people in one room) that the keypoint datasets lack. Labels: the project's instance masks
+    with each instance's class from objects_gt.json; else BEHAVE's object mask with the
+    sequence object's category; the person mask over both (BEHAVE's object mask is the full
+    silhouette, so where the person stands in front of it the pixels are the person's)."""
+
+    def __init__(self, root: str | Path, cfg: SegModelConfig, augment: AugmentConfig | None = None, seed: int = 0):
+        from runtime import behave
+
+        self.root, self.cfg, self.seed, self.augment = Path(root), cfg, seed, augment
+        self._photometric = photometric(augment) if augment else None
+        self.items = []  # (sequence, frame paths, camera id)
+        for seq_dir in recording_sequences(self.root):
+            seq = behave.load_sequence(seq_dir)
+            self.items += [(seq, fp, k) for fp in seq.frames for k in sorted(seq.cameras) if fp.color[k].is_file()]
+        if not self.items:
+            raise ValueError(f"{self.root}: data.sets root with format behave has no colour images")
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def read(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        from runtime import behave
+
+        seq, fp, k = self.items[i]
+        rgb = behave.load_color(fp.color[k])
+        labels = np.zeros(rgb.shape[:2], np.uint8)
+        inst = behave.load_instance_mask(fp.instance_mask.get(k))
+        if inst is not None and fp.objects_gt is not None:
+            for o in behave.load_objects_gt(fp.objects_gt)["objects"]:
+                if o["class"] in SEG_CLASSES and o.get("instance_id") is not None:
+                    labels[inst == int(o["instance_id"])] = SEG_CLASSES.index(o["class"])
+        else:
+            obj = behave.load_mask(fp.object_mask.get(k))
+            cls = sequence_class(seq)
+            if obj is not None and cls in SEG_CLASSES:
+                labels[obj] = SEG_CLASSES.index(cls)
+        person = behave.load_mask(fp.person_mask.get(k))
+        if person is not None:
+            labels[person] = SEG_CLASSES.index("person")
+        if labels.shape != rgb.shape[:2]:
+            raise ValueError(f"{fp.color[k]}: masks are not the colour image's size {rgb.shape[:2]}")
+        return rgb, labels
+
+    def __getitem__(self, index: int) -> dict:
+        return prepare(self, index)
 
 
 def random_zoom(rgb: np.ndarray, labels: np.ndarray, zoom: float, rng: np.random.Generator):
@@ -242,7 +328,7 @@ def evaluate_instances(predict, sets: list[dict], methods=INSTANCE_METHODS, radi
     dets = {m: [] for m in methods}
     todo = []
     for d in sets:
-        if not d.get("val_split"):
+        if not d.get("val_split") or d.get("format") == "behave":  # box AP needs COCO boxes
             continue
         root = resolve(d["root"])
         coco = load_coco(root / "annotations" / f"{d['val_split']}.json")
@@ -304,7 +390,8 @@ def build(cfg: dict, split_key: str, augment: bool):
     mc = SegModelConfig(**{k: v for k, v in cfg["model"].items() if k != "init_from"})
     aug = AugmentConfig(**cfg["augment"]) if augment else None
     # A set without this split (val_split: null, e.g. extra training renders) is left out of it.
-    sets = [SegDataset(resolve(d["root"]), d[split_key], d["cls"], mc, aug, int(cfg["seed"]))
+    sets = [RecordingSegDataset(resolve(d["root"]), mc, aug, int(cfg["seed"])) if d.get("format") == "behave"
+            else SegDataset(resolve(d["root"]), d[split_key], d["cls"], mc, aug, int(cfg["seed"]))
             for d in cfg["data"]["sets"] if d.get(split_key)]
     if not sets:
         raise SystemExit(f"data.sets: no set has a {split_key}")
