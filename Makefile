@@ -1,5 +1,5 @@
 # Every target sets up the environment first when it is missing (see `setup`).
-# Variables: CLASS=chair|table, SIZE=small|paper, SHARD=i/N, ARGS="extra flags".
+# Variables: CLASS=chair|table, SIZE=small|paper, SHARD=i/N, COUNT=N, ARGS="extra flags".
 SHELL := /bin/bash
 VENV ?= .venv
 PY := $(VENV)/bin/python
@@ -8,12 +8,13 @@ CLASS ?= chair
 SIZE ?= small
 SHARD ?= 0/1
 CACHE ?= cache
+COUNT ?= 40
 ARGS ?=
 DEB_PACKAGES := libosmesa6 libgl1 libegl1 libxrender1 libxi6 libxkbcommon0 libsm6 libxxf86vm1 libxfixes3 libusb-1.0-0
 export PYOPENGL_PLATFORM ?= osmesa
 export OPENCV_IO_ENABLE_OPENEXR := 1
 
-.PHONY: help setup lock test demo objects dataset recording segment train qat export-jetson bench launch clean
+.PHONY: help setup lock test demo objects dataset recording seg-recordings segment train qat export-jetson bench launch clean
 
 help:
 	@grep -E '^## ' Makefile | sed 's/^## //'
@@ -58,6 +59,11 @@ dataset: $(STAMP)
 ## recording      render a multi-camera RGB-D recording in the BEHAVE layout
 recording: $(STAMP)
 	$(PY) -m scenegen.recording --out $(CACHE)/recordings $(ARGS)
+
+## seg-recordings render COUNT recordings (train-split objects, seeds 2000+) as segmentation training data
+seg-recordings: $(STAMP)
+	$(PY) -m scenegen.recording --out $(CACHE)/recordings_train --count $(COUNT) --seed 2000 --frames 3 \
+	  --width 480 --height 360 --set objects.split=train $(ARGS)
 
 ## segment        train the per-pixel segmentation network (background, chair, table, person)
 segment: $(STAMP)

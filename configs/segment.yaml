@@ -5,7 +5,9 @@ name: seg_small
 seed: 0
 data:
   workers: 1
-  sets:                                  # one entry per generated dataset (a class each)
+  # One entry per generated dataset (a class each); a folder of BEHAVE recordings is
+  # {root: DIR, format: behave, train_split: all, val_split: null} (docs/training.md).
+  sets:
     - {root: cache/datasets/chair, cls: chair, train_split: train, val_split: val}
     - {root: cache/datasets/table, cls: table, train_split: train, val_split: val}
 model:

@@ -474,6 +474,10 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--width", type=int)
     p.add_argument("--height", type=int)
     p.add_argument("--no-depth-noise", action="store_true", help="write the rendered depth without sensor noise")
+    p.add_argument("--count", type=int, default=None,
+                   help="render this many recordings, seeds --seed, --seed + 1, ..., cycling through --scenario "
+                        "(a comma-separated list; default: every scenario): training data for the segmentation "
+                        "(docs/recordings.md); finished ones are skipped")
     p.add_argument("--list", action="store_true", help="list the scenarios and exit")
     add_config_args(p, "recording.yaml")
     return p
@@ -489,6 +493,8 @@ def main(argv=None) -> int:
     if not args.out:
         raise SystemExit("--out is required")
     cfg = load_config(args.config, args.overrides)
+    if args.count is not None:
+        return record_many(cfg, Path(args.out), args)
     for key, value in (("scenario", args.scenario), ("seed", args.seed), ("frames", args.frames),
                        ("width", args.width), ("height", args.height)):
         if value is not None:
@@ -498,6 +504,37 @@ def main(argv=None) -> int:
     if args.no_depth_noise:
         cfg["depth_noise"]["enabled"] = False
     record(cfg, Path(args.out), args.name)
+    return 0
+
+
+def record_many(cfg: dict, out: Path, args) -> int:
+    """--count N recordings with consecutive seeds, the scenarios in turn (one process: the
+    Blender scene is rebuilt for each). Held-out seeds are refused for objects other than the
+    test split's: training on an evaluation seed's room would leak it into the report."""
+    names = args.scenario.split(",") if args.scenario else list(SCENARIOS)
+    for n in names:
+        get_scenario(n)
+    if args.seed is None:
+        raise SystemExit("--count needs --seed (the first seed)")
+    seeds = range(args.seed, args.seed + args.count)
+    split = cfg["objects"].get("split")
+    if split != "test" and any(s in HELD_OUT_SEEDS for s in seeds):
+        raise SystemExit(f"--seed {args.seed} --count {args.count}: seeds {HELD_OUT_SEEDS.start}-"
+                         f"{HELD_OUT_SEEDS.stop - 1} are held out for evaluation; use others for objects.split {split}")
+    t0 = time.perf_counter()
+    for i, seed in enumerate(seeds):
+        one = json.loads(json.dumps(cfg))
+        one.update(scenario=names[i % len(names)], seed=seed)
+        for key, value in (("frames", args.frames), ("width", args.width), ("height", args.height)):
+            if value is not None:
+                one[key] = value
+        if args.cameras is not None:
+            one["cameras"]["count"] = args.cameras
+        if args.no_depth_noise:
+            one["depth_noise"]["enabled"] = False
+        eta = "" if i == 0 else f", about {(time.perf_counter() - t0) / i * (args.count - i) / 60:.0f} min left"
+        print(f"recording {i + 1} of {args.count}{eta}", flush=True)
+        record(one, out)
     return 0
 
 

@@ -203,3 +203,13 @@ def test_recordings_train_the_segmentation(recording, tmp_path):
          "--set", "data.workers=0", "--set", "model.input_width=64", "--set", "model.input_height=48",
          "--set", "optim.batch_size=2", "--set", "schedule.max_steps=2"]))
     assert 0.0 <= metrics["mIoU"] <= 1.0 and metrics["IoU"]["chair"] is not None
+
+
+def test_count_renders_consecutive_seeds_and_guards_the_held_out_ones(tmp_path, monkeypatch):
+    calls = []
+    monkeypatch.setattr(R, "record", lambda cfg, out, name=None: calls.append((cfg["scenario"], cfg["seed"], cfg["frames"])))
+    base = ["--out", str(tmp_path), "--count", "3", "--frames", "2", "--set", "objects.split=train"]
+    assert R.main([*base, "--seed", "2000", "--scenario", "lab,chair_sit"]) == 0
+    assert calls == [("lab", 2000, 2), ("chair_sit", 2001, 2), ("lab", 2002, 2)]
+    with pytest.raises(SystemExit, match="held out"):
+        R.main([*base, "--seed", "998"])

@@ -11,7 +11,8 @@ LR-ASPP (Howard et al. 2019, torchvision's LRASPP head) on MobileNetV3-Small fea
 dilated last stage (output stride 16). Labels come from the generator's instance masks
 (docs/dataset_format.md): ids 1..999 are targets of the dataset's class, 1000..1999 persons,
 0 and 2000+ background. Datasets without mask PNGs fall back to their COCO segmentations.
-Instances are split later by the runtime's depth clustering, so only classes are learned.
+A data set with `format: behave` is a folder of BEHAVE sequences (scenegen recordings or the
+public dataset): RecordingSegDataset, every camera frame an image. Instances are split later by the runtime's depth clustering, so only classes are learned.
 """
 from __future__ import annotations
 
