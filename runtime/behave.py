@@ -329,6 +329,17 @@ def _parse_stamp(folder: Path) -> float | None:
         return None
 
 
+def find_sequences(root: str | Path) -> list[Path]:
+    """The sequence folders (info.json) at root: root itself, root/sequences/* (a dataset or
+    recording root), or root/*/sequences/* (a folder of recordings)."""
+    root = Path(root)
+    for pattern in ("", "sequences/*", "*/sequences/*"):
+        seqs = sorted(q for q in (root.glob(pattern) if pattern else [root]) if (q / "info.json").is_file())
+        if seqs:
+            return seqs
+    raise BehaveError(root, "info.json", "no BEHAVE sequence here (a sequence, a root with sequences/, or a folder of roots)")
+
+
 def load_sequence(seq_dir: str | Path) -> Sequence:
     """Read a sequence's info, calibration and frame list (images are read lazily)."""
     seq_dir = Path(seq_dir)

@@ -142,17 +142,16 @@ def input_configs(keypoints: str | None, mode: str | None, precision: str | None
 
 
 def expand_sources(sources: list[str]) -> list[Path]:
-    """Sequence folders: each --source is a sequence or a BEHAVE root (all its sequences)."""
+    """Sequence folders: each --source is a sequence, a BEHAVE root (all its sequences) or a
+    folder of recording roots."""
+    from runtime import behave
+
     out = []
     for s in sources:
-        p = Path(s)
-        if (p / "info.json").is_file():
-            out.append(p)
-            continue
-        seqs = sorted(q for q in (p / "sequences").glob("*") if (q / "info.json").is_file())
-        if not seqs:
-            raise EvaluationError(f"{p}: --source is neither a sequence folder (info.json) nor a BEHAVE root")
-        out += seqs
+        try:
+            out += behave.find_sequences(s)
+        except behave.BehaveError:
+            raise EvaluationError(f"{s}: --source is neither a sequence folder (info.json) nor a BEHAVE root") from None
     return out
 
 

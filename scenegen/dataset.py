@@ -3,6 +3,7 @@
     python -m scenegen.dataset render --class chair --size small --split both --shard 0/1 --out DIR
     python -m scenegen.dataset merge --out DIR
     python -m scenegen.dataset validate --out DIR [--overlays 12]
+    python -m scenegen.dataset from-recordings --class chair --recordings DIR --out DIR [--split train]
 
 Deterministic: scene s of a split uses seed `seed + s` (val: `seed + val_seed_offset + s`) and
 renders `frames x cameras` images. Sharded: shard i/N takes scenes i, i+N, ... and keeps its
@@ -234,7 +235,7 @@ def _scene_class(path: Path, rec: dict, expected: str | None) -> str | None:
 
 # ---------------------------------------------------------------- validate
 
-def check_annotation(a: dict, img: dict, mask: np.ndarray, depth: np.ndarray, model, lab_cfg: dict) -> list[str]:
+def check_annotation(a: dict, img: dict, mask: np.ndarray, depth: np.ndarray | None, model, lab_cfg: dict) -> list[str]:
     """Problems found in one annotation (empty list: all good)."""
     from runtime.geometry import transform_points
     from scenegen.labels import depth_tolerance
@@ -268,8 +269,9 @@ def check_annotation(a: dict, img: dict, mask: np.ndarray, depth: np.ndarray, mo
         o = own[sl]
         if not o.any():
             errs.append(f"v=2 keypoint {i} is not on its own mask")
-        # Depth PNG is quantised to mm; the object's surface near the keypoint must be close.
-        elif np.min(np.abs(depth[sl][o] - kp3[i, 2])) > tol[i] + 0.002:
+        # Depth PNG is quantised to mm; the object's surface near the keypoint must be close
+        # (not checked on sensor-noised depth: images from recordings).
+        elif depth is not None and np.min(np.abs(depth[sl][o] - kp3[i, 2])) > tol[i] + 0.002:
             errs.append(f"v=2 keypoint {i}: depth {kp3[i, 2]:.3f} m far from the rendered surface")
     return errs
 
@@ -323,7 +325,8 @@ def cmd_validate(args, cfg: dict) -> int:
                 f = a["object_folder"]
                 if f not in models:
                     models[f] = load_object(f)
-                for e in check_annotation(a, img, mask, depth, models[f], cfg["labels"]):
+                for e in check_annotation(a, img, mask, None if img.get("depth_noise") else depth, models[f],
+                                          cfg["labels"]):
                     bad += 1
                     print(f"{split} image {img['id']} annotation {a['id']}: {e}")
         odir = out / "overlays"
@@ -346,7 +349,7 @@ def cmd_validate(args, cfg: dict) -> int:
 def get_args_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m scenegen.dataset", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("command", choices=("render", "merge", "validate"))
+    p.add_argument("command", choices=("render", "merge", "validate", "from-recordings"))
     p.add_argument("--class", dest="cls", default=None, choices=CLASSES,
                    help="render: the class (default chair); merge: checked against the rendered scenes' class, "
                         "which it takes when not given")
@@ -357,6 +360,8 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=1, help="worker processes, each with its own Blender")
     p.add_argument("--overlays", type=int, default=12, help="validate: overlay pictures per split")
     p.add_argument("--merge", action="store_true", help="render: merge all parts when done")
+    p.add_argument("--recordings", default=None,
+                   help="from-recordings: a recording, or a folder of them (scenegen.recording_coco)")
     add_config_args(p, "dataset.yaml")
     return p
 
@@ -371,6 +376,13 @@ def main(argv=None) -> int:
         return cmd_merge(args, cfg) if args.merge and rc == 0 else rc
     if args.command == "merge":
         return cmd_merge(args, cfg)
+    if args.command == "from-recordings":
+        from scenegen.recording_coco import convert
+
+        if not args.recordings:
+            raise SystemExit("from-recordings needs --recordings")
+        convert(args.cls, Path(args.recordings), Path(args.out), "val" if args.split == "val" else "train", cfg["labels"])
+        return 0
     return cmd_validate(args, cfg)
 
 

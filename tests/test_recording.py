@@ -213,3 +213,32 @@ def test_count_renders_consecutive_seeds_and_guards_the_held_out_ones(tmp_path, 
     assert calls == [("lab", 2000, 2), ("chair_sit", 2001, 2), ("lab", 2002, 2)]
     with pytest.raises(SystemExit, match="held out"):
         R.main([*base, "--seed", "998"])
+
+
+def test_recordings_as_a_keypoint_dataset(recording, tmp_path):
+    """scenegen.dataset from-recordings writes the keypoint dataset format: validate finds no
+    problem, every annotation's keypoints are the recording's, masks follow the convention."""
+    from pycocotools.coco import COCO
+
+    from scenegen import coco
+    from scenegen import dataset as D
+
+    root, seq = recording
+    out = tmp_path / "chair_rec"
+    assert D.main(["from-recordings", "--class", "chair", "--recordings", str(root), "--out", str(out),
+                   "--set", "labels.min_pixels=50"]) == 0
+    assert D.main(["validate", "--class", "chair", "--out", str(out), "--overlays", "1"]) == 0
+    api = COCO(str(coco.annotations_path(out, "train")))
+    assert len(api.getImgIds()) > 0 and len(api.getAnnIds()) > 0
+    s = behave.load_sequence(seq)
+    for img in api.loadImgs(api.getImgIds()):
+        k, src = img["camera"], Path(img["source"])
+        fp = next(f for f in s.frames if f.color[k] == src)
+        gt = {o["instance_id"]: o for o in behave.load_objects_gt(fp.objects_gt)["objects"]}
+        for a in api.loadAnns(api.getAnnIds(imgIds=[img["id"]])):
+            kp = np.asarray(gt[a["instance_id"]]["keypoints_2d"][k])
+            assert np.allclose(np.asarray(a["keypoints"]).reshape(-1, 3)[kp[:, 2] > 0], kp[kp[:, 2] > 0], atol=1e-3)
+        mask = coco.read_mask(out, "train", img["id"])
+        person = behave.load_mask(fp.person_mask[k])
+        assert np.all(mask[person & (behave.load_instance_mask(fp.instance_mask[k]) == 0)] == 1000)
+        assert (coco.read_rgb(out, "train", img["id"]) == behave.load_color(src)).all()

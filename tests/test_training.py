@@ -300,12 +300,12 @@ def test_segmentation_reads_the_public_behave_layout():
 
     root = SHARED_DIR / "fixtures/behave_sample"
     ds = seg.RecordingSegDataset(root, seg.SegModelConfig(input_width=64, input_height=48))
-    s = behave.load_sequence(seg.recording_sequences(root)[0])
+    s = behave.load_sequence(behave.find_sequences(root)[0])
     assert len(ds) == len(s.frames) * len(s.cameras) and seg.sequence_class(s) == "chair"
     _, labels = ds.read(0)
     fp, k = ds.items[0][1], ds.items[0][2]
     obj, person = behave.load_mask(fp.object_mask[k]), behave.load_mask(fp.person_mask[k])
     assert np.array_equal(labels == seg.SEG_CLASSES.index("chair"), obj & ~person)
     assert np.array_equal(labels == seg.SEG_CLASSES.index("person"), person)
-    with pytest.raises(ValueError, match="no BEHAVE sequence"):
+    with pytest.raises(behave.BehaveError, match="no BEHAVE sequence"):
         seg.RecordingSegDataset(root / "calibs", seg.SegModelConfig())

@@ -145,16 +145,6 @@ def prepare(ds, index: int) -> dict:
     return {"image": torch.from_numpy(normalize(rgb)), "labels": torch.from_numpy(labels.astype(np.int64))}
 
 
-def recording_sequences(root: Path) -> list[Path]:
-    """The BEHAVE sequence folders (info.json) at root: root itself, root/sequences/*, or
-    root/*/sequences/* (a folder of recordings, as scenegen.recording --out fills)."""
-    for pattern in ("", "sequences/*", "*/sequences/*"):
-        seqs = sorted(q for q in (root.glob(pattern) if pattern else [root]) if (q / "info.json").is_file())
-        if seqs:
-            return seqs
-    raise ValueError(f"{root}: data.sets root with format behave holds no BEHAVE sequence (no info.json found)")
-
-
 def sequence_class(seq) -> str | None:
     """The class of a BEHAVE sequence's object: its object folder's object.json (objects.json's
     folder, else <root>/object/<name>/, shared/spec/objects.md), else BEHAVE's category table."""
@@ -185,7 +175,7 @@ class RecordingSegDataset(Dataset):
         self.root, self.cfg, self.seed, self.augment = Path(root), cfg, seed, augment
         self._photometric = photometric(augment) if augment else None
         self.items = []  # (sequence, frame paths, camera id)
-        for seq_dir in recording_sequences(self.root):
+        for seq_dir in behave.find_sequences(self.root):
             seq = behave.load_sequence(seq_dir)
             self.items += [(seq, fp, k) for fp in seq.frames for k in sorted(seq.cameras) if fp.color[k].is_file()]
         if not self.items:
