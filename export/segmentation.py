@@ -138,13 +138,11 @@ def run_config(ckpt: dict) -> dict:
 def split_sets(ckpt: dict, split_key: str) -> list:
     """One training.segmentation.SegDataset per data set of the run config, for `split_key`
     (train_split or val_split), without augmentation: the images exactly as training sees them."""
-    from training.segmentation import SegDataset, SegModelConfig
-    from training.segmentation import resolve as data_path
+    from training.segmentation import SegModelConfig, make_set
 
     cfg = run_config(ckpt)
     mc = SegModelConfig(**ckpt["model_config"])
-    return [SegDataset(data_path(d["root"]), d[split_key], d["cls"], mc, None, int(cfg["seed"]))
-            for d in cfg["data"]["sets"] if d.get(split_key)]
+    return [make_set(d, split_key, mc, None, int(cfg["seed"])) for d in cfg["data"]["sets"] if d.get(split_key)]
 
 
 def joined(sets: list):
@@ -228,6 +226,27 @@ def latency_per_image(path: Path, lat_cfg: dict) -> dict:
 
 
 # ---------------------------------------------------------------- card parts
+def describe_recordings(root: Path) -> dict:
+    """Card fields of a folder of recordings: frames and sequences, the scenarios, scene seeds
+    and object splits their config.yaml files name."""
+    import yaml
+
+    from runtime import behave
+
+    seqs = behave.find_sequences(root)
+    images, cfgs = 0, []
+    for q in seqs:
+        s = behave.load_sequence(q)
+        images += sum(1 for fp in s.frames for k in s.cameras if fp.color[k].is_file())
+        path = s.root / "config.yaml"
+        cfgs.append(yaml.safe_load(path.read_text()) if path.is_file() else {})
+    seeds = [c["seed"] for c in cfgs if isinstance(c.get("seed"), int)]
+    return {"format": "behave", "image_count": images, "sequences": len(seqs),
+            "scenarios": sorted({str(c.get("scenario")) for c in cfgs if c.get("scenario")}),
+            "object_splits": sorted({str((c.get("objects") or {}).get("split")) for c in cfgs if c.get("objects")}),
+            "seed_range": [min(seeds), max(seeds)] if seeds else UNKNOWN, "generator": "scenegen.recording"}
+
+
 def seg_training_data(ckpt: dict, compute: str | None) -> dict:
     """The card's `training_data`: per data set of the run config its root, class, split and what
     its annotation file says of itself (export.card.describe_dataset: generator, image count,
@@ -242,7 +261,9 @@ def seg_training_data(ckpt: dict, compute: str | None) -> dict:
             continue
         ann = data_path(d["root"]) / "annotations" / f"{split}.json"
         entry = {"root": str(d["root"]), "cls": d.get("cls"), "split": split}
-        if ann.is_file():
+        if d.get("format") == "behave":
+            entry.update(describe_recordings(data_path(d["root"])))
+        elif ann.is_file():
             desc = describe_dataset(ann)
             entry.update({"image_count": desc["images"], "annotation_count": desc["annotations"],
                           "seed_range": desc["seed_range"], **generator_fields(desc["info"])})
@@ -256,7 +277,8 @@ def seg_training_data(ckpt: dict, compute: str | None) -> dict:
             "seed_range": [s["seed_range"] for s in sets],
             "generator_version": sorted({str(s.get("generator_version", UNKNOWN)) for s in sets}) or UNKNOWN,
             "labels": "generator instance masks (ids 1..999 the set's class, 1000..1999 person), else COCO "
-                      "segmentations",
+                      "segmentations; recordings (format behave): instance masks with objects_gt.json's classes, "
+                      "person masks",
             "initialised_from": (cfg.get("model") or {}).get("init_from"),
             "synthetic_only": True, "training_steps": ckpt.get("step", UNKNOWN), "epochs": ckpt.get("epoch", UNKNOWN),
             "seed": cfg.get("seed", UNKNOWN), "compute": compute or UNKNOWN}

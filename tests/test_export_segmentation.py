@@ -265,3 +265,20 @@ def test_training_data_leaves_out_validation_only_sets(tiny_coco):
     td = seg_training_data(ckpt, "tiny")
     assert td["roots"] == [str(tiny_coco)] and td["image_count"] == 16
     assert td["initialised_from"] == "assets/zoo/segmentation_fp32.onnx"
+
+
+def test_training_data_describes_recording_sets_and_they_validate(tiny_coco):
+    """A folder of BEHAVE recordings (format behave) in the run config: the card counts its
+    frames and sequences, and the export's validation reads it."""
+    from export.segmentation import seg_training_data, split_sets
+    from runtime.config import SHARED_DIR
+
+    sample = str(SHARED_DIR / "fixtures/behave_sample")
+    ckpt = tiny_seg_checkpoint(tiny_coco)
+    ckpt["config"]["data"]["sets"].append({"root": sample, "format": "behave", "train_split": "all", "val_split": "all"})
+    td = seg_training_data(ckpt, "tiny")
+    rec = td["sets"][1]
+    assert rec["format"] == "behave" and rec["image_count"] == 12 and rec["sequences"] == 1
+    assert td["image_count"] == 16 + 12
+    val = split_sets(ckpt, "val_split")
+    assert len(val) == 2 and len(val[1]) == 12 and val[1][0]["labels"].shape == (H, W)

@@ -173,6 +173,7 @@ class RecordingSegDataset(Dataset):
         from runtime import behave
 
         self.root, self.cfg, self.seed, self.augment = Path(root), cfg, seed, augment
+        self.ann_file = self.root  # what cards and logs name as the set's source
         self._photometric = photometric(augment) if augment else None
         self.items = []  # (sequence, frame paths, camera id)
         for seq_dir in behave.find_sequences(self.root):
@@ -377,13 +378,18 @@ def resolve(p) -> Path:
     return p if p.is_absolute() else REPO_ROOT / p
 
 
+def make_set(d: dict, split_key: str, mc: SegModelConfig, aug: AugmentConfig | None, seed: int):
+    """The dataset of one data.sets entry for `split_key` (train_split or val_split)."""
+    if d.get("format") == "behave":
+        return RecordingSegDataset(resolve(d["root"]), mc, aug, seed)
+    return SegDataset(resolve(d["root"]), d[split_key], d["cls"], mc, aug, seed)
+
+
 def build(cfg: dict, split_key: str, augment: bool):
     mc = SegModelConfig(**{k: v for k, v in cfg["model"].items() if k != "init_from"})
     aug = AugmentConfig(**cfg["augment"]) if augment else None
     # A set without this split (val_split: null, e.g. extra training renders) is left out of it.
-    sets = [RecordingSegDataset(resolve(d["root"]), mc, aug, int(cfg["seed"])) if d.get("format") == "behave"
-            else SegDataset(resolve(d["root"]), d[split_key], d["cls"], mc, aug, int(cfg["seed"]))
-            for d in cfg["data"]["sets"] if d.get(split_key)]
+    sets = [make_set(d, split_key, mc, aug, int(cfg["seed"])) for d in cfg["data"]["sets"] if d.get(split_key)]
     if not sets:
         raise SystemExit(f"data.sets: no set has a {split_key}")
     return mc, sets[0] if len(sets) == 1 else EpochConcat(sets)
