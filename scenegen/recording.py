@@ -495,16 +495,21 @@ def main(argv=None) -> int:
     cfg = load_config(args.config, args.overrides)
     if args.count is not None:
         return record_many(cfg, Path(args.out), args)
-    for key, value in (("scenario", args.scenario), ("seed", args.seed), ("frames", args.frames),
-                       ("width", args.width), ("height", args.height)):
+    record(with_shortcuts(cfg, args, scenario=args.scenario, seed=args.seed), Path(args.out), args.name)
+    return 0
+
+
+def with_shortcuts(cfg: dict, args, **keys) -> dict:
+    """A copy of cfg with the CLI's shortcut flags (and `keys`, where not None) applied."""
+    cfg = json.loads(json.dumps(cfg))
+    for key, value in (*keys.items(), ("frames", args.frames), ("width", args.width), ("height", args.height)):
         if value is not None:
             cfg[key] = value
     if args.cameras is not None:
         cfg["cameras"]["count"] = args.cameras
     if args.no_depth_noise:
         cfg["depth_noise"]["enabled"] = False
-    record(cfg, Path(args.out), args.name)
-    return 0
+    return cfg
 
 
 def record_many(cfg: dict, out: Path, args) -> int:
@@ -523,15 +528,7 @@ def record_many(cfg: dict, out: Path, args) -> int:
                          f"{HELD_OUT_SEEDS.stop - 1} are held out for evaluation; use others for objects.split {split}")
     t0 = time.perf_counter()
     for i, seed in enumerate(seeds):
-        one = json.loads(json.dumps(cfg))
-        one.update(scenario=names[i % len(names)], seed=seed)
-        for key, value in (("frames", args.frames), ("width", args.width), ("height", args.height)):
-            if value is not None:
-                one[key] = value
-        if args.cameras is not None:
-            one["cameras"]["count"] = args.cameras
-        if args.no_depth_noise:
-            one["depth_noise"]["enabled"] = False
+        one = with_shortcuts(cfg, args, scenario=names[i % len(names)], seed=seed)
         eta = "" if i == 0 else f", about {(time.perf_counter() - t0) / i * (args.count - i) / 60:.0f} min left"
         print(f"recording {i + 1} of {args.count}{eta}", flush=True)
         record(one, out)
