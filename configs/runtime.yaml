@@ -1,7 +1,9 @@
 # Runtime config. The edge sensor node reads `edge:` (runtime/edge.py, EdgeConfig; docs/edge.md).
 # Override any value with --set edge.KEY=VALUE.
 edge:
-  tau_dist: 0.25              # m, eq. 2: max skeleton-to-segment distance for an association
+  tau_dist: 0.15              # m, eq. 2: max skeleton-to-segment distance for an association
+  association_keep: 0.5       # eq. 1 over this fraction of the keypoints, the nearest to the segment (1 with
+                              #   tau_dist 0.25: the paper's; 0.5: legs the depth lost do not veto a pose; docs/edge.md)
   mask_erode_px: 0            # px, masks shrink by this (0: not; 1 px removed thin legs, docs/edge.md)
   mask_fill: true             # fill each mask's outer contour (wire-frame or holed masks)
   min_depth_m: 0.2            # depth outside [min, max] counts as missing
@@ -40,6 +42,13 @@ edge:
   max_segment_points: 2000    # points per SegmentMessage
   send_segments: true
   seed: 0
+
+# The zoo's segmentation as the detector (runtime/segmentation.py OnnxSegmenter; docs/edge.md).
+segmenter:
+  min_pixels: 200             # px at 640x480, scaled with the image area: smaller class-pixel clusters are no instance
+  cluster_radius: 0.05        # m, Euclidean clustering of each class's depth points into instances
+  stride: 2                   # px, clustering runs on every stride-th pixel (the rest join their nearest)
+  grow: true                  # grow instances over the depth points of the same object the network missed
 
 # The backend (runtime/backend.py; docs/backend.md). Override with --set backend.KEY=VALUE.
 backend:

@@ -20,31 +20,38 @@ class Association:
     distance: float  # eq. 1, metres
 
 
-def skeleton_distance(keypoints_cam: np.ndarray, tree: cKDTree) -> float:
-    """Eq. 1: mean over the (K, 3) keypoints of the distance to the nearest segment point."""
+def skeleton_distance(keypoints_cam: np.ndarray, tree: cKDTree, keep: float = 1.0) -> float:
+    """Eq. 1: mean over the (K, 3) keypoints of the distance to the nearest segment point.
+    keep < 1: the mean over the ceil(keep * K) nearest keypoints only (a trimmed mean), so that
+    parts the depth sensor lost (thin legs inside its edge band) do not count against a pose
+    that the rest of the skeleton confirms; 1 is the paper's eq. 1."""
     d, _ = tree.query(np.asarray(keypoints_cam, float))
+    if keep < 1.0:
+        d = np.sort(d)[:max(1, int(np.ceil(keep * len(d))))]
     return float(np.mean(d))
 
 
 def distance_matrix(skeletons: list[np.ndarray], segments: list[np.ndarray],
-                    trees: list[cKDTree] | None = None) -> np.ndarray:
+                    trees: list[cKDTree] | None = None, keep: float = 1.0) -> np.ndarray:
     """(S, K) eq. 1 distances, segments by skeletons (inf where a segment is empty). trees: a
-    cKDTree per segment if the caller has them (any layout: nearest distances are the same)."""
+    cKDTree per segment if the caller has them (any layout: nearest distances are the same);
+    keep: see skeleton_distance."""
     out = np.full((len(segments), len(skeletons)), np.inf)
     for i, seg in enumerate(segments):
         if len(seg) == 0:
             continue
         tree = cKDTree(seg) if trees is None else trees[i]
         for j, skel in enumerate(skeletons):
-            out[i, j] = skeleton_distance(skel, tree)
+            out[i, j] = skeleton_distance(skel, tree, keep)
     return out
 
 
 def associate(skeletons: list[np.ndarray], segments: list[np.ndarray], tau_dist: float,
-              allowed: np.ndarray | None = None, trees: list[cKDTree] | None = None) -> list[Association]:
+              allowed: np.ndarray | None = None, trees: list[cKDTree] | None = None,
+              keep: float = 1.0) -> list[Association]:
     """Eq. 2, greedy from the largest segment. allowed (S, K) bool: pairs that may match at all
-    (e.g. the same class); default all. trees: see distance_matrix."""
-    dist = distance_matrix(skeletons, segments, trees)
+    (e.g. the same class); default all. trees, keep: see distance_matrix."""
+    dist = distance_matrix(skeletons, segments, trees, keep)
     if allowed is not None:
         dist = np.where(allowed, dist, np.inf)
     used = np.zeros(len(skeletons), bool)

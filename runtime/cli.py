@@ -93,10 +93,10 @@ def _apply_zoo(args) -> None:
         args.segmenter = seg
 
 
-def _detector(args, objects):
+def _detector(args, objects, cfg: dict):
     from runtime.segmentation import GroundTruthDetector, OnnxDetector, OnnxSegmenter
 
-    segmenter = OnnxSegmenter(args.segmenter) if args.segmenter else None
+    segmenter = OnnxSegmenter.from_config(args.segmenter, cfg.get("segmenter")) if args.segmenter else None
     if args.detector:
         return OnnxDetector(args.detector, segmenter)
     if segmenter is not None:
@@ -154,7 +154,7 @@ def cmd_edge(args, cfg) -> int:
             raise ConfigError("give --source and --camera, or --deployment and --sensor")
         source = BehaveSource(resolve_sequence(args.source), args.camera, objects, max_frames=args.max_frames)
         connect = args.connect
-    node = EdgeNode(cfg.get("edge", {}), objects, _keypoint_models(args.keypoints), _detector(args, objects))
+    node = EdgeNode(cfg.get("edge", {}), objects, _keypoint_models(args.keypoints), _detector(args, objects, cfg))
     with ZenohTransport(connect=_need(connect, "--connect ENDPOINT")) as transport:
         n = run_edge(node, source, transport, args.max_frames)
     log.info("edge: sent %d frames", n)

@@ -31,7 +31,7 @@ from runtime.keypoints import KeypointModel
 from runtime.messages import ObjectMessage, SegmentMessage, object_id
 from runtime.objects import ObjectModel
 from runtime.schema import CATEGORY_IDS
-from runtime.segmentation import Detection2D, Detector, mask_box
+from runtime.segmentation import Detection2D, Detector, detector_person_mask, mask_box
 from runtime.sources import Frame
 
 SEGMENT_MODE_MAX_CONFIDENCE = 0.5
@@ -41,7 +41,8 @@ SEGMENT_MODE_MAX_CONFIDENCE = 0.5
 class EdgeConfig:
     """The `edge:` section of configs/runtime.yaml (metres, pixels, counts)."""
 
-    tau_dist: float = 0.25  # eq. 2 threshold on the skeleton-to-segment distance
+    tau_dist: float = 0.15  # eq. 2 threshold on the skeleton-to-segment distance (the paper's: 0.25 with keep 1)
+    association_keep: float = 0.5  # eq. 1 over this fraction of the keypoints, the nearest (1: the paper's)
     mask_erode_px: int = 0  # shrink masks by this; 1 px removed thin legs (docs/edge.md)
     mask_fill: bool = True  # fill the outer contour of masks (wire-frame or holed masks)
     min_depth_m: float = 0.2
@@ -206,6 +207,10 @@ class EdgeNode:
         dets = [d for d in self.detector.detect(frame) if d.cls in self.by_class]
         if not dets:
             return []
+        # People's pixels leave segments and the floor fit out: the detector's (the network's
+        # person class online, the recording's mask with ground-truth masks), never a
+        # recording's mask behind an online detector's back.
+        frame = dataclasses.replace(frame, person_mask=detector_person_mask(self.detector, frame))
         plane = self.floor_plane(frame, dets)
         cands = [c for c in (self._segment(i, d, frame, plane) for i, d in enumerate(dets)) if c is not None]
         self._keypoints(cands, frame, plane)
@@ -340,7 +345,8 @@ class EdgeNode:
         allowed = allowed.reshape(len(with_pose), len(with_pose))
         trees = [k.segment_tree() for k in with_pose]
         out = []
-        for a in association.associate(skeletons, segments, self.cfg.tau_dist, allowed, trees):
+        for a in association.associate(skeletons, segments, self.cfg.tau_dist, allowed, trees,
+                                       self.cfg.association_keep):
             seg, skel = with_pose[a.segment], with_pose[a.skeleton]
             # The segment carries the points; the skeleton carries the pose and keypoints.
             merged = dataclasses.replace(skel, points=seg.points, index=seg.index, det=seg.det, tree=seg.tree)

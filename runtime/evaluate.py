@@ -230,11 +230,11 @@ class SequenceRun:
     edge_frames: int = 0
 
 
-def _detector(cfg: InputConfig, objects):
+def _detector(cfg: InputConfig, objects, seg_cfg: dict | None = None):
     from runtime.segmentation import GroundTruthDetector, OnnxSegmenter
 
     if cfg.segmenter:
-        return OnnxSegmenter(cfg.segmenter)
+        return OnnxSegmenter.from_config(cfg.segmenter, seg_cfg)
     return GroundTruthDetector({m.name: m.cls for m in objects})
 
 
@@ -315,7 +315,7 @@ def run_sequence(seq_dir: Path, objects: list[ObjectModel], icfg: InputConfig, c
     by_name = {m.name: m for m in objects}
     cams = sorted(seq.cameras)
     sources = [BehaveSource(seq_dir, k, objects, max_frames=max_frames) for k in cams]
-    nodes = [EdgeNode(cfg.get("edge", {}), objects, dict(icfg.keypoints), _detector(icfg, objects)) for _ in cams]
+    nodes = [EdgeNode(cfg.get("edge", {}), objects, dict(icfg.keypoints), _detector(icfg, objects, cfg.get("segmenter"))) for _ in cams]
     packets = []  # (key, payload) in publishing order, as run_edge sends them
     from runtime.transport import FramePacket, SegmentPacket, objects_key, segments_key
 

@@ -24,6 +24,7 @@ from scipy.spatial import cKDTree
 
 from runtime import pointcloud
 from runtime.behave import CATEGORY_OF_OBJECT
+from runtime.config import ConfigError
 from runtime.keypoints import ModelCardError, pick_providers
 from runtime.schema import CLASSES, SEG_CLASSES
 from runtime.sources import Frame
@@ -40,8 +41,20 @@ class Detection2D:
 
 
 class Detector(Protocol):
+    """detect: the frame's object instances. A detector may also have person_mask(frame) ->
+    (H, W) bool or None: the pixels it knows to be people, which the edge leaves out of
+    segments and of the floor fit (detector_person_mask)."""
+
     def detect(self, frame: Frame) -> list[Detection2D]:
         ...
+
+
+def detector_person_mask(detector, frame: Frame) -> np.ndarray | None:
+    """The person pixels `detector` gives for `frame` (after its detect), None if it has none:
+    a recording's person mask only reaches the edge through the ground-truth detector, never
+    in online mode."""
+    fn = getattr(detector, "person_mask", None)
+    return fn(frame) if callable(fn) else None
 
 
 def mask_box(mask: np.ndarray) -> np.ndarray | None:
@@ -77,6 +90,10 @@ class GroundTruthDetector:
             self._add(out, self._class(frame.object_name, g.cls if g else None), frame.object_mask,
                       frame.object_mask & ~person, frame.object_name, g.keypoints_2d if g else None)
         return out
+
+    def person_mask(self, frame: Frame) -> np.ndarray | None:
+        """The recording's person mask (ground truth, like the object masks)."""
+        return frame.person_mask
 
     def _add(self, out, cls, full, visible, name, keypoints):
         # The box comes from the full silhouette (as ground-truth boxes do); the mask is the
@@ -147,11 +164,16 @@ def _softmax(logits: np.ndarray, axis: int = 0) -> np.ndarray:
     return e
 
 
+REFERENCE_PIXELS = 640 * 480  # image area that OnnxSegmenter's min_pixels is given for
+
+
 class OnnxSegmenter:
     """Semantic segmentation with ONNX Runtime; card beside the model (MODEL.json):
     classes (list, index = output channel, names from schema.SEG_CLASSES), input_width,
     input_height, color_order, mean, std (0-1 scale after /255), output: "logits" (N, C, h, w)
-    at any resolution (resized to the image). Instances: 3D clusters of each class's pixels."""
+    at any resolution (resized to the image). Instances: 3D clusters of each class's pixels.
+    `min_pixels`: the smallest instance at 640x480, scaled with the image's area (as the
+    generator's labels scale theirs); the other arguments as configs/runtime.yaml `segmenter:`."""
 
     def __init__(self, onnx_path: str | Path, cluster_radius: float = 0.05, min_pixels: int = 200,
                  stride: int = 2, threads: int = 0, grow: bool = True):
@@ -166,6 +188,21 @@ class OnnxSegmenter:
         self.input_name = self.session.get_inputs()[0].name
         self.cluster_radius, self.min_pixels, self.stride = cluster_radius, min_pixels, stride
         self.grow = grow
+        self._last = None  # (the colour image, its labels) of the last detect
+
+    @classmethod
+    def from_config(cls, onnx_path: str | Path, cfg: dict | None = None, threads: int = 0) -> "OnnxSegmenter":
+        """From configs/runtime.yaml's `segmenter:` section (missing keys: the defaults)."""
+        cfg = dict(cfg or {})
+        unknown = set(cfg) - {"cluster_radius", "min_pixels", "stride", "grow"}
+        if unknown:
+            raise ConfigError(f"runtime config: field 'segmenter.{sorted(unknown)[0]}': unknown key "
+                              "(cluster_radius, min_pixels, stride, grow)")
+        return cls(onnx_path, threads=threads, **cfg)
+
+    def instance_min_pixels(self, shape: tuple[int, int]) -> int:
+        """min_pixels for an image of this (H, W): the 640x480 figure scaled with the area."""
+        return max(1, int(round(self.min_pixels * shape[0] * shape[1] / REFERENCE_PIXELS)))
 
     def probabilities(self, image_rgb: np.ndarray) -> np.ndarray:
         """(C, H, W) float32 class probabilities at the image's size (softmax of the logits,
@@ -182,9 +219,18 @@ class OnnxSegmenter:
         """(H, W) uint8 class index per pixel."""
         return _argmax0(self.probabilities(image_rgb))
 
+    def person_mask(self, frame: Frame) -> np.ndarray | None:
+        """The pixels the network labels person (None if it has no person class); reuses the
+        labels of the last detect when it was this frame's."""
+        if "person" not in self.classes:
+            return None
+        lab = self._last[1] if self._last is not None and self._last[0] is frame.color else self.labels(frame.color)
+        return lab == self.classes.index("person")
+
     def detect(self, frame: Frame) -> list[Detection2D]:
         prob = self.probabilities(frame.color)
         lab = _argmax0(prob)
+        self._last = (frame.color, lab)  # for person_mask of the same frame
         out = []
         free = np.zeros(lab.shape, bool)
         for i in (i for i, c in enumerate(self.classes) if c == "background"):
@@ -192,7 +238,8 @@ class OnnxSegmenter:
         for ci, name in enumerate(self.classes):
             if name not in CLASSES:
                 continue
-            for mask in split_instances(lab == ci, frame, self.cluster_radius, self.min_pixels, self.stride):
+            for mask in split_instances(lab == ci, frame, self.cluster_radius, self.instance_min_pixels(lab.shape),
+                                        self.stride):
                 # Score: the mean class probability over the instance (ranks detections for box AP).
                 box = mask_box(mask)
                 out.append(Detection2D(name, box, mask, _mean_in_box(prob[ci], mask, box)))
@@ -260,11 +307,16 @@ class OnnxDetector:
                 out.append((name, np.clip(b, 0, [w, h, w, h]), float(s)))
         return out
 
+    def person_mask(self, frame: Frame) -> np.ndarray | None:
+        """The segmenter's person pixels when one is given; a box detector alone knows none."""
+        return self.segmenter.person_mask(frame) if self.segmenter is not None else None
+
     def detect(self, frame: Frame) -> list[Detection2D]:
         h, w = frame.depth_m.shape
         lab = None
         if self.segmenter is not None:
             lab = self.segmenter.labels(frame.color)
+            self.segmenter._last = (frame.color, lab)
         out = []
         for name, (x1, y1, x2, y2), score in self.boxes(frame.color):
             inside = np.zeros((h, w), bool)

@@ -9,11 +9,14 @@ import numpy as np
 import onnx
 import pytest
 from onnx import TensorProto, helper, numpy_helper
+from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from edge_helpers import make_chair_folder, scene_frame, write_keypoint_onnx
 from runtime import association, geometry, icp, pointcloud, pose
+from runtime.config import REPO_ROOT
 from runtime.keypoints import KeypointModel, dark_decode, pick_providers
+from runtime.objects import load_object
 from runtime.segmentation import OnnxSegmenter
 from runtime.sources import project_points
 
@@ -166,6 +169,26 @@ def test_association_greedy_from_largest_segment_with_threshold(chair):
     assert association.associate([far], [seg_a], tau_dist=0.1) == []
 
 
+def test_trimmed_association_keeps_a_pose_whose_legs_the_depth_lost():
+    """keep 0.5: eq. 1 over the nearer half of the keypoints. A table segment without its legs
+    (thin parts a stereo sensor loses), whose four floor-end keypoints lie far from every
+    segment point, still takes the right skeleton; the paper's mean over all refuses it, and a
+    skeleton beside the table is refused either way."""
+    table = load_object(REPO_ROOT / "assets/objects/table_apron_9000")
+    T = geometry.make_T(np.eye(3), [0, 0, 3.0])
+    surf = table.sample_surface(4000, np.random.default_rng(0))
+    height = geometry.transform_points(table.T_canonical_mesh, surf)[:, 2]  # canonical frame: z up from the floor
+    top = geometry.transform_points(T, surf[height > 0.6 * height.max()])  # the top and apron only
+    skel = geometry.transform_points(T, table.keypoints)
+    assert association.associate([skel], [top], tau_dist=0.15) == []  # the paper's mean: the legs veto it
+    kept = association.associate([skel], [top], tau_dist=0.15, keep=0.5)
+    assert len(kept) == 1 and kept[0].distance < 0.03
+    tree = cKDTree(top)
+    d = np.sort(tree.query(skel)[0])
+    assert np.isclose(association.skeleton_distance(skel, tree, 0.5), d[:4].mean())
+    assert association.associate([skel + [0.8, 0, 0]], [top], tau_dist=0.15, keep=0.5) == []
+
+
 def test_keypoint_model_onnx_crop_decode(tmp_path):
     colours = write_keypoint_onnx(tmp_path / "kp.onnx")
     img = np.zeros((240, 320, 3), np.uint8)
@@ -230,6 +253,22 @@ def test_onnx_segmenter_splits_instances_by_depth(tmp_path, chair):
     for d in dets:
         owners = np.unique(ids[d.mask])
         assert len(owners) == 1 and owners[0] >= 0
+    # People: online, the network's person pixels (none here), never the recording's mask;
+    # the ground-truth detector passes the recording's on.
+    from runtime.segmentation import GroundTruthDetector, detector_person_mask
+
+    frame.person_mask = np.ones(frame.depth_m.shape, bool)
+    seg = OnnxSegmenter(tmp_path / "seg.onnx", cluster_radius=0.1, min_pixels=50)
+    seg.detect(frame)
+    assert not detector_person_mask(seg, frame).any()
+    assert detector_person_mask(GroundTruthDetector(), frame).all()
+    assert detector_person_mask(object(), frame) is None
+    # configs/runtime.yaml `segmenter:`; min_pixels is given at 640x480 and scales with the area.
+    from runtime.config import ConfigError
+
+    assert OnnxSegmenter.from_config(tmp_path / "seg.onnx", {"min_pixels": 200}).instance_min_pixels((240, 320)) == 50
+    with pytest.raises(ConfigError, match="segmenter.min_pixel'"):
+        OnnxSegmenter.from_config(tmp_path / "seg.onnx", {"min_pixel": 3})
 
 
 def write_box_detector(path: Path, boxes, scores, labels, w: int, h: int, classes):
@@ -323,7 +362,6 @@ def test_instance_labels_match_tree_query_everywhere():
     components (pointcloud.cluster_labels) are those of the symmetric graph."""
     from scipy.sparse import csr_matrix
     from scipy.sparse.csgraph import connected_components
-    from scipy.spatial import cKDTree
 
     from runtime import pointcloud, segmentation
 
