@@ -33,9 +33,9 @@ segmentation:
   # null (or a missing file) skips it with a message. Its run writes last.pt only, e.g.
   # --set segmentation.checkpoint=cache/runs/seg_small/last.pt once that run has finished.
   # Validation and calibration images come from the data.sets of the checkpoint's run config.
-  checkpoint: cache/runs/seg_f/last.pt
+  checkpoint: cache/runs/seg_g/last.pt
   # the compute that trained the checkpoint, copied into the cards (free text)
-  compute: "2-core Intel Xeon CPU, no GPU, 1 thread: 30 epochs x batch 16 on 984 images (seg_small, about 41 min wall), then warm-started 8 epochs on 1824 images with random zoom (seg_b, about 20 min wall), then 6 epochs at lr 1e-3 on 3264 images (seg_c, about 48 min wall beside two other trainings), all at 320x240; then warm-started from seg_c's 480x352 FP32 export (the zoo's previous model, model.init_from=...onnx) for 4 epochs x batch 16 at lr 5e-4 on 1008 images of generator 0.1.1 at 480x352 with random zoom 0.5 (seg_f, session 7, about 17 min wall beside two renders); configs/segment.yaml, docs/training.md item 7"
+  compute: "2-core Intel Xeon CPU, no GPU, 1 thread: 30 epochs x batch 16 on 984 images (seg_small, about 41 min wall), then warm-started 8 epochs on 1824 images with random zoom (seg_b, about 20 min wall), then 6 epochs at lr 1e-3 on 3264 images (seg_c, about 48 min wall beside two other trainings), all at 320x240; then warm-started from seg_c's 480x352 FP32 export (the zoo's previous model, model.init_from=...onnx) for 4 epochs x batch 16 at lr 5e-4 on 1008 images of generator 0.1.1 at 480x352 with random zoom 0.5 (seg_f, session 7, about 17 min wall beside two renders); configs/segment.yaml, docs/training.md item 7; then warm-started from seg_f for 3 epochs x batch 16 at lr 5e-4 on the 1692 images of rounds e and f (840 chair, 852 table, generator 0.1.1) plus 1928 recording frames (162 recordings of the five scenarios, 3 frame-sets x 4 corner cameras at 480x360, train-split objects, seeds 2000-2164, cache/recordings_train; seg_g, session 8, 25 min wall on 2 cores, data rendered in about 50 min on 2 cores); docs/training.md item 8"
   # Export for another input size than training's (fully convolutional); null: the checkpoint's.
   # Measured on the first 40 validation images of each set: box AP of the grown instances 0.337 at
   # the training size 320x240, 0.447 at 480x352 (small far objects keep more pixels).
@@ -55,6 +55,7 @@ segmentation:
   # float_se: bool} (export.quantize: stem and last conv / squeeze-and-excitation blocks left float).
   # seg_f (session 7): minmax lost 2.93 mIoU points, percentile 1.56, minmax with float ends 2.75,
   # percentile with float ends 1.01 (published), percentile with float SE blocks 1.04.
+  # seg_g (session 8): percentile with float ends lost 0.60 (published).
   int8_candidates: [percentile, {calibrate: percentile, float_ends: true}, {calibrate: percentile, float_se: true}]
   int8_max_miou_drop_points: 1.5  # the gate: INT8 validation mIoU at most this many points below FP32
 calibration:

@@ -1,44 +1,10 @@
 out: assets/zoo
 opset: 17
 classes:
-  chair:
-    checkpoint: cache/runs/chair_f/best.pt
-    qat_checkpoint: cache/runs/chair_qat_f/best.pt
-    qat_compute: '2-core Intel Xeon CPU, no GPU, 1 thread: 1200 quantization-aware
-      steps x batch 32 (lr 2e-4, ranges frozen at step 800) on the same 840 images,
-      from chair_f (chair_qat_f, session 7, about 37 min wall beside other work);
-      configs/train_qat.yaml'
-    compute: '2-core Intel Xeon CPU, no GPU, 1 thread: rounds a-d (3400, 4000, 4000
-      and 3500 steps x batch 32 on 480, 960, 1920 and 2760 images, about 3 h in all:
-      the zoo''s round-d model), then warm-started from that model''s FP32 ONNX file
-      for 1000 steps at lr 1e-4 on 576 images of generator 0.1.1 (chair_e_lowlr, session
-      6, about 17 min), then 1200 steps x batch 32 at lr 2e-4 on 840 images (rounds
-      e and f, chair_f, session 7, about 35 min wall beside other work); configs/train.yaml,
-      docs/training.md items 1-7'
-    val_ann: null
-    val_images: null
-    calib_ann: null
-    calib_images: null
-  table:
-    checkpoint: cache/runs/table_f/best.pt
-    qat_checkpoint: cache/runs/table_qat_f/best.pt
-    qat_compute: '2-core Intel Xeon CPU, no GPU, 1 thread: 1200 quantization-aware
-      steps x batch 32 (lr 2e-4, ranges frozen at step 800) on the same 852 images
-      at 160x160, from table_f (table_qat_f, session 7, about 32 min wall beside other
-      work); configs/train_qat.yaml'
-    compute: '2-core Intel Xeon CPU, no GPU, 1 thread: rounds a-d (3400, 4000, 4000
-      and 2500 steps x batch 32 on 504, 864, 1344 and 2196 images, 160x160 from round
-      b, about 2.7 h in all: the zoo''s round-d model), then warm-started from that
-      model''s FP32 ONNX file for 800 steps at lr 1e-4 on 432 images of generator
-      0.1.1 (table_e_lowlr, session 6, about 14 min), then 1200 steps x batch 32 at
-      lr 2e-4 on 852 images (rounds e and f, table_f, session 7, about 30 min wall
-      beside other work); configs/train.yaml, docs/training.md items 1-7'
-    val_ann: null
-    val_images: null
-    calib_ann: null
-    calib_images: null
+  chair: null
+  table: null
 segmentation:
-  checkpoint: cache/runs/seg_f/last.pt
+  checkpoint: cache/runs/seg_g/last.pt
   compute: '2-core Intel Xeon CPU, no GPU, 1 thread: 30 epochs x batch 16 on 984 images
     (seg_small, about 41 min wall), then warm-started 8 epochs on 1824 images with
     random zoom (seg_b, about 20 min wall), then 6 epochs at lr 1e-3 on 3264 images
@@ -46,7 +12,12 @@ segmentation:
     from seg_c''s 480x352 FP32 export (the zoo''s previous model, model.init_from=...onnx)
     for 4 epochs x batch 16 at lr 5e-4 on 1008 images of generator 0.1.1 at 480x352
     with random zoom 0.5 (seg_f, session 7, about 17 min wall beside two renders);
-    configs/segment.yaml, docs/training.md item 7'
+    configs/segment.yaml, docs/training.md item 7; then warm-started from seg_f for
+    3 epochs x batch 16 at lr 5e-4 on the 1692 images of rounds e and f (840 chair,
+    852 table, generator 0.1.1) plus 1928 recording frames (162 recordings of the
+    five scenarios, 3 frame-sets x 4 corner cameras at 480x360, train-split objects,
+    seeds 2000-2164, cache/recordings_train; seg_g, session 8, 25 min wall on 2 cores,
+    data rendered in about 50 min on 2 cores); docs/training.md item 8'
   input_width: 480
   input_height: 352
   compare_images: 8
