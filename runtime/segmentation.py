@@ -224,8 +224,14 @@ class OnnxSegmenter:
         labels of the last detect when it was this frame's."""
         if "person" not in self.classes:
             return None
-        lab = self._last[1] if self._last is not None and self._last[0] is frame.color else self.labels(frame.color)
-        return lab == self.classes.index("person")
+        same = self._last is not None and self._last[0] is frame.color
+        return (self._last[1] if same else self.frame_labels(frame)) == self.classes.index("person")
+
+    def frame_labels(self, frame: Frame) -> np.ndarray:
+        """labels(frame.color), run now and kept for person_mask of the same frame (the edge asks
+        right after detecting, so the two share one network run)."""
+        self._last = (frame.color, self.labels(frame.color))
+        return self._last[1]
 
     def detect(self, frame: Frame) -> list[Detection2D]:
         prob = self.probabilities(frame.color)
@@ -315,8 +321,7 @@ class OnnxDetector:
         h, w = frame.depth_m.shape
         lab = None
         if self.segmenter is not None:
-            lab = self.segmenter.labels(frame.color)
-            self.segmenter._last = (frame.color, lab)
+            lab = self.segmenter.frame_labels(frame)
         out = []
         for name, (x1, y1, x2, y2), score in self.boxes(frame.color):
             inside = np.zeros((h, w), bool)

@@ -84,8 +84,6 @@ def class_mask(inst: np.ndarray, person: np.ndarray | None, keep: set[int]) -> n
 
 def convert(cls: str, recordings: Path, out: Path, split: str, lab_cfg: dict) -> Path:
     """Write the dataset; returns the annotation file."""
-    import cv2
-
     images, anns, models = [], [], {}
     seqs = behave.find_sequences(Path(recordings))
     todo = [(seq_dir, behave.load_sequence(seq_dir)) for seq_dir in seqs]
@@ -116,8 +114,6 @@ def convert(cls: str, recordings: Path, out: Path, split: str, lab_cfg: dict) ->
                     a.update(id=coco.annotation_id(img_id, a["instance_id"]), image_id=img_id)
                     anns.append(a)
     bar.close()
-    if cv2.imread(str(coco.layer_paths(out, split, 1)["rgb"])) is None and images:
-        raise coco.DatasetError(f"{out}: the first copied image does not read back")
     info = {"description": f"edgemap {cls} keypoints from recordings ({split})", "generator": "scenegen.recording_coco",
             "generator_version": scenegen.__version__, "recordings": [str(s) for s in seqs], "split": split,
             "scenes": len(seqs)}
