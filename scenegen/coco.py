@@ -51,7 +51,7 @@ def layer_paths(root: str | Path, split: str, img_id: int) -> dict[str, Path]:
             "mask": root / "masks" / split / f"{s}.png"}
 
 
-def _encode(ext: str, img: np.ndarray, params=()) -> bytes:
+def encode(ext: str, img: np.ndarray, params=()) -> bytes:
     ok, buf = cv2.imencode(ext, img, list(params))
     if not ok:
         raise DatasetError(f"OpenCV could not encode a {img.shape} {img.dtype} image as {ext}")
@@ -61,13 +61,13 @@ def _encode(ext: str, img: np.ndarray, params=()) -> bytes:
 def write_layers(root, split: str, img_id: int, layers: dict) -> dict[str, Path]:
     """Write rgb (H,W,3) uint8, depth (H,W) float metres, instance (H,W) int atomically."""
     p = layer_paths(root, split, img_id)
-    atomic_write_bytes(p["rgb"], _encode(".jpg", layers["rgb"][..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]))
+    atomic_write_bytes(p["rgb"], encode(".jpg", layers["rgb"][..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]))
     mm = np.clip(np.rint(layers["depth"] * 1000.0), 0, MAX_DEPTH_MM).astype(np.uint16)
-    atomic_write_bytes(p["depth"], _encode(".png", mm))
+    atomic_write_bytes(p["depth"], encode(".png", mm))
     inst = layers["instance"]
     if inst.min() < 0 or inst.max() > 65535:
         raise DatasetError(f"instance ids outside uint16 in image {img_id}")
-    atomic_write_bytes(p["mask"], _encode(".png", inst.astype(np.uint16)))
+    atomic_write_bytes(p["mask"], encode(".png", inst.astype(np.uint16)))
     return p
 
 

@@ -86,26 +86,33 @@ def label_image(scene: Scene, frame: int, camera_index: int, layers: dict, model
         area = int(m.sum())
         if area < min_px or int((v > 0).sum()) < cfg["min_keypoints"]:
             continue
-        ys, xs = np.nonzero(m)
-        bbox = [float(xs.min()), float(ys.min()), float(xs.max() - xs.min() + 1), float(ys.max() - ys.min() + 1)]
-        rle = mask_utils.encode(np.asfortranarray(m.astype(np.uint8)))
-        rle["counts"] = rle["counts"].decode("ascii")
-        kps = np.zeros((len(v), 3))
-        kps[v > 0, :2] = uv[v > 0]
-        kps[:, 2] = v
-        out.append({
-            "category_id": class_schema(model.cls).category_id,
-            "bbox": bbox,
-            "area": float(area),
-            "segmentation": rle,
-            "iscrowd": 0,
-            "keypoints": [round(float(a), 3) for a in kps.ravel()],
-            "num_keypoints": int((v > 0).sum()),
-            "object": model.name,
-            "object_folder": it.shape["folder"],
-            "instance_id": int(it.instance_id),
-            "symmetry_index": k,
-            "T_cam_object": [round(float(a), 7) for a in (T_cam_world @ T_lab).ravel()],
-            "keypoints_3d": [round(float(a), 6) for a in transform_points(T_cam_world, kp_world).ravel()],
-        })
+        out.append(annotation(model, m, uv, v, T_cam_world, T_lab, kp_world, k, it.instance_id, it.shape["folder"]))
     return out
+
+
+def annotation(model: ObjectModel, own: np.ndarray, uv: np.ndarray, v: np.ndarray, T_cam_world: np.ndarray,
+               T_lab: np.ndarray, kp_world: np.ndarray, symmetry_index: int, instance_id: int, folder: str) -> dict:
+    """One annotation's fields (docs/dataset_format.md; ids not yet assigned): the visible mask
+    `own`, 2D keypoints uv (K, 2) with flags v, the labelled pose T_lab and its world keypoints."""
+    ys, xs = np.nonzero(own)
+    bbox = [float(xs.min()), float(ys.min()), float(xs.max() - xs.min() + 1), float(ys.max() - ys.min() + 1)]
+    rle = mask_utils.encode(np.asfortranarray(own.astype(np.uint8)))
+    rle["counts"] = rle["counts"].decode("ascii")
+    kps = np.zeros((len(v), 3))
+    kps[v > 0, :2] = uv[v > 0]
+    kps[:, 2] = v
+    return {
+        "category_id": class_schema(model.cls).category_id,
+        "bbox": bbox,
+        "area": float(own.sum()),
+        "segmentation": rle,
+        "iscrowd": 0,
+        "keypoints": [round(float(a), 3) for a in kps.ravel()],
+        "num_keypoints": int((v > 0).sum()),
+        "object": model.name,
+        "object_folder": folder,
+        "instance_id": int(instance_id),
+        "symmetry_index": int(symmetry_index),
+        "T_cam_object": [round(float(a), 7) for a in (T_cam_world @ T_lab).ravel()],
+        "keypoints_3d": [round(float(a), 6) for a in transform_points(T_cam_world, kp_world).ravel()],
+    }

@@ -20,16 +20,14 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from pycocotools import mask as mask_utils
 from tqdm import tqdm
 
 import scenegen
 from runtime import behave, geometry
 from runtime.fileio import atomic_write_bytes
 from runtime.objects import load_object
-from runtime.schema import class_schema
 from scenegen import coco
-from scenegen.labels import REF_PIXELS, labelled_pose
+from scenegen.labels import REF_PIXELS, annotation, labelled_pose
 
 PERSON_ID, OTHER_CLASS_ID0 = 1000, 2000
 
@@ -54,22 +52,8 @@ def frame_annotations(cls: str, seq: behave.Sequence, fp: behave.FramePaths, k: 
             continue
         model = models.setdefault(o["name"], load_object(seq.root / "object" / o["name"]))
         T_lab, kp_world, sym = labelled_pose(model, np.asarray(o["T_world_object"], float), cam.T_world_cam[:3, 3])
-        ys, xs = np.nonzero(own)
-        rle = mask_utils.encode(np.asfortranarray(own.astype(np.uint8)))
-        rle["counts"] = rle["counts"].decode("ascii")
-        kps = np.zeros_like(kp)
-        kps[v > 0, :2] = kp[v > 0, :2]
-        kps[:, 2] = v
-        out.append({
-            "category_id": class_schema(cls).category_id,
-            "bbox": [float(xs.min()), float(ys.min()), float(xs.max() - xs.min() + 1), float(ys.max() - ys.min() + 1)],
-            "area": float(area), "segmentation": rle, "iscrowd": 0,
-            "keypoints": [round(float(a), 3) for a in kps.ravel()], "num_keypoints": int((v > 0).sum()),
-            "object": model.name, "object_folder": str(model.folder.resolve()), "instance_id": int(o["instance_id"]),
-            "symmetry_index": int(sym),
-            "T_cam_object": [round(float(a), 7) for a in (T_cam_world @ T_lab).ravel()],
-            "keypoints_3d": [round(float(a), 6) for a in geometry.transform_points(T_cam_world, kp_world).ravel()],
-        })
+        out.append(annotation(model, own, kp[:, :2], v, T_cam_world, T_lab, kp_world, sym, int(o["instance_id"]),
+                              str(model.folder.resolve())))
     return out
 
 
@@ -104,7 +88,7 @@ def convert(cls: str, recordings: Path, out: Path, split: str, lab_cfg: dict) ->
                 atomic_write_bytes(paths["rgb"], fp.color[k].read_bytes())  # the JPEG as recorded
                 atomic_write_bytes(paths["depth"], fp.depth[k].read_bytes())  # uint16 mm PNG, the same encoding
                 mask = class_mask(inst, behave.load_mask(fp.person_mask.get(k)), {a["instance_id"] for a in found})
-                atomic_write_bytes(paths["mask"], coco._encode(".png", mask))
+                atomic_write_bytes(paths["mask"], coco.encode(".png", mask))
                 cam = seq.cameras[k]
                 entry = coco.image_entry(img_id, split, cam.width, cam.height, cam.K, cam.T_world_cam, -1, -1,
                                          len(images), k, "recording")

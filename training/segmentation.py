@@ -146,18 +146,16 @@ def prepare(ds, index: int) -> dict:
 
 
 def sequence_class(seq) -> str | None:
-    """The class of a BEHAVE sequence's object: its object folder's object.json (objects.json's
-    folder, else <root>/object/<name>/, shared/spec/objects.md), else BEHAVE's category table."""
+    """The class of a BEHAVE sequence's object: its object folder's (objects.json's folder,
+    else <root>/object/<name>/, shared/spec/objects.md), else BEHAVE's category table."""
+    from runtime import behave
+    from runtime.objects import load_object
+
     folders = [seq.folder / o["folder"] for o in seq.objects if o.get("name") == seq.object_name and o.get("folder")]
     for folder in folders + [seq.root / "object" / seq.object_name]:
         if (folder / "object.json").is_file():
-            return json.loads((folder / "object.json").read_text()).get("class")
-    return behave_category(seq.object_name)
-
-
-def behave_category(name: str) -> str | None:
-    from runtime import behave
-
+            return load_object(folder, check_mesh=False).cls
+    name = seq.object_name
     return behave.CATEGORY_OF_OBJECT.get(name, name if name in SEG_CLASSES else None)
 
 
@@ -175,10 +173,11 @@ class RecordingSegDataset(Dataset):
         self.root, self.cfg, self.seed, self.augment = Path(root), cfg, seed, augment
         self.ann_file = self.root  # what cards and logs name as the set's source
         self._photometric = photometric(augment) if augment else None
-        self.items = []  # (sequence, frame paths, camera id)
+        self.items = []  # (sequence object's class, frame paths, camera id)
         for seq_dir in behave.find_sequences(self.root):
             seq = behave.load_sequence(seq_dir)
-            self.items += [(seq, fp, k) for fp in seq.frames for k in sorted(seq.cameras) if fp.color[k].is_file()]
+            cls = sequence_class(seq)  # once per sequence: only frames without instance masks need it
+            self.items += [(cls, fp, k) for fp in seq.frames for k in sorted(seq.cameras) if fp.color[k].is_file()]
         if not self.items:
             raise ValueError(f"{self.root}: data.sets root with format behave has no colour images")
 
@@ -188,7 +187,7 @@ class RecordingSegDataset(Dataset):
     def read(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         from runtime import behave
 
-        seq, fp, k = self.items[i]
+        cls, fp, k = self.items[i]
         rgb = behave.load_color(fp.color[k])
         labels = np.zeros(rgb.shape[:2], np.uint8)
         inst = behave.load_instance_mask(fp.instance_mask.get(k))
@@ -198,7 +197,6 @@ class RecordingSegDataset(Dataset):
                     labels[inst == int(o["instance_id"])] = SEG_CLASSES.index(o["class"])
         else:
             obj = behave.load_mask(fp.object_mask.get(k))
-            cls = sequence_class(seq)
             if obj is not None and cls in SEG_CLASSES:
                 labels[obj] = SEG_CLASSES.index(cls)
         person = behave.load_mask(fp.person_mask.get(k))
