@@ -49,6 +49,7 @@ segmenter:
   cluster_radius: 0.05        # m, Euclidean clustering of each class's depth points into instances
   stride: 2                   # px, clustering runs on every stride-th pixel (the rest join their nearest)
   grow: true                  # grow instances over the depth points of the same object the network missed
+  class_weights: {chair: 10, table: 10, person: 6}   # prior shift (docs/edge.md): class probability times this before the per-pixel decision; {}: none
 
 # The backend (runtime/backend.py; docs/backend.md). Override with --set backend.KEY=VALUE.
 backend:

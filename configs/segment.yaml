@@ -17,6 +17,8 @@ model:
   input_height: 240
   inter_channels: 128
   init_from: null                        # warm start: a checkpoint of an earlier segmentation run
+loss:
+  class_weights: null                    # per class (background, chair, table, person); null: unweighted
 optim:
   batch_size: 16
   lr: 3.0e-3

@@ -39,7 +39,7 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
 from runtime import geometry  # noqa: E402
-from runtime.config import REPO_ROOT, load_config  # noqa: E402
+from runtime.config import REPO_ROOT, add_config_args, load_config  # noqa: E402
 from runtime.fileio import atomic_write_text  # noqa: E402
 from runtime.objects import ObjectModel, load_object  # noqa: E402
 from runtime.sources import Frame, GtObject, gt_keypoints_2d  # noqa: E402
@@ -214,11 +214,12 @@ def visible_objects(frame: Frame) -> int:
 
 
 def run(objects: int, repeats: int, zoo: Path, size, seed: int = 0, source: Path | None = None,
-        camera: int | None = None, frame_index: int = 0) -> dict:
+        camera: int | None = None, frame_index: int = 0, config: str | Path | None = None,
+        overrides: list[str] = ()) -> dict:
     from runtime.keypoints import KeypointModel
 
     cv2.setNumThreads(1)
-    cfg = load_config(REPO_ROOT / "configs" / "runtime.yaml")
+    cfg = load_config(config or REPO_ROOT / "configs" / "runtime.yaml", list(overrides))
     if source is None:
         models = pick_objects(objects)
         frame = six_object_frame(models, tuple(size), seed)
@@ -284,8 +285,10 @@ def main(argv=None) -> int:
                    help="a BEHAVE-layout sequence folder: bench on its frame instead of the pyrender frame")
     p.add_argument("--camera", type=int, default=None, help="--source camera (default: the one seeing the most objects)")
     p.add_argument("--frame", type=int, default=0, help="--source frame index")
+    add_config_args(p, "runtime.yaml")
     args = p.parse_args(argv)
-    res = run(args.objects, args.repeats, args.zoo, args.size, args.seed, args.source, args.camera, args.frame)
+    res = run(args.objects, args.repeats, args.zoo, args.size, args.seed, args.source, args.camera, args.frame,
+              args.config, args.overrides)
     print(f"frame: {res['frame']}")
     print(f"edge stages, ms per frame (median of {args.repeats}), {res['visible_objects']} of {res['objects']} objects "
           f"visible, {args.size[0]}x{args.size[1]}, OMP_NUM_THREADS={res['omp_num_threads']}, keypoint flip test "

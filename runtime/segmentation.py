@@ -173,10 +173,14 @@ class OnnxSegmenter:
     input_height, color_order, mean, std (0-1 scale after /255), output: "logits" (N, C, h, w)
     at any resolution (resized to the image). Instances: 3D clusters of each class's pixels.
     `min_pixels`: the smallest instance at 640x480, scaled with the image's area (as the
-    generator's labels scale theirs); the other arguments as configs/runtime.yaml `segmenter:`."""
+    generator's labels scale theirs). `class_weights` ({class: weight}, the rest 1) multiply the
+    network's class probabilities before the per-pixel decision: a prior shift towards the
+    object classes, which the network, trained on frames that are mostly background, calls too
+    rarely where they are small (docs/edge.md). The other arguments as configs/runtime.yaml
+    `segmenter:`."""
 
     def __init__(self, onnx_path: str | Path, cluster_radius: float = 0.05, min_pixels: int = 200,
-                 stride: int = 2, threads: int = 0, grow: bool = True):
+                 stride: int = 2, threads: int = 0, grow: bool = True, class_weights: dict | None = None):
         self.path = Path(onnx_path)
         card = self.card = _read_card(self.path)
         classes = card.get("classes")
@@ -188,16 +192,33 @@ class OnnxSegmenter:
         self.input_name = self.session.get_inputs()[0].name
         self.cluster_radius, self.min_pixels, self.stride = cluster_radius, min_pixels, stride
         self.grow = grow
+        self.log_prior = self._log_prior(class_weights or {})
         self._last = None  # (the colour image, its labels) of the last detect
+
+    def _log_prior(self, weights: dict) -> np.ndarray | None:
+        """log(weight) per output channel, added to the logits (softmax(l + log w) is p * w
+        renormalised); None where every weight is 1."""
+        if not isinstance(weights, dict):
+            raise ConfigError(f"runtime config: field 'segmenter.class_weights': must be a mapping "
+                              f"{{class: weight}}, got {weights!r}")
+        for name, w in weights.items():
+            if name not in self.classes:
+                raise ConfigError(f"runtime config: field 'segmenter.class_weights.{name}': not a class of "
+                                  f"{self.path.name} ({', '.join(self.classes)})")
+            if isinstance(w, bool) or not isinstance(w, (int, float)) or not w > 0:
+                raise ConfigError(f"runtime config: field 'segmenter.class_weights.{name}': must be a "
+                                  f"positive number, got {w!r}")
+        prior = np.log(np.array([float(weights.get(c, 1.0)) for c in self.classes], np.float32))
+        return prior[:, None, None] if prior.any() else None
 
     @classmethod
     def from_config(cls, onnx_path: str | Path, cfg: dict | None = None, threads: int = 0) -> "OnnxSegmenter":
         """From configs/runtime.yaml's `segmenter:` section (missing keys: the defaults)."""
         cfg = dict(cfg or {})
-        unknown = set(cfg) - {"cluster_radius", "min_pixels", "stride", "grow"}
+        unknown = set(cfg) - {"cluster_radius", "min_pixels", "stride", "grow", "class_weights"}
         if unknown:
             raise ConfigError(f"runtime config: field 'segmenter.{sorted(unknown)[0]}': unknown key "
-                              "(cluster_radius, min_pixels, stride, grow)")
+                              "(cluster_radius, min_pixels, stride, grow, class_weights)")
         return cls(onnx_path, threads=threads, **cfg)
 
     def instance_min_pixels(self, shape: tuple[int, int]) -> int:
@@ -209,6 +230,8 @@ class OnnxSegmenter:
         resized bilinearly, as in training.segmentation)."""
         h, w = image_rgb.shape[:2]
         logits = self.session.run(None, {self.input_name: _preprocess(image_rgb, self.card)})[0][0]
+        if self.log_prior is not None:
+            logits = logits + self.log_prior
         prob = _softmax(logits)
         out = np.empty((len(prob), h, w), np.float32)
         for p, o in zip(prob, out):  # each channel resized straight into the output (no stack copy)

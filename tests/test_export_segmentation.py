@@ -148,6 +148,32 @@ def test_runtime_segmenter_reads_the_export(seg_zoo, tiny_coco):
     assert (labels == expected).mean() > 0.999
 
 
+def test_class_weights_shift_the_decision_towards_a_class(seg_zoo, tiny_coco):
+    """segmenter.class_weights multiply the class probabilities (renormalised): a large chair
+    weight makes chair every pixel's label, a neutral mapping changes nothing, bad ones are refused."""
+    from runtime.config import ConfigError
+    from runtime.segmentation import OnnxSegmenter
+
+    rgb = cv2.cvtColor(cv2.imread(str(sorted((tiny_coco / "images" / "val").glob("*.jpg"))[0])), cv2.COLOR_BGR2RGB)
+    path = seg_zoo["out"] / "segmentation_fp32.onnx"
+    plain = OnnxSegmenter(path)
+    p = plain.probabilities(rgb)
+    assert np.array_equal(OnnxSegmenter(path, class_weights={"chair": 1}).labels(rgb), plain.labels(rgb))
+    chair = SEG_CLASSES.index("chair")
+    shifted = OnnxSegmenter.from_config(path, {"class_weights": {"chair": 1e6}})
+    q = shifted.probabilities(rgb)
+    assert np.allclose(q.sum(0), 1, atol=1e-4) and (shifted.labels(rgb) == chair).all()
+    # Probabilities times the weights, renormalised (at the network's resolution, then resized).
+    w = np.ones(len(SEG_CLASSES), np.float32)
+    w[chair] = 3
+    r = OnnxSegmenter(path, class_weights={"chair": 3}).probabilities(rgb)
+    assert np.allclose(r, p * w[:, None, None] / (p * w[:, None, None]).sum(0), atol=2e-3)
+    for bad, field in (({"sofa": 2}, "class_weights.sofa"), ({"chair": 0}, "class_weights.chair"),
+                       ([1, 2], "class_weights")):
+        with pytest.raises(ConfigError, match=f"segmenter.{field}"):
+            OnnxSegmenter.from_config(path, {"class_weights": bad})
+
+
 def test_zoo_index_lists_the_segmentation_model(seg_zoo):
     out = seg_zoo["out"]
     readme = (out / "README.md").read_text()

@@ -201,7 +201,7 @@ def test_recordings_train_the_segmentation(recording, tmp_path):
     metrics = seg.main(seg.get_args_parser().parse_args(
         ["train", "--set", f"data.sets={sets}", "--set", f"output.dir={tmp_path}", "--set", "name=seg",
          "--set", "data.workers=0", "--set", "model.input_width=64", "--set", "model.input_height=48",
-         "--set", "optim.batch_size=2", "--set", "schedule.max_steps=2"]))
+         "--set", "optim.batch_size=2", "--set", "schedule.max_steps=2", "--set", "loss.class_weights=[1, 4, 3, 2]"]))
     assert 0.0 <= metrics["mIoU"] <= 1.0 and metrics["IoU"]["chair"] is not None
 
 

@@ -309,3 +309,14 @@ def test_segmentation_reads_the_public_behave_layout():
     assert np.array_equal(labels == seg.SEG_CLASSES.index("person"), person)
     with pytest.raises(behave.BehaveError, match="no BEHAVE sequence"):
         seg.RecordingSegDataset(root / "calibs", seg.SegModelConfig())
+
+
+def test_segmentation_class_weights_are_checked():
+    """loss.class_weights: one positive weight per class, or a clear error naming the field."""
+    from training import segmentation as seg
+
+    assert seg.class_weights({}, 4) is None
+    assert seg.class_weights({"loss": {"class_weights": [1, 4, 3, 2]}}, 4).tolist() == [1.0, 4.0, 3.0, 2.0]
+    for bad in ([1, 2], [1, 0, 1, 1], "heavy"):
+        with pytest.raises(ValueError, match="loss.class_weights"):
+            seg.class_weights({"loss": {"class_weights": bad}}, 4)

@@ -393,6 +393,21 @@ def build(cfg: dict, split_key: str, augment: bool):
     return mc, sets[0] if len(sets) == 1 else EpochConcat(sets)
 
 
+def class_weights(cfg: dict, num_classes: int) -> torch.Tensor | None:
+    """`loss.class_weights` as the cross-entropy's per-class weights (None: unweighted).
+
+    Chairs in the corner cameras' views are a few hundred pixels of a 170k-pixel frame; an
+    unweighted loss is met best by calling most of them background (docs/training.md, round h)."""
+    w = (cfg.get("loss") or {}).get("class_weights")
+    if w is None:
+        return None
+    if not isinstance(w, (list, tuple)) or len(w) != num_classes or not all(
+            isinstance(x, (int, float)) and x > 0 for x in w):
+        raise ValueError(f"segmentation config: loss.class_weights must be {num_classes} positive numbers "
+                         f"(one per class: {', '.join(SEG_CLASSES)}), got {w!r}")
+    return torch.tensor([float(x) for x in w])
+
+
 def train(args) -> dict:
     from training.data import EpochKeyedSampler
 
@@ -434,7 +449,7 @@ def train(args) -> dict:
         model.load_state_dict(ck["state_dict"]), opt.load_state_dict(ck["optimizer"]), sched.load_state_dict(ck["scheduler"])
         step, metrics = ck["step"], ck.get("metrics", {})
     log = JsonlLog(out / "log.jsonl", True)
-    lossf = nn.CrossEntropyLoss(ignore_index=IGNORE)
+    lossf = nn.CrossEntropyLoss(weight=class_weights(cfg, mc.num_classes), ignore_index=IGNORE)
     bar = tqdm(total=stop, initial=step, desc="segmentation", unit="step")
     while step < stop:
         epoch, done = divmod(step, steps_per_epoch)
