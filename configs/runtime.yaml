@@ -37,6 +37,7 @@ edge:
   icp_tolerance: 0.0005       # m, ICP stops once a step moves no corner of the model's box this far
   icp_coarse_stride: 2        # while the ICP radius shrinks (first half), every 2nd point of the subset
   icp_relative_tolerance: 0.01  # at the final radius, ICP stops once its mean distance changes less than this fraction
+  icp_min_fitness: 0.3        # drop poses whose ICP fitness (fraction of segment points within icp_max_dist_final) is lower
   segment_yaw_hypotheses: 8   # segment mode: yaw starts around the segment's principal axis
   segment_fallback: false     # segment mode also where a keypoint model gave no pose
   max_segment_points: 2000    # points per SegmentMessage

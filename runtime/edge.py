@@ -75,6 +75,7 @@ class EdgeConfig:
     icp_tolerance: float = 0.0005  # m, ICP stops once a step moves the model's box less
     icp_coarse_stride: int = 2  # every n-th subset point while the ICP radius shrinks
     icp_relative_tolerance: float = 0.01  # ICP stops once its mean distance changes less (final radius)
+    icp_min_fitness: float = 0.0  # poses whose ICP fitness (segment points within icp_max_dist_final) is lower are dropped
     segment_yaw_hypotheses: int = 8
     segment_fallback: bool = False  # segment mode also when a keypoint model found no pose
     max_segment_points: int = 2000  # points sent in a SegmentMessage
@@ -443,6 +444,14 @@ class EdgeNode:
             r = self._icp(model, cand, cand.T_init, T_cam_floor, figures=False)  # fit figures: when read
             inl = cand.pnp.inliers
             confidence = float(np.mean(cand.confidences[inl])) if cand.mode == "keypoints" else 1.0
+        figures = None
+        if c.icp_min_fitness > 0:
+            # A pose that explains few of its segment's points is off (seen on the tuning
+            # recordings: the two worst online poses, 27-33 cm off, had the two lowest fitness).
+            figures = ({"icp_fitness": r.fitness, "icp_rmse": r.rmse, "icp_cost": r.cost} if cand.mode == "segment"
+                       else self._figures(model, cand, r))
+            if figures["icp_fitness"] < c.icp_min_fitness:
+                return None
         T = r.T_cam_object
         if not np.isfinite(dist):  # segment mode: eq. 1 distance of the final pose's keypoints
             skel = geometry.transform_points(T, model.keypoints)
@@ -462,5 +471,5 @@ class EdgeNode:
         if cand.mode == "segment":
             debug.update({"icp_fitness": r.fitness, "icp_rmse": r.rmse, "icp_cost": r.cost})
         else:
-            debug = _Debug(debug, lambda: self._figures(model, cand, r))
+            debug = _Debug(debug, (lambda: figures) if figures else (lambda: self._figures(model, cand, r)))
         return Detection3D(msg, cand.points, model, T, debug)

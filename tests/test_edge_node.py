@@ -178,3 +178,24 @@ def test_fixture_segment_mode():
     found = [(dt, dr) for _, _, dt, dr in rows if dt is not None]
     assert len(found) == 4
     assert np.median([dt for dt, _ in found]) < 0.03 and np.median([dr for _, dr in found]) < 3.0
+
+
+@pytest.mark.parametrize("mode", ["gt_keypoints", "segment"])
+def test_icp_fitness_gate_drops_poses_that_explain_too_little(cfg, chair, mode):
+    """edge.icp_min_fitness: a pose whose ICP fitness is below it is dropped; the gate's fitness
+    is the one the detection's debug reports."""
+    frame, _ = _scene(chair)
+    if mode == "segment":
+        for g in frame.gt_objects:
+            g.keypoints_2d = None
+
+    def run(gate):
+        c = {**cfg, "edge": {**cfg["edge"], "icp_min_fitness": gate}}
+        return EdgeNode(c, [chair], None, GroundTruthDetector({chair.name: chair.cls})).process(frame)
+
+    fitness = sorted(d.debug["icp_fitness"] for d in run(0.0))
+    assert len(fitness) == 2 and 0 < fitness[0] <= 1
+    kept = run(fitness[0] - 1e-6)
+    assert len(kept) == 2 and sorted(d.debug["icp_fitness"] for d in kept) == pytest.approx(fitness)
+    assert len(run((fitness[0] + fitness[1]) / 2)) == (1 if fitness[1] > fitness[0] else 0)
+    assert run(fitness[1] + 1e-6) == []
