@@ -56,7 +56,13 @@ class _Keypoints:
         if not ok or inl is None or len(inl) < 4:
             return None
         inl = inl.reshape(-1)
-        ok, rvec, tvec = cv2.solvePnP(obj[inl], img[inl], K, d, flags=cv2.SOLVEPNP_SQPNP)
+        try:
+            ok, rvec, tvec = cv2.solvePnP(obj[inl], img[inl], K, d, flags=cv2.SOLVEPNP_SQPNP)
+        except cv2.error:
+            # SQPnP asserts on degenerate input: keypoints collapsed into a few pixels (seen
+            # online on a tiny spurious instance), which RANSAC accepts as a very far pose.
+            # No pose is the honest answer there.
+            return None
         if not ok:
             return None
         rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], K, d, rvec, tvec)

@@ -56,6 +56,16 @@ def test_pnp_exact_and_with_outliers(chair):
         assert r.inliers.sum() == 4 and dt < 1e-3 and dr < 0.1, (trial, dt, dr)
 
 
+def test_pnp_refuses_keypoints_collapsed_into_a_few_pixels():
+    """Seen online: four keypoints of a tiny spurious instance within 2 px of each other pass
+    RANSAC as a far pose and made OpenCV's SQPnP assert; now they give no pose."""
+    obj = np.array([[0.220481, 0.201148, 0.435], [0.220481, -0.201148, 0.435],
+                    [-0.21277, 0.197131, 0.774744], [-0.21277, -0.197131, 0.774744]])
+    uv = np.array([[336.4957, 299.3321], [337.2094, 299.5387], [335.8220, 299.6008], [337.5303, 299.1969]])
+    K_small = np.array([[240.0, 0, 239.5], [0, 240.0, 179.5], [0, 0, 1]])
+    assert pose.solve_pnp(uv, np.ones(4), obj, K_small, np.zeros(8)) is None
+
+
 def test_pnp_too_few_confident_keypoints(chair):
     uv = project_points(K, np.zeros(5), geometry.make_T(np.eye(3), [0, 0, 3.0]), chair.keypoints)
     assert pose.solve_pnp(uv, np.array([1, 1, 1, 0, 0, 0.1]), chair.keypoints, K, np.zeros(5)) is None
