@@ -251,13 +251,12 @@ def run(objects: int, repeats: int, zoo: Path, size, seed: int = 0, source: Path
         # plus the depth clustering that splits its classes into instances).
         kms = {c: KeypointModel(p, threads=1) for c, p in fp32.items() if c in {m.cls for m in models}}
         name = f"online {seg.stem.split('_', 1)[1]} seg + fp32"
-        seg_cfg = cfg.get("segmenter")
-        result["runs"][name] = bench_node(frame, models, kms, repeats, cfg, OnnxSegmenter.from_config(seg, seg_cfg, threads=1))
+        segmenter = OnnxSegmenter.from_config(seg, cfg.get("segmenter"), threads=1)
+        result["runs"][name] = bench_node(frame, models, kms, repeats, cfg, segmenter)
         if seg.stem.endswith("fp32") and cfg.get("edge", {}).get("keypoint_flip_test"):
             # The flip test doubles the keypoint network's time: the same run without it.
             plain = {**cfg, "edge": {**cfg["edge"], "keypoint_flip_test": False}}
-            result["runs"][name + ", no flip test"] = bench_node(frame, models, kms, repeats, plain,
-                                                                 OnnxSegmenter.from_config(seg, seg_cfg, threads=1))
+            result["runs"][name + ", no flip test"] = bench_node(frame, models, kms, repeats, plain, segmenter)
     result["keypoint_flip_test"] = bool(cfg.get("edge", {}).get("keypoint_flip_test"))
     return result
 

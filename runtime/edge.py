@@ -114,6 +114,11 @@ class Detection3D:
 ICP_FIGURES = ("icp_fitness", "icp_rmse", "icp_cost")
 
 
+def _fit_figures(r: icp.IcpResult) -> dict:
+    """The ICP_FIGURES of an IcpResult."""
+    return {"icp_fitness": r.fitness, "icp_rmse": r.rmse, "icp_cost": r.cost}
+
+
 class _Debug(MutableMapping):
     """Detection3D.debug of a keypoint-mode detection: a mapping whose ICP fit figures
     (ICP_FIGURES) are computed when first read. Nothing on the node's path reads them in that
@@ -373,9 +378,8 @@ class EdgeNode:
     def _figures(self, model: ObjectModel, cand: _Candidate, r: icp.IcpResult) -> dict:
         """The debug fit figures of a pose from icp(..., figures=False): icp.evaluate's."""
         c = self.cfg
-        e = icp.evaluate(self._cloud(model), cand.points, r.T_cam_object, c.icp_max_dist_final, c.icp_visible_only,
-                         r.iterations, cand.segment_tree())
-        return {"icp_fitness": e.fitness, "icp_rmse": e.rmse, "icp_cost": e.cost}
+        return _fit_figures(icp.evaluate(self._cloud(model), cand.points, r.T_cam_object, c.icp_max_dist_final,
+                                         c.icp_visible_only, r.iterations, cand.segment_tree()))
 
     def _segment_pose(self, cand: _Candidate, plane, frame: Frame) -> tuple[ObjectModel, icp.IcpResult] | None:
         """Pose from the segment alone: footprint under the segment centroid, yaw hypotheses
@@ -444,14 +448,14 @@ class EdgeNode:
             r = self._icp(model, cand, cand.T_init, T_cam_floor, figures=False)  # fit figures: when read
             inl = cand.pnp.inliers
             confidence = float(np.mean(cand.confidences[inl])) if cand.mode == "keypoints" else 1.0
-        figures = None
-        if c.icp_min_fitness > 0:
+        # Segment mode has its fit figures from ICP; keypoint modes compute them only for the
+        # gate (else lazily, when read).
+        figures = (_fit_figures(r) if cand.mode == "segment"
+                   else self._figures(model, cand, r) if c.icp_min_fitness > 0 else None)
+        if figures is not None and figures["icp_fitness"] < c.icp_min_fitness:
             # A pose that explains few of its segment's points is off (seen on the tuning
             # recordings: the two worst online poses, 27-33 cm off, had the two lowest fitness).
-            figures = ({"icp_fitness": r.fitness, "icp_rmse": r.rmse, "icp_cost": r.cost} if cand.mode == "segment"
-                       else self._figures(model, cand, r))
-            if figures["icp_fitness"] < c.icp_min_fitness:
-                return None
+            return None
         T = r.T_cam_object
         if not np.isfinite(dist):  # segment mode: eq. 1 distance of the final pose's keypoints
             skel = geometry.transform_points(T, model.keypoints)
@@ -468,8 +472,8 @@ class EdgeNode:
                  "keypoint_confidences": cand.confidences,
                  "pnp_reprojection_px": None if cand.pnp is None else cand.pnp.reprojection_px,
                  "floor_plane": plane}
-        if cand.mode == "segment":
-            debug.update({"icp_fitness": r.fitness, "icp_rmse": r.rmse, "icp_cost": r.cost})
-        else:
-            debug = _Debug(debug, (lambda: figures) if figures else (lambda: self._figures(model, cand, r)))
+        if figures is not None:
+            debug.update(figures)
+        if cand.mode != "segment":
+            debug = _Debug(debug, None if figures is not None else (lambda: self._figures(model, cand, r)))
         return Detection3D(msg, cand.points, model, T, debug)

@@ -13,6 +13,7 @@ object instance with its class, COCO box, visible-pixel mask and score. Two dete
 """
 from __future__ import annotations
 
+import inspect
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -215,10 +216,11 @@ class OnnxSegmenter:
     def from_config(cls, onnx_path: str | Path, cfg: dict | None = None, threads: int = 0) -> "OnnxSegmenter":
         """From configs/runtime.yaml's `segmenter:` section (missing keys: the defaults)."""
         cfg = dict(cfg or {})
-        unknown = set(cfg) - {"cluster_radius", "min_pixels", "stride", "grow", "class_weights"}
+        known = [k for k in inspect.signature(cls.__init__).parameters if k not in ("self", "onnx_path", "threads")]
+        unknown = set(cfg) - set(known)
         if unknown:
             raise ConfigError(f"runtime config: field 'segmenter.{sorted(unknown)[0]}': unknown key "
-                              "(cluster_radius, min_pixels, stride, grow, class_weights)")
+                              f"({', '.join(known)})")
         return cls(onnx_path, threads=threads, **cfg)
 
     def instance_min_pixels(self, shape: tuple[int, int]) -> int:
