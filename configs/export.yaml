@@ -66,7 +66,8 @@ calibration:
 int8:
   max_ap_drop_points: 1.5         # the gate: INT8 OKS AP at most this many points below FP32
   # Tried in order; the best OKS AP among those that pass the gate is published.
-  # deconv: per_tensor (TensorRT-safe), exclude (ConvTranspose stays float), per_channel (axis 1, TensorRT risk)
+  # deconv: per_tensor (TensorRT-safe), exclude (ConvTranspose stays float), per_channel (axis 1, TensorRT risk),
+  #   subpixel (rewritten as Conv 3x3 + DepthToSpace: per-channel axis-0 weights, TensorRT-safe; docs/export.md)
   # float_ends / float_se: the stem and last convolution / the squeeze-and-excitation blocks stay float
   # (TensorRT runs them in FP16); conv_only / float_conv_outputs: see export.quantize.quantize_int8;
   # from: checkpoint (default) or qat

@@ -1,7 +1,8 @@
 """FP16 and INT8 (QDQ) versions of an exported FP32 keypoint model, and a look at the result.
 
     python -m export.quantize --model chair_fp32.onnx --card-from CKPT.pt --ann A.json --images DIR
-        --out chair_int8.onnx [--calibrate minmax|entropy|percentile] [--deconv per_tensor|exclude|per_channel]
+        --out chair_int8.onnx [--calibrate minmax|entropy|percentile]
+        [--deconv per_tensor|exclude|per_channel|subpixel]
 
 FP16: onnxruntime.transformers.float16 with keep_io_types=True, so the model still takes and
 returns float32 and a reader feeds it exactly as the FP32 model.
@@ -20,6 +21,8 @@ not a safe choice for a Jetson. `deconv` picks what to do with them:
   per_tensor   one symmetric scale per ConvTranspose weight (TensorRT accepts it; default)
   exclude      leave ConvTranspose in float (TensorRT runs it in FP16 with --fp16)
   per_channel  onnxruntime's default, axis 1 (accurate on onnxruntime; a risk on TensorRT)
+  subpixel     rewritten as Conv 3x3 + DepthToSpace first (export.subpixel, exact), so the
+               weights are an ordinary Conv's, per output channel on axis 0
 The fallback without any ConvTranspose is a model trained with `model.head=upsample`.
 """
 from __future__ import annotations
@@ -36,9 +39,10 @@ import onnx
 from onnx import numpy_helper
 
 from export.onnx_export import INPUT_NAME
+from export.subpixel import rewrite_conv_transpose
 
 CALIBRATION_METHODS = ("minmax", "entropy", "percentile")
-DECONV_MODES = ("per_tensor", "exclude", "per_channel")
+DECONV_MODES = ("per_tensor", "exclude", "per_channel", "subpixel")
 
 
 # ---------------------------------------------------------------- FP16
@@ -135,6 +139,11 @@ def quantize_int8(src: str | Path, dst: str | Path, crops: np.ndarray, calibrate
     with tempfile.TemporaryDirectory(dir=dst.parent, prefix=".quantize.") as work:
         pre = Path(work) / "preprocessed.onnx"
         quant_pre_process(str(src), str(pre))
+        if deconv == "subpixel":
+            # After quant_pre_process: it folds the BatchNorms into the ConvTranspose weights,
+            # which the rewrite then carries into the Conv's.
+            model, _ = rewrite_conv_transpose(onnx.load(str(pre)), str(src))
+            onnx.save(model, str(pre))
         nodes = onnx.load(str(pre)).graph.node
         deconvs = [n for n in nodes if n.op_type == "ConvTranspose"]
         extra = {"ActivationSymmetric": True, "WeightSymmetric": True}

@@ -75,6 +75,8 @@ def exported(tiny_coco, tmp_path_factory):
                                               float_ends=True, float_se=True)
     files["int8_conv_inputs"] = quantize_int8(fp32, out / "m_int8_conv_inputs.onnx", calib, "minmax", "per_tensor",
                                               float_conv_outputs=True, conv_only=True)
+    files["int8_subpixel"] = quantize_int8(fp32, out / "m_int8_subpixel.onnx", calib, "minmax", "subpixel",
+                                           float_conv_outputs=True, conv_only=True)
     return {"model": model, "files": files, "crops": crops, "ckpt": ckpt}
 
 
@@ -379,3 +381,66 @@ def test_zoo_cards_give_the_flip_test_too(zoo):
     both = gate_both(int8_gate(0.70, 0.695), int8_gate(0.72, 0.70))
     assert not both.passed and both.reason.endswith("INT8 not published") and both.drop_points == pytest.approx(0.5)
     assert gate_both(int8_gate(0.70, 0.695), int8_gate(0.72, 0.715)).passed
+
+
+def test_subpixel_rewrite_is_the_same_function(exported, tmp_path):
+    """ConvTranspose -> Conv 3x3 + DepthToSpace gives the FP32 network's heatmaps to float
+    rounding, with no ConvTranspose left."""
+    import onnx
+
+    from export.onnx_export import onnx_session, run_onnx
+    from export.subpixel import rewrite_conv_transpose
+
+    src = exported["files"]["fp32"]
+    model, count = rewrite_conv_transpose(onnx.load(str(src)), str(src))
+    assert count == 3
+    onnx.checker.check_model(model)
+    assert not any(n.op_type == "ConvTranspose" for n in model.graph.node)
+    assert sum(n.op_type == "DepthToSpace" for n in model.graph.node) == 3
+    dst = tmp_path / "subpixel.onnx"
+    onnx.save(model, str(dst))
+    crops = exported["crops"]
+    ref, got = run_onnx(onnx_session(src), crops), run_onnx(onnx_session(dst), crops)
+    assert got.shape == ref.shape
+    assert np.abs(got - ref).max() < 1e-5 * np.abs(ref).max()
+
+
+def test_subpixel_weights_match_torch_conv_transpose():
+    """The weight mapping alone, against torch's ConvTranspose2d with a bias, on odd sizes."""
+    from export.subpixel import subpixel_weights
+
+    torch.manual_seed(0)
+    deconv = torch.nn.ConvTranspose2d(5, 3, 4, stride=2, padding=1)
+    x = torch.randn(2, 5, 7, 4)
+    w = torch.from_numpy(subpixel_weights(deconv.weight.detach().numpy()))
+    y = torch.nn.functional.pixel_shuffle(torch.nn.functional.conv2d(x, w, deconv.bias.repeat_interleave(4), padding=1), 2)
+    assert torch.allclose(y, deconv(x), atol=1e-5)
+
+
+def test_subpixel_refuses_a_conv_transpose_it_is_not_exact_for():
+    import onnx
+    from onnx import helper, numpy_helper
+
+    from export.subpixel import rewrite_conv_transpose
+
+    w = numpy_helper.from_array(np.zeros((2, 2, 4, 4), np.float32), "w")
+    node = helper.make_node("ConvTranspose", ["x", "w"], ["y"], name="up", kernel_shape=[4, 4], strides=[2, 2],
+                            pads=[0, 0, 0, 0])
+    graph = helper.make_graph([node], "g", [helper.make_tensor_value_info("x", onnx.TensorProto.FLOAT, [1, 2, 4, 4])],
+                              [helper.make_tensor_value_info("y", onnx.TensorProto.FLOAT, None)], [w])
+    with pytest.raises(ValueError, match=r"m\.onnx: ConvTranspose 'up' attribute pads"):
+        rewrite_conv_transpose(helper.make_model(graph), "m.onnx")
+
+
+def test_int8_subpixel_has_only_per_channel_conv_weights(exported):
+    """The TensorRT-safe INT8 head: no ConvTranspose, every weight per output channel on axis 0,
+    zero points all 0, only convolution inputs rounded."""
+    report = inspect_qdq(exported["files"]["int8_subpixel"])
+    assert report["zero_points"]["nonzero"] == 0
+    assert "ConvTranspose" not in report["weights"] and "ConvTranspose" not in report["op_counts"]
+    assert report["weights"]["Conv"] == {"axis_0": report["weights"]["Conv"]["axis_0"]}
+    assert report["op_counts"]["DepthToSpace"] == 3
+    r = compare(exported["model"], exported["files"]["int8_subpixel"], exported["crops"])
+    per_tensor = compare(exported["model"], exported["files"]["int8_conv_inputs"], exported["crops"])
+    # Finer weight scales in the head: no worse than the per-tensor ConvTranspose weights.
+    assert r["mean_abs_diff"] <= 1.05 * per_tensor["mean_abs_diff"]
