@@ -27,6 +27,7 @@ edge:
   pnp_min_confidence: 0.3     # keypoints below this heatmap maximum are not used
   pnp_reproj_px: 8.0          # RANSAC inlier threshold, px
   pnp_iterations: 300
+  model_candidates: 3         # ICP the N models of the class that PnP fits best, keep the lowest view cost (1: PnP's best)
   icp_iterations: 30
   icp_max_dist: 0.15          # m, correspondence distance at the start,
   icp_max_dist_final: 0.03    #   shrinking to this

@@ -65,6 +65,7 @@ class EdgeConfig:
     pnp_slide_m: float = 0.0  # slide the upright PnP pose along the camera's line of sight to the segment, +- m (0: off)
     pnp_reproj_px: float = 8.0
     pnp_iterations: int = 300
+    model_candidates: int = 1  # keypoint poses: ICP the N models of the class PnP fits best, keep the lowest view cost
     icp_iterations: int = 30
     icp_max_dist: float = 0.15
     icp_max_dist_final: float = 0.03
@@ -172,6 +173,8 @@ class _Candidate:
     keypoints: np.ndarray | None = None  # (K, 2)
     confidences: np.ndarray | None = None  # (K,)
     T_init: np.ndarray | None = None
+    # Other models of the class PnP also fitted, next best first: (PnPResult, T_init) each.
+    alternatives: list = dataclasses.field(default_factory=list)
     tree: cKDTree | None = None  # of `points`, built once for association and every ICP run
 
     def segment_tree(self) -> cKDTree:
@@ -333,14 +336,23 @@ class EdgeNode:
                 k.mode, k.keypoints, k.confidences = "gt_keypoints", kp[:, :2], (kp[:, 2] > 0).astype(float)
             if k.keypoints is None:
                 continue
-            k.pnp = pose.pnp_best_model(k.keypoints, k.confidences, self._models_for(k.det), frame.K, frame.dist,
-                                        min_confidence=c.pnp_min_confidence, reproj_px=c.pnp_reproj_px,
-                                        iterations=c.pnp_iterations)
-            if k.pnp is not None:
-                T = k.pnp.T_cam_object
-                k.T_init = pose.make_upright(k.pnp.model, T, plane) if (plane is not None and c.upright) else T
-                if c.pnp_slide_m > 0 and plane is not None and c.upright and len(k.points):
-                    k.T_init, _ = pose.slide_to_segment(k.pnp.model, k.T_init, plane, k.segment_tree(), c.pnp_slide_m)
+            ranked = pose.pnp_models(k.keypoints, k.confidences, self._models_for(k.det), frame.K, frame.dist,
+                                     min_confidence=c.pnp_min_confidence, reproj_px=c.pnp_reproj_px,
+                                     iterations=c.pnp_iterations)[:max(1, c.model_candidates)]
+            inits = [(r, self._initial_pose(r, k, plane)) for r in ranked]
+            if inits:
+                (k.pnp, k.T_init), k.alternatives = inits[0], inits[1:]
+
+    def _initial_pose(self, r: pose.PnPResult, k: _Candidate, plane) -> np.ndarray:
+        """ICP's start from a PnP pose: made upright on the floor, slid onto the segment."""
+        c = self.cfg
+        T = r.T_cam_object
+        if plane is None or not c.upright:
+            return T
+        T = pose.make_upright(r.model, T, plane)
+        if c.pnp_slide_m > 0 and len(k.points):
+            T, _ = pose.slide_to_segment(r.model, T, plane, k.segment_tree(), c.pnp_slide_m)
+        return T
 
     def _associate(self, cands: list[_Candidate]) -> list[tuple[_Candidate, float]]:
         """Eq. 2 for candidates with a keypoint pose; segment-mode candidates pass through."""
@@ -434,6 +446,28 @@ class EdgeNode:
         violation = through.sum() / max(1, known.sum())
         return r.cost_segment + c.icp_max_dist * float(violation)
 
+    def _choose_model(self, cand: _Candidate, model: ObjectModel, r: icp.IcpResult, frame: Frame,
+                      T_cam_floor) -> tuple[_Candidate, ObjectModel, icp.IcpResult]:
+        """Among PnP's best model and its alternatives, the one whose ICP pose has the lowest
+        view cost (_view_cost): PnP's reprojection error tells models of one class apart
+        poorly on small crops (on the tuning recordings, 5 of 64 online poses were on the right
+        chair under another chair's name), the depth fit of the whole surface better."""
+        best = (self._cost_of(model, cand, r, frame), cand, model, r)
+        for pnp_r, T_init in cand.alternatives:
+            alt = dataclasses.replace(cand, pnp=pnp_r, T_init=T_init, alternatives=[])
+            r_alt = self._icp(pnp_r.model, alt, T_init, T_cam_floor, figures=False)
+            cost = self._cost_of(pnp_r.model, alt, r_alt, frame)
+            if cost < best[0]:
+                best = (cost, alt, pnp_r.model, r_alt)
+        return best[1:]
+
+    def _cost_of(self, model: ObjectModel, cand: _Candidate, r: icp.IcpResult, frame: Frame) -> float:
+        """_view_cost of an ICP result run without its fit figures (computes them first)."""
+        if not np.isfinite(r.cost_segment):
+            r = icp.evaluate(self._cloud(model), cand.points, r.T_cam_object, self.cfg.icp_max_dist_final,
+                             self.cfg.icp_visible_only, r.iterations, cand.segment_tree())
+        return self._view_cost(model, r, frame)
+
     def _refine(self, cand: _Candidate, dist: float, frame: Frame, plane) -> Detection3D | None:
         c = self.cfg
         T_cam_floor = pose.floor_frame(plane) if (plane is not None and c.icp_constrain_floor) else None
@@ -446,6 +480,8 @@ class EdgeNode:
         else:
             model = cand.pnp.model
             r = self._icp(model, cand, cand.T_init, T_cam_floor, figures=False)  # fit figures: when read
+            if cand.alternatives:
+                cand, model, r = self._choose_model(cand, model, r, frame, T_cam_floor)
             inl = cand.pnp.inliers
             confidence = float(np.mean(cand.confidences[inl])) if cand.mode == "keypoints" else 1.0
         # Segment mode has its fit figures from ICP; keypoint modes compute them only for the

@@ -90,18 +90,33 @@ def pnp_best_model(uv: np.ndarray, conf: np.ndarray, models: list[ObjectModel], 
                    iterations: int = 300) -> PnPResult | None:
     """PnP (solve_pnp) against every model of the class and every symmetric labelling; the
     result with the lowest mean reprojection error wins (ties: more inliers)."""
-    best = None
+    ranked = pnp_models(uv, conf, models, K, dist, min_confidence, reproj_px, iterations)
+    return ranked[0] if ranked else None
+
+
+def pnp_models(uv: np.ndarray, conf: np.ndarray, models: list[ObjectModel], K: np.ndarray,
+               dist: np.ndarray, min_confidence: float = 0.3, reproj_px: float = 8.0,
+               iterations: int = 300) -> list[PnPResult]:
+    """The best PnP result (over its symmetric labellings) of every model that gives one,
+    best first: lowest mean reprojection error, ties more inliers, then the models' order."""
     image = _Keypoints(uv, conf, dist, min_confidence)  # the same for every model
-    for model in models:
+    found = []
+    for order, model in enumerate(models):
+        best = None
         for i, pts in enumerate(labellings(model)):
             r = image.solve(pts, K, reproj_px, iterations)
             if r is None:
                 continue
             r.model, r.labelling = model, i
-            key = (r.reprojection_px, -int(r.inliers.sum()))
-            if best is None or key < (best.reprojection_px, -int(best.inliers.sum())):
+            if best is None or _pnp_key(r) < _pnp_key(best):
                 best = r
-    return best
+        if best is not None:
+            found.append((_pnp_key(best), order, best))
+    return [r for _, _, r in sorted(found, key=lambda x: (x[0], x[1]))]
+
+
+def _pnp_key(r: PnPResult) -> tuple[float, int]:
+    return (r.reprojection_px, -int(r.inliers.sum()))
 
 
 # ----------------------------------------------------------------------- floor

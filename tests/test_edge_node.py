@@ -199,3 +199,48 @@ def test_icp_fitness_gate_drops_poses_that_explain_too_little(cfg, chair, mode):
     assert len(kept) == 2 and sorted(d.debug["icp_fitness"] for d in kept) == pytest.approx(fitness)
     assert len(run((fitness[0] + fitness[1]) / 2)) == (1 if fitness[1] > fitness[0] else 0)
     assert run(fitness[1] + 1e-6) == []
+
+
+def _block_chair(folder: Path):
+    """A decoy with the box chair's keypoints and a solid block under the seat: PnP fits its
+    keypoints exactly as well as the box chair's, the depth does not."""
+    import trimesh
+
+    from edge_helpers import BACK_TOP, SEAT_H, chair_keypoints
+
+    folder.mkdir(parents=True, exist_ok=True)
+    mesh = trimesh.util.concatenate([
+        trimesh.creation.box([0.45, 0.45, SEAT_H], geometry.make_T(np.eye(3), [0, 0, SEAT_H / 2])),
+        trimesh.creation.box([0.04, 0.45, BACK_TOP - SEAT_H], geometry.make_T(np.eye(3), [-0.205, 0, (BACK_TOP + SEAT_H) / 2]))])
+    mesh.export(folder / "mesh.ply")
+    (folder / "object.json").write_text(json.dumps({
+        "name": "blockchair", "class": "chair", "mesh": "mesh.ply", "up": [0, 0, 1.0],
+        "keypoints": chair_keypoints().tolist(), "symmetry": "none", "source": "tests/test_edge_node.py"}))
+    return load_object(folder)
+
+
+def test_model_candidates_pick_the_model_the_depth_fits(cfg, chair, tmp_path):
+    """edge.model_candidates: with two models whose keypoints PnP fits equally (the decoy
+    first, so PnP's tie-break names it), ICP of both and the view cost choose the model that
+    was rendered; with 1, PnP's choice stands."""
+    decoy = _block_chair(tmp_path / "blockchair")
+    frame, poses = _scene(chair)
+
+    class Unnamed(GroundTruthDetector):
+        """Online-like: detections carry a class, not an object name."""
+
+        def detect(self, f):
+            return [dataclasses.replace(d, object_name=None) for d in super().detect(f)]
+
+    def run(n):
+        c = {**cfg, "edge": {**cfg["edge"], "model_candidates": n}}
+        return EdgeNode(c, [decoy, chair], None, Unnamed({chair.name: chair.cls})).process(frame)
+
+    assert [d.model.name for d in run(1)] == ["blockchair", "blockchair"]
+    dets = run(2)
+    assert [d.model.name for d in dets] == [chair.name, chair.name]
+    for d, T_gt in zip(dets, poses):
+        dt, dr = geometry.symmetric_pose_error(frame.T_world_cam @ d.T_cam_object, T_gt, chair.symmetry_transforms(),
+                                               chair.mesh.centroid)
+        assert dt < 0.03 and dr < 3.0
+        assert d.message.object_id == object_id(chair.name)
