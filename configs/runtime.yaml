@@ -41,6 +41,8 @@ edge:
   icp_min_fitness: 0.3        # drop poses whose ICP fitness (fraction of segment points within icp_max_dist_final) is lower
   segment_yaw_hypotheses: 8   # segment mode: yaw starts around the segment's principal axis
   segment_fallback: false     # segment mode also where a keypoint model gave no pose
+  segment_fallback_unassociated: true   # segment mode also for segments eq. 2 leaves without a skeleton (beyond the paper; docs/edge.md)
+  segment_fallback_models: 2  #   with the N models PnP ranked best for that segment
   max_segment_points: 2000    # points per SegmentMessage
   send_segments: true
   seed: 0
@@ -64,6 +66,7 @@ backend:
     estimate_offsets: false   # estimate offsets online from arrival times (live sensors only)
   fusion:
     cluster_distance: 0.5     # m, views of one object model closer than this are one object
+    identity_radius: 0.3      # m, views of one class this close naming different models: the best-supported model keeps them (0: off)
   tracking:
     tau_track: 0.75           # m, gate between a prediction and an observation
     velocity_window: 4        # past positions in the moving-average velocity

@@ -29,7 +29,7 @@ log = logging.getLogger(__name__)
 
 DEFAULTS = dict(
     sync=dict(tolerance_s=0.05, max_lag_s=1.0, timeout_s=2.0, alive_s=5.0, offsets={}, estimate_offsets=False),
-    fusion=dict(cluster_distance=0.5),
+    fusion=dict(cluster_distance=0.5, identity_radius=0.0),
     tracking={},
     submap=dict(voxel_size=0.05, tau_occ=3),
     report_coasting=True,
@@ -55,6 +55,7 @@ class Counters:
     malformed_messages: int = 0
     malformed_segments: int = 0
     unknown_object: int = 0
+    identity_conflicts: int = 0  # views dropped because nearby views of the class named another model
     unknown_sensor: int = 0
     frame_sets: int = 0
     messages: int = 0
@@ -190,7 +191,10 @@ class Backend:
 
     def process(self, fs: FrameSet) -> FrameResult:
         obs = self.observations(fs)
-        fused = fusion.fuse(obs, self.symmetries_of, self.cfg["fusion"]["cluster_distance"])
+        f = self.cfg["fusion"]
+        obs, conflicts = fusion.resolve_identities(obs, float(f["identity_radius"]))
+        self.counters.identity_conflicts += conflicts
+        fused = fusion.fuse_resolved(obs, self.symmetries_of, f["cluster_distance"])
         confirmed = self.tracker.update(fs.stamp, fused)
         result = FrameResult(fs.stamp, fs.name, obs, fused)
         live_ids = {t.track_id for t in self.tracker.tracks}

@@ -79,6 +79,8 @@ class EdgeConfig:
     icp_min_fitness: float = 0.0  # poses whose ICP fitness (segment points within icp_max_dist_final) is lower are dropped
     segment_yaw_hypotheses: int = 8
     segment_fallback: bool = False  # segment mode also when a keypoint model found no pose
+    segment_fallback_unassociated: bool = False  # segment mode also for segments eq. 2 gives no skeleton
+    segment_fallback_models: int = 1  # ... trying the N models PnP ranked best for the segment
     max_segment_points: int = 2000  # points sent in a SegmentMessage
     send_segments: bool = True
     seed: int = 0
@@ -175,6 +177,8 @@ class _Candidate:
     T_init: np.ndarray | None = None
     # Other models of the class PnP also fitted, next best first: (PnPResult, T_init) each.
     alternatives: list = dataclasses.field(default_factory=list)
+    # Segment mode: the models to try (None: every model of the detection's class).
+    segment_models: list | None = None
     tree: cKDTree | None = None  # of `points`, built once for association and every ICP run
 
     def segment_tree(self) -> cKDTree:
@@ -363,12 +367,26 @@ class EdgeNode:
         allowed = allowed.reshape(len(with_pose), len(with_pose))
         trees = [k.segment_tree() for k in with_pose]
         out = []
+        matched = set()
         for a in association.associate(skeletons, segments, self.cfg.tau_dist, allowed, trees,
                                        self.cfg.association_keep):
             seg, skel = with_pose[a.segment], with_pose[a.skeleton]
             # The segment carries the points; the skeleton carries the pose and keypoints.
             merged = dataclasses.replace(skel, points=seg.points, index=seg.index, det=seg.det, tree=seg.tree)
             out.append((merged, a.distance))
+            matched.add(a.segment)
+        if self.cfg.segment_fallback_unassociated:
+            # Beyond the paper, which drops them: a segment whose skeleton (and every other)
+            # lies too far from it gets a pose from its points alone (a chair under a seated
+            # person: the keypoints of what shows of it put PnP half a metre off).
+            for i, k in enumerate(with_pose):
+                if i not in matched:
+                    # The models PnP ranked for it: far fewer ICP runs than every model of
+                    # the class, and the keypoints still tell the models apart somewhat.
+                    models = [k.pnp.model] + [r.model for r, _ in k.alternatives]
+                    models = models[:max(1, self.cfg.segment_fallback_models)]
+                    out.append((dataclasses.replace(k, mode="segment", pnp=None, T_init=None, alternatives=[],
+                                                    segment_models=models), np.nan))
         for k in cands:
             if k.keypoints is None or (k.pnp is None and self.cfg.segment_fallback):
                 k.mode = "segment"
@@ -407,7 +425,7 @@ class EdgeNode:
         away = centre / max(np.linalg.norm(centre), 1e-9)
         n = max(1, self.cfg.segment_yaw_hypotheses)
         best = None
-        for model in self._models_for(cand.det):
+        for model in cand.segment_models or self._models_for(cand.det):
             ext = np.ptp(model.keypoints_canonical[:, :2], axis=0)
             start = centre + away * 0.25 * float(np.min(ext))
             for yaw in major + 2 * np.pi * np.arange(n) / n:

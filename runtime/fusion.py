@@ -5,6 +5,10 @@ world-frame estimate per physical object.
    segment point covariance rotated: C_w = R C_c R^T).
 2. Observations of the same class and object model are clustered by distance (complete
    linkage, so every pair in a group is within `cluster_distance`): one group per object.
+   Before that, with `identity_radius` > 0, views of one class that lie that close together
+   but name different models (a far chair that one camera's keypoints take for another chair
+   model) are one physical object: the model whose views have the larger summed confidence
+   keeps them and the others' views are dropped, rather than making a second object there.
 3. Symmetric equivalents are brought to one labelling: for every view, the equivalent pose
    T @ S_k whose rotation is closest to the reference view's (the most confident one) is used.
 4. Weighted interpolation with weights w_i = 1 / d_i (d_i the association distance of the
@@ -77,6 +81,47 @@ def to_world(msg, T_world_cam: np.ndarray, points_cam: np.ndarray | None = None,
                        msg.detection, float(msg.confidence), pts)
 
 
+def weights(obs: list[Observation]) -> np.ndarray:
+    """(N,) unnormalised fusion weights 1 / association distance (floored)."""
+    return 1.0 / np.array([max(o.assoc_distance, MIN_DISTANCE_M) for o in obs])
+
+
+def resolve_identities(obs: list[Observation], identity_radius: float) -> tuple[list[Observation], int]:
+    """(kept observations, how many were dropped): within each class, views closer together
+    than identity_radius (complete linkage, so every pair of a cluster is) are one physical
+    object. Each model named there scores the summed confidence of its views; where more than
+    one model scores, only the views of the best one are kept (ties: the lower object id), so
+    a view that names another model than the other cameras makes no second object.
+    identity_radius <= 0: unchanged.
+
+    Confidence, not fusion's 1 / association distance, is the vote: segment-mode poses have
+    the small eq. 1 distance of an ICP-fitted pose whatever model they name, keypoint poses
+    the larger one of their PnP start. On the seed-1001 tuning recordings, online, the
+    distance vote gave 34 fused object-frames of 48 with 2 false, the confidence vote 38 with
+    none."""
+    if identity_radius <= 0 or not obs:
+        return list(obs), 0
+    keep = np.ones(len(obs), bool)
+    by_class: dict[int, list[int]] = {}
+    for i, o in enumerate(obs):
+        by_class.setdefault(o.class_id, []).append(i)
+    for idx in by_class.values():
+        if len({obs[i].object_id for i in idx}) < 2:
+            continue
+        pos = np.array([obs[i].T_world_object[:3, 3] for i in idx])
+        labels = fcluster(linkage(pos, method="complete"), t=identity_radius, criterion="distance")
+        for lab in np.unique(labels):
+            members = [i for i, l in zip(idx, labels) if l == lab]
+            score: dict[int, float] = {}
+            for i in members:
+                score[obs[i].object_id] = score.get(obs[i].object_id, 0.0) + float(obs[i].confidence)
+            if len(score) > 1:
+                winner = min(score, key=lambda k: (-score[k], k))
+                for i in members:
+                    keep[i] = obs[i].object_id == winner
+    return [o for o, k in zip(obs, keep) if k], int((~keep).sum())
+
+
 def group_observations(obs: list[Observation], cluster_distance: float) -> list[list[Observation]]:
     """Groups of observations of one physical object: same class and model, and every pair
     within `cluster_distance` metres (complete-linkage clustering of the positions)."""
@@ -111,7 +156,8 @@ def fuse_group(group: list[Observation], symmetries: list[np.ndarray] | None = N
         return FusedObject(o.class_id, o.object_id, o.T_world_object, o.covariance, o.assoc_distance,
                            [o.sensor_id], o.points)
     d = np.array([max(o.assoc_distance, MIN_DISTANCE_M) for o in group])
-    w = (1.0 / d) / np.sum(1.0 / d)
+    w = weights(group)
+    w /= w.sum()
     ref = group[int(np.argmin(d))].T_world_object
     sym = symmetries or [np.eye(4)]
     poses = [align_symmetric(o.T_world_object, ref, sym) for o in group]
@@ -124,7 +170,15 @@ def fuse_group(group: list[Observation], symmetries: list[np.ndarray] | None = N
                        [o.sensor_id for o in group], np.concatenate(pts) if pts else None)
 
 
-def fuse(obs: list[Observation], symmetries_of: dict[int, list[np.ndarray]], cluster_distance: float = 0.5) -> list[FusedObject]:
-    """Fuse a frame-set's observations. `symmetries_of`: object id -> mesh-frame symmetry
-    transforms (ObjectModel.symmetry_transforms())."""
+def fuse(obs: list[Observation], symmetries_of: dict[int, list[np.ndarray]], cluster_distance: float = 0.5,
+         identity_radius: float = 0.0) -> list[FusedObject]:
+    """Fuse a frame-set's observations (after resolve_identities with identity_radius).
+    `symmetries_of`: object id -> mesh-frame symmetry transforms (ObjectModel.symmetry_transforms())."""
+    obs, _ = resolve_identities(obs, identity_radius)
+    return fuse_resolved(obs, symmetries_of, cluster_distance)
+
+
+def fuse_resolved(obs: list[Observation], symmetries_of: dict[int, list[np.ndarray]],
+                  cluster_distance: float = 0.5) -> list[FusedObject]:
+    """fuse without the identity step."""
     return [fuse_group(g, symmetries_of.get(g[0].object_id)) for g in group_observations(obs, cluster_distance)]

@@ -244,3 +244,26 @@ def test_model_candidates_pick_the_model_the_depth_fits(cfg, chair, tmp_path):
                                                chair.mesh.centroid)
         assert dt < 0.03 and dr < 3.0
         assert d.message.object_id == object_id(chair.name)
+
+
+def test_unassociated_segments_fall_back_to_segment_mode(cfg, chair):
+    """edge.segment_fallback_unassociated: keypoints shifted 50 px put both PnP skeletons too far
+    from their segments for eq. 2; the paper drops them, the fallback poses each segment alone
+    with the model PnP named, as accurately as segment mode does."""
+    frame, poses = _scene(chair)
+    for g in frame.gt_objects:
+        g.keypoints_2d = np.asarray(g.keypoints_2d, float) + [50.0, 0.0, 0.0]
+
+    def run(on):
+        c = {**cfg, "edge": {**cfg["edge"], "segment_fallback_unassociated": on}}
+        return EdgeNode(c, [chair], None, GroundTruthDetector({chair.name: chair.cls})).process(frame)
+
+    assert run(False) == []
+    dets = run(True)
+    assert len(dets) == 2
+    for d, T_gt in zip(dets, poses):
+        assert d.debug["mode"] == "segment" and d.message.object_id == object_id(chair.name)
+        assert d.message.confidence <= SEGMENT_MODE_MAX_CONFIDENCE
+        dt, dr = geometry.symmetric_pose_error(frame.T_world_cam @ d.T_cam_object, T_gt, chair.symmetry_transforms(),
+                                               chair.mesh.centroid)
+        assert dt < 0.03 and dr < 3.0

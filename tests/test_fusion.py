@@ -75,3 +75,31 @@ def test_submap_grows_in_the_object_frame_and_ellipsoid_axes():
     half, axes = ellipsoid(np.diag([0.01, 0.04, 0.09]), n_sigma=1.0)
     assert np.allclose(half, [0.1, 0.2, 0.3]) and np.isclose(np.linalg.det(axes), 1.0)
     assert rotation_angle_deg(np.abs(axes), np.eye(3)) < 1e-6
+
+
+def test_views_naming_another_model_at_the_same_place_are_outvoted(tmp_path):
+    """fusion identity_radius: two cameras call a chair model A, a third, with less confidence,
+    calls it model B from 8 cm away; B's view is dropped instead of making a second chair.
+    Far apart, or with the vote off, both models stay; other classes are not touched."""
+    import dataclasses
+
+    a, b = make_chair(tmp_path / "a", "chair_a"), make_chair(tmp_path / "b", "chair_b")
+    table = make_table(tmp_path / "t")
+    cams = ring_cameras(4)
+
+    def view(model, cam, x, conf, y=0.0):
+        o = fusion.to_world(message(model, cams[cam], pose(x, y, 0), 0, 0.0), cams[cam].T_world_cam)
+        return dataclasses.replace(o, confidence=conf)
+
+    obs = [view(a, 0, 0.0, 0.6), view(a, 1, 0.02, 0.5), view(b, 2, 0.08, 0.9), view(table, 3, 0.05, 0.2, y=0.1)]
+    kept, dropped = fusion.resolve_identities(obs, 0.3)
+    assert dropped == 1 and [o.object_id for o in kept] == [obs[0].object_id, obs[1].object_id, obs[3].object_id]
+    fused = fusion.fuse(obs, {}, cluster_distance=0.5, identity_radius=0.3)
+    assert sorted((f.object_id, f.views) for f in fused) == sorted([(obs[0].object_id, 2), (obs[3].object_id, 1)])
+    # The summed confidence decides: B's single view outweighs A's two when they are weaker.
+    kept, _ = fusion.resolve_identities([view(a, 0, 0.0, 0.3), view(a, 1, 0.02, 0.3), view(b, 2, 0.08, 0.9)], 0.3)
+    assert [o.object_id for o in kept] == [obs[2].object_id]
+    # Two chairs a metre apart are two objects whatever they are called; 0 turns the vote off.
+    apart = [view(a, 0, 0.0, 0.6), view(b, 1, 1.0, 0.9)]
+    assert fusion.resolve_identities(apart, 0.3) == (apart, 0)
+    assert fusion.resolve_identities(obs, 0.0) == (obs, 0)
