@@ -40,6 +40,8 @@ edge:
   icp_relative_tolerance: 0.01  # at the final radius, ICP stops once its mean distance changes less than this fraction
   icp_min_fitness: 0.3        # drop poses whose ICP fitness (fraction of segment points within icp_max_dist_final) is lower
   segment_yaw_hypotheses: 8   # segment mode: yaw starts around the segment's principal axis
+  segment_screen_iterations: 6  # > 0: each yaw start gets this many ICP iterations on segment_screen_points points, the best the full ICP
+  segment_screen_points: 200
   segment_fallback: false     # segment mode also where a keypoint model gave no pose
   segment_fallback_unassociated: true   # segment mode also for segments eq. 2 leaves without a skeleton (beyond the paper; docs/edge.md)
   segment_fallback_models: 2  #   with the N models PnP ranked best for that segment

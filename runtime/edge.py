@@ -78,6 +78,8 @@ class EdgeConfig:
     icp_relative_tolerance: float = 0.01  # ICP stops once its mean distance changes less (final radius)
     icp_min_fitness: float = 0.0  # poses whose ICP fitness (segment points within icp_max_dist_final) is lower are dropped
     segment_yaw_hypotheses: int = 8
+    segment_screen_iterations: int = 0  # > 0: hypotheses screened by this many ICP iterations, the best refined (0: full ICP each)
+    segment_screen_points: int = 200  # segment points a screening ICP uses
     segment_fallback: bool = False  # segment mode also when a keypoint model found no pose
     segment_fallback_unassociated: bool = False  # segment mode also for segments eq. 2 gives no skeleton
     segment_fallback_models: int = 1  # ... trying the N models PnP ranked best for the segment
@@ -398,6 +400,14 @@ class EdgeNode:
             self._clouds[model.name] = icp.sample_model(model, self.cfg.icp_model_points, self.rng)
         return self._clouds[model.name]
 
+    def _screen_cloud(self, model: ObjectModel) -> icp.ModelCloud:
+        """Every third sample of the model cloud: segment mode's screening of its starts."""
+        key = ("screen", model.name)
+        if key not in self._clouds:
+            full = self._cloud(model)
+            self._clouds[key] = icp.ModelCloud(full.points[::3], full.normals[::3])
+        return self._clouds[key]
+
     def _icp(self, model, cand: _Candidate, T0, T_cam_floor, figures: bool = True) -> icp.IcpResult:
         c = self.cfg
         return icp.icp(self._cloud(model), cand.points, T0, c.icp_iterations, c.icp_max_dist, c.icp_max_dist_final,
@@ -424,23 +434,50 @@ class EdgeNode:
         # One-sided depth sees the near side: the object's centre lies beyond the centroid.
         away = centre / max(np.linalg.norm(centre), 1e-9)
         n = max(1, self.cfg.segment_yaw_hypotheses)
-        best = None
+        starts = []
         for model in cand.segment_models or self._models_for(cand.det):
             ext = np.ptp(model.keypoints_canonical[:, :2], axis=0)
             start = centre + away * 0.25 * float(np.min(ext))
-            for yaw in major + 2 * np.pi * np.arange(n) / n:
-                T0 = pose.pose_on_floor(model, T_cam_floor, yaw, start)
-                best = self._better(best, model, self._icp(model, cand, T0, T_cam_floor), frame)
+            starts += [(model, pose.pose_on_floor(model, T_cam_floor, yaw, start))
+                       for yaw in major + 2 * np.pi * np.arange(n) / n]
+        best = self._best_hypothesis(starts, cand, T_cam_floor, frame)
         # ICP with a yaw right can still stop a leg's width off: try the winner shifted along
         # the floor by a third of the object's footprint in four directions.
         model, r = best
         yaw, xy = pose.floor_coordinates(model, T_cam_floor, r.T_cam_object)
         step = float(np.min(np.ptp(model.keypoints_canonical[:, :2], axis=0))) / 3
-        for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1)):
-            shift = pose.yaw_rotation(yaw)[:2, :2] @ np.array([dx, dy]) * step
-            T0 = pose.pose_on_floor(model, T_cam_floor, yaw, xy + shift)
-            best = self._better(best, model, self._icp(model, cand, T0, T_cam_floor), frame)
-        return best
+        shifted = [(model, pose.pose_on_floor(model, T_cam_floor, yaw,
+                                              xy + pose.yaw_rotation(yaw)[:2, :2] @ np.array([dx, dy]) * step))
+                   for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1))]
+        found = self._best_hypothesis(shifted, cand, T_cam_floor, frame)
+        return found if found[1].cost < best[1].cost else best
+
+    def _best_hypothesis(self, starts: list[tuple[ObjectModel, np.ndarray]], cand: _Candidate, T_cam_floor,
+                         frame: Frame) -> tuple[ObjectModel, icp.IcpResult]:
+        """The (model, ICP result) of the lowest view cost over the starting poses. With
+        segment_screen_iterations every start first gets a short ICP on a few points, and only
+        the best of those is refined fully (measured in docs/edge.md: the segment-mode fallback
+        runs 12 hypotheses per model, most of its time); else every start gets the full ICP."""
+        c = self.cfg
+        if c.segment_screen_iterations <= 0:
+            best = None
+            for model, T0 in starts:
+                best = self._better(best, model, self._icp(model, cand, T0, T_cam_floor), frame)
+            return best
+        pts = cand.points
+        if len(pts) > c.segment_screen_points:  # the same even subset ICP's max_points takes
+            pts = pts[np.linspace(0, len(pts) - 1, c.segment_screen_points).astype(int)]
+        screened = None
+        for model, T0 in starts:
+            # A third of the model samples and the subset, for the ICP and for its cost alike.
+            cloud = self._screen_cloud(model)
+            r = icp.icp(cloud, pts, T0, c.segment_screen_iterations, c.icp_max_dist, c.icp_max_dist_final,
+                        T_cam_floor, c.icp_visible_only, c.icp_tolerance, 0, c.icp_coarse_stride,
+                        c.icp_relative_tolerance, figures=False)
+            r = icp.evaluate(cloud, pts, r.T_cam_object, c.icp_max_dist_final, c.icp_visible_only, r.iterations)
+            screened = self._better(screened, model, r, frame)
+        model, r = screened
+        return self._better(None, model, self._icp(model, cand, r.T_cam_object, T_cam_floor), frame)
 
     def _better(self, best, model, r: icp.IcpResult, frame: Frame):
         r.cost = self._view_cost(model, r, frame)

@@ -267,3 +267,24 @@ def test_unassociated_segments_fall_back_to_segment_mode(cfg, chair):
         dt, dr = geometry.symmetric_pose_error(frame.T_world_cam @ d.T_cam_object, T_gt, chair.symmetry_transforms(),
                                                chair.mesh.centroid)
         assert dt < 0.03 and dr < 3.0
+
+
+def test_segment_mode_screening_finds_the_exhaustive_pose(cfg, chair):
+    """edge.segment_screen_iterations: short ICPs on a subset rank segment mode's starts and
+    only the best is refined; on the test scene it ends where full ICP of every start does."""
+    frame, poses = _scene(chair)
+    for g in frame.gt_objects:
+        g.keypoints_2d = None
+
+    def run(n):
+        c = {**cfg, "edge": {**cfg["edge"], "segment_screen_iterations": n}}
+        return EdgeNode(c, [chair], None, GroundTruthDetector({chair.name: chair.cls})).process(frame)
+
+    full, screened = run(0), run(6)
+    assert len(full) == len(screened) == 2
+    for a, b, T_gt in zip(full, screened, poses):
+        assert np.linalg.norm(a.T_cam_object[:3, 3] - b.T_cam_object[:3, 3]) < 0.01
+        assert geometry.rotation_angle_deg(a.T_cam_object[:3, :3], b.T_cam_object[:3, :3]) < 1.0
+        dt, dr = geometry.symmetric_pose_error(frame.T_world_cam @ b.T_cam_object, T_gt, chair.symmetry_transforms(),
+                                               chair.mesh.centroid)
+        assert dt < 0.03 and dr < 3.0
