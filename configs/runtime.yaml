@@ -44,7 +44,7 @@ edge:
   segment_screen_points: 200
   segment_fallback: false     # segment mode also where a keypoint model gave no pose
   segment_fallback_unassociated: true   # segment mode also for segments eq. 2 leaves without a skeleton (beyond the paper; docs/edge.md)
-  segment_fallback_models: 2  #   with the N models PnP ranked best for that segment
+  segment_fallback_max_models: 1  #   only where the class has at most this many models (0: any; docs/edge.md)
   max_segment_points: 2000    # points per SegmentMessage
   send_segments: true
   seed: 0

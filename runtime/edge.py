@@ -82,7 +82,7 @@ class EdgeConfig:
     segment_screen_points: int = 200  # segment points a screening ICP uses
     segment_fallback: bool = False  # segment mode also when a keypoint model found no pose
     segment_fallback_unassociated: bool = False  # segment mode also for segments eq. 2 gives no skeleton
-    segment_fallback_models: int = 1  # ... trying the N models PnP ranked best for the segment
+    segment_fallback_max_models: int = 1  # ... where the class has at most this many models (0: any)
     max_segment_points: int = 2000  # points sent in a SegmentMessage
     send_segments: bool = True
     seed: int = 0
@@ -380,15 +380,18 @@ class EdgeNode:
         if self.cfg.segment_fallback_unassociated:
             # Beyond the paper, which drops them: a segment whose skeleton (and every other)
             # lies too far from it gets a pose from its points alone (a chair under a seated
-            # person: the keypoints of what shows of it put PnP half a metre off).
+            # person: the keypoints of what shows of it put PnP half a metre off). Only where
+            # the class has few models: the depth fit of a far segment tells a class's models
+            # apart poorly (in the rooms with five chair models, 28 of 54 such poses named
+            # another chair), and a right place under a wrong name is a false object.
+            limit = self.cfg.segment_fallback_max_models
             for i, k in enumerate(with_pose):
-                if i not in matched:
-                    # The models PnP ranked for it: far fewer ICP runs than every model of
-                    # the class, and the keypoints still tell the models apart somewhat.
-                    models = [k.pnp.model] + [r.model for r, _ in k.alternatives]
-                    models = models[:max(1, self.cfg.segment_fallback_models)]
-                    out.append((dataclasses.replace(k, mode="segment", pnp=None, T_init=None, alternatives=[],
-                                                    segment_models=models), np.nan))
+                if i in matched or (limit > 0 and len(self._models_for(k.det)) > limit):
+                    continue
+                # The models PnP ranked for its keypoints (model_candidates of them).
+                models = [k.pnp.model] + [r.model for r, _ in k.alternatives]
+                out.append((dataclasses.replace(k, mode="segment", pnp=None, T_init=None, alternatives=[],
+                                                segment_models=models), np.nan))
         for k in cands:
             if k.keypoints is None or (k.pnp is None and self.cfg.segment_fallback):
                 k.mode = "segment"

@@ -288,3 +288,25 @@ def test_segment_mode_screening_finds_the_exhaustive_pose(cfg, chair):
         dt, dr = geometry.symmetric_pose_error(frame.T_world_cam @ b.T_cam_object, T_gt, chair.symmetry_transforms(),
                                                chair.mesh.centroid)
         assert dt < 0.03 and dr < 3.0
+
+
+def test_segment_fallback_only_where_the_class_has_few_models(cfg, chair, tmp_path):
+    """edge.segment_fallback_max_models: unnamed detections of a class with two models get no
+    fallback pose at 1 (a segment cannot tell the models apart), and get them at 0 (any)."""
+    decoy = _block_chair(tmp_path / "blockchair")
+    frame, _ = _scene(chair)
+    for g in frame.gt_objects:
+        g.keypoints_2d = np.asarray(g.keypoints_2d, float) + [50.0, 0.0, 0.0]
+
+    class Unnamed(GroundTruthDetector):
+        def detect(self, f):
+            return [dataclasses.replace(d, object_name=None) for d in super().detect(f)]
+
+    def run(limit):
+        c = {**cfg, "edge": {**cfg["edge"], "segment_fallback_unassociated": True,
+                             "segment_fallback_max_models": limit}}
+        return EdgeNode(c, [decoy, chair], None, Unnamed({chair.name: chair.cls})).process(frame)
+
+    assert run(1) == []
+    dets = run(0)
+    assert len(dets) == 2 and all(d.debug["mode"] == "segment" for d in dets)
