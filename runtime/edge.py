@@ -418,6 +418,15 @@ class EdgeNode:
                        c.icp_coarse_stride, c.icp_relative_tolerance, segment_tree=cand.segment_tree(),
                        figures=figures)
 
+    def _screen_icp(self, model, points: np.ndarray, T0, T_cam_floor) -> icp.IcpResult:
+        """A short ICP (segment_screen_iterations) of a third of the model samples against
+        `points` (a subset of a segment), its figures on the same points."""
+        c, cloud = self.cfg, self._screen_cloud(model)
+        r = icp.icp(cloud, points, T0, c.segment_screen_iterations, c.icp_max_dist, c.icp_max_dist_final,
+                    T_cam_floor, c.icp_visible_only, c.icp_tolerance, 0, c.icp_coarse_stride,
+                    c.icp_relative_tolerance, figures=False)
+        return icp.evaluate(cloud, points, r.T_cam_object, c.icp_max_dist_final, c.icp_visible_only, r.iterations)
+
     def _figures(self, model: ObjectModel, cand: _Candidate, r: icp.IcpResult) -> dict:
         """The debug fit figures of a pose from icp(..., figures=False): icp.evaluate's."""
         c = self.cfg
@@ -472,13 +481,7 @@ class EdgeNode:
             pts = pts[np.linspace(0, len(pts) - 1, c.segment_screen_points).astype(int)]
         screened = None
         for model, T0 in starts:
-            # A third of the model samples and the subset, for the ICP and for its cost alike.
-            cloud = self._screen_cloud(model)
-            r = icp.icp(cloud, pts, T0, c.segment_screen_iterations, c.icp_max_dist, c.icp_max_dist_final,
-                        T_cam_floor, c.icp_visible_only, c.icp_tolerance, 0, c.icp_coarse_stride,
-                        c.icp_relative_tolerance, figures=False)
-            r = icp.evaluate(cloud, pts, r.T_cam_object, c.icp_max_dist_final, c.icp_visible_only, r.iterations)
-            screened = self._better(screened, model, r, frame)
+            screened = self._better(screened, model, self._screen_icp(model, pts, T0, T_cam_floor), frame)
         model, r = screened
         return self._better(None, model, self._icp(model, cand, r.T_cam_object, T_cam_floor), frame)
 
