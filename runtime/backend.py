@@ -17,6 +17,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from runtime import fusion
+from runtime.config import ConfigError
 from runtime.messages import MessageError, ObjectMessage, SegmentMessage, object_id
 from runtime.schema import CATEGORY_IDS
 from runtime.submap import VoxelSubmap
@@ -40,12 +41,19 @@ _MAX_PENDING_SEGMENTS = 512
 
 
 def merged_config(config: dict | None) -> dict:
-    """The backend section with defaults filled in (one level of nesting)."""
+    """The backend section with defaults filled in (one level of nesting); the fusion
+    settings checked (ConfigError naming `backend.fusion.<key>`)."""
     cfg = {k: (dict(v) if isinstance(v, dict) else v) for k, v in DEFAULTS.items()}
     for k, v in (config or {}).items():
         if k not in cfg:
             continue  # other keys (e.g. launch-only) are read by their own users
         cfg[k] = {**cfg[k], **(v or {})} if isinstance(cfg[k], dict) else v
+    for key, v in cfg["fusion"].items():
+        if key not in DEFAULTS["fusion"]:
+            raise ConfigError(f"runtime config: section 'backend.fusion' has unknown key {key!r}; "
+                              f"known: {sorted(DEFAULTS['fusion'])}")
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or v < 0:
+            raise ConfigError(f"runtime config: field 'backend.fusion.{key}' must be a number >= 0 (m), got {v!r}")
     return cfg
 
 

@@ -222,3 +222,18 @@ def test_run_loop_ends_when_every_sensor_ended(scene, tmp_path):
     lines = read_tracks(tmp_path / "T.jsonl")
     assert len(lines) == 3 and all(l["objects"][0]["views"] == 3 for l in lines)
     assert b.sync.ended == {0, 1, 2}
+
+
+def test_fusion_settings_are_checked_by_name():
+    import pytest
+
+    from runtime.backend import merged_config
+    from runtime.config import ConfigError
+
+    assert merged_config({"fusion": {"identity_radius": 0.2}})["fusion"] == {"cluster_distance": 0.5, "identity_radius": 0.2}
+    with pytest.raises(ConfigError, match=r"backend\.fusion\.identity_radius"):
+        merged_config({"fusion": {"identity_radius": "abc"}})
+    with pytest.raises(ConfigError, match=r"backend\.fusion\.cluster_distance"):
+        merged_config({"fusion": {"cluster_distance": -1}})
+    with pytest.raises(ConfigError, match=r"'backend\.fusion' has unknown key 'radius'"):
+        merged_config({"fusion": {"radius": 0.3}})
