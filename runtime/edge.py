@@ -104,7 +104,15 @@ class EdgeConfig:
             if kind is bool and not isinstance(v, bool) or kind is not bool and not isinstance(v, (int, float)):
                 raise ConfigError(f"runtime config: field 'edge.{key}' must be {kind.__name__}, got {v!r}")
             values[key] = kind(v)
+            if key in _AT_LEAST and values[key] < _AT_LEAST[key]:
+                raise ConfigError(f"runtime config: field 'edge.{key}' must be >= {_AT_LEAST[key]}, got {v!r}")
         return cls(**values)
+
+
+# Lower bounds of the counts that would otherwise fail deep inside a frame (0 keeps its
+# documented meaning where it has one: segment_screen_iterations, segment_fallback_max_models).
+_AT_LEAST = {"model_candidates": 1, "segment_yaw_hypotheses": 1, "segment_screen_iterations": 0,
+             "segment_screen_points": 10, "segment_fallback_max_models": 0}
 
 
 @dataclass

@@ -64,6 +64,10 @@ def test_config_section_and_errors(cfg):
         EdgeConfig.from_dict({"edge": {"tau": 1}})
     with pytest.raises(ConfigError, match="edge.icp_iterations"):
         EdgeConfig.from_dict({"edge": {"icp_iterations": "many"}})
+    with pytest.raises(ConfigError, match=r"edge\.segment_screen_points' must be >= 10"):
+        EdgeConfig.from_dict({"edge": {"segment_screen_points": 0}})
+    with pytest.raises(ConfigError, match=r"edge\.model_candidates' must be >= 1"):
+        EdgeConfig.from_dict({"edge": {"model_candidates": 0}})
 
 
 def test_missing_depth_and_no_objects(cfg, chair):
