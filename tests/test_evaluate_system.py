@@ -132,3 +132,15 @@ def test_bench_records_ok_and_failed(tmp_path):
     assert data["machine"]["cores"] and data["machine"]["python"] and data["machine"]["git_commit"]
     text = md.read_text()
     assert "## Backend scaling" in text and "## Inference latency" in text and "**failed**" in text
+
+
+def test_bench_recording_times_every_camera_frame():
+    """runtime.bench_recording on the committed demo recording with the zoo: one figure per
+    sequence over all its camera frames, and the online node finds its chairs."""
+    from runtime.bench_recording import run
+    from runtime.config import REPO_ROOT, load_config
+
+    rows = run([str(REPO_ROOT / "assets/recordings/demo")], REPO_ROOT / "assets/zoo", "fp32",
+               load_config(REPO_ROOT / "configs/runtime.yaml"))
+    assert len(rows) == 1 and rows[0]["frames"] == 20  # 4 cameras x 5 frames
+    assert rows[0]["ms_per_frame"] > 0 and rows[0]["poses"] > 0

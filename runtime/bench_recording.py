@@ -1,0 +1,74 @@
+"""Online edge time over whole recordings: every camera and every frame, one core.
+
+    python -m runtime.bench_recording SEQ [SEQ ...] [--zoo assets/zoo] [--precision fp32]
+        [--config configs/runtime.yaml] [--set edge.KEY=VALUE ...]
+
+bench_edge times the stages on one frame; this is the other view a user needs: what the
+online node (the zoo's segmentation and keypoint models) costs on average over a recording,
+whose frames differ in how many objects and fallback segments they hold. One EdgeNode per
+camera, as on the sensors; the first WARMUP frames warm the nodes up (onnxruntime sessions,
+sampled model clouds, floor planes), then every frame is timed once. OMP_NUM_THREADS=1 and OpenCV's thread count 1 keep it on one core.
+"""
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import cv2  # noqa: E402
+
+from runtime.config import add_config_args, load_config  # noqa: E402
+
+WARMUP = 4  # frames processed before the timing starts
+
+
+def run(sources: list[str], zoo: Path, precision: str | None, cfg: dict) -> list[dict]:
+    """[{sequence, frames, ms_per_frame, poses}] per sequence folder."""
+    from runtime import behave
+    from runtime.edge import EdgeNode
+    from runtime.evaluate import expand_sources, sequence_objects, zoo_models
+    from runtime.segmentation import OnnxSegmenter
+    from runtime.sources import BehaveSource
+
+    cv2.setNumThreads(1)
+    keypoints, seg_path = zoo_models(zoo, precision)
+    if seg_path is None:
+        raise SystemExit(f"{zoo}: no segmentation model with a card (the online edge needs one)")
+    segmenter = OnnxSegmenter.from_config(seg_path, cfg.get("segmenter"), threads=1)
+    out = []
+    for seq_dir in expand_sources(sources):
+        objects = sequence_objects(seq_dir, [])
+        cameras = sorted(behave.load_sequence(seq_dir).cameras)
+        frames = [(k, f) for k in cameras for f in BehaveSource(seq_dir, k, objects)]
+        nodes = {k: EdgeNode(cfg.get("edge", {}), objects, keypoints, segmenter) for k in cameras}
+        for k, f in frames[:WARMUP]:
+            nodes[k].process(f)
+        t0, poses = time.perf_counter(), 0
+        for k, f in frames:
+            poses += len(nodes[k].process(f))
+        ms = (time.perf_counter() - t0) / max(1, len(frames)) * 1000
+        out.append({"sequence": seq_dir.name, "frames": len(frames), "ms_per_frame": ms, "poses": poses})
+    return out
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("sources", nargs="+", help="BEHAVE-layout sequence folders or recordings")
+    p.add_argument("--zoo", type=Path, default=Path(__file__).resolve().parent.parent / "assets" / "zoo")
+    p.add_argument("--precision", default="fp32")
+    add_config_args(p, "runtime.yaml")
+    args = p.parse_args(argv)
+    cfg = load_config(args.config, args.overrides)
+    for r in run(args.sources, args.zoo, args.precision, cfg):
+        print(f"{r['sequence']}: {r['ms_per_frame']:.1f} ms per frame over {r['frames']} camera frames, "
+              f"{r['poses']} poses (online, one core)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
