@@ -521,21 +521,23 @@ class EdgeNode:
         view cost (_view_cost): PnP's reprojection error tells models of one class apart
         poorly on small crops (on the tuning recordings, 5 of 64 online poses were on the right
         chair under another chair's name), the depth fit of the whole surface better."""
-        best = (self._cost_of(model, cand, r, frame), cand, model, r)
+        r = self._with_figures(model, cand, r)
+        best = (self._view_cost(model, r, frame), cand, model, r)
         for pnp_r, T_init in cand.alternatives:
             alt = dataclasses.replace(cand, pnp=pnp_r, T_init=T_init, alternatives=[])
-            r_alt = self._icp(pnp_r.model, alt, T_init, T_cam_floor, figures=False)
-            cost = self._cost_of(pnp_r.model, alt, r_alt, frame)
+            r_alt = self._with_figures(pnp_r.model, alt, self._icp(pnp_r.model, alt, T_init, T_cam_floor, figures=False))
+            cost = self._view_cost(pnp_r.model, r_alt, frame)
             if cost < best[0]:
                 best = (cost, alt, pnp_r.model, r_alt)
         return best[1:]
 
-    def _cost_of(self, model: ObjectModel, cand: _Candidate, r: icp.IcpResult, frame: Frame) -> float:
-        """_view_cost of an ICP result run without its fit figures (computes them first)."""
-        if not np.isfinite(r.cost_segment):
-            r = icp.evaluate(self._cloud(model), cand.points, r.T_cam_object, self.cfg.icp_max_dist_final,
-                             self.cfg.icp_visible_only, r.iterations, cand.segment_tree())
-        return self._view_cost(model, r, frame)
+    def _with_figures(self, model: ObjectModel, cand: _Candidate, r: icp.IcpResult) -> icp.IcpResult:
+        """An ICP result run without its fit figures, with them (icp.evaluate, as _figures)."""
+        if np.isfinite(r.cost_segment):
+            return r
+        c = self.cfg
+        return icp.evaluate(self._cloud(model), cand.points, r.T_cam_object, c.icp_max_dist_final,
+                            c.icp_visible_only, r.iterations, cand.segment_tree())
 
     def _refine(self, cand: _Candidate, dist: float, frame: Frame, plane) -> Detection3D | None:
         c = self.cfg
@@ -553,9 +555,9 @@ class EdgeNode:
                 cand, model, r = self._choose_model(cand, model, r, frame, T_cam_floor)
             inl = cand.pnp.inliers
             confidence = float(np.mean(cand.confidences[inl])) if cand.mode == "keypoints" else 1.0
-        # Segment mode has its fit figures from ICP; keypoint modes compute them only for the
-        # gate (else lazily, when read).
-        figures = (_fit_figures(r) if cand.mode == "segment"
+        # Segment mode (and the model choice) has the fit figures already; keypoint modes
+        # compute them only for the gate (else lazily, when read).
+        figures = (_fit_figures(r) if cand.mode == "segment" or np.isfinite(r.fitness)
                    else self._figures(model, cand, r) if c.icp_min_fitness > 0 else None)
         if figures is not None and figures["icp_fitness"] < c.icp_min_fitness:
             # A pose that explains few of its segment's points is off (seen on the tuning
