@@ -52,6 +52,7 @@ augment:
 qat:                              # quantization-aware fine-tuning (training/qat.py; configs/train_qat.yaml)
   enabled: false
   freeze_observers_step: 0        # activation ranges stop moving after this step (0: never)
+  distill_weight: 0.0             # QAT only: weight of the MSE to the float (init_from) model's heatmaps (0: none)
 eval:
   every_epochs: 5
 output:

@@ -49,6 +49,7 @@ augment:
 qat:                              # quantization-aware fine-tuning (training/qat.py; configs/train_qat.yaml)
   enabled: false
   freeze_observers_step: 0
+  distill_weight: 0.0
 eval:
   every_epochs: 5
 output:

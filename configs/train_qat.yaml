@@ -55,6 +55,7 @@ augment:
 qat:                              # quantization-aware fine-tuning (training/qat.py; configs/train_qat.yaml)
   enabled: true
   freeze_observers_step: 1600     # activation ranges stop moving after this step (0: never)
+  distill_weight: 0.0             # weight of the MSE to the float (init_from) model's heatmaps, a teacher (0: none)
 eval:
   every_epochs: 1000              # validate at the end only
 output:

@@ -95,7 +95,7 @@ def test_qat_run_resumes_and_exports_symmetric_int8(tiny_coco, tmp_path):
                                  + ["--resume"]))
     assert [r["step"] for r in _log(tmp_path, "qat") if r["kind"] == "train"] == [1, 2, 3, 4]
     model, ckpt = load_checkpoint_model(tmp_path / "qat" / "last.pt")  # an ordinary checkpoint
-    assert ckpt["qat"] == {"enabled": True, "freeze_observers_step": 2} and ckpt["step"] == 4
+    assert ckpt["qat"] == {"enabled": True, "freeze_observers_step": 2, "distill_weight": 0.0} and ckpt["step"] == 4
     state = ckpt["qat_state"]
     assert any(k.endswith("observer_enabled") for k in state)
     assert all(int(v) == 0 for k, v in state.items() if k.endswith("observer_enabled"))  # frozen at step 2
@@ -117,3 +117,32 @@ def test_a_missing_float_model_is_named(tiny_coco, tmp_path):
     args = _train_args(tiny_coco, tmp_path, "qat", **{"qat.enabled": "true", "model.init_from": str(tmp_path / "no.pt")})
     with pytest.raises(SystemExit, match="model.init_from: .*no.pt not found"):
         train.main(train.get_args_parser().parse_args(args))
+
+
+def test_distillation_fits_the_float_teacher(tiny_coco, tmp_path, monkeypatch):
+    """qat.distill_weight adds its weight times the MSE to the float model's heatmaps (the
+    teacher: model.init_from, frozen) to the loss; the checkpoint records the weight; a run
+    without a float checkpoint to learn from is refused, naming the field."""
+    import pytest
+
+    assert train.distillation_loss(torch.zeros(1, 2, 3, 3), torch.full((1, 2, 3, 3), 2.0)).item() == 2.0
+    parser = train.get_args_parser()
+    train.main(parser.parse_args(_train_args(tiny_coco, tmp_path, "float", **{"schedule.max_steps": 2})))
+    sets = {"qat.enabled": "true", "model.init_from": str(tmp_path / "float" / "last.pt"), "optim.lr": 0.0,
+            "schedule.max_steps": 1}
+    train.main(parser.parse_args(_train_args(tiny_coco, tmp_path, "plain", **sets)))
+    seen = []
+
+    def recorded(pred, teacher):
+        seen.append((pred.shape, teacher.shape, teacher.requires_grad))
+        return torch.tensor(0.5)
+
+    monkeypatch.setattr(train, "distillation_loss", recorded)
+    train.main(parser.parse_args(_train_args(tiny_coco, tmp_path, "distil", **sets, **{"qat.distill_weight": 2.0})))
+    plain, distil = (_log(tmp_path, n)[0]["loss"] for n in ("plain", "distil"))
+    assert distil == pytest.approx(plain + 2.0 * 0.5, rel=1e-6)
+    assert len(seen) == 1 and seen[0][0] == seen[0][1] and not seen[0][2]
+    assert load_checkpoint_model(tmp_path / "distil" / "last.pt")[1]["qat"]["distill_weight"] == 2.0
+    bad = _train_args(tiny_coco, tmp_path, "bad", **{**sets, "qat.distill_weight": 1.0, "model.init_from": "null"})
+    with pytest.raises(SystemExit, match="qat.distill_weight"):
+        train.main(parser.parse_args(bad))

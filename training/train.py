@@ -106,10 +106,26 @@ def heatmap_loss(pred: torch.Tensor, target: torch.Tensor, weights: torch.Tensor
     return 0.5 * (((pred - target) ** 2).mean(dim=(2, 3)) * weights).mean()
 
 
+def distillation_loss(pred: torch.Tensor, teacher: torch.Tensor) -> torch.Tensor:
+    """Mean squared error to a teacher network's heatmaps over every keypoint and cell (the
+    teacher's guess for a hidden keypoint is signal too), with heatmap_loss's 0.5 factor."""
+    return 0.5 * ((pred - teacher) ** 2).mean()
+
+
 def qat_settings(cfg: dict) -> dict:
-    """`qat` section (training.qat): enabled, and the step after which the activation ranges freeze."""
+    """`qat` section (training.qat): enabled, the step after which the activation ranges freeze,
+    and distill_weight (0: none), the weight of distillation_loss to the float model the run
+    starts from (model.init_from), which holds the INT8 copy to the float model's function
+    instead of letting it drift on the training set."""
     q = cfg.get("qat") or {}
-    return {"enabled": bool(q.get("enabled", False)), "freeze_observers_step": int(q.get("freeze_observers_step") or 0)}
+    out = {"enabled": bool(q.get("enabled", False)), "freeze_observers_step": int(q.get("freeze_observers_step") or 0)}
+    try:
+        out["distill_weight"] = float(q.get("distill_weight") or 0.0)
+    except (TypeError, ValueError):
+        raise SystemExit(f"training config: field 'qat.distill_weight': {q.get('distill_weight')!r} is not a number")
+    if out["distill_weight"] < 0:
+        raise SystemExit(f"training config: field 'qat.distill_weight': {out['distill_weight']} is negative")
+    return out
 
 
 def model_state(model: nn.Module, cfg: dict) -> dict:
@@ -158,9 +174,10 @@ class JsonlLog:
 
 # ---------------------------------------------------------------- loops
 def train_one_epoch(model, loader, optimizer, scheduler, device, epoch, step, stop_step, cfg, log, save_fn,
-                    bar) -> tuple[int, float]:
+                    bar, teacher: nn.Module | None = None) -> tuple[int, float]:
     """One pass over the loader (from where the sampler starts). Returns (step, mean loss).
-    `bar` is the run's tqdm bar (steps, with the ETA of the whole run)."""
+    `bar` is the run's tqdm bar (steps, with the ETA of the whole run); teacher: a frozen float
+    model whose heatmaps the run also fits (qat.distill_weight)."""
     model.train()
     every_log, every_ckpt = int(cfg["output"]["log_every"]), int(cfg["output"]["checkpoint_every"])
     clip = float(cfg["optim"]["grad_clip"])
@@ -174,7 +191,12 @@ def train_one_epoch(model, loader, optimizer, scheduler, device, epoch, step, st
         x = batch["image"].to(device, non_blocking=True)
         target = batch["heatmaps"].to(device, non_blocking=True)
         weights = batch["weights"].to(device, non_blocking=True)
-        loss = heatmap_loss(model(x), target, weights)
+        pred = model(x)
+        loss = heatmap_loss(pred, target, weights)
+        if teacher is not None:
+            with torch.no_grad():
+                soft = teacher(x)
+            loss = loss + q["distill_weight"] * distillation_loss(pred, soft)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if clip > 0:
@@ -194,6 +216,21 @@ def train_one_epoch(model, loader, optimizer, scheduler, device, epoch, step, st
         if every_ckpt and step % every_ckpt == 0:
             save_fn(step, epoch)
     return step, float(np.mean(losses)) if losses else float("nan")
+
+
+def distillation_teacher(cfg: dict, model_cfg: ModelConfig, device) -> nn.Module:
+    """The float model of model.init_from (a checkpoint), frozen in eval mode: the teacher of
+    a distilled quantization-aware run."""
+    path = cfg["model"].get("init_from")
+    if not path or str(path).endswith(".onnx") or not resolve(path).is_file():
+        raise SystemExit(f"training config: field 'qat.distill_weight': distillation needs model.init_from to be a "
+                         f"checkpoint (.pt) of the float model, got {path!r}")
+    teacher = SimpleBaseline(model_cfg)
+    teacher.load_state_dict(torch.load(resolve(path), map_location="cpu", weights_only=False)["state_dict"])
+    teacher.to(device).eval()
+    for p in teacher.parameters():
+        p.requires_grad_(False)
+    return teacher
 
 
 def warm_start_from_onnx(model, path: Path, loader, model_cfg: ModelConfig, rank: int,
@@ -288,6 +325,7 @@ def main(args) -> dict:
             print(f"quantization-aware: {done['batchnorms_folded']} BatchNorms folded, "
                   f"{done['convolutions']} convolutions with INT8 weights and inputs")
     model.to(device)
+    teacher = distillation_teacher(cfg, model_cfg, device) if q["enabled"] and q["distill_weight"] > 0 else None
     optimizer = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=float(o["lr"]),
                                   weight_decay=float(o["weight_decay"]))
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda(cfg, total_steps))
@@ -323,7 +361,7 @@ def main(args) -> dict:
         epoch, done = divmod(step, steps_per_epoch)
         loader.sampler.set_epoch(epoch, skip=done * per_rank_batch)
         step, mean_loss = train_one_epoch(net, loader, optimizer, scheduler, device, epoch, step, stop_step,
-                                          cfg, log, save, bar)
+                                          cfg, log, save, bar, teacher)
         epoch_done = step % steps_per_epoch == 0
         if rank == 0 and ((epoch_done and (epoch + 1) % eval_every == 0) or step >= stop_step):
             card = checkpoint_card(checkpoint(model, optimizer, scheduler, step, epoch, cfg, model_cfg, codec, {}, {}))
