@@ -109,7 +109,8 @@ def _calibration_reader(crops: np.ndarray, batch_size: int):
 # ---------------------------------------------------------------- INT8
 def quantize_int8(src: str | Path, dst: str | Path, crops: np.ndarray, calibrate: str = "minmax",
                   deconv: str = "per_tensor", batch_size: int = 8, float_ends: bool = False,
-                  float_se: bool = False, float_conv_outputs: bool = False, conv_only: bool = False) -> Path:
+                  float_se: bool = False, float_conv_outputs: bool = False, conv_only: bool = False,
+                  float_nodes: list[str] | tuple[str, ...] = ()) -> Path:
     """FP32 ONNX -> INT8 QDQ ONNX calibrated on `crops` (N, 3, H, W). Atomic.
 
     float_ends: the first and the last convolution (the image-facing stem and the 1x1 heatmap
@@ -123,7 +124,9 @@ def quantize_int8(src: str | Path, dst: str | Path, crops: np.ndarray, calibrate
     conv_only: quantize only Conv / ConvTranspose (their inputs and weights, and their outputs
     unless float_conv_outputs); the element-wise operators between them (Add, Mul, HardSwish,
     HardSigmoid, GlobalAveragePool) stay float and TensorRT fuses them in FP16. With
-    float_conv_outputs this is TensorRT's recommended Q/DQ placement, and training.qat's."""
+    float_conv_outputs this is TensorRT's recommended Q/DQ placement, and training.qat's.
+    float_nodes: names of nodes of the preprocessed graph (export.sensitivity lists them, most
+    sensitive first) that stay float: mixed precision, FP16 on TensorRT."""
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quant_pre_process, quantize_static
 
     if calibrate not in CALIBRATION_METHODS:
@@ -170,6 +173,13 @@ def quantize_int8(src: str | Path, dst: str | Path, crops: np.ndarray, calibrate
             exclude += [n.name for n in nodes if n.name and (
                 n.op_type in ("GlobalAveragePool", "HardSigmoid") or "/fc1/" in n.name or "/fc2/" in n.name
                 or (n.op_type == "Mul" and gates & set(n.input)))]
+        if float_nodes:
+            names = {n.name for n in nodes}
+            missing = [name for name in float_nodes if name not in names]
+            if missing:
+                raise ValueError(f"{src}: int8 float_nodes: no node named {missing[0]!r} in the graph "
+                                 f"(python -m export.sensitivity lists the convolutions' names)")
+            exclude += [name for name in float_nodes if name not in exclude]
         tmp = Path(work) / "int8.onnx"
         quantize_static(str(pre), str(tmp), _calibration_reader(crops, batch_size), quant_format=QuantFormat.QDQ,
                         per_channel=True, activation_type=QuantType.QInt8, weight_type=QuantType.QInt8,

@@ -316,7 +316,8 @@ class ClassExport:
                           int(cfg["calibration"]["batch_size"]), float_ends=bool(cand.get("float_ends", False)),
                           float_se=bool(cand.get("float_se", False)),
                           float_conv_outputs=bool(cand.get("float_conv_outputs", False)),
-                          conv_only=bool(cand.get("conv_only", False)))
+                          conv_only=bool(cand.get("conv_only", False)),
+                          float_nodes=list(cand.get("float_nodes") or []))
             qdq = inspect_qdq(path)
             step(f"quantized {cand['calibrate']}/{cand['deconv']}")
             quant = {**cand, "from": origin, "calibration_crops": int(len(calib)), "calibration_split": shown(self.paths["calib_ann"])}

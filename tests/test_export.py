@@ -16,7 +16,7 @@ from export.onnx_export import compare, export_onnx
 from export.quantize import dataset_crops, inspect_qdq, quantize_int8, to_fp16
 from runtime.config import CONFIG_DIR
 from runtime.schema import SCHEMA_VERSION, class_schema
-from training.model import ModelConfig, SimpleBaseline, checkpoint_card
+from training.model import ModelConfig, SimpleBaseline, checkpoint_card, load_checkpoint_model
 from training.transforms import IMAGENET_MEAN, IMAGENET_STD
 
 SIZE = 64
@@ -444,3 +444,41 @@ def test_int8_subpixel_has_only_per_channel_conv_weights(exported):
     per_tensor = compare(exported["model"], exported["files"]["int8_conv_inputs"], exported["crops"])
     # Finer weight scales in the head: no worse than the per-tensor ConvTranspose weights.
     assert r["mean_abs_diff"] <= 1.05 * per_tensor["mean_abs_diff"]
+
+
+def test_int8_float_nodes_stay_float_and_unknown_names_are_refused(exported, tmp_path):
+    from export.sensitivity import convolution_names
+
+    names = convolution_names(exported["files"]["fp32"])
+    assert len(names) > 10 and all(names)
+    calib = exported["crops"]
+    mixed = quantize_int8(exported["files"]["fp32"], tmp_path / "mixed.onnx", calib, "minmax", "per_tensor",
+                          float_nodes=names[3:5])
+    report, full = inspect_qdq(mixed), inspect_qdq(exported["files"]["int8_per_tensor"])
+    assert report["weights"]["Conv"].get("float", 0) == full["weights"]["Conv"].get("float", 0) + 2
+    with pytest.raises(ValueError, match="float_nodes: no node named 'nowhere'"):
+        quantize_int8(exported["files"]["fp32"], tmp_path / "bad.onnx", calib, "minmax", "per_tensor",
+                      float_nodes=["nowhere"])
+
+
+def test_sensitivity_scores_nodes_resumes_and_merges(tiny_coco, tmp_path, capsys):
+    from export import sensitivity
+
+    ckpt = tmp_path / "tiny.pt"
+    torch.save(tiny_checkpoint(tiny_coco), ckpt)
+    args = ["--checkpoint", str(ckpt), "--calibrate", "minmax", "--calib-count", "8", "--no-progress"]
+    names = sensitivity.convolution_names(export_onnx(load_checkpoint_model(ckpt)[0], tmp_path / "f.onnx", (SIZE, SIZE)))
+    a = sensitivity.main(args + ["--out", str(tmp_path / "a.json"), "--shard", "0/25"])
+    assert set(a["nodes"]) == set(names[::25])
+    assert 0.0 <= a["baseline"]["AP"] <= 1.0 and 0.0 <= a["fp32"]["AP"] <= 1.0
+    assert [r["AP"] for r in a["ranked"]] == sorted((r["AP"] for r in a["ranked"]), reverse=True)
+    capsys.readouterr()
+    again = sensitivity.main(args + ["--out", str(tmp_path / "a.json"), "--shard", "0/25"])
+    assert "0 to do" in capsys.readouterr().out and again["nodes"] == a["nodes"]  # resumed: nothing redone
+    b = sensitivity.main(args + ["--out", str(tmp_path / "b.json"), "--shard", "1/25"])
+    merged = sensitivity.main(["--merge", str(tmp_path / "a.json"), str(tmp_path / "b.json"),
+                               "--out", str(tmp_path / "m.json")])
+    assert set(merged["nodes"]) == set(a["nodes"]) | set(b["nodes"])
+    assert json.loads((tmp_path / "m.json").read_text())["ranked"] == merged["ranked"]
+    with pytest.raises(SystemExit, match="field 'settings'"):
+        sensitivity.main(args[:3] + ["percentile"] + args[4:] + ["--out", str(tmp_path / "a.json")])
