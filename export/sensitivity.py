@@ -10,8 +10,9 @@ whole with the given settings (export.quantize.quantize_int8): the baseline. The
 Conv / ConvTranspose with that node left in float, each scored by OKS AP on the validation
 crops, as the zoo's gate scores them (export.zoo.evaluate_model). The output lists the nodes by
 the AP they give back, for `int8.candidates[].float_nodes` in configs/export.yaml (mixed
-precision: TensorRT runs those layers in FP16). NVIDIA's PyTorch quantization toolkit has such
-a layer-by-layer analysis; nothing does it for onnxruntime's QDQ quantizer, so it is here.
+precision: TensorRT runs those layers in FP16). onnxruntime's qdq_loss_debug compares a QDQ
+model's activations with the float model's tensor by tensor; what leaving a node float does to
+the gate's metric no library measures, so this sweep is written here.
 
 Data paths left out come from the checkpoint's run config, like the zoo's. Each node's result is
 written to --out as it comes (atomically), and a rerun skips the nodes already there, so an
