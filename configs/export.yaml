@@ -21,7 +21,7 @@ classes:
     # Quantization-aware fine-tuned copy (configs/train_qat.yaml, `make qat`) that INT8 candidates
     # with `from: qat` quantize; null: none. The gate still compares with this entry's FP32 model.
     qat_checkpoint: cache/runs/table_qat_kd/best.pt
-    qat_compute: "2-core Intel Xeon CPU, no GPU, 1 thread: 1200 quantization-aware steps x batch 32 (lr 2e-4, ranges frozen at step 800, distilled from table_f with qat.distill_weight 1.0) on the same 852 images at 160x160, from table_f (table_qat_kd, session 11, about 24 min wall beside other work); configs/train_qat.yaml"
+    qat_compute: "2-core Intel Xeon CPU, no GPU, 1 thread: 1200 quantization-aware steps x batch 32 (lr 2e-4, ranges frozen at step 800, distilled from table_f with qat.distill_weight 1.0) on the same 852 images at 160x160, from table_f (table_qat_kd, session 11, about 30 min wall beside other work); configs/train_qat.yaml"
     # the compute that trained the checkpoint, copied into the cards (free text)
     compute: "2-core Intel Xeon CPU, no GPU, 1 thread: rounds a-d (3400, 4000, 4000 and 2500 steps x batch 32 on 504, 864, 1344 and 2196 images, 160x160 from round b, about 2.7 h in all: the zoo's round-d model), then warm-started from that model's FP32 ONNX file for 800 steps at lr 1e-4 on 432 images of generator 0.1.1 (table_e_lowlr, session 6, about 14 min), then 1200 steps x batch 32 at lr 2e-4 on 852 images (rounds e and f, table_f, session 7, about 30 min wall beside other work); configs/train.yaml, docs/training.md items 1-7"
     val_ann: null

@@ -25,7 +25,7 @@ classes:
     qat_compute: '2-core Intel Xeon CPU, no GPU, 1 thread: 1200 quantization-aware
       steps x batch 32 (lr 2e-4, ranges frozen at step 800, distilled from table_f
       with qat.distill_weight 1.0) on the same 852 images at 160x160, from table_f
-      (table_qat_kd, session 11, about 24 min wall beside other work); configs/train_qat.yaml'
+      (table_qat_kd, session 11, about 30 min wall beside other work); configs/train_qat.yaml'
     compute: '2-core Intel Xeon CPU, no GPU, 1 thread: rounds a-d (3400, 4000, 4000
       and 2500 steps x batch 32 on 504, 864, 1344 and 2196 images, 160x160 from round
       b, about 2.7 h in all: the zoo''s round-d model), then warm-started from that
