@@ -95,8 +95,8 @@ def analyse(args) -> dict:
             path = work / "int8.onnx"
             quantize_int8(fp32, path, calib, args.calibrate, args.deconv, float_conv_outputs=args.float_conv_outputs,
                           conv_only=args.conv_only, float_nodes=float_nodes)
-            path.with_suffix(".json").write_text(json.dumps(card))
-            return float(evaluate_model(path, paths["val_ann"], paths["val_images"], threads=args.threads)["AP"])
+            return float(evaluate_model(_with_card(path, card), paths["val_ann"], paths["val_images"],
+                                        threads=args.threads)["AP"])
 
         if "baseline" not in results:
             results["fp32"] = {"AP": float(evaluate_model(_with_card(fp32, card), paths["val_ann"],
@@ -116,6 +116,7 @@ def analyse(args) -> dict:
 
 
 def _with_card(path: Path, card: dict) -> Path:
+    """path, with the card beside it that the ONNX predictor reads."""
     path.with_suffix(".json").write_text(json.dumps(card))
     return path
 

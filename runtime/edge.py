@@ -436,10 +436,8 @@ class EdgeNode:
         return icp.evaluate(cloud, points, r.T_cam_object, c.icp_max_dist_final, c.icp_visible_only, r.iterations)
 
     def _figures(self, model: ObjectModel, cand: _Candidate, r: icp.IcpResult) -> dict:
-        """The debug fit figures of a pose from icp(..., figures=False): icp.evaluate's."""
-        c = self.cfg
-        return _fit_figures(icp.evaluate(self._cloud(model), cand.points, r.T_cam_object, c.icp_max_dist_final,
-                                         c.icp_visible_only, r.iterations, cand.segment_tree()))
+        """The debug fit figures of a pose (icp.evaluate's where ICP ran without them)."""
+        return _fit_figures(self._with_figures(model, cand, r))
 
     def _segment_pose(self, cand: _Candidate, plane, frame: Frame) -> tuple[ObjectModel, icp.IcpResult] | None:
         """Pose from the segment alone: footprint under the segment centroid, yaw hypotheses
@@ -532,7 +530,7 @@ class EdgeNode:
         return best[1:]
 
     def _with_figures(self, model: ObjectModel, cand: _Candidate, r: icp.IcpResult) -> icp.IcpResult:
-        """An ICP result run without its fit figures, with them (icp.evaluate, as _figures)."""
+        """An ICP result with its fit figures: as it is when ICP computed them, else icp.evaluate's."""
         if np.isfinite(r.cost_segment):
             return r
         c = self.cfg
@@ -557,8 +555,8 @@ class EdgeNode:
             confidence = float(np.mean(cand.confidences[inl])) if cand.mode == "keypoints" else 1.0
         # Segment mode (and the model choice) has the fit figures already; keypoint modes
         # compute them only for the gate (else lazily, when read).
-        figures = (_fit_figures(r) if cand.mode == "segment" or np.isfinite(r.fitness)
-                   else self._figures(model, cand, r) if c.icp_min_fitness > 0 else None)
+        figures = (self._figures(model, cand, r) if cand.mode == "segment" or np.isfinite(r.fitness)
+                   or c.icp_min_fitness > 0 else None)
         if figures is not None and figures["icp_fitness"] < c.icp_min_fitness:
             # A pose that explains few of its segment's points is off (seen on the tuning
             # recordings: the two worst online poses, 27-33 cm off, had the two lowest fitness).
