@@ -119,18 +119,23 @@ def _floor_mesh():
 
 
 class StageTimer:
-    """Wraps an EdgeNode's stage methods on the instance and sums seconds per stage."""
+    """Wraps the stage methods of one or more EdgeNodes on the instances and sums seconds per
+    stage over all of them; a detector or keypoint model the nodes share is wrapped once."""
 
-    def __init__(self, node):
-        self.node, self.t = node, {s: 0.0 for s in STAGES}
-        self._wrap(node.detector, "detect", "detection")
-        for attr, stage in (("floor_plane", "floor"), ("_segment", "segments"), ("_keypoints", "keypoints_total"),
-                            ("_associate", "association"), ("_refine", "icp"), ("encode", "encode")):
-            self._wrap(node, attr, stage)
-        for model in node.keypoint_models.values():
-            self._wrap(model, "predict", "keypoints")
+    def __init__(self, nodes):
+        self.t, self._wrapped = {s: 0.0 for s in STAGES}, set()
+        for node in nodes if isinstance(nodes, (list, tuple)) else [nodes]:
+            self._wrap(node.detector, "detect", "detection")
+            for attr, stage in (("floor_plane", "floor"), ("_segment", "segments"), ("_keypoints", "keypoints_total"),
+                                ("_associate", "association"), ("_refine", "icp"), ("encode", "encode")):
+                self._wrap(node, attr, stage)
+            for model in node.keypoint_models.values():
+                self._wrap(model, "predict", "keypoints")
 
     def _wrap(self, obj, attr, stage):
+        if (id(obj), attr) in self._wrapped:
+            return
+        self._wrapped.add((id(obj), attr))
         inner = getattr(obj, attr)
 
         def timed(*a, **k):

@@ -1,7 +1,7 @@
 """Online edge time over whole recordings: every camera and every frame, one core.
 
     python -m runtime.bench_recording SEQ [SEQ ...] [--zoo assets/zoo] [--precision fp32]
-        [--config configs/runtime.yaml] [--set edge.KEY=VALUE ...]
+        [--passes N] [--config configs/runtime.yaml] [--set edge.KEY=VALUE ...]
 
 bench_edge times the stages on one frame; this is the other view a user needs: what the
 online node (the zoo's segmentation and keypoint models) costs on average over a recording,
@@ -27,10 +27,14 @@ from runtime.config import add_config_args, load_config  # noqa: E402
 WARMUP = 4  # frames processed before the timing starts
 
 
-def run(sources: list[str], zoo: Path, precision: str | None, cfg: dict) -> list[dict]:
-    """[{sequence, frames, ms_per_frame, poses}] per sequence folder."""
+def run(sources: list[str], zoo: Path, precision: str | None, cfg: dict, passes: int = 1) -> list[dict]:
+    """[{sequence, frames, ms_per_frame, stages_ms, poses}] per sequence folder: the fastest of
+    `passes` timed passes over every frame (the machine's load only ever adds time), and that
+    pass's milliseconds per frame in each stage (runtime.bench_edge's stages)."""
     from runtime import behave
+    from runtime.bench_edge import StageTimer
     from runtime.edge import EdgeNode
+    from runtime.keypoints import KeypointModel
     from runtime.evaluate import expand_sources, sequence_objects, zoo_models
     from runtime.segmentation import OnnxSegmenter
     from runtime.sources import BehaveSource
@@ -40,19 +44,31 @@ def run(sources: list[str], zoo: Path, precision: str | None, cfg: dict) -> list
     if seg_path is None:
         raise SystemExit(f"{zoo}: no segmentation model with a card (the online edge needs one)")
     segmenter = OnnxSegmenter.from_config(seg_path, cfg.get("segmenter"), threads=1)
+    # One intra-op thread for the keypoint networks too: onnxruntime's default pool takes every
+    # core (and spins on the idle one between runs), which is not the one-core figure.
+    keypoints = {c: KeypointModel(p, threads=1) for c, p in keypoints.items()}
     out = []
     for seq_dir in expand_sources(sources):
         objects = sequence_objects(seq_dir, [])
         cameras = sorted(behave.load_sequence(seq_dir).cameras)
         frames = [(k, f) for k in cameras for f in BehaveSource(seq_dir, k, objects)]
         nodes = {k: EdgeNode(cfg.get("edge", {}), objects, keypoints, segmenter) for k in cameras}
+        timer = StageTimer(list(nodes.values()))
         for k, f in frames[:WARMUP]:
             nodes[k].process(f)
-        t0, poses = time.perf_counter(), 0
-        for k, f in frames:
-            poses += len(nodes[k].process(f))
-        ms = (time.perf_counter() - t0) / max(1, len(frames)) * 1000
-        out.append({"sequence": seq_dir.name, "frames": len(frames), "ms_per_frame": ms, "poses": poses})
+        best = None
+        for _ in range(max(1, passes)):
+            timer.reset()
+            t0, poses = time.perf_counter(), 0
+            for k, f in frames:
+                found = nodes[k].process(f)
+                nodes[k].encode(found)
+                poses += len(found)
+            ms = (time.perf_counter() - t0) / max(1, len(frames)) * 1000
+            if best is None or ms < best["ms_per_frame"]:
+                best = {"sequence": seq_dir.name, "frames": len(frames), "ms_per_frame": ms, "poses": poses,
+                        "stages_ms": {s: v * 1000 / max(1, len(frames)) for s, v in timer.stages().items()}}
+        out.append(best)
     return out
 
 
@@ -61,12 +77,14 @@ def main(argv=None) -> int:
     p.add_argument("sources", nargs="+", help="BEHAVE-layout sequence folders or recordings")
     p.add_argument("--zoo", type=Path, default=Path(__file__).resolve().parent.parent / "assets" / "zoo")
     p.add_argument("--precision", default="fp32")
+    p.add_argument("--passes", type=int, default=1, help="timed passes; the fastest is reported")
     add_config_args(p, "runtime.yaml")
     args = p.parse_args(argv)
     cfg = load_config(args.config, args.overrides)
-    for r in run(args.sources, args.zoo, args.precision, cfg):
+    for r in run(args.sources, args.zoo, args.precision, cfg, args.passes):
+        stages = ", ".join(f"{s} {v:.1f}" for s, v in r["stages_ms"].items())
         print(f"{r['sequence']}: {r['ms_per_frame']:.1f} ms per frame over {r['frames']} camera frames, "
-              f"{r['poses']} poses (online, one core)")
+              f"{r['poses']} poses (online, one core); ms per frame: {stages}")
     return 0
 
 

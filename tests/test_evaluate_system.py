@@ -136,11 +136,17 @@ def test_bench_records_ok_and_failed(tmp_path):
 
 def test_bench_recording_times_every_camera_frame():
     """runtime.bench_recording on the committed demo recording with the zoo: one figure per
-    sequence over all its camera frames, and the online node finds its chairs."""
+    sequence over all its camera frames, the stages of the fastest pass summing to no more
+    than the frame, and the online node finds its chairs."""
+    from runtime.bench_edge import STAGES
     from runtime.bench_recording import run
     from runtime.config import REPO_ROOT, load_config
 
     rows = run([str(REPO_ROOT / "assets/recordings/demo")], REPO_ROOT / "assets/zoo", "fp32",
-               load_config(REPO_ROOT / "configs/runtime.yaml"))
+               load_config(REPO_ROOT / "configs/runtime.yaml"), passes=2)
     assert len(rows) == 1 and rows[0]["frames"] == 20  # 4 cameras x 5 frames
     assert rows[0]["ms_per_frame"] > 0 and rows[0]["poses"] > 0
+    stages = rows[0]["stages_ms"]
+    assert set(stages) == set(STAGES) and all(v >= 0 for v in stages.values())
+    assert stages["detection"] > 0 and stages["keypoints"] > 0
+    assert sum(stages.values()) <= rows[0]["ms_per_frame"] * 1.001
