@@ -180,8 +180,8 @@ class OnnxSegmenter:
     rarely where they are small (docs/edge.md). The other arguments as configs/runtime.yaml
     `segmenter:`."""
 
-    def __init__(self, onnx_path: str | Path, cluster_radius: float = 0.05, min_pixels: int = 200,
-                 stride: int = 2, threads: int = 0, grow: bool = True, class_weights: dict | None = None):
+    def __init__(self, onnx_path: str | Path, cluster_radius: float = 0.05, min_pixels: int = 150,
+                 stride: int = 3, threads: int = 0, grow: bool = True, class_weights: dict | None = None):
         self.path = Path(onnx_path)
         card = self.card = _read_card(self.path)
         classes = card.get("classes")
