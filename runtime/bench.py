@@ -1,6 +1,6 @@
 """`make bench`: every benchmark of the project, each as a subprocess, recorded with the machine.
 
-    python -m runtime.bench [--only render training latency edge backend] [--full]
+    python -m runtime.bench [--only render training latency edge backend recording] [--full]
         [--zoo assets/zoo] [--timeout 600] [--md docs/benchmarks.md] [--json docs/benchmarks.json]
 
 | name | module | what |
@@ -10,6 +10,7 @@
 | latency | export.latency | ONNX Runtime latency per precision of the zoo's models, 1 thread |
 | edge | runtime.bench_edge | per-stage time of the edge node, six objects, one core |
 | backend | runtime.bench_backend | backend time per frame-set against sensors and objects |
+| recording | runtime.bench_recording | the online edge (zoo models) per camera frame over the demo recording, per stage, one core |
 
 Defaults are small (the whole run within about 15 minutes on a 2-core machine); --full uses
 each module's own, bigger defaults. A benchmark whose module is missing, fails or runs past
@@ -17,6 +18,8 @@ each module's own, bigger defaults. A benchmark whose module is missing, fails o
 docs/benchmarks.json (machine-readable, merged with the benchmarks not run this time) and
 docs/benchmarks.md (rewritten atomically from it, one section per benchmark), each with the
 machine's description: CPU model, cores, memory, Python, package versions, date, git commit.
+Everything in the old docs/benchmarks.md from the line NOTES_MARKER on (notes written by hand:
+measurements of earlier sessions, back-to-back comparisons) is kept, after the new sections.
 """
 from __future__ import annotations
 
@@ -37,10 +40,13 @@ from runtime.fileio import atomic_write_text
 
 PACKAGES = ("numpy", "scipy", "opencv-python-headless", "onnx", "onnxruntime", "torch", "torchvision", "bpy",
             "trimesh", "pyrender", "eclipse-zenoh", "rerun-sdk", "motmetrics")
-ORDER = ("render", "training", "latency", "edge", "backend")
+ORDER = ("render", "training", "latency", "edge", "backend", "recording")
+NOTES_MARKER = "<!-- notes: everything below is written by hand; make bench keeps it as it is -->"
+DEMO_RECORDING = REPO_ROOT / "assets" / "recordings" / "demo"
 TITLES = {"render": "Render speed (scenegen.bench)", "training": "Training throughput (training.bench)",
           "latency": "Inference latency per precision (export.latency)",
-          "edge": "Edge node stages (runtime.bench_edge)", "backend": "Backend scaling (runtime.bench_backend)"}
+          "edge": "Edge node stages (runtime.bench_edge)", "backend": "Backend scaling (runtime.bench_backend)",
+          "recording": "Online edge over a recording (runtime.bench_recording)"}
 
 
 def cpu_model() -> str:
@@ -110,6 +116,8 @@ def commands(full: bool, zoo: Path, tmp: Path) -> dict[str, tuple[str, list[str]
                  + ["--zoo", str(zoo), "--json", str(tmp / "edge.json")], tmp / "edge.json"),
         "backend": ("runtime.bench_backend", ["--sensors", "4", "16", "--objects", "10", "100", "--frames", "5"]
                     if small else [], None),
+        "recording": ("runtime.bench_recording", [str(DEMO_RECORDING), "--zoo", str(zoo), "--passes", "2" if small else "5",
+                                                  "--json", str(tmp / "recording.json")], tmp / "recording.json"),
     }
 
 
@@ -125,7 +133,7 @@ def run_one(name: str, module: str, args: list[str], json_path: Path | None, tim
         rec["error"] = "no ONNX models in the zoo to time (build it with make export-jetson)"
         return rec
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    if name == "edge":
+    if name in ("edge", "recording"):
         env["OMP_NUM_THREADS"] = "1"
     t0 = time.monotonic()
     try:
@@ -183,7 +191,19 @@ def write_markdown(path: Path, data: dict) -> Path:
         if r.get("output", "").strip():
             out += ["", "```text", r["output"].rstrip(), "```"]
         out.append("")
+    notes = _notes(path)
+    if notes:
+        out += [notes.rstrip("\n")]
     return atomic_write_text(path, "\n".join(out) + "\n")
+
+
+def _notes(path: Path) -> str:
+    """The hand-written part of an existing benchmarks file: from NOTES_MARKER to the end."""
+    if not path.is_file():
+        return ""
+    text = path.read_text()
+    i = text.find(NOTES_MARKER)
+    return text[i:] if i >= 0 else ""
 
 
 def main(argv=None) -> int:

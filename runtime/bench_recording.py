@@ -1,7 +1,7 @@
 """Online edge time over whole recordings: every camera and every frame, one core.
 
     python -m runtime.bench_recording SEQ [SEQ ...] [--zoo assets/zoo] [--precision fp32]
-        [--passes N] [--config configs/runtime.yaml] [--set edge.KEY=VALUE ...]
+        [--passes N] [--json FILE] [--config configs/runtime.yaml] [--set edge.KEY=VALUE ...]
 
 bench_edge times the stages on one frame; this is the other view a user needs: what the
 online node (the zoo's segmentation and keypoint models) costs on average over a recording,
@@ -16,6 +16,7 @@ import os
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
+import json  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -78,10 +79,17 @@ def main(argv=None) -> int:
     p.add_argument("--zoo", type=Path, default=Path(__file__).resolve().parent.parent / "assets" / "zoo")
     p.add_argument("--precision", default="fp32")
     p.add_argument("--passes", type=int, default=1, help="timed passes; the fastest is reported")
+    p.add_argument("--json", type=Path, default=None, help="also write the figures to this JSON file")
     add_config_args(p, "runtime.yaml")
     args = p.parse_args(argv)
     cfg = load_config(args.config, args.overrides)
-    for r in run(args.sources, args.zoo, args.precision, cfg, args.passes):
+    rows = run(args.sources, args.zoo, args.precision, cfg, args.passes)
+    if args.json:
+        from runtime.fileio import atomic_write_text
+
+        atomic_write_text(args.json, json.dumps({"passes": args.passes, "precision": args.precision,
+                                                 "sequences": rows}, indent=1) + "\n")
+    for r in rows:
         stages = ", ".join(f"{s} {v:.1f}" for s, v in r["stages_ms"].items())
         print(f"{r['sequence']}: {r['ms_per_frame']:.1f} ms per frame over {r['frames']} camera frames, "
               f"{r['poses']} poses (online, one core); ms per frame: {stages}")

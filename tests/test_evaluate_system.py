@@ -122,11 +122,21 @@ def test_submap_mask_is_dilated():
 
 
 def test_bench_records_ok_and_failed(tmp_path):
+    from runtime.bench import NOTES_MARKER
+
     md, js = tmp_path / "benchmarks.md", tmp_path / "benchmarks.json"
-    r = subprocess.run([sys.executable, "-m", "runtime.bench", "--only", "backend", "latency", "--zoo", str(tmp_path / "nozoo"),
-                        "--md", str(md), "--json", str(js)], capture_output=True, text=True, timeout=120)
+    # A file from an earlier run: its generated part is replaced, its hand-written notes kept.
+    md.write_text(f"# Benchmarks\n\n## Stale section\n\n{NOTES_MARKER}\n\n## My notes\n\n| a | 1 |\n")
+    r = subprocess.run([sys.executable, "-m", "runtime.bench", "--only", "backend", "latency", "recording",
+                        "--zoo", str(tmp_path / "nozoo"), "--md", str(md), "--json", str(js)],
+                       capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stdout + r.stderr
     data = json.loads(js.read_text())
+    assert data["benchmarks"]["recording"]["status"] == "failed"
+    assert "no segmentation model" in data["benchmarks"]["recording"]["error"]
+    kept = md.read_text()
+    assert "Stale section" not in kept and kept.endswith(f"{NOTES_MARKER}\n\n## My notes\n\n| a | 1 |\n")
+    assert kept.index("## Backend scaling") < kept.index(NOTES_MARKER)
     assert data["benchmarks"]["backend"]["status"] == "ok" and "ms/frame-set" in data["benchmarks"]["backend"]["output"]
     assert data["benchmarks"]["latency"]["status"] == "failed" and "no ONNX models" in data["benchmarks"]["latency"]["error"]
     assert data["machine"]["cores"] and data["machine"]["python"] and data["machine"]["git_commit"]
