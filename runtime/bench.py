@@ -121,6 +121,25 @@ def commands(full: bool, zoo: Path, tmp: Path) -> dict[str, tuple[str, list[str]
     }
 
 
+TRAIN_DATA = REPO_ROOT / "cache" / "datasets" / "chair"  # configs/train.yaml's data.root for the chair (make dataset)
+
+
+def training_data(tmp: Path, timeout: float) -> tuple[list[str], str]:
+    """(extra training.bench arguments, a note): the chair dataset `make dataset` writes when it
+    is there, else a tiny one rendered now with the project's generator (8 + 4 images at
+    320x240, about 30 s here), so the benchmark runs on a fresh clone too."""
+    if all((TRAIN_DATA / "annotations" / f"{s}.json").is_file() for s in ("train", "val")):
+        return [], ""
+    out = tmp / "bench_chair"
+    cmd = [sys.executable, "-m", "scenegen.dataset", "render", "--class", "chair", "--size", "8", "--split", "both",
+           "--out", str(out), "--merge", "--set", "scene.width=320", "--set", "scene.height=240"]
+    p = subprocess.run(cmd, cwd=REPO_ROOT, capture_output=True, text=True, timeout=timeout)
+    if p.returncode != 0:
+        raise RuntimeError(f"no dataset at {TRAIN_DATA} and rendering a tiny one failed: {_tail(p.stderr or p.stdout, 2000)}")
+    return (["--set", f"data.root={out}"],
+            f"no dataset at {TRAIN_DATA} (make dataset): timed on 8 + 4 images rendered for the benchmark at 320x240")
+
+
 def run_one(name: str, module: str, args: list[str], json_path: Path | None, timeout: float) -> dict:
     """One benchmark as a subprocess (one thread for the libraries where the module does not
     choose, so figures compare across runs); its status, output and figures."""
@@ -178,7 +197,7 @@ def write_markdown(path: Path, data: dict) -> Path:
         out += [f"## {TITLES[name]}", "", f"- status: **{r['status']}**"
                 + (f", {r['seconds']} s" if r.get("seconds") is not None else "")
                 + (f", run {r['machine']['date']} at `{r['machine']['git_commit']}`" if r.get("machine") else ""),
-                f"- command: `{r['command']}`"]
+                f"- command: `{r['command']}`"] + ([f"- note: {r['note']}"] if r.get("note") else [])
         if r["status"] != "ok":
             out += ["- error:", "", "```text", r.get("error", "").strip(), "```"]
         if name == "edge" and r.get("figures", {}).get("runs"):
@@ -229,7 +248,18 @@ def main(argv=None) -> int:
         for name in [n for n in ORDER if n in args.only]:
             module, a, js = cmds[name]
             print(f"bench: {name} ({module}) ...", flush=True)
-            rec = run_one(name, module, a, js, args.timeout)
+            note, rec = "", None
+            if name == "training":  # needs a dataset: make dataset's, or a tiny one rendered now
+                try:
+                    extra, note = training_data(Path(tmp), args.timeout)
+                    a = a + extra
+                except (RuntimeError, subprocess.TimeoutExpired) as e:
+                    rec = {"name": name, "module": module, "command": "", "status": "failed", "seconds": None,
+                           "error": str(e)}
+            if rec is None:
+                rec = run_one(name, module, a, js, args.timeout)
+            if note:
+                rec["note"] = note
             rec["machine"] = {"date": mach["date"], "git_commit": mach["git_commit"], "cpu": mach["cpu"]}
             data["benchmarks"][name] = rec
             print(f"bench: {name}: {rec['status']}" + (f" in {rec['seconds']} s" if rec.get("seconds") else "")

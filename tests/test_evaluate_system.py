@@ -160,3 +160,13 @@ def test_bench_recording_times_every_camera_frame():
     assert set(stages) == set(STAGES) and all(v >= 0 for v in stages.values())
     assert stages["detection"] > 0 and stages["keypoints"] > 0
     assert sum(stages.values()) <= rows[0]["ms_per_frame"] * 1.001
+
+
+def test_bench_training_uses_make_dataset_output_when_there(tiny_coco, tmp_path, monkeypatch):
+    """runtime.bench's training benchmark reads the chair set `make dataset` writes when it has
+    both splits (no arguments added, no note); without it, it renders a tiny set (not run here:
+    the render is scenegen's own tests' business)."""
+    from runtime import bench
+
+    monkeypatch.setattr(bench, "TRAIN_DATA", tiny_coco)
+    assert bench.training_data(tmp_path, 60) == ([], "")
