@@ -6,7 +6,7 @@
 | name | module | what |
 |---|---|---|
 | render | scenegen.bench | seconds per image of the dataset generator (Blender Cycles) |
-| training | training.bench | training throughput, crops/s (real loader and in-memory batches) |
+| training | training.bench | training throughput, crops/s (real loader and in-memory batches; on make dataset's chair set, or a tiny one rendered for it) |
 | latency | export.latency | ONNX Runtime latency per precision of the zoo's models, 1 thread |
 | edge | runtime.bench_edge | per-stage time of the edge node, six objects, one core |
 | backend | runtime.bench_backend | backend time per frame-set against sensors and objects |
