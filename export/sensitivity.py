@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import shutil
 import sys
 import tempfile
@@ -35,8 +34,9 @@ import torch
 from tqdm import tqdm
 
 from export.onnx_export import export_onnx
-from export.quantize import dataset_crops, quantize_int8
+from export.quantize import CALIBRATION_METHODS, dataset_crops, quantize_int8
 from export.zoo import data_paths, evaluate_model
+from runtime.fileio import atomic_write_text
 from training.model import checkpoint_card, load_checkpoint_model
 
 
@@ -52,9 +52,7 @@ def convolution_names(fp32: Path) -> list[str]:
 
 
 def write_json(path: Path, obj: dict) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(obj, indent=1) + "\n")
-    os.replace(tmp, path)
+    atomic_write_text(path, json.dumps(obj, indent=1) + "\n")
 
 
 def ranked(results: dict) -> list[dict]:
@@ -149,7 +147,7 @@ def get_args_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--checkpoint", help="keypoint checkpoint (.pt)")
     p.add_argument("--out", required=True, help="result JSON (resumed if it exists)")
-    p.add_argument("--calibrate", default="percentile", choices=("minmax", "entropy", "percentile"))
+    p.add_argument("--calibrate", default="percentile", choices=CALIBRATION_METHODS)
     p.add_argument("--deconv", default="per_tensor")
     p.add_argument("--conv-only", action="store_true")
     p.add_argument("--float-conv-outputs", action="store_true")
