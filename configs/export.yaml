@@ -80,6 +80,10 @@ int8:
     # from: qat - the quantization-aware fine-tuned checkpoint (classes.<c>.qat_checkpoint)
     - {calibrate: minmax, deconv: per_tensor, conv_only: true, float_conv_outputs: true, from: qat}
     - {calibrate: percentile, deconv: per_tensor, conv_only: true, float_conv_outputs: true, from: qat}
+    # ... calibrated on 512 crops instead of calibration.count (calibration_count: its own draw from
+    # calibration.seed): the draw of 128 crops moves the INT8 AP by up to 1.5 points, 512 by 0.3
+    # (docs/export.md); percentile holds about 4x the memory of 128 crops
+    - {calibrate: percentile, deconv: per_tensor, conv_only: true, float_conv_outputs: true, from: qat, calibration_count: 512}
 evaluation:
   batch_size: 16
   threads: 0                      # onnxruntime threads while evaluating (0: library default)

@@ -49,6 +49,8 @@ augment:
   noise_prob: 0.2
   jpeg_prob: 0.3
   occlusion_prob: 0.3
+  downscale_prob: 0.0             # shrink the crop by a factor in downscale_range and enlarge it back
+  downscale_range: [0.2, 0.5]     #   (far objects come at a fraction of the pixels; docs/training.md item 16)
 qat:                              # quantization-aware fine-tuning (training/qat.py; configs/train_qat.yaml)
   enabled: false
   freeze_observers_step: 0        # activation ranges stop moving after this step (0: never)

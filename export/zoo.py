@@ -205,6 +205,7 @@ class ClassExport:
         qat_sha = self.qat["sha256"] if self.qat else None
         self.digest = settings_digest(cls, {**entry, "qat_checkpoint_sha256": qat_sha}, cfg, self.paths)
         self.stage = out / f".staging-{cls}"
+        self._calibration_sets: dict[int, np.ndarray] = {}  # calibration_count -> crops (_calibration_crops)
         self.train_data = training_data(self.ckpt, train_annotations(self.ckpt))
         # What the checkpoint cannot know about itself: the machine and time that trained it.
         self.train_data["compute"] = entry.get("compute") or "unknown"
@@ -266,6 +267,22 @@ class ClassExport:
         return evaluate_model(path, self.paths["val_ann"], self.paths["val_images"], int(ev["batch_size"]),
                               int(ev["threads"]), bool(ev.get("flip_test", True)))
 
+    def _calibration_crops(self, i: int, cand: dict, default: np.ndarray) -> np.ndarray:
+        """The crops candidate i calibrates on: `default` (calibration.count crops), or with
+        `calibration_count: N` its own N crops, drawn by a generator of their own seeded with
+        calibration.seed (a fixed draw per count, whatever the candidates before it drew;
+        several candidates with the same count share one draw)."""
+        count = cand.get("calibration_count")
+        if count is None or count == len(default):
+            return default
+        if isinstance(count, bool) or not isinstance(count, int) or count < 1:
+            raise ZooError(f"int8.candidates[{i}].calibration_count: must be a positive integer, got {count!r}")
+        if count not in self._calibration_sets:
+            self._calibration_sets[count] = dataset_crops(
+                self.paths["calib_ann"], self.paths["calib_images"], self.base, count,
+                np.random.default_rng(int(self.cfg["calibration"]["seed"])))
+        return self._calibration_sets[count]
+
     def run(self, progress: bool = True) -> dict:
         cfg, cls = self.cfg, self.cls
         candidates = list(cfg["int8"]["candidates"])
@@ -311,8 +328,9 @@ class ClassExport:
                 step(f"skipped int8 candidate {i}", 2)  # its quantize and evaluate steps
                 continue
             source_model, source_onnx = sources[origin]
+            crops = self._calibration_crops(i, cand, calib)
             path = self.stage / f"int8_candidate{i}.onnx"
-            quantize_int8(source_onnx, path, calib, cand["calibrate"], cand["deconv"],
+            quantize_int8(source_onnx, path, crops, cand["calibrate"], cand["deconv"],
                           int(cfg["calibration"]["batch_size"]), float_ends=bool(cand.get("float_ends", False)),
                           float_se=bool(cand.get("float_se", False)),
                           float_conv_outputs=bool(cand.get("float_conv_outputs", False)),
@@ -320,7 +338,7 @@ class ClassExport:
                           float_nodes=list(cand.get("float_nodes") or []))
             qdq = inspect_qdq(path)
             step(f"quantized {cand['calibrate']}/{cand['deconv']}")
-            quant = {**cand, "from": origin, "calibration_crops": int(len(calib)), "calibration_split": shown(self.paths["calib_ann"])}
+            quant = {**cand, "from": origin, "calibration_crops": int(len(crops)), "calibration_split": shown(self.paths["calib_ann"])}
             m = self.evaluate("int8", path, quantization=quant)
             gate = int8_gate(metrics["fp32"]["AP"], m["AP"], float(cfg["int8"]["max_ap_drop_points"]))
             if "flip_test" in m:

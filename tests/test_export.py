@@ -281,6 +281,23 @@ def test_zoo_refuses_int8_that_fails_the_gate(zoo, tiny_coco, tmp_path):
     assert "int8" not in (out / "build_engines.sh").read_text().split("build()")[1]
 
 
+def test_zoo_candidate_calibrates_on_its_own_count(zoo, tmp_path):
+    from export.zoo import ZooError, main
+
+    out = tmp_path / "zoo"
+    res = main(zoo_args(zoo["config"], out, f"classes.chair.checkpoint={zoo['ckpt']}", "calibration.count=4",
+                        "int8.max_ap_drop_points=100",
+                        "int8.candidates=[{calibrate: minmax, deconv: per_tensor},"
+                        " {calibrate: minmax, deconv: per_tensor, calibration_count: 6}]"))
+    assert res["chair"]["published"] == ["fp32", "fp16", "int8"]
+    card = json.loads((out / "keypoints_chair_fp32.json").read_text())
+    crops = [c["calibration_crops"] for c in card["zoo"]["int8"]["candidates"]]
+    assert crops == [4, 6] and card["zoo"]["int8"]["candidates"][1]["calibration_count"] == 6
+    with pytest.raises(ZooError, match=r"int8.candidates\[0\].calibration_count"):
+        main(zoo_args(zoo["config"], tmp_path / "zoo2", f"classes.chair.checkpoint={zoo['ckpt']}",
+                      "int8.candidates=[{calibrate: minmax, deconv: per_tensor, calibration_count: 0}]"))
+
+
 def test_zoo_names_a_missing_checkpoint(tmp_path):
     from export.zoo import ZooError, main
 

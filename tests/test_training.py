@@ -84,6 +84,20 @@ def test_flip_swaps_pairs_and_mirrors(tiny_coco):
         assert np.array_equal(b["weights"].numpy(), a["weights"].numpy()[perm])
 
 
+def test_downscale_blurs_the_crop_and_keeps_the_targets(tiny_coco):
+    plain, low = _dataset(tiny_coco), _dataset(tiny_coco, downscale_prob=1.0, downscale_range=(0.25, 0.25))
+    a, b = plain[0], low[0]
+    assert torch.equal(a["heatmaps"], b["heatmaps"]) and torch.equal(a["weights"], b["weights"])
+    # A quarter of the resolution: less fine detail (neighbouring-pixel differences), same mean.
+    detail = [float((x["image"][..., 1:] - x["image"][..., :-1]).abs().mean()) for x in (a, b)]
+    assert detail[1] < 0.8 * detail[0]
+    assert abs(float(a["image"].mean() - b["image"].mean())) < 0.05
+    with pytest.raises(ValueError, match="augment.downscale_range"):
+        AugmentConfig(**{**NO_AUG, "downscale_range": (0.5, 0.2)})
+    with pytest.raises(ValueError, match="augment.downscale_prob"):
+        AugmentConfig(**{**NO_AUG, "downscale_prob": 1.5})
+
+
 def test_flip_permutation_is_built_from_the_pairs():
     chair, table = class_schema("chair"), class_schema("table")
     assert chair.flip_permutation().tolist() == [1, 0, 3, 2, 5, 4]

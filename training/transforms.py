@@ -45,6 +45,20 @@ class AugmentConfig:
     noise_prob: float = 0.2
     jpeg_prob: float = 0.3
     occlusion_prob: float = 0.3
+    # Resolution loss: the crop shrunk by a factor in downscale_range and enlarged back. Far
+    # objects (corner cameras, 2-6 m) arrive at a fraction of the rendered close-ups' pixels
+    # and are upsampled to the network's input (docs/training.md item 16). 0: off.
+    downscale_prob: float = 0.0
+    downscale_range: tuple[float, float] = (0.2, 0.5)
+
+    def __post_init__(self):
+        for name, value in vars(self).items():
+            if name.endswith("_prob") and not 0.0 <= float(value) <= 1.0:
+                raise ValueError(f"training config: field 'augment.{name}': must be in [0, 1], got {value!r}")
+        lo_hi = list(self.downscale_range) if isinstance(self.downscale_range, (list, tuple)) else []
+        if len(lo_hi) != 2 or not 0.0 < float(lo_hi[0]) <= float(lo_hi[1]) < 1.0:
+            raise ValueError("training config: field 'augment.downscale_range': must be [low, high] with "
+                             f"0 < low <= high < 1, got {self.downscale_range!r}")
 
 
 def box_to_center_size(bbox, crop: CropConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -97,6 +111,9 @@ def photometric(aug: AugmentConfig) -> A.Compose:
         ], p=aug.color_prob),
         A.OneOf([A.GaussianBlur(blur_limit=(3, 5), p=1.0), A.MotionBlur(blur_limit=(3, 7), p=1.0)],
                 p=aug.blur_prob),
+        A.Downscale(scale_range=tuple(float(v) for v in aug.downscale_range),
+                    interpolation_pair={"downscale": cv2.INTER_AREA, "upscale": cv2.INTER_LINEAR},
+                    p=aug.downscale_prob),
         A.GaussNoise(std_range=(0.02, 0.08), p=aug.noise_prob),
         A.ImageCompression(quality_range=(40, 95), p=aug.jpeg_prob),
         A.CoarseDropout(num_holes_range=(1, 3), hole_height_range=(0.1, 0.3), hole_width_range=(0.1, 0.3),

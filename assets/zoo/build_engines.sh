@@ -60,6 +60,7 @@ build keypoints_chair_fp32.onnx keypoints_chair_fp32.engine 192 128
 build keypoints_chair_int8.onnx keypoints_chair_int8.engine 192 128 --int8 --fp16
 build keypoints_table_fp32.onnx keypoints_table_fp16.engine 224 224 --fp16
 build keypoints_table_fp32.onnx keypoints_table_fp32.engine 224 224
+build keypoints_table_int8.onnx keypoints_table_int8.engine 224 224 --int8 --fp16
 build_seg segmentation_fp32.onnx segmentation_fp16.engine 352 480 --fp16
 build_seg segmentation_fp32.onnx segmentation_fp32.engine 352 480
 build_seg segmentation_int8.onnx segmentation_int8.engine 352 480 --int8 --fp16

@@ -95,6 +95,12 @@ int8:
     conv_only: true
     float_conv_outputs: true
     from: qat
+  - calibrate: percentile
+    deconv: per_tensor
+    conv_only: true
+    float_conv_outputs: true
+    from: qat
+    calibration_count: 512
 evaluation:
   batch_size: 16
   threads: 0
