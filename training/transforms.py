@@ -104,6 +104,11 @@ def normalize(image_rgb: np.ndarray, mean=IMAGENET_MEAN, std=IMAGENET_STD) -> np
 
 def photometric(aug: AugmentConfig) -> A.Compose:
     """The albumentations pipeline for colour, blur, noise, JPEG and occlusion."""
+    # Downscale only when on: every transform in the list draws from the pipeline's generator,
+    # so one more (even at p=0) would change the augmentations of the recipes trained before it.
+    downscale = [A.Downscale(scale_range=tuple(float(v) for v in aug.downscale_range),
+                             interpolation_pair={"downscale": cv2.INTER_AREA, "upscale": cv2.INTER_LINEAR},
+                             p=aug.downscale_prob)] if aug.downscale_prob > 0 else []
     return A.Compose([
         A.OneOf([
             A.RandomBrightnessContrast(brightness_limit=0.3, contrast_limit=0.3, p=1.0),
@@ -111,9 +116,7 @@ def photometric(aug: AugmentConfig) -> A.Compose:
         ], p=aug.color_prob),
         A.OneOf([A.GaussianBlur(blur_limit=(3, 5), p=1.0), A.MotionBlur(blur_limit=(3, 7), p=1.0)],
                 p=aug.blur_prob),
-        A.Downscale(scale_range=tuple(float(v) for v in aug.downscale_range),
-                    interpolation_pair={"downscale": cv2.INTER_AREA, "upscale": cv2.INTER_LINEAR},
-                    p=aug.downscale_prob),
+        *downscale,
         A.GaussNoise(std_range=(0.02, 0.08), p=aug.noise_prob),
         A.ImageCompression(quality_range=(40, 95), p=aug.jpeg_prob),
         A.CoarseDropout(num_holes_range=(1, 3), hole_height_range=(0.1, 0.3), hole_width_range=(0.1, 0.3),
