@@ -283,7 +283,10 @@ class RealSenseSource:
         rs = self.rs
         pipeline, config = rs.pipeline(rs.context()), rs.config()
         if self.recording is not None:
-            config.enable_device_from_file(str(self.recording), repeat_playback=False)
+            # Played in a loop, and stopped where it starts again (_framesets): librealsense stops
+            # the sensors of a playback that reaches the end of its file and drops the frames
+            # still in flight, which on a busy machine were most of a short file's.
+            config.enable_device_from_file(str(self.recording), repeat_playback=True)
             config.enable_stream(rs.stream.depth)
             config.enable_stream(rs.stream.color)
         else:
@@ -303,15 +306,20 @@ class RealSenseSource:
         if playback is not None:
             playback = profile.get_device().as_playback()
             playback.set_real_time(False)
+            # librealsense may hand the same playback device to the next play of a file, still
+            # paused from the last one's end (_play): go on.
+            playback.resume()
         return pipeline, profile, playback
 
     def _framesets(self, pipeline, playback) -> Iterator:
         """Framesets with a new depth and a new colour frame each, until a recording ends.
 
         The pipeline hands out a frameset whenever either stream has a new frame, repeating
-        the other stream's last one; a sensor frame is a (depth, colour) pair of new frames."""
+        the other stream's last one; a sensor frame is a (depth, colour) pair of new frames.
+        A recording plays in a loop (_start): it has ended when the depth frame number goes
+        back, or a frameset repeats the one before in both streams (a one-frame file)."""
         rs = self.rs
-        last, waited, silent_after_end = (None, None), 0.0, 0.0
+        last, prev, waited, silent_after_end = (None, None), None, 0.0, 0.0
         while True:
             ok, frames = pipeline.try_wait_for_frames(250)
             if not ok:
@@ -333,6 +341,9 @@ class RealSenseSource:
             if not d or not c:
                 continue
             key = (d.get_frame_number(), c.get_frame_number())
+            if playback is not None and prev is not None and (key[0] < prev[0] or key == prev):
+                return  # the loop is back at the start
+            prev = key
             if key[0] == last[0] or key[1] == last[1]:
                 continue
             last = key
@@ -344,11 +355,13 @@ class RealSenseSource:
         # librealsense stops a playback's sensors when its reader reaches the end of the file,
         # and frames still queued in the sensors' dispatchers are dropped then: on a busy
         # machine 1 of 5 frames of a short recording came out (measured with the pipeline
-        # and with sensor callbacks alike). Where the file says how many frames it holds (the
-        # ROS 2 .db3 recordings), a short pass is followed by another that skips the frames
-        # already handed out (by depth frame number) and delivers the rest.
-        # A pass that brings nothing new ends it too (frames lost in the middle of a file
-        # cannot be handed out later without breaking time order).
+        # and with sensor callbacks alike). So recordings play in a loop (_start), which never
+        # stops the sensors, and end where the loop starts again (_framesets). As a second
+        # guard, where the file says how many frames it holds (the ROS 2 .db3 recordings), a
+        # short pass is followed by another that skips the frames already handed out (by
+        # depth frame number) and delivers the rest. A pass that brings nothing new ends it
+        # too (frames lost in the middle of a file cannot be handed out later without
+        # breaking time order).
         expected = recorded_frame_count(self.recording) if self.recording is not None else None
         n, last_number = 0, -1
         for _ in range(self.PLAYBACK_PASSES if expected else 1):
@@ -380,6 +393,11 @@ class RealSenseSource:
                     continue
                 yield self._frame(frames if align is None else align.process(frames), K, dist, 0), number
         finally:
+            if playback is not None:
+                # Paused first: a reader still running when the pipeline stops goes on handing
+                # frames into the next play of the same file (seen on a busy machine: a replay
+                # that began mid-file, or with depth and colour frames of different passes).
+                playback.pause()
             pipeline.stop()
 
     def _frame(self, frames, K: np.ndarray, dist: np.ndarray, n: int) -> Frame:
