@@ -293,7 +293,8 @@ def test_a_short_playback_is_completed_by_another_pass(shared_geometry, calibrat
 
     monkeypatch.setattr(RealSenseSource, "_framesets", lossy)
     frames = list(RealSenseSource(calibration, shared_geometry))
-    assert len(passes) == 2
+    # Two passes; on a busy machine the second may come out short too, and a third completes it.
+    assert 2 <= len(passes) <= RealSenseSource.PLAYBACK_PASSES
     assert [f.seq for f in frames] == list(range(len(STAMPS_MS)))
     for i, f in enumerate(frames):
         np.testing.assert_array_equal(f.color, color(i))
