@@ -268,15 +268,15 @@ class ClassExport:
                               int(ev["threads"]), bool(ev.get("flip_test", True)))
 
     def _calibration_crops(self, i: int, cand: dict, default: np.ndarray) -> np.ndarray:
-        """The crops candidate i calibrates on: `default` (calibration.count crops), or with
-        `calibration_count: N` its own N crops, drawn by a generator of their own seeded with
+        """The crops candidate i calibrates on: `default` (calibration.count crops, also for a
+        calibration_count equal to it), or with another `calibration_count: N` its own N crops, drawn by a generator of their own seeded with
         calibration.seed (a fixed draw per count, whatever the candidates before it drew;
         several candidates with the same count share one draw)."""
         count = cand.get("calibration_count")
-        if count is None or count == len(default):
-            return default
-        if isinstance(count, bool) or not isinstance(count, int) or count < 1:
+        if count is not None and (isinstance(count, bool) or not isinstance(count, int) or count < 1):
             raise ZooError(f"int8.candidates[{i}].calibration_count: must be a positive integer, got {count!r}")
+        if count is None or count == int(self.cfg["calibration"]["count"]):
+            return default
         if count not in self._calibration_sets:
             self._calibration_sets[count] = dataset_crops(
                 self.paths["calib_ann"], self.paths["calib_images"], self.base, count,
