@@ -269,9 +269,10 @@ class ClassExport:
 
     def _calibration_crops(self, i: int, cand: dict, default: np.ndarray) -> np.ndarray:
         """The crops candidate i calibrates on: `default` (calibration.count crops, also for a
-        calibration_count equal to it), or with another `calibration_count: N` its own N crops, drawn by a generator of their own seeded with
-        calibration.seed (a fixed draw per count, whatever the candidates before it drew;
-        several candidates with the same count share one draw)."""
+        calibration_count equal to it), or with another `calibration_count: N` its own N crops,
+        drawn by a generator of their own seeded with calibration.seed (a fixed draw per count,
+        whatever the candidates before it drew; several candidates with the same count share
+        one draw)."""
         count = cand.get("calibration_count")
         if count is not None and (isinstance(count, bool) or not isinstance(count, int) or count < 1):
             raise ZooError(f"int8.candidates[{i}].calibration_count: must be a positive integer, got {count!r}")
