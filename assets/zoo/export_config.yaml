@@ -2,19 +2,23 @@ out: assets/zoo
 opset: 17
 classes:
   chair:
-    checkpoint: cache/runs/chair_f/best.pt
-    qat_checkpoint: cache/runs/chair_qat_f/best.pt
-    qat_compute: '2-core Intel Xeon CPU, no GPU, 1 thread: 1200 quantization-aware
-      steps x batch 32 (lr 2e-4, ranges frozen at step 800) on the same 840 images,
-      from chair_f (chair_qat_f, session 7, about 37 min wall beside other work);
-      configs/train_qat.yaml'
+    checkpoint: cache/runs/chair_i14/last.pt
+    qat_checkpoint: cache/runs/chair_qat_j15/last.pt
+    qat_compute: '2-core Intel Xeon CPU, no GPU, both cores: 2400 quantization-aware
+      steps x batch 32 (lr 2e-4, warm-up 50, cosine, ranges frozen at step 1600) on
+      the same 3468 images, from chair_i14 (chair_qat_j15, session 15, about 37 min
+      wall); configs/train_qat.yaml'
     compute: '2-core Intel Xeon CPU, no GPU, 1 thread: rounds a-d (3400, 4000, 4000
       and 3500 steps x batch 32 on 480, 960, 1920 and 2760 images, about 3 h in all:
       the zoo''s round-d model), then warm-started from that model''s FP32 ONNX file
       for 1000 steps at lr 1e-4 on 576 images of generator 0.1.1 (chair_e_lowlr, session
       6, about 17 min), then 1200 steps x batch 32 at lr 2e-4 on 840 images (rounds
       e and f, chair_f, session 7, about 35 min wall beside other work); configs/train.yaml,
-      docs/training.md items 1-7'
+      docs/training.md items 1-7; then 1200 steps x batch 32 at lr 2e-4 (warm-up 50,
+      cosine) on 1392 images (r360e and r360g, chair_g13, session 13, 12 min on both
+      cores), then 2000 steps x batch 32 at lr 2e-4 (warm-up 50, cosine) on 3468 images
+      / 13674 crops (r360e, r360g and r360h, chair_i14, session 14, 20 min on both
+      cores); docs/training.md items 17 and 18'
     val_ann: null
     val_images: null
     calib_ann: null
