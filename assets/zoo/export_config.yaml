@@ -24,12 +24,12 @@ classes:
     calib_ann: null
     calib_images: null
   table:
-    checkpoint: cache/runs/table_h224b/best.pt
-    qat_checkpoint: cache/runs/table_qat_h224/best.pt
+    checkpoint: cache/runs/table_j15/last.pt
+    qat_checkpoint: cache/runs/table_qat_j15/last.pt
     qat_compute: '2-core Intel Xeon CPU, no GPU, both cores: 1200 quantization-aware
-      steps x batch 32 (lr 2e-4, ranges frozen at step 800, distilled from table_h224b
-      with qat.distill_weight 1.0) on the same 852 images at 224x224, from table_h224b
-      (table_qat_h224, session 12, about 30 min wall); configs/train_qat.yaml'
+      steps x batch 32 (lr 2e-4, ranges frozen at step 800, distilled from table_j15
+      with qat.distill_weight 1.0) on the same 1440 images at 224x224, from table_j15
+      (table_qat_j15, session 15, about 33 min wall); configs/train_qat.yaml'
     compute: '2-core Intel Xeon CPU, no GPU, 1 thread: rounds a-d (3400, 4000, 4000
       and 2500 steps x batch 32 on 504, 864, 1344 and 2196 images, 160x160 from round
       b, about 2.7 h in all: the zoo''s round-d model), then warm-started from that
@@ -39,7 +39,9 @@ classes:
       beside other work); then 1200 steps x batch 32 at lr 2e-4 (warm-up 50, cosine)
       on the same 852 images at 224x224 input instead of 160x160, from table_f (table_h224b,
       session 12, 23 min wall on both cores); configs/train.yaml, docs/training.md
-      items 1-7 and 15'
+      items 1-7 and 15; then 1500 steps x batch 32 at lr 2e-4 (warm-up 50, cosine)
+      at 224x224 on 1440 images (r360e and r360g, table_j15, session 15, 43 min wall
+      on both cores, partly beside the chair export); docs/training.md item 19'
     val_ann: null
     val_images: null
     calib_ann: null
