@@ -21,6 +21,7 @@ since its cards were written is skipped, so re-running is idempotent; --force re
 from __future__ import annotations
 
 import argparse
+import copy
 import hashlib
 import json
 import os
@@ -494,6 +495,23 @@ def _ms(lat: dict, key: str) -> str:
     return f"{v:.1f} ms" if isinstance(v, (int, float)) else "-"
 
 
+def with_published_entries(cfg: dict, out: Path) -> dict:
+    """`cfg` with the entry of every class this run left out (`classes.<c>: null`, e.g. because
+    its checkpoint is not on this machine) whose models are still in the zoo taken from the
+    zoo's previous export_config.yaml: that file keeps saying what made each model present."""
+    old_path = out / "export_config.yaml"
+    if not old_path.is_file():
+        return cfg
+    old = load_config(old_path)
+    cfg = copy.deepcopy(cfg)
+    classes = cfg.setdefault("classes", {}) or {}
+    for cls, entry in (old.get("classes") or {}).items():
+        if entry and not classes.get(cls) and (out / f"{model_stem(cls, 'fp32')}.json").is_file():
+            classes[cls] = entry
+    cfg["classes"] = classes
+    return cfg
+
+
 def write_index(out: Path, cfg: dict) -> None:
     """README.md, build_engines.sh, export_config.yaml and SHA256SUMS from the cards present."""
     cards = zoo_cards(out)
@@ -503,7 +521,7 @@ def write_index(out: Path, cfg: dict) -> None:
     atomic_write_text(script, build_engines_script(cards, int(e["min_batch"]), int(e["opt_batch"]),
                                                    int(e["max_batch"]), int(e["workspace_mib"]),
                                                    int(e.get("seg_max_batch", 1))))
-    save_config(cfg, out, "export_config.yaml")
+    save_config(with_published_entries(cfg, out), out, "export_config.yaml")
     sums = [f"{sha256_file(p)}  {p.name}" for p in sorted(out.iterdir())
             if p.is_file() and not p.name.startswith(".") and p.name != "SHA256SUMS"]
     atomic_write_text(out / "SHA256SUMS", "\n".join(sums) + "\n")

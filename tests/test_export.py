@@ -499,3 +499,52 @@ def test_sensitivity_scores_nodes_resumes_and_merges(tiny_coco, tmp_path, capsys
     assert json.loads((tmp_path / "m.json").read_text())["ranked"] == merged["ranked"]
     with pytest.raises(SystemExit, match="field 'settings'"):
         sensitivity.main(args[:3] + ["percentile"] + args[4:] + ["--out", str(tmp_path / "a.json")])
+
+
+def test_a_lost_checkpoint_is_rebuilt_from_the_zoo(zoo, tiny_coco, tmp_path):
+    """training.onnx_import rescue: the zoo's FP32 file and card give back a checkpoint that
+    computes the same function, re-exports with the same scores and card data, and warm-starts
+    a run (the folded BatchNorms re-scaled)."""
+    from export.zoo import main
+    from training import onnx_import, train
+    from tests.test_training import _train_args
+
+    fp32 = zoo["out"] / "keypoints_chair_fp32.onnx"
+    rescued = onnx_import.main(["rescue", "--onnx", str(fp32), "--out", str(tmp_path / "runs" / "r.pt")])
+    ck, orig = torch.load(rescued, weights_only=False), torch.load(zoo["ckpt"], weights_only=False)
+    card = json.loads(fp32.with_suffix(".json").read_text())
+    assert ck["step"] == orig["step"] and ck["class"] == "chair" and ck["model_config"] == orig["model_config"]
+    assert ck["rescued_from"]["lost_checkpoint_sha256"] == card["source_checkpoint"]["sha256"]
+    assert ck["config"]["data"]["root"] == orig["config"]["data"]["root"] and ck["folded_batchnorms"]
+    a, _ = load_checkpoint_model(zoo["ckpt"])
+    b, _ = load_checkpoint_model(rescued)
+    x = torch.randn(3, 3, SIZE, SIZE)
+    with torch.no_grad():
+        assert (a.eval()(x) - b.eval()(x)).abs().max() < 1e-4
+    args = zoo_args(zoo["config"], tmp_path / "zoo", f"classes.chair.checkpoint={rescued}", "int8.candidates=[]")
+    main(args)
+    again = json.loads((tmp_path / "zoo" / "keypoints_chair_fp32.json").read_text())
+    assert again["metrics"]["oks_ap"] == pytest.approx(card["metrics"]["oks_ap"], abs=1e-6)
+    assert again["training_data"]["image_count"] == card["training_data"]["image_count"] == 16
+    train.main(train.get_args_parser().parse_args(_train_args(tiny_coco, tmp_path, "warm", **{
+        "schedule.max_steps": 1, "model.init_from": str(rescued), "optim.lr": 1e-9, "schedule.warmup_steps": 0,
+        "model.input_width": SIZE, "model.input_height": SIZE})))
+    warm = torch.load(tmp_path / "warm" / "last.pt", weights_only=False)["state_dict"]
+    name = ck["folded_batchnorms"][0]
+    assert float((warm[f"{name}.weight"] - 1.0).abs().max()) > 1e-3  # re-scaled from the data, not identity
+
+
+def test_zoo_index_keeps_the_entry_of_a_class_left_out(zoo, tmp_path):
+    """A run with classes.chair: null (its checkpoint is not on this machine) rewrites the index
+    but export_config.yaml still says what made the chair models that stay in the zoo."""
+    from export.zoo import write_index
+    from runtime.config import load_config
+
+    out = tmp_path / "zoo"
+    shutil.copytree(zoo["out"], out)
+    cfg = load_config(zoo["config"], [f"out={out}", "classes.chair=null", "classes.table=null"])
+    write_index(out, cfg)
+    kept = load_config(out / "export_config.yaml")
+    assert kept["classes"]["chair"]["checkpoint"] == str(zoo["ckpt"]) and kept["classes"]["table"] is None
+    sums = dict(line.split("  ")[::-1] for line in (out / "SHA256SUMS").read_text().splitlines())
+    assert sums["export_config.yaml"] == hashlib.sha256((out / "export_config.yaml").read_bytes()).hexdigest()

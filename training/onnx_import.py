@@ -25,6 +25,7 @@ batches in training mode.
 """
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -227,3 +228,101 @@ def architecture(path: str | Path) -> dict:
     backbone = {576: "mobilenet_v3_small", 960: "mobilenet_v3_large"}.get(width, f"unknown ({width} channels)")
     return {"backbone": backbone, "head": "deconv" if up else "upsample", "head_channels": head_channels,
             "num_keypoints": int(shape(convs[-1])[0])}
+
+
+def rescue_checkpoint(onnx_path: str | Path, card_path: str | Path, config_path: str | Path) -> dict:
+    """A run checkpoint in training.train's layout, rebuilt from a zoo model and its card: for a
+    machine whose run folders are gone (the zoo's ONNX files are committed, its checkpoints
+    are not), so that `python -m export.zoo` can re-export the class and a quantization-aware or
+    distilled run can start from it as from the lost run.
+
+    The weights are exact in eval mode (load_onnx_weights). The BatchNorms the exporter folded
+    are listed in `folded_batchnorms`; training.train re-scales them on its first batches when a
+    run starts from this file (as for an .onnx init_from). The run config is `config_path`'s
+    with what the card says of the lost run (class, data roots, model, initialisation, steps)
+    written over it; `rescued_from` says where it all came from."""
+    from runtime.config import load_config
+    from runtime.schema import SCHEMA_VERSION
+    from training.model import ModelConfig, SimpleBaseline
+
+    onnx_path, card_path = Path(onnx_path), Path(card_path)
+    card = json.loads(card_path.read_text())
+    missing = [k for k in ("class", "keypoint_names", "source_checkpoint", "training_data", "output", "crop", "metrics")
+               if k not in card]
+    if missing:
+        raise ValueError(f"{card_path}: field {missing[0]!r} missing; not a keypoint model card")
+    src, data = card["source_checkpoint"], card["training_data"]
+    model_cfg = ModelConfig(**src["model_config"])
+    model = SimpleBaseline(model_cfg)
+    done = load_onnx_weights(model, onnx_path, torch.zeros(1, 3, model_cfg.input_height, model_cfg.input_width))
+    cfg = load_config(config_path)
+    cfg["data"].update({"cls": card["class"], "root": data["root"], "extra_roots": list(data.get("extra_roots") or [])})
+    val_split = Path(card["metrics"].get("split") or "")
+    if val_split.parent.name == "annotations":  # <root>/annotations/<split>.json
+        cfg["data"]["val_root"] = str(val_split.parent.parent)
+    cfg["model"].update({**model_cfg.to_dict(), "init_from": data.get("initialised_from")})
+    cfg["schedule"]["steps"] = src.get("step")
+    cfg["crop"]["padding"] = float(card["crop"]["padding"])
+    out = card["output"]
+    return {
+        "model_config": model_cfg.to_dict(),
+        "state_dict": model.state_dict(),
+        "folded_batchnorms": done["folded"],
+        "qat": {"enabled": False, "freeze_observers_step": 0, "distill_weight": 0.0},
+        "step": src.get("step"),
+        "epoch": src.get("epoch"),
+        "config": cfg,
+        "class": card["class"],
+        "keypoint_names": list(card["keypoint_names"]),
+        "schema_version": SCHEMA_VERSION,
+        "codec": {"stride": out["stride"], "sigma": out["sigma"], "blur_kernel": out["blur_kernel"]},
+        "preprocess": {"color_order": card["color_order"], "mean": card["mean"], "std": card["std"],
+                       "padding": float(card["crop"]["padding"])},
+        "metrics": src.get("training_metrics") or {},
+        "data": {"train_images": data.get("image_count"), "train_annotations": data.get("annotation_count"),
+                 "root": data["root"], "extra_roots": list(data.get("extra_roots") or [])},
+        "rescued_from": {"onnx": str(onnx_path), "onnx_sha256": _sha256(onnx_path), "card": str(card_path),
+                         "lost_checkpoint": src.get("path"), "lost_checkpoint_sha256": src.get("sha256")},
+    }
+
+
+def _sha256(path: Path) -> str:
+    import hashlib
+
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def main(argv=None) -> Path:
+    import argparse
+
+    p = argparse.ArgumentParser(prog="python -m training.onnx_import", description=(
+        "Rebuild a run checkpoint from a zoo model and its card (the run folder is gone): "
+        "python -m training.onnx_import rescue --onnx assets/zoo/keypoints_table_fp32.onnx "
+        "--out cache/runs/table_j15/last.pt"))
+    p.add_argument("command", choices=("rescue",))
+    p.add_argument("--onnx", required=True, help="the FP32 model (keypoints_<class>_fp32.onnx)")
+    p.add_argument("--card", help="its card (default: the .onnx path with .json)")
+    p.add_argument("--config", default="configs/train.yaml", help="training config the run config starts from")
+    p.add_argument("--out", help="checkpoint to write (default: the card's source_checkpoint.path)")
+    args = p.parse_args(argv)
+    onnx_path = Path(args.onnx)
+    card_path = Path(args.card) if args.card else onnx_path.with_suffix(".json")
+    for path in (onnx_path, card_path):
+        if not path.is_file():
+            raise SystemExit(f"{path}: not found")
+    try:
+        state = rescue_checkpoint(onnx_path, card_path, args.config)
+    except ValueError as e:
+        raise SystemExit(str(e))
+    out = Path(args.out or state["rescued_from"]["lost_checkpoint"])
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.tmp")  # atomic: a reader never sees half a checkpoint
+    torch.save(state, tmp)
+    tmp.replace(out)
+    print(f"{out}: {state['class']} step {state['step']}, {len(state['folded_batchnorms'])} folded BatchNorms "
+          f"(re-scaled when a run starts from it), from {onnx_path}")
+    return out
+
+
+if __name__ == "__main__":
+    main()

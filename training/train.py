@@ -308,6 +308,11 @@ def main(args) -> dict:
         else:
             init = torch.load(resolve(m["init_from"]), map_location="cpu", weights_only=False)
             model.load_state_dict(init["state_dict"])
+            if init.get("folded_batchnorms"):
+                # A checkpoint rebuilt from an ONNX file (onnx_import.rescue_checkpoint): its
+                # folded BatchNorms get their scale back, as for an .onnx init_from.
+                batches = (b["image"] for _, b in zip(range(8), loader))
+                onnx_import.calibrate_folded_batchnorms(model, init["folded_batchnorms"], batches)
             if rank == 0:
                 print(f"initialised from {m['init_from']} (step {init.get('step')})")
     last, best = out_dir / "last.pt", out_dir / "best.pt"
