@@ -83,7 +83,8 @@ def training_data(ckpt: dict, train_ann: str | Path | list | None) -> dict:
         **generator_fields(described.get("info", {})),
         "keypoint_schema_version": described.get("info", {}).get("keypoint_schema_version",
                                                                  ckpt.get("schema_version", UNKNOWN)),
-        "seed_range": described.get("seed_range", UNKNOWN),
+        # A checkpoint rebuilt from a card (training.onnx_import rescue) carries the card's range.
+        "seed_range": data.get("seed_range", described.get("seed_range", UNKNOWN)),
         "image_count": data.get("train_images", described.get("images", UNKNOWN)),
         "annotation_count": data.get("train_annotations", described.get("annotations", UNKNOWN)),
         "root": data.get("root", run_data.get("root", UNKNOWN)),

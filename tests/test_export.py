@@ -525,7 +525,8 @@ def test_a_lost_checkpoint_is_rebuilt_from_the_zoo(zoo, tiny_coco, tmp_path):
     main(args)
     again = json.loads((tmp_path / "zoo" / "keypoints_chair_fp32.json").read_text())
     assert again["metrics"]["oks_ap"] == pytest.approx(card["metrics"]["oks_ap"], abs=1e-6)
-    assert again["training_data"]["image_count"] == card["training_data"]["image_count"] == 16
+    for field in ("image_count", "seed_range", "root", "initialised_from"):
+        assert again["training_data"][field] == card["training_data"][field], field
     train.main(train.get_args_parser().parse_args(_train_args(tiny_coco, tmp_path, "warm", **{
         "schedule.max_steps": 1, "model.init_from": str(rescued), "optim.lr": 1e-9, "schedule.warmup_steps": 0,
         "model.input_width": SIZE, "model.input_height": SIZE})))

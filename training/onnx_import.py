@@ -280,7 +280,8 @@ def rescue_checkpoint(onnx_path: str | Path, card_path: str | Path, config_path:
                        "padding": float(card["crop"]["padding"])},
         "metrics": src.get("training_metrics") or {},
         "data": {"train_images": data.get("image_count"), "train_annotations": data.get("annotation_count"),
-                 "root": data["root"], "extra_roots": list(data.get("extra_roots") or [])},
+                 "root": data["root"], "extra_roots": list(data.get("extra_roots") or []),
+                 "seed_range": data.get("seed_range")},
         "rescued_from": {"onnx": str(onnx_path), "onnx_sha256": _sha256(onnx_path), "card": str(card_path),
                          "lost_checkpoint": src.get("path"), "lost_checkpoint_sha256": src.get("sha256")},
     }
