@@ -504,11 +504,10 @@ def with_published_entries(cfg: dict, out: Path) -> dict:
         return cfg
     old = load_config(old_path)
     cfg = copy.deepcopy(cfg)
-    classes = cfg.setdefault("classes", {}) or {}
+    cfg["classes"] = cfg.get("classes") or {}
     for cls, entry in (old.get("classes") or {}).items():
-        if entry and not classes.get(cls) and (out / f"{model_stem(cls, 'fp32')}.json").is_file():
-            classes[cls] = entry
-    cfg["classes"] = classes
+        if entry and not cfg["classes"].get(cls) and (out / f"{model_stem(cls, 'fp32')}.json").is_file():
+            cfg["classes"][cls] = entry
     return cfg
 
 

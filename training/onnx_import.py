@@ -241,6 +241,7 @@ def rescue_checkpoint(onnx_path: str | Path, card_path: str | Path, config_path:
     run starts from this file (as for an .onnx init_from). The run config is `config_path`'s
     with what the card says of the lost run (class, data roots, model, initialisation, steps)
     written over it; `rescued_from` says where it all came from."""
+    from export.card import sha256_file
     from runtime.config import load_config
     from runtime.schema import SCHEMA_VERSION
     from training.model import ModelConfig, SimpleBaseline
@@ -282,19 +283,15 @@ def rescue_checkpoint(onnx_path: str | Path, card_path: str | Path, config_path:
         "data": {"train_images": data.get("image_count"), "train_annotations": data.get("annotation_count"),
                  "root": data["root"], "extra_roots": list(data.get("extra_roots") or []),
                  "seed_range": data.get("seed_range")},
-        "rescued_from": {"onnx": str(onnx_path), "onnx_sha256": _sha256(onnx_path), "card": str(card_path),
+        "rescued_from": {"onnx": str(onnx_path), "onnx_sha256": sha256_file(onnx_path), "card": str(card_path),
                          "lost_checkpoint": src.get("path"), "lost_checkpoint_sha256": src.get("sha256")},
     }
 
 
-def _sha256(path: Path) -> str:
-    import hashlib
-
-    return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
 def main(argv=None) -> Path:
     import argparse
+
+    from training.train import save_checkpoint  # here: training.train imports this module
 
     p = argparse.ArgumentParser(prog="python -m training.onnx_import", description=(
         "Rebuild a run checkpoint from a zoo model and its card (the run folder is gone): "
@@ -317,9 +314,7 @@ def main(argv=None) -> Path:
         raise SystemExit(str(e))
     out = Path(args.out or state["rescued_from"]["lost_checkpoint"])
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp")  # atomic: a reader never sees half a checkpoint
-    torch.save(state, tmp)
-    tmp.replace(out)
+    save_checkpoint(state, out)  # atomic: a reader never sees half a checkpoint
     print(f"{out}: {state['class']} step {state['step']}, {len(state['folded_batchnorms'])} folded BatchNorms "
           f"(re-scaled when a run starts from it), from {onnx_path}")
     return out

@@ -233,6 +233,11 @@ def distillation_teacher(cfg: dict, model_cfg: ModelConfig, device) -> nn.Module
     return teacher
 
 
+def first_images(loader, batches: int = 8):
+    """The input tensors of the loader's first `batches` batches (BatchNorm re-scaling data)."""
+    return (b["image"] for _, b in zip(range(batches), loader))
+
+
 def warm_start_from_onnx(model, path: Path, loader, model_cfg: ModelConfig, rank: int,
                          calibration_batches: int = 8) -> None:
     """model.init_from an exported FP32 model (the zoo's): its weights, with the BatchNorms
@@ -242,7 +247,7 @@ def warm_start_from_onnx(model, path: Path, loader, model_cfg: ModelConfig, rank
     wrong = [f"model.{k}: {ours[k]} (the file has {arch[k]})" for k in ARCHITECTURE_FIELDS if ours[k] != arch[k]]
     if wrong:
         raise SystemExit(f"model.init_from: {path} was built differently: " + "; ".join(wrong))
-    batches = (b["image"] for _, b in zip(range(calibration_batches), loader))
+    batches = first_images(loader, calibration_batches)
     line = onnx_import.warm_start(model, path, (model_cfg.input_height, model_cfg.input_width), batches)
     if rank == 0:
         print(line)
@@ -311,8 +316,7 @@ def main(args) -> dict:
             if init.get("folded_batchnorms"):
                 # A checkpoint rebuilt from an ONNX file (onnx_import.rescue_checkpoint): its
                 # folded BatchNorms get their scale back, as for an .onnx init_from.
-                batches = (b["image"] for _, b in zip(range(8), loader))
-                onnx_import.calibrate_folded_batchnorms(model, init["folded_batchnorms"], batches)
+                onnx_import.calibrate_folded_batchnorms(model, init["folded_batchnorms"], first_images(loader))
             if rank == 0:
                 print(f"initialised from {m['init_from']} (step {init.get('step')})")
     last, best = out_dir / "last.pt", out_dir / "best.pt"
