@@ -124,3 +124,43 @@ def test_upright_subset_keeps_the_level_objects(tiny_coco):
     preds = np.stack([np.asarray(x["keypoints"], float).reshape(-1, 3) for x in ds.anns])
     u = evaluate.upright_metrics(ds, results, preds)
     assert u["annotations"] == u["of"] == len(ds.anns) and u["AP"] == pytest.approx(1.0) and u["mean_px_error"] == 0.0
+
+
+def test_breakdown_puts_the_missing_oks_where_the_errors_are(tiny_coco):
+    from pycocotools.cocoeval import COCOeval
+
+    from training.codec import HeatmapCodec
+    from training.data import TopDownDataset
+    from training.transforms import CropConfig
+
+    ds = TopDownDataset(tiny_coco / "annotations" / "val.json", tiny_coco / "images" / "val", "chair",
+                        CropConfig(64, 96), HeatmapCodec(64, 96), augment=None, min_keypoints=0)
+    preds = np.stack([np.asarray(x["keypoints"], float).reshape(-1, 3) for x in ds.anns])
+    preds[0, :, 0] += 0.1 * ds.anns[0]["bbox"][2]  # one annotation off by a tenth of its box
+    results = [evaluate.result_entry(a, p, ds.category_id) for a, p in zip(ds.anns, preds)]
+    oks, counted = evaluate.object_oks(ds.anns, preds, ds.schema)
+    assert counted.all() and np.allclose(oks[1:], 1.0) and 0.0 < oks[0] < 0.99
+    # The same OKS as pycocotools' matrix for that annotation's image.
+    dt = ds.coco.loadRes([dict(results[0])])  # loadRes adds fields in place
+    ev = COCOeval(ds.coco, dt, iouType="keypoints")
+    ev.params.kpt_oks_sigmas = ds.schema.sigmas
+    ev.params.imgIds = [ds.anns[0]["image_id"]]
+    ev._prepare()
+    gts = ev._gts[ds.anns[0]["image_id"], ds.category_id]
+    col = [g["id"] for g in gts].index(ds.anns[0]["id"])
+    # (results hold keypoints rounded to 1e-3 px)
+    assert ev.computeOks(ds.anns[0]["image_id"], ds.category_id)[0, col] == pytest.approx(oks[0], abs=1e-3)
+
+    b = evaluate.breakdown_metrics(ds, results, preds)
+    assert b["mean_oks"] == pytest.approx(oks.mean())
+    assert {"pose", "image border", "occluded keypoints", "box side"} <= set(b["groups"])
+    groups = evaluate.breakdown_groups(ds)
+    for factor, rows in b["groups"].items():
+        assert sum(r["annotations"] for r in rows.values()) == len(ds.anns)
+        assert sum(r["share_of_missing_oks"] for r in rows.values()) == pytest.approx(1.0)
+        for name, r in rows.items():  # all of it in the group that holds annotation 0
+            assert r["share_of_missing_oks"] == pytest.approx(float(groups[factor][name][0]))
+            assert r["AP"] == pytest.approx(1.0) or groups[factor][name][0]
+    assert "where OKS is lost" in evaluate.format_metrics({**evaluate.pixel_metrics(ds.anns, preds, ds.schema),
+                                                           "AP": 1, "AP50": 1, "AP75": 1, "AR": 1,
+                                                           "annotations": 8, "breakdown": b})

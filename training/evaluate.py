@@ -1,11 +1,12 @@
 """Top-down keypoint evaluation with ground-truth boxes (shared/spec/interfaces.md section 1).
 
     python -m training.evaluate --model MODEL --ann ANN.json --images DIR --out RESULTS.json
-        [--flip-test] [--overlays DIR]
+        [--flip-test] [--overlays DIR] [--metrics-out M.json] [--plot BREAKDOWN.png]
 
 MODEL is a training checkpoint (.pt) or an exported .onnx with its model card MODEL.json
 beside it (run with onnxruntime). Writes COCO results and prints OKS AP / AP50 / AP75
-(pycocotools, sigmas from runtime.schema), PCK and the mean pixel error per keypoint.
+(pycocotools, sigmas from runtime.schema), PCK and the mean pixel error per keypoint,
+and where the OKS is lost: by pose (upright or lying), the image border, occlusion and size.
 """
 from __future__ import annotations
 
@@ -217,6 +218,16 @@ def tilt_deg(ann: dict, image: dict) -> float | None:
     return float(np.degrees(np.arccos(min(1.0, abs(n[2]) / norm)))) if norm > 1e-9 else None
 
 
+def subset_ap(dataset: TopDownDataset, results: list[dict], keep: list[int]) -> dict:
+    """OKS AP of the annotations `keep` (indices into dataset.anns) and their results alone."""
+    gt = COCO()
+    gt.dataset = {"images": list(dataset.coco.imgs.values()), "categories": list(dataset.coco.cats.values()),
+                  "annotations": [dataset.anns[i] for i in keep]}
+    with contextlib.redirect_stdout(io.StringIO()):
+        gt.createIndex()
+    return coco_keypoint_ap(gt, [results[i] for i in keep], dataset.schema, dataset.category_id)
+
+
 def upright_metrics(dataset: TopDownDataset, results: list[dict], preds: np.ndarray) -> dict | None:
     """OKS AP and pixel error on the upright objects only (MAX_UPRIGHT_TILT_DEG): the runtime
     makes every pose upright on the floor, so these are the instances it is built for; the
@@ -227,15 +238,97 @@ def upright_metrics(dataset: TopDownDataset, results: list[dict], preds: np.ndar
     keep = [i for i, t in enumerate(tilts) if t <= MAX_UPRIGHT_TILT_DEG]
     if not keep:
         return {"annotations": 0, "of": len(tilts)}
-    gt = COCO()
-    gt.dataset = {"images": list(dataset.coco.imgs.values()), "categories": list(dataset.coco.cats.values()),
-                  "annotations": [dataset.anns[i] for i in keep]}
-    with contextlib.redirect_stdout(io.StringIO()):
-        gt.createIndex()
-    ap = coco_keypoint_ap(gt, [results[i] for i in keep], dataset.schema, dataset.category_id)
+    ap = subset_ap(dataset, results, keep)
     px = pixel_metrics([dataset.anns[i] for i in keep], preds[keep], dataset.schema)
     return {**ap, "mean_px_error": px["mean_px_error"], "annotations": len(keep), "of": len(tilts),
             "max_tilt_deg": MAX_UPRIGHT_TILT_DEG}
+
+
+def object_oks(anns: list[dict], preds: np.ndarray, schema: ClassSchema) -> tuple[np.ndarray, np.ndarray]:
+    """Each annotation's OKS against its own prediction (N,), and whether it counts (N,) (some
+    keypoint with v > 0). COCO's formula; written out because pycocotools gives it only as one
+    image's score-sorted detection x ground-truth matrix, and here the pairing is known."""
+    gt = np.stack([np.asarray(a["keypoints"], float).reshape(-1, 3) for a in anns])
+    vis = gt[..., 2] > 0
+    area = np.array([float(a["area"]) for a in anns])[:, None]
+    var = (2.0 * np.asarray(schema.sigmas, float)) ** 2  # COCO: kappa = 2 sigma
+    e = ((preds[..., :2] - gt[..., :2]) ** 2).sum(-1) / var / (area + np.spacing(1)) / 2
+    counted = vis.any(1)
+    return np.where(vis, np.exp(-e), 0.0).sum(1) / np.maximum(vis.sum(1), 1), counted
+
+
+def breakdown_groups(dataset: TopDownDataset) -> dict[str, dict[str, np.ndarray]]:
+    """Boolean masks over dataset.anns: {factor: {group: mask}} for the factors that make
+    keypoints hard: pose (upright / lying; needs 3D labels), the image border cutting the
+    object, occlusion (share of the in-image keypoints flagged v = 1) and size (longer box side)."""
+    anns, imgs = dataset.anns, dataset.coco.imgs
+    gt = np.stack([np.asarray(a["keypoints"], float).reshape(-1, 3) for a in anns])
+    vis = gt[..., 2] > 0
+    occluded = (gt[..., 2] == 1).sum(1) / np.maximum(vis.sum(1), 1)
+    box = np.array([a["bbox"] for a in anns], float)
+    size = box[:, 2:].max(1)
+    groups: dict[str, dict[str, np.ndarray]] = {}
+    tilts = [tilt_deg(a, imgs[a["image_id"]]) for a in anns]
+    if all(t is not None for t in tilts):
+        up = np.array(tilts) <= MAX_UPRIGHT_TILT_DEG
+        groups["pose"] = {"upright": up, "tipped": ~up}
+    if all("width" in imgs[a["image_id"]] and "height" in imgs[a["image_id"]] for a in anns):
+        w = np.array([imgs[a["image_id"]]["width"] for a in anns], float)
+        h = np.array([imgs[a["image_id"]]["height"] for a in anns], float)
+        cut = (box[:, 0] <= 1) | (box[:, 1] <= 1) | (box[:, 0] + box[:, 2] >= w - 1) | (box[:, 1] + box[:, 3] >= h - 1)
+        groups["image border"] = {"inside": ~cut, "cut by the border": cut}
+    groups["occluded keypoints"] = {"under 25 %": occluded < 0.25, "25-50 %": (occluded >= 0.25) & (occluded < 0.5),
+                                    "50 % or more": occluded >= 0.5}
+    groups["box side"] = {"under 64 px": size < 64, "64-128 px": (size >= 64) & (size < 128), "128 px or more": size >= 128}
+    return groups
+
+
+def breakdown_metrics(dataset: TopDownDataset, results: list[dict], preds: np.ndarray) -> dict:
+    """Where the OKS AP is lost: for each group of breakdown_groups its count, OKS AP, mean
+    OKS and share of the missing OKS (the sum of 1 - OKS over all counted annotations)."""
+    oks, counted = object_oks(dataset.anns, preds, dataset.schema)
+    missing = max(float((1 - oks)[counted].sum()), 1e-12)
+    out = {"mean_oks": float(oks[counted].mean()) if counted.any() else None, "groups": {}}
+    for factor, masks in breakdown_groups(dataset).items():
+        rows = {}
+        for name, mask in masks.items():
+            m = mask & counted
+            if not m.any():
+                continue
+            rows[name] = {"annotations": int(m.sum()), "share": float(m.sum() / counted.sum()),
+                          "AP": subset_ap(dataset, results, np.flatnonzero(m).tolist())["AP"],
+                          "mean_oks": float(oks[m].mean()), "share_of_missing_oks": float((1 - oks)[m].sum() / missing)}
+        out["groups"][factor] = rows
+    return out
+
+
+def plot_breakdown(b: dict, path: Path, title: str) -> Path:
+    """Bar chart of breakdown_metrics: OKS AP and share of the missing OKS per group."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    labels, ap, miss, share = [], [], [], []
+    for factor, rows in b["groups"].items():
+        for name, r in rows.items():
+            labels.append(f"{factor}: {name} (n={r['annotations']})")
+            ap.append(r["AP"]), miss.append(r["share_of_missing_oks"]), share.append(r["share"])
+    y = np.arange(len(labels))
+    fig, ax = plt.subplots(figsize=(9, 0.35 * len(labels) + 1.5))
+    ax.barh(y - 0.27, ap, 0.27, label="OKS AP")
+    ax.barh(y, share, 0.27, label="share of annotations")
+    ax.barh(y + 0.27, miss, 0.27, label="share of the missing OKS")
+    ax.set_yticks(y, labels)
+    ax.invert_yaxis()
+    ax.set_xlim(0, 1)
+    ax.set_title(title, fontsize=9)
+    ax.legend(loc="lower right", fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
 
 
 def evaluate(predictor: Predictor, dataset: TopDownDataset, flip_test: bool = False, batch_size: int = 16,
@@ -248,6 +341,7 @@ def evaluate(predictor: Predictor, dataset: TopDownDataset, flip_test: bool = Fa
     upright = upright_metrics(dataset, results, preds)
     if upright is not None:
         metrics["upright"] = upright
+    metrics["breakdown"] = breakdown_metrics(dataset, results, preds)
     return metrics, results, preds
 
 
@@ -278,6 +372,14 @@ def format_metrics(m: dict) -> str:
     if u and u.get("annotations"):
         lines.append(f"upright objects only (tilt <= {u['max_tilt_deg']:g} deg, {u['annotations']} of {u['of']}): "
                      f"OKS AP {u['AP']:.4f}  AP50 {u['AP50']:.4f}  mean pixel error {u['mean_px_error']:.2f}")
+    b = m.get("breakdown")
+    if b and b["mean_oks"] is not None:
+        lines.append(f"where OKS is lost (mean OKS {b['mean_oks']:.3f}):")
+        lines.append(f"  {'group':40s} {'count':>6s} {'share':>6s} {'OKS AP':>7s} {'mean OKS':>9s} {'missing OKS':>12s}")
+        for factor, rows in b["groups"].items():
+            for name, r in rows.items():
+                lines.append(f"  {factor + ': ' + name:40s} {r['annotations']:6d} {r['share']:6.1%} {r['AP']:7.4f} "
+                             f"{r['mean_oks']:9.3f} {r['share_of_missing_oks']:12.1%}")
     return "\n".join(lines)
 
 
@@ -294,6 +396,7 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--threads", type=int, default=0, help="CPU threads for inference (0: library default)")
     p.add_argument("--metrics-out", default=None, help="also write the metrics as JSON here")
+    p.add_argument("--plot", default=None, help="also draw where OKS is lost (the breakdown) as a PNG here")
     return p
 
 
@@ -311,6 +414,9 @@ def main(args) -> dict:
         atomic_write_text(args.metrics_out, json.dumps(metrics, indent=1))
     if args.overlays:
         write_overlays(dataset, preds, Path(args.overlays), args.num_overlays)
+    if args.plot:
+        plot_breakdown(metrics["breakdown"], Path(args.plot),
+                       f"{Path(predictor.source).name} on {args.ann}{' (flip test)' if args.flip_test else ''}")
     print(f"model {predictor.source} on {args.ann}{' (flip test)' if args.flip_test else ''}")
     print(format_metrics(metrics))
     print(f"results: {args.out}")
