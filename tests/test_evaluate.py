@@ -59,7 +59,8 @@ def test_cli_writes_coco_results_and_overlays(tiny_coco, checkpoint, tmp_path):
     out = tmp_path / "results.json"
     cmd = [sys.executable, "-m", "training.evaluate", "--model", str(checkpoint),
            "--ann", str(tiny_coco / "annotations" / "val.json"), "--images", str(tiny_coco / "images" / "val"),
-           "--out", str(out), "--flip-test", "--overlays", str(tmp_path / "overlays"), "--workers", "0"]
+           "--out", str(out), "--flip-test", "--overlays", str(tmp_path / "overlays"), "--workers", "0",
+           "--plot", str(tmp_path / "plots" / "breakdown.png")]
     proc = subprocess.run(cmd, cwd=REPO_ROOT, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "OKS AP" in proc.stdout and "AP50" in proc.stdout and "seat_back_left" in proc.stdout
@@ -70,6 +71,11 @@ def test_cli_writes_coco_results_and_overlays(tiny_coco, checkpoint, tmp_path):
     coco = load_coco(tiny_coco / "annotations" / "val.json")
     coco.loadRes(results)  # pycocotools accepts the file
     assert len(list((tmp_path / "overlays").glob("*.jpg"))) == 8
+    assert "where OKS is lost" in proc.stdout and "pose: upright" in proc.stdout
+    import cv2
+
+    plot = cv2.imread(str(tmp_path / "plots" / "breakdown.png"))
+    assert plot is not None and plot.shape[0] > 100 and plot.shape[1] > 400
 
 
 def test_onnx_model_with_card_matches_checkpoint(tiny_coco, checkpoint, tmp_path):

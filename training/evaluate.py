@@ -26,7 +26,7 @@ from pycocotools.coco import COCO
 from pycocotools.cocoeval import COCOeval
 from tqdm import tqdm
 
-from runtime.fileio import atomic_write_text
+from runtime.fileio import atomic_write_bytes, atomic_write_text
 from runtime.schema import ClassSchema, class_schema
 from training.codec import HeatmapCodec, flip_heatmaps
 from training.data import TopDownDataset
@@ -313,7 +313,9 @@ def plot_breakdown(b: dict, path: Path, title: str) -> Path:
     for factor, rows in b["groups"].items():
         for name, r in rows.items():
             labels.append(f"{factor}: {name} (n={r['annotations']})")
-            ap.append(r["AP"]), miss.append(r["share_of_missing_oks"]), share.append(r["share"])
+            ap.append(r["AP"])
+            miss.append(r["share_of_missing_oks"])
+            share.append(r["share"])
     y = np.arange(len(labels))
     fig, ax = plt.subplots(figsize=(9, 0.35 * len(labels) + 1.5))
     ax.barh(y - 0.27, ap, 0.27, label="OKS AP")
@@ -325,10 +327,10 @@ def plot_breakdown(b: dict, path: Path, title: str) -> Path:
     ax.set_title(title, fontsize=9)
     ax.legend(loc="lower right", fontsize=8)
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
+    png = io.BytesIO()
+    fig.savefig(png, format="png", dpi=100)
     plt.close(fig)
-    return path
+    return atomic_write_bytes(path, png.getvalue())
 
 
 def evaluate(predictor: Predictor, dataset: TopDownDataset, flip_test: bool = False, batch_size: int = 16,
