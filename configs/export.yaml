@@ -12,6 +12,13 @@ classes:
     qat_compute: "2-core Intel Xeon CPU, no GPU, both cores: 2400 quantization-aware steps x batch 32 (lr 2e-4, warm-up 50, cosine, ranges frozen at step 1600) on the same 3468 images, from chair_i14 (chair_qat_j15, session 15, about 37 min wall); configs/train_qat.yaml"
     # the compute that trained the checkpoint, copied into the cards (free text)
     compute: "2-core Intel Xeon CPU, no GPU, 1 thread: rounds a-d (3400, 4000, 4000 and 3500 steps x batch 32 on 480, 960, 1920 and 2760 images, about 3 h in all: the zoo's round-d model), then warm-started from that model's FP32 ONNX file for 1000 steps at lr 1e-4 on 576 images of generator 0.1.1 (chair_e_lowlr, session 6, about 17 min), then 1200 steps x batch 32 at lr 2e-4 on 840 images (rounds e and f, chair_f, session 7, about 35 min wall beside other work); configs/train.yaml, docs/training.md items 1-7; then 1200 steps x batch 32 at lr 2e-4 (warm-up 50, cosine) on 1392 images (r360e and r360g, chair_g13, session 13, 12 min on both cores), then 2000 steps x batch 32 at lr 2e-4 (warm-up 50, cosine) on 3468 images / 13674 crops (r360e, r360g and r360h, chair_i14, session 14, 20 min on both cores); docs/training.md items 17 and 18"
+    # The class's turn model (training.orientation): the quarter turn that sets each box's object
+    # upright before the keypoint crop. Exported beside the keypoint models as turn_<class>_fp32.onnx;
+    # every keypoint file is then evaluated (and gated) with its turns, and without them as
+    # metrics.without_turn_model. null: none.
+    turn_checkpoint: null
+    turn_compute: null              # the compute that trained it (free text, into its card)
+    turn_min_prob: 0.5              # a turn other than 0 is taken only at this probability or more
     val_ann: null
     val_images: null
     calib_ann: null
@@ -24,6 +31,13 @@ classes:
     qat_compute: "2-core Intel Xeon CPU, no GPU, both cores: 1200 quantization-aware steps x batch 32 (lr 2e-4, ranges frozen at step 800, distilled from table_j15 with qat.distill_weight 1.0) on the same 1440 images at 224x224, from table_j15 (table_qat_j15, session 15, about 33 min wall); configs/train_qat.yaml"
     # the compute that trained the checkpoint, copied into the cards (free text)
     compute: "2-core Intel Xeon CPU, no GPU, 1 thread: rounds a-d (3400, 4000, 4000 and 2500 steps x batch 32 on 504, 864, 1344 and 2196 images, 160x160 from round b, about 2.7 h in all: the zoo's round-d model), then warm-started from that model's FP32 ONNX file for 800 steps at lr 1e-4 on 432 images of generator 0.1.1 (table_e_lowlr, session 6, about 14 min), then 1200 steps x batch 32 at lr 2e-4 on 852 images (rounds e and f, table_f, session 7, about 30 min wall beside other work); then 1200 steps x batch 32 at lr 2e-4 (warm-up 50, cosine) on the same 852 images at 224x224 input instead of 160x160, from table_f (table_h224b, session 12, 23 min wall on both cores); configs/train.yaml, docs/training.md items 1-7 and 15; then 1500 steps x batch 32 at lr 2e-4 (warm-up 50, cosine) at 224x224 on 1440 images (r360e and r360g, table_j15, session 15, 43 min wall on both cores, partly beside the chair export); docs/training.md item 19"
+    # The class's turn model (training.orientation): the quarter turn that sets each box's object
+    # upright before the keypoint crop. Exported beside the keypoint models as turn_<class>_fp32.onnx;
+    # every keypoint file is then evaluated (and gated) with its turns, and without them as
+    # metrics.without_turn_model. null: none.
+    turn_checkpoint: null
+    turn_compute: null              # the compute that trained it (free text, into its card)
+    turn_min_prob: 0.5              # a turn other than 0 is taken only at this probability or more
     val_ann: null
     val_images: null
     calib_ann: null

@@ -11,6 +11,7 @@ data:
   train_split: train
   val_split: val
   workers: 1                      # on 2 cores one worker keeps up (training/bench.py)
+  turns: none                     # label: crops turned upright by quarter turns from the 3D labels (lying objects)
 model:
   backbone: mobilenet_v3_small
   head: deconv                    # deconv (ConvTranspose 4x4/2) or upsample (nearest 2x + 3x3 conv)

@@ -43,10 +43,17 @@ from runtime.fileio import atomic_write_text
 
 EXPORTER_VERSION = "1.0"
 SEG_TASK = "semantic_segmentation"  # the `task` of the segmentation model's cards (export.segmentation)
+TURN_TASK = "upright_turn"  # the `task` of the turn models' cards (training.orientation.export_turn_model)
 EVALUATED_WITH = ("training.evaluate: top-down on ground-truth boxes, no flip test, pycocotools OKS AP; "
                   "flip_test: the same with the mirrored crop's heatmaps averaged in (training.evaluate "
                   "--flip-test; the runtime's edge.keypoint_flip_test)")
 FLIP_KEYS = ("AP", "AP50", "AP75", "AR", "mean_px_error", "upright")
+TURNS_NOTE = ("; each crop turned first by the quarter turn the class's turn model gives its box (metrics.turns; "
+              "training.evaluate --turns TURN_MODEL.onnx); without_turn_model: the same file on unturned crops")
+
+
+def turn_stem(cls: str) -> str:
+    return f"turn_{cls}_fp32"
 
 
 class ZooError(RuntimeError):
@@ -144,12 +151,13 @@ def up_to_date(out: Path, cls: str, ckpt_sha: str, digest: str, stem=model_stem)
 
 # ---------------------------------------------------------------- evaluation
 def evaluate_model(model_path: str | Path, ann: str | Path, images: str | Path, batch_size: int = 16,
-                   threads: int = 0, flip_test: bool = False) -> dict:
+                   threads: int = 0, flip_test: bool = False, turns: np.ndarray | None = None) -> dict:
     """OKS AP and pixel metrics of a model file (.pt, or .onnx with its card beside) on a COCO
     keypoints file, exactly as `python -m training.evaluate` computes them (same predictor,
     same dataset crops, same pycocotools evaluation), without writing result files.
 
-    flip_test: also evaluate with the flip test, into metrics["flip_test"] (FLIP_KEYS)."""
+    flip_test: also evaluate with the flip test, into metrics["flip_test"] (FLIP_KEYS).
+    turns: (N,) quarter turns per annotation to crop with (a turn model's, `val_turns`)."""
     from training.data import TopDownDataset
     from training.evaluate import evaluate, load_predictor
 
@@ -157,6 +165,8 @@ def evaluate_model(model_path: str | Path, ann: str | Path, images: str | Path, 
     card = predictor.card
     dataset = TopDownDataset(ann, images, card["class"], predictor.crop, predictor.codec, augment=None,
                              min_keypoints=0, mean=card["mean"], std=card["std"])
+    if turns is not None:
+        dataset.turns = np.asarray(turns, int)
     metrics, _, _ = evaluate(predictor, dataset, flip_test=False, batch_size=batch_size, workers=0, progress=False)
     if flip_test:
         flipped, _, _ = evaluate(predictor, dataset, flip_test=True, batch_size=batch_size, workers=0, progress=False)
@@ -164,12 +174,14 @@ def evaluate_model(model_path: str | Path, ann: str | Path, images: str | Path, 
     return metrics
 
 
-def card_metrics(metrics: dict, paths: dict, check: dict) -> dict:
+def card_metrics(metrics: dict, paths: dict, check: dict, turns: dict | None = None) -> dict:
     out = {**_scores(metrics), "pck@0.05": metrics["PCK@0.05"], "annotations": metrics["annotations"],
            "split": shown(paths["val_ann"]), "images": shown(paths["val_images"]),
-           "evaluated_with": EVALUATED_WITH, "vs_pytorch": check}
+           "evaluated_with": EVALUATED_WITH + (TURNS_NOTE if turns else ""), "vs_pytorch": check}
     if metrics.get("flip_test"):
         out["flip_test"] = _scores(metrics["flip_test"])
+    if turns:
+        out["turns"] = turns
     return out
 
 
@@ -204,8 +216,12 @@ class ClassExport:
         self.ckpt_sha = sha256_file(self.ckpt_path)
         self.qat = self._load_qat(entry.get("qat_checkpoint"))
         qat_sha = self.qat["sha256"] if self.qat else None
-        self.digest = settings_digest(cls, {**entry, "qat_checkpoint_sha256": qat_sha}, cfg, self.paths)
+        self.turn_ckpt = self._turn_checkpoint(entry.get("turn_checkpoint"))
+        turn_sha = sha256_file(self.turn_ckpt) if self.turn_ckpt else None
+        self.digest = settings_digest(cls, {**entry, "qat_checkpoint_sha256": qat_sha, "turn_checkpoint_sha256": turn_sha},
+                                      cfg, self.paths)
         self.stage = out / f".staging-{cls}"
+        self.turns: np.ndarray | None = None  # the turn model's turns for the validation annotations
         self._calibration_sets: dict[int, np.ndarray] = {}  # calibration_count -> crops (_calibration_crops)
         self.train_data = training_data(self.ckpt, train_annotations(self.ckpt))
         # What the checkpoint cannot know about itself: the machine and time that trained it.
@@ -232,6 +248,42 @@ class ClassExport:
             raise ZooError(f"{ckpt_path}: field 'qat.enabled' is not true; not a quantization-aware run")
         return {"model": model, "ckpt": ckpt, "path": str(path), "sha256": sha256_file(ckpt_path),
                 "compute": self.entry.get("qat_compute") or "unknown"}
+
+    def _turn_checkpoint(self, path) -> Path | None:
+        """The turn model's checkpoint (training.orientation) for this class, or None."""
+        if not path:
+            return None
+        ckpt_path = resolve(path)
+        if not ckpt_path.is_file():
+            raise ZooError(f"classes.{self.cls}.turn_checkpoint: {ckpt_path} not found")
+        from training.orientation import load_net
+
+        _, ckpt = load_net(ckpt_path)
+        if ckpt.get("class") != self.cls:
+            raise ZooError(f"{ckpt_path}: field 'class' is {ckpt.get('class')!r}, config entry is {self.cls!r}")
+        return ckpt_path
+
+    def export_turn_model(self) -> tuple[Path, dict, np.ndarray]:
+        """The turn model into the staging folder with its card (its accuracy on the validation
+        split against the labels' turns), and its turns for the validation annotations."""
+        from runtime.orientation import choose_turns
+        from training.data import TopDownDataset
+        from training.evaluate import tilt_deg, turn_probabilities
+        from training.orientation import export_turn_model, turn_metrics
+        from training.transforms import CropConfig
+
+        path = self.stage / f"{turn_stem(self.cls)}.onnx"
+        card = export_turn_model(self.turn_ckpt, path, self.entry.get("turn_compute"))
+        # The same annotations, in the same order, as evaluate_model's dataset.
+        ds = TopDownDataset(self.paths["val_ann"], self.paths["val_images"], self.cls, CropConfig(32, 32), None,
+                            min_keypoints=0, turns="label")
+        probs = turn_probabilities(path, ds, int(self.cfg["evaluation"]["threads"]), progress=False)
+        min_prob = float(self.entry.get("turn_min_prob", 0.5))
+        tilts = np.array([tilt_deg(a, ds.coco.imgs[a["image_id"]]) or 0.0 for a in ds.anns])
+        card["metrics"] = {**turn_metrics(probs, ds.turns, tilts, min_prob), "split": shown(self.paths["val_ann"]),
+                           "labels": "training.transforms.upright_turn of the 3D labels"}
+        card["min_prob"] = min_prob
+        return path, card, choose_turns(probs, min_prob)
 
     def source(self, which: str = "checkpoint") -> dict:
         if which == "qat":
@@ -266,7 +318,7 @@ class ClassExport:
         atomic_write_text(path.with_suffix(".json"), json.dumps(self.card(precision, path, **card_kw), indent=1))
         ev = self.cfg["evaluation"]
         return evaluate_model(path, self.paths["val_ann"], self.paths["val_images"], int(ev["batch_size"]),
-                              int(ev["threads"]), bool(ev.get("flip_test", True)))
+                              int(ev["threads"]), bool(ev.get("flip_test", True)), self.turns)
 
     def _calibration_crops(self, i: int, cand: dict, default: np.ndarray) -> np.ndarray:
         """The crops candidate i calibrates on: `default` (calibration.count crops, also for a
@@ -307,6 +359,9 @@ class ClassExport:
         to_fp16(files["fp32"], files["fp16"])
         checks["fp16"] = compare(self.model, files["fp16"], val_crops)
         step("exported fp32, fp16")
+        turn_file, turn_card, self.turns = self.export_turn_model() if self.turn_ckpt else (None, None, None)
+        turns_info = None if self.turns is None else {
+            "model": turn_file.name, "turned": int(np.count_nonzero(self.turns)), "of": int(len(self.turns))}
         metrics = {p: self.evaluate(p, files[p]) for p in ("fp32", "fp16")}
         step("evaluated fp32, fp16")
 
@@ -367,6 +422,7 @@ class ClassExport:
         else:
             files["int8"] = self.stage / f"{model_stem(cls, 'int8')}.onnx"
             os.replace(best["file"], files["int8"])
+            os.replace(best["file"].with_suffix(".json"), files["int8"].with_suffix(".json"))  # its provisional card
             metrics["int8"], checks["int8"] = best["metrics"], best["check"]
             int8_status = {"published": True, "reason": best["reason"], "chosen": best["candidate"],
                            "candidates": summary}
@@ -377,6 +433,17 @@ class ClassExport:
                                       int(lat_cfg["threads"])) for p, f in files.items()}
         step("measured latency")
         published = sorted(files, key=["fp32", "fp16", "int8"].index)
+        if turn_file is not None:
+            # What the turn model adds: the same files on unturned crops.
+            ev = cfg["evaluation"]
+            for p, f in files.items():
+                plain = evaluate_model(f, self.paths["val_ann"], self.paths["val_images"], int(ev["batch_size"]),
+                                       int(ev["threads"]), bool(ev.get("flip_test", True)))
+                metrics[p]["without_turn_model"] = plain
+            turn_card["latency"] = measure_latency(turn_file, lat_cfg["batch_sizes"], int(lat_cfg["warmup"]),
+                                                   int(lat_cfg["runs"]), int(lat_cfg["threads"]))
+            turn_card["machine"] = machine
+            atomic_write_text(turn_file.with_suffix(".json"), json.dumps(turn_card, indent=1) + "\n")
         zoo = {"published": published, "int8": int8_status}
         for p, f in files.items():
             quant = None
@@ -390,12 +457,17 @@ class ClassExport:
                          "weights": "int8 symmetric", "preprocess": "onnxruntime.quantization.quant_pre_process",
                          "graph": best["qdq"], "gate": best["gate"].to_dict(),
                          "tensorrt": "explicit quantization: trtexec --int8 --fp16, no calibration cache"}
-            card = self.card(p, f, metrics=card_metrics(metrics[p], self.paths, checks[p]), latency=latency[p],
+            card_m = card_metrics(metrics[p], self.paths, checks[p], turns_info)
+            if "without_turn_model" in metrics[p]:
+                card_m["without_turn_model"] = {**_scores(metrics[p]["without_turn_model"]), **(
+                    {"flip_test": _scores(metrics[p]["without_turn_model"]["flip_test"])}
+                    if "flip_test" in metrics[p]["without_turn_model"] else {})}
+            card = self.card(p, f, metrics=card_m, latency=latency[p],
                              machine=machine, quantization=quant, extra_export=extra, notes=notes, zoo=zoo)
             check_card(card, str(f.with_suffix(".json")))
             atomic_write_text(f.with_suffix(".json"), json.dumps(card, indent=1) + "\n")
         step("cards written")
-        self.publish(files)
+        self.publish(files, turn_file)
         bar.close()
         for p in published:
             lat = latency[p]["batch_1"]["median_ms"]
@@ -404,20 +476,23 @@ class ClassExport:
                   f"{lat:.1f} ms / crop on {machine['cpu']}")
         return {"published": published, "metrics": metrics, "int8": int8_status}
 
-    def publish(self, files: dict) -> None:
-        publish_staged(files, self.out, model_stem(self.cls, "int8"), self.stage)
+    def publish(self, files: dict, turn_file: Path | None = None) -> None:
+        publish_staged({**files, **({"turn": turn_file} if turn_file else {})}, self.out,
+                       model_stem(self.cls, "int8"), self.stage, turn_stem(self.cls))
 
 
-def publish_staged(files: dict, out: Path, int8_stem: str, stage: Path) -> None:
+def publish_staged(files: dict, out: Path, int8_stem: str, stage: Path, turn_stem_: str | None = None) -> None:
     """Move staged models and their cards into the zoo folder; drop a published INT8 model
-    (`int8_stem`) when this export refused INT8; remove the staging folder."""
+    (`int8_stem`) when this export refused INT8, and a turn model (`turn_stem_`) when this
+    export has none; remove the staging folder."""
     for f in files.values():
         for src in (f, f.with_suffix(".json")):
             make_readable(src)
             os.replace(src, out / src.name)
-    if "int8" not in files:
-        for suffix in (".onnx", ".json"):
-            (out / f"{int8_stem}{suffix}").unlink(missing_ok=True)
+    for key, stem in (("int8", int8_stem), ("turn", turn_stem_)):
+        if stem and key not in files:
+            for suffix in (".onnx", ".json"):
+                (out / f"{stem}{suffix}").unlink(missing_ok=True)
     shutil.rmtree(stage, ignore_errors=True)
 
 
@@ -450,7 +525,8 @@ def readme(cards: list[dict]) -> str:
              "from this project's generator. Verify files with `sha256sum -c SHA256SUMS`; build TensorRT "
              "engines on the Jetson with `./build_engines.sh` (docs/export.md).", ""]
     seg = [c for c in cards if c.get("task") == SEG_TASK]
-    keypoints = [c for c in cards if c.get("task") != SEG_TASK]
+    turn = [c for c in cards if c.get("task") == TURN_TASK]
+    keypoints = [c for c in cards if c.get("task") not in (SEG_TASK, TURN_TASK)]
     if keypoints or not seg:
         lines += ["| model | class | precision | input (WxH) | OKS AP (val) | AP50 | OKS AP, flip test "
                   "| CPU latency 1 crop | 6 crops | machine |", "|---|---|---|---|---|---|---|---|---|---|"]
@@ -470,6 +546,18 @@ def readme(cards: list[dict]) -> str:
             lines.append(f"| {c['model_file']} | {', '.join(c.get('classes', []))} | {c['precision']} "
                          f"| {c['input_width']}x{c['input_height']} | {_fmt(m.get('mIoU'))} "
                          f"| {_fmt(m.get('pixel_accuracy'))} | {_ms(lat, 'batch_1')} | {_machine(c)} |")
+    if turn:
+        lines += ["", "Turn models (runtime.orientation, training.orientation): the quarter turn that sets each box's "
+                  "object upright before the keypoint crop; the keypoint cards' `metrics` are measured with them "
+                  "(`metrics.turns`; `metrics.without_turn_model`: the same file on unturned crops):", "",
+                  "| model | class | input (WxH) | turn accuracy: all / upright / lying (val) | lying objects turned "
+                  "| upright objects turned | CPU latency 1 crop | machine |", "|---|---|---|---|---|---|---|---|"]
+        for c in turn:
+            lat, m = c.get("latency") or {}, c.get("metrics") or {}
+            lines.append(f"| {c['model_file']} | {c['class']} | {c['input_width']}x{c['input_height']} "
+                         f"| {_fmt(m.get('accuracy'))} / {_fmt(m.get('upright_accuracy'))} / {_fmt(m.get('lying_accuracy'))} "
+                         f"| {m.get('lying_turned', '-')} of {m.get('lying', '-')} | {m.get('upright_turned', '-')} of "
+                         f"{m.get('upright', '-')} | {_ms(lat, 'batch_1')} | {_machine(c)} |")
     refusals = {("segmentation" if c.get("task") == SEG_TASK else c["class"]): c["zoo"]["int8"] for c in cards
                 if c.get("zoo", {}).get("int8", {}).get("published") is False}
     if refusals:

@@ -48,6 +48,7 @@ class KeypointCard:
     precision: str
     blur_kernel: int = 0  # DARK's Gaussian modulation before the Taylor step (0: none)
     flip_pairs: tuple[tuple[int, int], ...] | None = None  # given: trained on mirrored crops (flip test valid)
+    upright_turns: bool = False  # trained on crops turned upright (crop.upright_turns): wants a turn model
 
 
 def load_card(path: str | Path) -> KeypointCard:
@@ -81,7 +82,15 @@ def load_card(path: str | Path) -> KeypointCard:
     return KeypointCard(need("class", str), names, w, h, order, mean, std,
                         float(crop.get("padding", 1.25)), float(crop.get("aspect_ratio", w / h)),
                         int(output.get("stride", 4)), str(c.get("precision", "fp32")),
-                        _blur_kernel(path, output.get("blur_kernel", 0)), _flip_pairs(path, output.get("flip_pairs"), len(names)))
+                        _blur_kernel(path, output.get("blur_kernel", 0)), _flip_pairs(path, output.get("flip_pairs"), len(names)),
+                        _flag(path, crop, "upright_turns", "crop.upright_turns"))
+
+
+def _flag(path: Path, node: dict, key: str, name: str) -> bool:
+    v = node.get(key, False)
+    if not isinstance(v, bool):
+        raise ModelCardError(path, name, f"{v!r} is not true or false")
+    return v
 
 
 def _flip_pairs(path: Path, v, k: int) -> tuple[tuple[int, int], ...] | None:
@@ -100,11 +109,14 @@ def _blur_kernel(path: Path, v) -> int:
     return v
 
 
-def box_center_size(box: np.ndarray, card: KeypointCard) -> tuple[np.ndarray, np.ndarray]:
-    """COCO box [x, y, w, h] -> centre (2,), crop size (2,) at the card's aspect ratio and padding."""
+def box_center_size(box: np.ndarray, card: KeypointCard, turn: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """COCO box [x, y, w, h] -> centre (2,), crop size (2,) at the card's aspect ratio and padding.
+    After an odd number of quarter turns the box's width runs along the crop's height."""
     x, y, w, h = (float(v) for v in box)
     center = np.array([x + w / 2 - 0.5, y + h / 2 - 0.5])
     w, h = max(w, 1.0), max(h, 1.0)
+    if turn % 2:
+        w, h = h, w
     if w / h > card.aspect_ratio:
         h = w / card.aspect_ratio
     else:
@@ -112,11 +124,18 @@ def box_center_size(box: np.ndarray, card: KeypointCard) -> tuple[np.ndarray, np
     return center, np.array([w, h]) * card.padding
 
 
-def crop_affine(center: np.ndarray, size: np.ndarray, out_w: int, out_h: int) -> np.ndarray:
-    """(2, 3) affine from image pixels to crop pixels."""
+# cos and sin of 0, 90, 180 and 270 degrees, exactly.
+QUARTER_TURNS = ((1, 0), (0, 1), (-1, 0), (0, -1))
+
+
+def crop_affine(center: np.ndarray, size: np.ndarray, out_w: int, out_h: int, turn: int = 0) -> np.ndarray:
+    """(2, 3) affine from image pixels to crop pixels, the crop turned by `turn` quarter turns
+    counter-clockwise about the box centre (training.transforms.crop_affine's convention)."""
     s = out_w / size[0]
+    c, si = QUARTER_TURNS[int(turn) % 4]
+    A2 = s * np.array([[c, si], [-si, c]], float)
     out_center = np.array([(out_w - 1) / 2, (out_h - 1) / 2])
-    return np.array([[s, 0, out_center[0] - s * center[0]], [0, s, out_center[1] - s * center[1]]])
+    return np.hstack([A2, (out_center - A2 @ center)[:, None]])
 
 
 def dark_decode(heatmaps: np.ndarray, blur_kernel: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -198,16 +217,19 @@ class KeypointModel:
         return self.card.cls
 
 
-    def crops(self, image_rgb: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(N, 3, H, W) normalised input batch and (N, 2, 3) image -> crop affines."""
+    def crops(self, image_rgb: np.ndarray, boxes: np.ndarray,
+              turns: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(N, 3, H, W) normalised input batch and (N, 2, 3) image -> crop affines; each crop
+        turned by its entry of `turns` (quarter turns, see runtime.orientation)."""
         c = self.card
         img = image_rgb if c.color_order == "RGB" else image_rgb[..., ::-1]
         batch = np.empty((len(boxes), 3, c.input_height, c.input_width), np.float32)
         affines = np.empty((len(boxes), 2, 3))
         mean, std = (np.asarray(v, np.float32)[:, None, None] for v in (c.mean, c.std))
-        for i, box in enumerate(boxes):
-            center, size = box_center_size(box, c)
-            M = crop_affine(center, size, c.input_width, c.input_height)
+        turns = np.zeros(len(boxes), int) if turns is None else np.asarray(turns, int)
+        for i, (box, turn) in enumerate(zip(boxes, turns)):
+            center, size = box_center_size(box, c, turn)
+            M = crop_affine(center, size, c.input_width, c.input_height, turn)
             crop = cv2.warpAffine(img, M, (c.input_width, c.input_height), flags=cv2.INTER_LINEAR,
                                   borderMode=cv2.BORDER_CONSTANT)
             affines[i] = M
@@ -218,8 +240,8 @@ class KeypointModel:
         batch /= std
         return batch, affines
 
-    def predict(self, image_rgb: np.ndarray, boxes: np.ndarray,
-                flip_test: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    def predict(self, image_rgb: np.ndarray, boxes: np.ndarray, flip_test: bool = False,
+                turns: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """image (H, W, 3) uint8 RGB, boxes (N, 4) COCO [x, y, w, h] -> keypoints (N, K, 2) in
         image pixels and confidences (N, K) (heatmap maxima).
 
@@ -227,12 +249,16 @@ class KeypointModel:
         training.evaluate --flip-test does (SimpleBaseline's test-time flip); twice the network
         time for a few OKS AP points (the zoo cards give both figures). Only for models whose
         card has output.flip_pairs; for others it is ignored.
+
+        turns: (N,) quarter turns to crop each box with (runtime.orientation.TurnModel); a card
+        with crop.upright_turns was trained on crops turned upright so. Keypoints come back
+        in the unturned image either way.
         """
         boxes = np.asarray(boxes, float).reshape(-1, 4)
         k = len(self.card.keypoint_names)
         if len(boxes) == 0:
             return np.zeros((0, k, 2)), np.zeros((0, k))
-        batch, affines = self.crops(image_rgb, boxes)
+        batch, affines = self.crops(image_rgb, boxes, turns)
         perm = self.flip_permutation if flip_test else None
         if perm is not None:
             batch = np.concatenate([batch, batch[..., ::-1]])

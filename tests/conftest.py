@@ -96,7 +96,7 @@ def render_coco_set(root: Path, split: str, count: int, seed: int) -> Path:
             bbox = [float(xs.min()), float(ys.min()), float(xs.max() - xs.min() + 1), float(ys.max() - ys.min() + 1)]
             rle = mask_utils.encode(np.asfortranarray(mask.astype(np.uint8)))
             rle["counts"] = rle["counts"].decode()
-            images.append({"id": i + 1, "file_name": f"{name}.jpg", "width": WIDTH, "height": HEIGHT,
+            images.append({"id": i + 1, "file_name": f"{name}.jpg", "width": WIDTH, "height": HEIGHT, "K": K.tolist(),
                            "T_world_cam": invert_T(T_cam_world).reshape(-1).tolist()})
             anns.append({"id": i + 1, "image_id": i + 1, "category_id": schema.category_id, "bbox": bbox,
                          "keypoints": kps, "num_keypoints": int(sum(v > 0 for v in kps[2::3])),

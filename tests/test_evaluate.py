@@ -170,3 +170,37 @@ def test_breakdown_puts_the_missing_oks_where_the_errors_are(tiny_coco):
     assert "where OKS is lost" in evaluate.format_metrics({**evaluate.pixel_metrics(ds.anns, preds, ds.schema),
                                                            "AP": 1, "AP50": 1, "AP75": 1, "AR": 1,
                                                            "annotations": 8, "breakdown": b})
+
+
+def test_turns_from_the_labels_or_a_turn_model(tiny_coco, checkpoint, tmp_path):
+    from training import orientation
+
+    base = ["--model", str(checkpoint), "--ann", str(tiny_coco / "annotations" / "val.json"),
+            "--images", str(tiny_coco / "images" / "val"), "--workers", "0"]
+    plain = evaluate.main(evaluate.get_args_parser().parse_args(base + ["--out", str(tmp_path / "a.json")]))
+    labelled = evaluate.main(evaluate.get_args_parser().parse_args(base + ["--out", str(tmp_path / "b.json"),
+                                                                          "--turns", "label"]))
+    # Standing chairs: the labels turn none, so nothing changes.
+    assert labelled["turns"] == {"source": "label", "turned": 0} and labelled["AP"] == plain["AP"]
+    run = tmp_path / "turn"
+    orientation.main(["train", "--class", "chair", "--train", str(tiny_coco), "--val", str(tiny_coco), "--out", str(run),
+                      "--steps", "2", "--batch-size", "4", "--eval-every", "2", "--input-size", "64", "--workers", "0"])
+    orientation.main(["export", "--checkpoint", str(run / "last.pt"), "--out", str(run / "turn.onnx")])
+    m = evaluate.main(evaluate.get_args_parser().parse_args(base + ["--out", str(tmp_path / "c.json"),
+                                                                   "--turns", str(run / "turn.onnx")]))
+    assert m["turns"]["source"].endswith("turn.onnx") and 0 <= m["turns"]["turned"] <= 8
+    with pytest.raises(SystemExit, match="turn model file not found"):
+        evaluate.main(evaluate.get_args_parser().parse_args(base + ["--out", str(tmp_path / "d.json"),
+                                                               "--turns", str(tmp_path / "none.onnx")]))
+
+
+def test_a_model_trained_on_turned_crops_says_so(tiny_coco, tmp_path):
+    sets = {"data.root": tiny_coco, "name": "tu", "output.dir": tmp_path, "model.input_width": 64,
+            "model.input_height": 96, "optim.batch_size": 8, "data.workers": 0, "schedule.max_steps": 1,
+            "eval.every_epochs": 100, "data.turns": "label"}
+    argv = ["--config", str(REPO_ROOT / "configs" / "train.yaml")]
+    for k, v in sets.items():
+        argv += ["--set", f"{k}={v}"]
+    train.main(train.get_args_parser().parse_args(argv))
+    _, ckpt = load_checkpoint_model(tmp_path / "tu" / "last.pt")
+    assert checkpoint_card(ckpt)["crop"]["upright_turns"] is True

@@ -175,7 +175,7 @@ def zoo_args(config: Path, out: Path, *extra: str, flags=()):
     from export.zoo import get_args_parser
 
     sets = [f"out={out}", "classes.table=null", "segmentation.checkpoint=null", "calibration.count=16",
-            "classes.chair.qat_checkpoint=null",
+            "classes.chair.qat_checkpoint=null", "classes.chair.turn_checkpoint=null",
             "int8.candidates=[{calibrate: minmax, deconv: per_tensor}, {calibrate: minmax, deconv: exclude}]",
             "evaluation.compare_crops=4", "latency.warmup=1", "latency.runs=3", *extra]
     argv = ["--config", str(config), "--no-progress", *flags]
@@ -553,3 +553,34 @@ def test_zoo_index_keeps_the_entry_of_a_class_left_out(zoo, tmp_path):
     assert kept["classes"]["chair"]["checkpoint"] == str(zoo["ckpt"]) and kept["classes"]["table"] is None
     sums = dict(line.split("  ")[::-1] for line in (out / "SHA256SUMS").read_text().splitlines())
     assert sums["export_config.yaml"] == hashlib.sha256((out / "export_config.yaml").read_bytes()).hexdigest()
+
+
+def test_zoo_publishes_a_turn_model_and_measures_with_it(zoo, tiny_coco, tmp_path):
+    from export.zoo import main
+    from runtime.orientation import TurnModel
+    from training import orientation
+
+    run = tmp_path / "turn"
+    orientation.main(["train", "--class", "chair", "--train", str(tiny_coco), "--val", str(tiny_coco), "--out", str(run),
+                      "--steps", "2", "--batch-size", "4", "--eval-every", "2", "--input-size", "64", "--workers", "0"])
+    out = tmp_path / "zoo"
+    main(zoo_args(zoo["config"], out, f"classes.chair.checkpoint={zoo['ckpt']}",
+                  f"classes.chair.turn_checkpoint={run / 'last.pt'}", "classes.chair.turn_compute=a test",
+                  "int8.candidates=[{calibrate: minmax, deconv: per_tensor}]"))
+    turn_card = json.loads((out / "turn_chair_fp32.json").read_text())
+    assert turn_card["task"] == "upright_turn" and turn_card["training_data"]["compute"] == "a test"
+    assert turn_card["metrics"]["upright"] == 8 and turn_card["latency"]["batch_1"]["median_ms"] > 0
+    assert turn_card["sha256"] == hashlib.sha256((out / "turn_chair_fp32.onnx").read_bytes()).hexdigest()
+    TurnModel(out / "turn_chair_fp32.onnx")  # the runtime reads it
+    card = json.loads((out / "keypoints_chair_fp32.json").read_text())
+    assert card["metrics"]["turns"]["model"] == "turn_chair_fp32.onnx" and card["metrics"]["turns"]["of"] == 8
+    assert 0.0 <= card["metrics"]["without_turn_model"]["oks_ap"] <= 1.0
+    assert "turn_chair_fp32.onnx" in (out / "SHA256SUMS").read_text()
+    assert "turn_chair_fp32.onnx" in (out / "build_engines.sh").read_text()
+    assert "Turn models" in (out / "README.md").read_text()
+    assert "| turn_chair_fp32.onnx | chair | fp32" not in (out / "README.md").read_text()  # not a keypoint row
+    # Exported again without it, the class's turn model leaves the zoo.
+    main(zoo_args(zoo["config"], out, f"classes.chair.checkpoint={zoo['ckpt']}",
+                  "int8.candidates=[{calibrate: minmax, deconv: per_tensor}]"))
+    assert not (out / "turn_chair_fp32.onnx").exists() and not (out / "turn_chair_fp32.json").exists()
+    assert "turns" not in json.loads((out / "keypoints_chair_fp32.json").read_text())["metrics"]

@@ -69,6 +69,21 @@ def test_crop_targets_decode_back_to_the_annotation(tiny_coco):
         assert np.abs(_decoded_image_keypoints(ds, s)[vis] - kp[vis, :2]).max() < 0.1
 
 
+def test_turned_crop_targets_decode_back_to_the_annotation(tiny_coco):
+    ds = _dataset(tiny_coco)
+    ds.turns = np.arange(len(ds.anns)) % 4  # as a turn model (or data.turns: label) would set them
+    for i in range(4):
+        s = ds[i]
+        kp = ds.keypoints(ds.anns[i])
+        vis = (kp[:, 2] > 0) & (s["weights"].numpy() > 0)
+        assert vis.sum() >= 3
+        assert np.abs(_decoded_image_keypoints(ds, s)[vis] - kp[vis, :2]).max() < 0.1
+    # The label turns of standing chairs are all zero.
+    labelled = TopDownDataset(tiny_coco / "annotations" / "train.json", tiny_coco / "images" / "train", "chair",
+                              CropConfig(64, 96), HeatmapCodec(64, 96), turns="label")
+    assert labelled.turns.tolist() == [0] * len(labelled.anns)
+
+
 def test_flip_swaps_pairs_and_mirrors(tiny_coco):
     plain, flipped = _dataset(tiny_coco), _dataset(tiny_coco, flip_prob=1.0)
     schema = class_schema("chair")

@@ -24,9 +24,9 @@ from torch.utils.data import Dataset, Sampler
 from runtime.schema import ClassSchema, class_schema
 from scenegen.coco import DatasetError, load_annotations  # noqa: F401  (DatasetError re-exported)
 from training.codec import HeatmapCodec
-from training.transforms import (AugmentConfig, CropConfig, apply_affine, box_to_center_size, crop_affine,
-                                 draw_geometry, flip_keypoints, labelled_frame, normalize, photometric,
-                                 relabel_after_flip)
+from training.transforms import (AugmentConfig, CropConfig, apply_affine, crop_affine, draw_geometry,
+                                 flip_keypoints, labelled_frame, normalize, photometric, relabel_after_flip,
+                                 turned_center_size, upright_turn)
 
 
 def load_coco(ann_file: str | Path) -> COCO:
@@ -72,7 +72,7 @@ class TopDownDataset(Dataset):
 
     def __init__(self, ann_file, images_dir, cls: str, crop: CropConfig, codec: HeatmapCodec,
                  augment: AugmentConfig | None = None, seed: int = 0, min_keypoints: int = 1,
-                 mean=None, std=None):
+                 mean=None, std=None, turns: str = "none"):
         self.ann_file, self.images_dir = str(ann_file), Path(images_dir)
         self.schema = class_schema(cls)
         self.coco = load_coco(ann_file)
@@ -86,6 +86,15 @@ class TopDownDataset(Dataset):
         self.mean, self.std = mean, std
         self._photometric = photometric(augment) if augment else None
         self._symmetry_cache: dict[str, str | None] = {}
+        self.turns = self.label_turns() if turns == "label" else np.zeros(len(self.anns), int)
+        if turns not in ("none", "label"):
+            raise ValueError(f"{ann_file}: turns must be 'none' or 'label', got {turns!r}")
+
+    def label_turns(self) -> np.ndarray:
+        """(N,) the quarter turns that make each object upright in its crop (`upright_turn`),
+        from the 3D labels; 0 where an annotation has none."""
+        turns = [upright_turn(a, self.coco.imgs[a["image_id"]], self.schema) for a in self.anns]
+        return np.array([t or 0 for t in turns], int)
 
     def __len__(self) -> int:
         return len(self.anns)
@@ -132,11 +141,13 @@ class TopDownDataset(Dataset):
         rng = np.random.default_rng([self.seed, epoch, i])
         image = self.read_image(ann["image_id"])
         kp = self.keypoints(ann)
-        center, size = box_to_center_size(ann["bbox"], self.crop)
+        turn = int(self.turns[i])
+        center, size = turned_center_size(ann["bbox"], self.crop, turn)
         rotation, flip = 0.0, False
         if self.augment:
             g = draw_geometry(center, size, self.augment, rng)
             center, size, rotation, flip = g.center, g.size, g.rotation_deg, g.flip
+        rotation += 90.0 * turn
         W, H = self.crop.input_width, self.crop.input_height
         M = crop_affine(center, size, rotation, W, H)
         crop = cv2.warpAffine(image, M, (W, H), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)

@@ -157,6 +157,41 @@ def predict(predictor: Predictor, dataset: TopDownDataset, batch_size: int = 16,
     return results, preds
 
 
+def predict_turns(turn_model: str | Path, dataset: TopDownDataset, threads: int = 0, min_prob: float | None = None,
+                  progress: bool = True) -> np.ndarray:
+    """(N,) the quarter turns a turn model (training.orientation, run by runtime.orientation)
+    gives the dataset's annotations, as the runtime takes them (runtime.orientation.choose_turns,
+    at the card's min_prob unless given)."""
+    from runtime.orientation import choose_turns, load_turn_card
+
+    if min_prob is None and Path(turn_model).with_suffix(".json").is_file():
+        min_prob = load_turn_card(Path(turn_model).with_suffix(".json")).min_prob
+    return choose_turns(turn_probabilities(turn_model, dataset, threads, progress), 0.5 if min_prob is None else min_prob)
+
+
+def turn_probabilities(turn_model: str | Path, dataset: TopDownDataset, threads: int = 0,
+                       progress: bool = True) -> np.ndarray:
+    """(N, 4) a turn model's probabilities for the dataset's annotations, one image at a time
+    as the runtime sees them."""
+    from runtime.orientation import NUM_TURNS, TurnModel
+
+    path = Path(turn_model)
+    if not path.is_file():
+        raise SystemExit(f"{path}: turn model file not found")
+    model = TurnModel(path, threads=threads)
+    if model.card.cls != dataset.schema.name:
+        raise SystemExit(f"{path.with_suffix('.json')}: field 'class' is {model.card.cls!r}, the keypoints are "
+                         f"{dataset.schema.name!r}")
+    by_image: dict[int, list[int]] = {}
+    for i, a in enumerate(dataset.anns):
+        by_image.setdefault(a["image_id"], []).append(i)
+    probs = np.zeros((len(dataset.anns), NUM_TURNS))
+    for image_id, idx in tqdm(by_image.items(), desc="turns", disable=not progress, leave=False):
+        boxes = np.array([dataset.anns[i]["bbox"] for i in idx], float)
+        probs[idx] = model.probabilities(dataset.read_image(image_id), boxes)
+    return probs
+
+
 def result_entry(ann: dict, keypoints: np.ndarray, category_id: int, score_threshold: float = 0.2) -> dict:
     """COCO result for one annotation; score = mean confidence of the confident keypoints
     (SimpleBaseline's rescoring), or of all keypoints when none is confident."""
@@ -399,6 +434,9 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=0, help="CPU threads for inference (0: library default)")
     p.add_argument("--metrics-out", default=None, help="also write the metrics as JSON here")
     p.add_argument("--plot", default=None, help="also draw where OKS is lost (the breakdown) as a PNG here")
+    p.add_argument("--turns", default="none",
+                   help="turn each crop upright first: 'none', 'label' (told by the 3D labels: the ceiling a "
+                        "turn model can reach) or a turn model .onnx (training.orientation)")
     return p
 
 
@@ -409,8 +447,15 @@ def main(args) -> dict:
     predictor = load_predictor(args.model, args.threads)
     card = predictor.card
     dataset = TopDownDataset(args.ann, args.images, card["class"], predictor.crop, predictor.codec,
-                             augment=None, min_keypoints=0, mean=card["mean"], std=card["std"])
+                             augment=None, min_keypoints=0, mean=card["mean"], std=card["std"],
+                             turns="label" if args.turns == "label" else "none")
+    if args.turns not in ("none", "label"):
+        dataset.turns = predict_turns(args.turns, dataset, args.threads)
     metrics, results, preds = evaluate(predictor, dataset, args.flip_test, args.batch_size, args.workers)
+    metrics["turns"] = {"source": args.turns, "turned": int(np.count_nonzero(dataset.turns))}
+    if card.get("crop", {}).get("upright_turns") and args.turns == "none":
+        print("note: this model was trained on crops turned upright (crop.upright_turns); without --turns its "
+              "lying objects come unturned")
     atomic_write_text(args.out, json.dumps(results))
     if args.metrics_out:
         atomic_write_text(args.metrics_out, json.dumps(metrics, indent=1))
@@ -419,7 +464,8 @@ def main(args) -> dict:
     if args.plot:
         plot_breakdown(metrics["breakdown"], Path(args.plot),
                        f"{Path(predictor.source).name} on {args.ann}{' (flip test)' if args.flip_test else ''}")
-    print(f"model {predictor.source} on {args.ann}{' (flip test)' if args.flip_test else ''}")
+    print(f"model {predictor.source} on {args.ann}{' (flip test)' if args.flip_test else ''}"
+          f"{'' if args.turns == 'none' else f', crops turned by {args.turns}'}")
     print(format_metrics(metrics))
     print(f"results: {args.out}")
     return metrics

@@ -134,13 +134,21 @@ def checkpoint_card(ckpt: dict) -> dict:
         "mean": list(pre["mean"]),
         "std": list(pre["std"]),
         "pixel_scale": "pixel / 255 then (x - mean) / std",
-        "crop": {"padding": pre["padding"], "aspect_ratio": mc["input_width"] / mc["input_height"]},
+        "crop": {"padding": pre["padding"], "aspect_ratio": mc["input_width"] / mc["input_height"],
+                 **turn_fields(ckpt)},
         # What training.onnx_import needs to warm-start a run from the exported file.
         "architecture": {k: mc[k] for k in ARCHITECTURE_FIELDS},
         "output": {"type": "heatmaps", "stride": ckpt["codec"]["stride"], "sigma": ckpt["codec"]["sigma"],
                    "decode": "argmax + DARK", "blur_kernel": ckpt["codec"]["blur_kernel"],
                    **flip_fields(ckpt)},
     }
+
+
+def turn_fields(ckpt: dict) -> dict:
+    """`upright_turns: true` for a model trained on crops turned upright by quarter turns
+    (data.turns: label): it expects its input turned so, by a turn model or the labels."""
+    turns = ((ckpt.get("config") or {}).get("data") or {}).get("turns") or "none"
+    return {"upright_turns": True} if turns == "label" else {}
 
 
 def flip_fields(ckpt: dict) -> dict:

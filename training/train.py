@@ -73,7 +73,8 @@ def build_datasets(cfg: dict, model_cfg: ModelConfig, codec: HeatmapCodec):
 
     def make(root, split, augment):
         return TopDownDataset(root / "annotations" / f"{split}.json", root / "images" / split, d["cls"], crop, codec,
-                              augment=augment, seed=int(cfg["seed"]), min_keypoints=1 if augment else 0)
+                              augment=augment, seed=int(cfg["seed"]), min_keypoints=1 if augment else 0,
+                              turns=d.get("turns") or "none")
 
     parts = [make(r, d["train_split"], aug) for r in roots]
     train_set = parts[0] if len(parts) == 1 else EpochConcat(parts)

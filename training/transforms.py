@@ -74,6 +74,45 @@ def box_to_center_size(bbox, crop: CropConfig) -> tuple[np.ndarray, np.ndarray]:
     return center, np.array([w, h]) * crop.padding
 
 
+def turned_center_size(bbox, crop: CropConfig, turn: int) -> tuple[np.ndarray, np.ndarray]:
+    """`box_to_center_size` for a crop turned by `turn` quarter turns: after an odd number of
+    them the box's width runs along the crop's height, so the box is fitted with its sides
+    swapped (the centre stays the box's)."""
+    x, y, w, h = (float(v) for v in bbox)
+    if turn % 2 == 0:
+        return box_to_center_size(bbox, crop)
+    _, size = box_to_center_size([x, y, h, w], crop)
+    return np.array([x + w / 2 - 0.5, y + h / 2 - 0.5]), size
+
+
+def upright_turn(ann: dict, image: dict, schema: ClassSchema) -> int | None:
+    """The quarter turns (0-3, each 90 degrees counter-clockwise in the image, as `crop_affine`
+    turns) that bring the object's up axis, projected into the image at the object, closest to
+    the image's up. 0 for an upright object seen by a level camera; 1 for an object lying with
+    its top to the right. None when the annotation has no 3D label or the image no K.
+
+    An object whose up axis points along the viewing ray has no image direction to turn by;
+    it gets 0."""
+    frame, K = labelled_frame(ann, schema), image.get("K")
+    if frame is None or K is None:
+        return None
+    R, t = frame
+    K = np.asarray(K, float).reshape(3, 3)
+    p0, p1 = K @ t, K @ (t + 0.25 * R[:, 2])
+    if p0[2] <= 1e-6 or p1[2] <= 1e-6:
+        return 0
+    return turn_of_direction(p1[:2] / p1[2] - p0[:2] / p0[2])
+
+
+def turn_of_direction(d: np.ndarray) -> int:
+    """The quarter turns (counter-clockwise) that bring the image direction d = (dx, dy), y
+    down, closest to straight up; 0 for a vector too short to have a direction."""
+    if np.linalg.norm(d) < 1e-6:
+        return 0
+    angle = np.degrees(np.arctan2(d[0], -d[1]))  # 0: up, 90: right, as image directions
+    return int(np.round(angle / 90.0)) % 4
+
+
 def crop_affine(center: np.ndarray, size: np.ndarray, rotation_deg: float, out_w: int, out_h: int) -> np.ndarray:
     """(2, 3) affine from image pixels to crop pixels: `size` (w, h) around `center`, rotated
     by `rotation_deg` (counter-clockwise in the image), onto an out_w x out_h crop."""
