@@ -51,12 +51,17 @@ class KeypointCard:
     upright_turns: bool = False  # trained on crops turned upright (crop.upright_turns): wants a turn model
 
 
-def load_card(path: str | Path) -> KeypointCard:
-    path = Path(path)
+def read_card_json(path: Path) -> dict:
+    """A model card's JSON, or a ModelCardError that names the file."""
     try:
-        c = json.loads(path.read_text())
+        return json.loads(path.read_text())
     except (OSError, json.JSONDecodeError) as e:
         raise ModelCardError(path, "-", f"cannot read the model card ({e})") from None
+
+
+def load_card(path: str | Path) -> KeypointCard:
+    path = Path(path)
+    c = read_card_json(path)
 
     def need(key, kind, node=c, name=None):
         v = node.get(key) if isinstance(node, dict) else None

@@ -12,14 +12,13 @@ color_order, mean, std (0-1 scale), crop.padding. Output: logits (N, 4).
 """
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from runtime.keypoints import ModelCardError, crop_affine, pick_providers
+from runtime.keypoints import ModelCardError, crop_affine, pick_providers, read_card_json
 
 NUM_TURNS = 4
 
@@ -38,10 +37,7 @@ class TurnCard:
 
 def load_turn_card(path: str | Path) -> TurnCard:
     path = Path(path)
-    try:
-        c = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise ModelCardError(path, "-", f"cannot read the model card ({e})") from None
+    c = read_card_json(path)
     if c.get("type") != "turn":
         raise ModelCardError(path, "type", f"{c.get('type')!r}: a turn model's card says 'turn'")
     for key in ("class", "input_width", "input_height", "mean", "std"):
