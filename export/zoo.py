@@ -1,6 +1,7 @@
 """The model zoo: every trained keypoint checkpoint as ONNX FP32, FP16 and INT8, with cards.
 
     python -m export.zoo [--config configs/export.yaml] [--set key=value ...] [--force]
+    python -m export.zoo --add-turn CLASS --set classes.CLASS.turn_checkpoint=RUN/last.pt   (export.turns)
     make export-jetson
 
 For each class in the config: rebuild the model from its checkpoint, export FP32 ONNX and
@@ -264,26 +265,14 @@ class ClassExport:
         return ckpt_path
 
     def export_turn_model(self) -> tuple[Path, dict, np.ndarray]:
-        """The turn model into the staging folder with its card (its accuracy on the validation
-        split against the labels' turns), and its turns for the validation annotations."""
-        from runtime.orientation import choose_turns
-        from training.data import TopDownDataset
-        from training.evaluate import tilt_deg, turn_probabilities
-        from training.orientation import export_turn_model, turn_metrics
-        from training.transforms import CropConfig
+        """The turn model into the staging folder with its card, and its turns for the
+        validation annotations (export.turns.export_turn)."""
+        from export.turns import export_turn
 
         path = self.stage / f"{turn_stem(self.cls)}.onnx"
-        card = export_turn_model(self.turn_ckpt, path, self.entry.get("turn_compute"))
-        # The same annotations, in the same order, as evaluate_model's dataset.
-        ds = TopDownDataset(self.paths["val_ann"], self.paths["val_images"], self.cls, CropConfig(32, 32), None,
-                            min_keypoints=0, turns="label")
-        probs = turn_probabilities(path, ds, int(self.cfg["evaluation"]["threads"]), progress=False)
-        min_prob = float(self.entry.get("turn_min_prob", 0.5))
-        tilts = np.array([tilt_deg(a, ds.coco.imgs[a["image_id"]]) or 0.0 for a in ds.anns])
-        card["metrics"] = {**turn_metrics(probs, ds.turns, tilts, min_prob), "split": shown(self.paths["val_ann"]),
-                           "labels": "training.transforms.upright_turn of the 3D labels"}
-        card["min_prob"] = min_prob
-        return path, card, choose_turns(probs, min_prob)
+        card, turns = export_turn(self.turn_ckpt, path, self.cls, self.entry, self.paths,
+                                  int(self.cfg["evaluation"]["threads"]))
+        return path, card, turns
 
     def source(self, which: str = "checkpoint") -> dict:
         if which == "qat":
@@ -659,6 +648,9 @@ def get_args_parser() -> argparse.ArgumentParser:
     add_config_args(p, "export.yaml")
     p.add_argument("--force", action="store_true", help="re-export classes that are up to date")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--add-turn", metavar="CLASS", default=None,
+                   help="only add classes.CLASS.turn_checkpoint's turn model to the published zoo, measured with "
+                        "the class's published keypoint files (export.turns); the keypoint models stay")
     p.add_argument("--remeasure-latency", action="store_true",
                    help="only time the zoo's models again on this machine and rewrite their cards' latency")
     return p
@@ -671,6 +663,12 @@ def main(args) -> dict:
         if not out.is_dir():
             raise ZooError(f"{args.config}: field 'out': {out} is not a zoo folder")
         return {"remeasured": remeasure_latency(out, cfg)}
+    if args.add_turn:
+        from export.turns import add_turn_model
+
+        if not out.is_dir():
+            raise ZooError(f"{args.config}: field 'out': {out} is not a zoo folder")
+        return {args.add_turn: add_turn_model(cfg, out, args.add_turn, not args.no_progress)}
     entries = {cls: e for cls, e in (cfg.get("classes") or {}).items() if e}
     if not entries and not (cfg.get("segmentation") or {}).get("checkpoint"):
         raise ZooError(f"{args.config}: field 'classes' names no class to export (and segmentation.checkpoint "

@@ -30,6 +30,7 @@ from runtime.config import ConfigError
 from runtime.keypoints import KeypointModel
 from runtime.messages import ObjectMessage, SegmentMessage, object_id
 from runtime.objects import ObjectModel
+from runtime.orientation import TurnModel
 from runtime.schema import CATEGORY_IDS
 from runtime.segmentation import Detection2D, Detector, detector_person_mask, mask_box
 from runtime.sources import Frame
@@ -61,6 +62,9 @@ class EdgeConfig:
     floor_refresh_frames: int = 30  # re-estimate the floor every N frames (cameras are static)
     upright: bool = True
     keypoint_flip_test: bool = False  # also run mirrored crops and average (2x network time)
+    # Use the turn model beside a keypoint model file (turn_<class>_fp32.onnx, as the zoo has it):
+    # a box it finds lying is cropped turned upright, and its pose is not made upright on the floor.
+    turn_models: bool = True
     pnp_min_confidence: float = 0.3
     pnp_slide_m: float = 0.0  # slide the upright PnP pose along the camera's line of sight to the segment, +- m (0: off)
     pnp_reproj_px: float = 8.0
@@ -190,6 +194,7 @@ class _Candidate:
     # Segment mode: the models to try (None: every model of the detection's class).
     segment_models: list | None = None
     tree: cKDTree | None = None  # of `points`, built once for association and every ICP run
+    turn: int = 0  # the quarter turn the turn model cropped it with (0: standing)
 
     def segment_tree(self) -> cKDTree:
         if self.tree is None:
@@ -199,7 +204,8 @@ class _Candidate:
 
 class EdgeNode:
     def __init__(self, config: dict | EdgeConfig | None, objects: list[ObjectModel],
-                 keypoint_models: dict[str, str | Path | KeypointModel] | None, detector: Detector):
+                 keypoint_models: dict[str, str | Path | KeypointModel] | None, detector: Detector,
+                 turn_models: dict[str, str | Path | TurnModel] | None = None):
         self.cfg = config if isinstance(config, EdgeConfig) else EdgeConfig.from_dict(config)
         self.objects = list(objects)
         self.by_class: dict[str, list[ObjectModel]] = {}
@@ -212,11 +218,23 @@ class EdgeNode:
                 if m.flip_permutation is None:
                     warnings.warn(f"edge.keypoint_flip_test: {m.path} has no output.flip_pairs in its card (not "
                                   "trained on mirrored crops); its keypoints are predicted without the flip test")
+        self.turn_models = self._turn_models(turn_models)
         self.detector = detector
         self.rng = np.random.default_rng(self.cfg.seed)
         self._clouds: dict[str, icp.ModelCloud] = {}
         self._floor: np.ndarray | None = None  # camera frame, cached (static cameras)
         self._floor_age = 0
+
+    def _turn_models(self, given) -> dict[str, TurnModel]:
+        """The given turn models, else (edge.turn_models) each keypoint model's zoo neighbour."""
+        if given is not None:
+            return {c: (m if isinstance(m, TurnModel) else TurnModel(m)) for c, m in given.items()}
+        found = {}
+        for cls, m in self.keypoint_models.items():
+            path = Path(m.path).parent / f"turn_{cls}_fp32.onnx"
+            if self.cfg.turn_models and path.is_file():
+                found[cls] = TurnModel(path)
+        return found
 
     # ------------------------------------------------------------------ main entry
 
@@ -340,10 +358,12 @@ class EdgeNode:
         for cls, model in self.keypoint_models.items():
             group = [k for k in cands if k.det.cls == cls]
             if group:
-                uv, conf = model.predict(frame.color, np.stack([k.det.box for k in group]),
-                                         flip_test=c.keypoint_flip_test)
-                for k, u, cf in zip(group, uv, conf):
-                    k.mode, k.keypoints, k.confidences = "keypoints", u, cf
+                boxes = np.stack([k.det.box for k in group])
+                turns = (self.turn_models[cls].predict(frame.color, boxes)[0] if cls in self.turn_models
+                         else np.zeros(len(group), int))
+                uv, conf = model.predict(frame.color, boxes, flip_test=c.keypoint_flip_test, turns=turns)
+                for k, u, cf, t in zip(group, uv, conf, turns):
+                    k.mode, k.keypoints, k.confidences, k.turn = "keypoints", u, cf, int(t)
         for k in cands:
             if k.mode == "segment" and k.det.keypoints_2d is not None and k.det.cls not in self.keypoint_models:
                 kp = np.asarray(k.det.keypoints_2d, float)
@@ -361,7 +381,7 @@ class EdgeNode:
         """ICP's start from a PnP pose: made upright on the floor, slid onto the segment."""
         c = self.cfg
         T = r.T_cam_object
-        if plane is None or not c.upright:
+        if plane is None or not c.upright or k.turn:  # a lying object does not stand on the floor
             return T
         T = pose.make_upright(r.model, T, plane)
         if c.pnp_slide_m > 0 and len(k.points):
@@ -539,7 +559,9 @@ class EdgeNode:
 
     def _refine(self, cand: _Candidate, dist: float, frame: Frame, plane) -> Detection3D | None:
         c = self.cfg
-        T_cam_floor = pose.floor_frame(plane) if (plane is not None and c.icp_constrain_floor) else None
+        # A lying object (turned) gets the free ICP: the floor constraint keeps objects standing.
+        T_cam_floor = (pose.floor_frame(plane) if (plane is not None and c.icp_constrain_floor and not cand.turn)
+                       else None)
         if cand.mode == "segment":
             found = self._segment_pose(cand, plane, frame)
             if found is None:
@@ -571,7 +593,7 @@ class EdgeNode:
             quaternion=Rotation.from_matrix(T[:3, :3]).as_quat(), assoc_distance=float(dist),
             covariance=pointcloud.covariance(cand.points), confidence=float(np.clip(confidence, 0, 1)),
             num_points=len(cand.points), detection=cand.index & 0xFF)
-        debug = {"mode": cand.mode, "object": model.name, "detection": cand.index,
+        debug = {"mode": cand.mode, "object": model.name, "detection": cand.index, "turn": cand.turn,
                  "pnp_pose": None if cand.pnp is None else cand.pnp.T_cam_object,
                  "upright_pose": cand.T_init, "icp_pose": T, "keypoints_2d": cand.keypoints,
                  "keypoint_confidences": cand.confidences,

@@ -126,6 +126,24 @@ def write_keypoint_onnx(path, k=6, w=64, h=64):
     return colours
 
 
+def write_turn_onnx(path, turn: int, size: int = 64, cls: str = "chair"):
+    """A turn model (runtime.orientation's layout) that gives every box quarter turn `turn`:
+    the crop's mean colour times zero plus a bias that favours `turn`."""
+    bias = np.zeros(4, np.float32)
+    bias[turn] = 10.0
+    nodes = [helper.make_node("ReduceMean", ["input"], ["mean"], axes=[2, 3], keepdims=0),
+             helper.make_node("MatMul", ["mean", "W"], ["zero"]),
+             helper.make_node("Add", ["zero", "B"], ["logits"])]
+    graph = helper.make_graph(nodes, "turn", [helper.make_tensor_value_info("input", TensorProto.FLOAT, ["N", 3, size, size])],
+                              [helper.make_tensor_value_info("logits", TensorProto.FLOAT, ["N", 4])],
+                              [numpy_helper.from_array(np.zeros((3, 4), np.float32), "W"),
+                               numpy_helper.from_array(bias, "B")])
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]), path)
+    card = {"type": "turn", "class": cls, "input_width": size, "input_height": size, "color_order": "RGB",
+            "mean": [0, 0, 0], "std": [1, 1, 1], "crop": {"padding": 1.25}, "min_prob": 0.5}
+    path.with_suffix(".json").write_text(json.dumps(card))
+
+
 def draw_keypoint_blobs(image: np.ndarray, uv: np.ndarray, colours: np.ndarray, sigma: float = 3.0) -> np.ndarray:
     """Paint keypoint j as a Gaussian blob of colour j (what the tiny network detects)."""
     h, w = image.shape[:2]

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from edge_helpers import draw_keypoint_blobs, make_chair_folder, scene_frame, write_keypoint_onnx
+from edge_helpers import draw_keypoint_blobs, make_chair_folder, scene_frame, write_keypoint_onnx, write_turn_onnx
 from runtime import geometry
 from runtime.config import ConfigError, load_config
 from runtime.edge import SEGMENT_MODE_MAX_CONFIDENCE, EdgeConfig, EdgeNode
@@ -138,6 +138,37 @@ def test_rendered_chair_with_onnx_keypoint_model(cfg, chair, tmp_path):
                                                chair.mesh.centroid)
         print(f"keypoints: pnp {d.debug['pnp_reprojection_px']:.2f} px, final {dt * 100:.1f} cm {dr:.1f} deg")
         assert dt < 0.03 and dr < 3.0
+
+
+def test_turn_model_turns_the_crop_and_frees_the_pose_from_the_floor(cfg, chair, tmp_path):
+    """A box the turn model finds lying is cropped turned (keypoints still land on the chair),
+    and its pose is neither made upright nor held to the floor in ICP. The zoo's turn model
+    beside a keypoint model file is found by itself, unless edge.turn_models is off."""
+    colours = write_keypoint_onnx(tmp_path / "chair.onnx", w=128, h=128)
+    frame, poses = _scene(chair)
+    frame.color = np.full_like(frame.color, 0)
+    for g in frame.gt_objects:
+        frame.color = draw_keypoint_blobs(frame.color, g.keypoints_2d[:, :2], colours)
+        g.keypoints_2d = None
+    detector = GroundTruthDetector({chair.name: chair.cls})
+    write_turn_onnx(tmp_path / "turn_chair_fp32.onnx", turn=1)
+    node = EdgeNode(cfg, [chair], {"chair": tmp_path / "chair.onnx"}, detector)
+    assert set(node.turn_models) == {"chair"}
+    off = EdgeNode({**cfg["edge"], "turn_models": False}, [chair], {"chair": tmp_path / "chair.onnx"}, detector)
+    assert off.turn_models == {}
+    dets = node.process(frame)
+    assert len(dets) == 2
+    for d, T_gt in zip(dets, poses):
+        assert d.debug["mode"] == "keypoints" and d.debug["turn"] == 1
+        np.testing.assert_allclose(d.debug["upright_pose"], d.debug["pnp_pose"])  # not made upright
+        dt, dr = geometry.symmetric_pose_error(frame.T_world_cam @ d.T_cam_object, T_gt, [np.eye(4)],
+                                               chair.mesh.centroid)
+        print(f"turned crop: pnp {d.debug['pnp_reprojection_px']:.2f} px, final {dt * 100:.1f} cm {dr:.1f} deg")
+        assert dt < 0.05 and dr < 5.0
+    write_turn_onnx(tmp_path / "standing.onnx", turn=0)
+    standing = EdgeNode(cfg["edge"], [chair], {"chair": tmp_path / "chair.onnx"}, detector,
+                        turn_models={"chair": tmp_path / "standing.onnx"})
+    assert [d.debug["turn"] for d in standing.process(frame)] == [0, 0]
 
 
 def _fixture_errors(mode: str, cameras=(0, 1, 2, 3), frames=None):

@@ -555,14 +555,20 @@ def test_zoo_index_keeps_the_entry_of_a_class_left_out(zoo, tmp_path):
     assert sums["export_config.yaml"] == hashlib.sha256((out / "export_config.yaml").read_bytes()).hexdigest()
 
 
+def tiny_turn_run(tiny_coco, run: Path) -> Path:
+    """A turn model trained two steps on the fixture (training.orientation)."""
+    from training import orientation
+
+    orientation.main(["train", "--class", "chair", "--train", str(tiny_coco), "--val", str(tiny_coco), "--out", str(run),
+                      "--steps", "2", "--batch-size", "4", "--eval-every", "2", "--input-size", "64", "--workers", "0"])
+    return run
+
+
 def test_zoo_publishes_a_turn_model_and_measures_with_it(zoo, tiny_coco, tmp_path):
     from export.zoo import main
     from runtime.orientation import TurnModel
-    from training import orientation
 
-    run = tmp_path / "turn"
-    orientation.main(["train", "--class", "chair", "--train", str(tiny_coco), "--val", str(tiny_coco), "--out", str(run),
-                      "--steps", "2", "--batch-size", "4", "--eval-every", "2", "--input-size", "64", "--workers", "0"])
+    run = tiny_turn_run(tiny_coco, tmp_path / "turn")
     out = tmp_path / "zoo"
     main(zoo_args(zoo["config"], out, f"classes.chair.checkpoint={zoo['ckpt']}",
                   f"classes.chair.turn_checkpoint={run / 'last.pt'}", "classes.chair.turn_compute=a test",
@@ -584,3 +590,47 @@ def test_zoo_publishes_a_turn_model_and_measures_with_it(zoo, tiny_coco, tmp_pat
                   "int8.candidates=[{calibrate: minmax, deconv: per_tensor}]"))
     assert not (out / "turn_chair_fp32.onnx").exists() and not (out / "turn_chair_fp32.json").exists()
     assert "turns" not in json.loads((out / "keypoints_chair_fp32.json").read_text())["metrics"]
+
+
+def test_a_turn_model_is_added_to_a_published_zoo(zoo, tiny_coco, tmp_path):
+    """--add-turn measures the published keypoint files with and without the turns and
+    rewrites their cards; the keypoint models themselves stay as they were."""
+    from export.zoo import TURNS_NOTE, ZooError, main
+
+    out = tmp_path / "zoo"
+    shutil.copytree(zoo["out"], out)
+    model_bytes = (out / "keypoints_chair_fp32.onnx").read_bytes()
+    run = tiny_turn_run(tiny_coco, tmp_path / "turn")
+    missing = zoo_args(zoo["config"], out, "classes.chair.checkpoint=/nonexistent/last.pt")
+    missing.add_turn = "chair"
+    with pytest.raises(ZooError, match="turn_checkpoint"):
+        main(missing)
+    # min_prob 1: no box is turned, so the AP cannot drop and the gate passes.
+    args = zoo_args(zoo["config"], out, "classes.chair.checkpoint=/nonexistent/last.pt",
+                    f"classes.chair.turn_checkpoint={run / 'last.pt'}", "classes.chair.turn_min_prob=1.0",
+                    "classes.chair.turn_compute=a test")
+    args.add_turn = "chair"
+    result = main(args)["chair"]
+    assert result["published"], result["reason"]
+    assert (out / "keypoints_chair_fp32.onnx").read_bytes() == model_bytes
+    turn_card = json.loads((out / "turn_chair_fp32.json").read_text())
+    assert turn_card["task"] == "upright_turn" and turn_card["min_prob"] == 1.0
+    for p in ("fp32", "fp16", "int8"):
+        if not (out / f"keypoints_chair_{p}.json").is_file():
+            continue
+        m = json.loads((out / f"keypoints_chair_{p}.json").read_text())["metrics"]
+        assert m["turns"] == {"model": "turn_chair_fp32.onnx", "turned": 0, "of": 8}
+        assert m["oks_ap"] == pytest.approx(m["without_turn_model"]["oks_ap"])
+        assert m["measured_on"] and m["evaluated_with"].endswith(TURNS_NOTE)
+    sums = dict(line.split("  ")[::-1] for line in (out / "SHA256SUMS").read_text().splitlines())
+    assert sums["turn_chair_fp32.onnx"] == hashlib.sha256((out / "turn_chair_fp32.onnx").read_bytes()).hexdigest()
+    assert sums["keypoints_chair_fp32.json"] == hashlib.sha256((out / "keypoints_chair_fp32.json").read_bytes()).hexdigest()
+    assert not any(p.name.startswith(".staging") for p in out.iterdir())
+
+
+def test_turn_gate_refuses_turns_that_lower_the_ap():
+    from export.turns import turn_gate
+
+    assert turn_gate({"AP": 0.60}, {"AP": 0.62})[0]
+    passed, reason = turn_gate({"AP": 0.60, "flip_test": {"AP": 0.64}}, {"AP": 0.62, "flip_test": {"AP": 0.63}})
+    assert not passed and "not published" in reason and "0.6400 -> 0.6300" in reason
