@@ -634,3 +634,21 @@ def test_turn_gate_refuses_turns_that_lower_the_ap():
     assert turn_gate({"AP": 0.60}, {"AP": 0.62})[0]
     passed, reason = turn_gate({"AP": 0.60, "flip_test": {"AP": 0.64}}, {"AP": 0.62, "flip_test": {"AP": 0.63}})
     assert not passed and "not published" in reason and "0.6400 -> 0.6300" in reason
+
+
+def test_turn_model_starts_from_a_zoo_keypoint_file(zoo):
+    """training.orientation --init-from a zoo model: the keypoint backbone's weights, read from
+    the ONNX file, with the folded BatchNorms re-scaled; the features are the same function."""
+    from training.model import ModelConfig, SimpleBaseline
+    from training.onnx_import import rescue_checkpoint
+    from training.orientation import TurnNet, init_from_keypoints
+
+    path = zoo["out"] / "keypoints_chair_fp32.onnx"
+    x = torch.randn(4, 3, 64, 64)
+    net = TurnNet()
+    init_from_keypoints(net, path, [x])
+    rescued = rescue_checkpoint(path, path.with_suffix(".json"), CONFIG_DIR / "train.yaml")
+    ref = SimpleBaseline(ModelConfig(**rescued["model_config"]))
+    ref.load_state_dict(rescued["state_dict"])
+    with torch.no_grad():
+        torch.testing.assert_close(net.backbone.eval()(x), ref.backbone.eval()(x), rtol=1e-4, atol=1e-4)

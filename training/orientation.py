@@ -117,18 +117,34 @@ def augmented_target(label: int, q: int, flip: bool) -> int:
     return (-target) % NUM_TURNS if flip else target
 
 
-def init_from_keypoints(net: TurnNet, path: str | Path) -> None:
-    """Start the features from a keypoint checkpoint's backbone (training.train; a zoo model
-    becomes one with `training.onnx_import rescue`)."""
+def init_from_keypoints(net: TurnNet, path: str | Path, batches=None) -> None:
+    """Start the features from a keypoint model's backbone: a training.train checkpoint, or an
+    exported FP32 model with its card (the zoo's), read by training.onnx_import; the BatchNorms
+    its exporter folded get their scale back from `batches` (the first training inputs)."""
     path = Path(path)
     if not path.is_file():
         raise SystemExit(f"{path}: --init-from checkpoint not found")
-    state = torch.load(path, map_location="cpu", weights_only=False).get("state_dict") or {}
+    folded = []
+    if path.suffix == ".onnx":
+        from runtime.config import CONFIG_DIR
+        from training.onnx_import import rescue_checkpoint
+
+        rescued = rescue_checkpoint(path, path.with_suffix(".json"), CONFIG_DIR / "train.yaml")
+        state, folded = rescued["state_dict"], rescued["folded_batchnorms"]
+    else:
+        state = torch.load(path, map_location="cpu", weights_only=False).get("state_dict") or {}
     feats = {k[len("backbone."):]: v for k, v in state.items() if k.startswith("backbone.")}
     missing, unexpected = net.backbone.load_state_dict(feats, strict=False)
     if missing or unexpected:
         raise SystemExit(f"{path}: not a MobileNetV3-Small keypoint model ({len(missing)} missing, "
                          f"{len(unexpected)} unexpected backbone tensors)")
+    names = [n[len("backbone."):] for n in folded if n.startswith("backbone.")]
+    if names and batches is not None:
+        from training.onnx_import import calibrate_folded_batchnorms
+
+        seen = calibrate_folded_batchnorms(net.backbone, names, batches)
+        print(f"initialised from {path}: {len(feats)} backbone tensors, {len(names)} folded BatchNorms "
+              f"re-scaled on {seen} training crops")
 
 
 @torch.no_grad()
@@ -197,9 +213,9 @@ def train(args) -> Path:
         sched.load_state_dict(ckpt["scheduler"])
         step = int(ckpt["step"])
         print(f"resumed from {last} at step {step}")
-    elif args.init_from:
-        init_from_keypoints(net, args.init_from)
     loader = make_loader(train_set, args.batch_size, args.workers, shuffle=True, seed=args.seed)
+    if step == 0 and args.init_from:
+        init_from_keypoints(net, args.init_from, (b["image"] for _, b in zip(range(8), loader)))
     per_epoch = len(train_set) // args.batch_size
     bar = tqdm(total=args.steps, initial=step, desc="train turns", unit="step", dynamic_ncols=True)
     loss_fn = nn.CrossEntropyLoss()
