@@ -16,8 +16,8 @@ classes:
     # upright before the keypoint crop. Exported beside the keypoint models as turn_<class>_fp32.onnx;
     # every keypoint file is then evaluated (and gated) with its turns, and without them as
     # metrics.without_turn_model. null: none.
-    turn_checkpoint: null
-    turn_compute: null              # the compute that trained it (free text, into its card)
+    turn_checkpoint: cache/runs/turn_chair_s19/last.pt   # published with `python -m export.zoo --add-turn chair` (session 19)
+    turn_compute: "2-core AMD EPYC CPU, no GPU, both cores; 1200 steps x batch 64 at lr 1e-3 (warm-up 50, cosine) at 128x128 on chair_r360t (600 images / 50 scenes of generator seed 17000, the 24-per-style object pool, scene.tip_prob 0.25), every crop turned by a random quarter turn and half of them mirrored; backbone from the zoo's keypoints_chair_fp32.onnx; last step, no checkpoint selection; training.orientation train, session 19, 18 min wall"
     turn_min_prob: 0.5              # a turn other than 0 is taken only at this probability or more
     val_ann: null
     val_images: null

@@ -152,9 +152,9 @@ def test_turn_model_turns_the_crop_and_frees_the_pose_from_the_floor(cfg, chair,
         g.keypoints_2d = None
     detector = GroundTruthDetector({chair.name: chair.cls})
     write_turn_onnx(tmp_path / "turn_chair_fp32.onnx", turn=1)
-    node = EdgeNode(cfg, [chair], {"chair": tmp_path / "chair.onnx"}, detector)
+    node = EdgeNode({**cfg["edge"], "turn_models": True}, [chair], {"chair": tmp_path / "chair.onnx"}, detector)
     assert set(node.turn_models) == {"chair"}
-    off = EdgeNode({**cfg["edge"], "turn_models": False}, [chair], {"chair": tmp_path / "chair.onnx"}, detector)
+    off = EdgeNode(cfg, [chair], {"chair": tmp_path / "chair.onnx"}, detector)  # edge.turn_models: false
     assert off.turn_models == {}
     dets = node.process(frame)
     assert len(dets) == 2

@@ -64,4 +64,5 @@ build keypoints_table_int8.onnx keypoints_table_int8.engine 224 224 --int8 --fp1
 build_seg segmentation_fp32.onnx segmentation_fp16.engine 352 480 --fp16
 build_seg segmentation_fp32.onnx segmentation_fp32.engine 352 480
 build_seg segmentation_int8.onnx segmentation_int8.engine 352 480 --int8 --fp16
+build turn_chair_fp32.onnx turn_chair_fp32.engine 128 128
 echo "engines in $OUT"

@@ -19,6 +19,14 @@ classes:
       cores), then 2000 steps x batch 32 at lr 2e-4 (warm-up 50, cosine) on 3468 images
       / 13674 crops (r360e, r360g and r360h, chair_i14, session 14, 20 min on both
       cores); docs/training.md items 17 and 18'
+    turn_checkpoint: cache/runs/turn_chair_s19/last.pt
+    turn_compute: 2-core AMD EPYC CPU, no GPU, both cores; 1200 steps x batch 64 at
+      lr 1e-3 (warm-up 50, cosine) at 128x128 on chair_r360t (600 images / 50 scenes
+      of generator seed 17000, the 24-per-style object pool, scene.tip_prob 0.25),
+      every crop turned by a random quarter turn and half of them mirrored; backbone
+      from the zoo's keypoints_chair_fp32.onnx; last step, no checkpoint selection;
+      training.orientation train, session 19, 18 min wall
+    turn_min_prob: 0.5
     val_ann: null
     val_images: null
     calib_ann: null
@@ -42,6 +50,9 @@ classes:
       items 1-7 and 15; then 1500 steps x batch 32 at lr 2e-4 (warm-up 50, cosine)
       at 224x224 on 1440 images (r360e and r360g, table_j15, session 15, 43 min wall
       on both cores, partly beside the chair export); docs/training.md item 19'
+    turn_checkpoint: null
+    turn_compute: null
+    turn_min_prob: 0.5
     val_ann: null
     val_images: null
     calib_ann: null
