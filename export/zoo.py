@@ -659,15 +659,13 @@ def get_args_parser() -> argparse.ArgumentParser:
 def main(args) -> dict:
     cfg = load_config(args.config, args.overrides)
     out = resolve(cfg["out"])
+    if (args.remeasure_latency or args.add_turn) and not out.is_dir():
+        raise ZooError(f"{args.config}: field 'out': {out} is not a zoo folder")
     if args.remeasure_latency:
-        if not out.is_dir():
-            raise ZooError(f"{args.config}: field 'out': {out} is not a zoo folder")
         return {"remeasured": remeasure_latency(out, cfg)}
     if args.add_turn:
         from export.turns import add_turn_model
 
-        if not out.is_dir():
-            raise ZooError(f"{args.config}: field 'out': {out} is not a zoo folder")
         return {args.add_turn: add_turn_model(cfg, out, args.add_turn, not args.no_progress)}
     entries = {cls: e for cls, e in (cfg.get("classes") or {}).items() if e}
     if not entries and not (cfg.get("segmentation") or {}).get("checkpoint"):

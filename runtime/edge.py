@@ -231,12 +231,10 @@ class EdgeNode:
         """The given turn models, else (edge.turn_models) each keypoint model's zoo neighbour."""
         if given is not None:
             return {c: (m if isinstance(m, TurnModel) else TurnModel(m)) for c, m in given.items()}
-        found = {}
-        for cls, m in self.keypoint_models.items():
-            path = Path(m.path).parent / f"turn_{cls}_fp32.onnx"
-            if self.cfg.turn_models and path.is_file():
-                found[cls] = TurnModel(path)
-        return found
+        if not self.cfg.turn_models:
+            return {}
+        paths = {cls: Path(m.path).parent / f"turn_{cls}_fp32.onnx" for cls, m in self.keypoint_models.items()}
+        return {cls: TurnModel(p) for cls, p in paths.items() if p.is_file()}
 
     # ------------------------------------------------------------------ main entry
 

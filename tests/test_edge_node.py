@@ -120,15 +120,22 @@ def test_rendered_two_chairs(cfg, chair, mode):
         assert len(SegmentMessage.decode(seg).points) > 10
 
 
-def test_rendered_chair_with_onnx_keypoint_model(cfg, chair, tmp_path):
-    """Keypoint mode through real ONNX Runtime inference: a tiny network that finds coloured
-    blobs, painted at the chair's projected keypoints."""
-    colours = write_keypoint_onnx(tmp_path / "chair.onnx", w=128, h=128)
+def _blob_scene(chair, onnx_path: Path):
+    """The two-chair scene on black with the chairs' keypoints painted as coloured blobs, and
+    the tiny ONNX network that finds them written to `onnx_path`."""
+    colours = write_keypoint_onnx(onnx_path, w=128, h=128)
     frame, poses = _scene(chair)
     frame.color = np.full_like(frame.color, 0)
     for g in frame.gt_objects:
         frame.color = draw_keypoint_blobs(frame.color, g.keypoints_2d[:, :2], colours)
         g.keypoints_2d = None
+    return frame, poses
+
+
+def test_rendered_chair_with_onnx_keypoint_model(cfg, chair, tmp_path):
+    """Keypoint mode through real ONNX Runtime inference: a tiny network that finds coloured
+    blobs, painted at the chair's projected keypoints."""
+    frame, poses = _blob_scene(chair, tmp_path / "chair.onnx")
     node = EdgeNode(cfg, [chair], {"chair": tmp_path / "chair.onnx"}, GroundTruthDetector({chair.name: chair.cls}))
     dets = node.process(frame)
     assert len(dets) == 2
@@ -144,12 +151,7 @@ def test_turn_model_turns_the_crop_and_frees_the_pose_from_the_floor(cfg, chair,
     """A box the turn model finds lying is cropped turned (keypoints still land on the chair),
     and its pose is neither made upright nor held to the floor in ICP. The zoo's turn model
     beside a keypoint model file is found by itself, unless edge.turn_models is off."""
-    colours = write_keypoint_onnx(tmp_path / "chair.onnx", w=128, h=128)
-    frame, poses = _scene(chair)
-    frame.color = np.full_like(frame.color, 0)
-    for g in frame.gt_objects:
-        frame.color = draw_keypoint_blobs(frame.color, g.keypoints_2d[:, :2], colours)
-        g.keypoints_2d = None
+    frame, poses = _blob_scene(chair, tmp_path / "chair.onnx")
     detector = GroundTruthDetector({chair.name: chair.cls})
     write_turn_onnx(tmp_path / "turn_chair_fp32.onnx", turn=1)
     node = EdgeNode({**cfg["edge"], "turn_models": True}, [chair], {"chair": tmp_path / "chair.onnx"}, detector)

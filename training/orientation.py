@@ -215,7 +215,9 @@ def train(args) -> Path:
         print(f"resumed from {last} at step {step}")
     loader = make_loader(train_set, args.batch_size, args.workers, shuffle=True, seed=args.seed)
     if step == 0 and args.init_from:
-        init_from_keypoints(net, args.init_from, (b["image"] for _, b in zip(range(8), loader)))
+        from training.train import first_images
+
+        init_from_keypoints(net, args.init_from, first_images(loader, 8))
     per_epoch = len(train_set) // args.batch_size
     bar = tqdm(total=args.steps, initial=step, desc="train turns", unit="step", dynamic_ncols=True)
     loss_fn = nn.CrossEntropyLoss()
