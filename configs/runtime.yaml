@@ -23,9 +23,8 @@ edge:
   upright: true               # make PnP poses upright on the floor
   keypoint_flip_test: true    # also run mirrored crops, average the heatmaps (2x keypoint network time;
                               #   models whose card has output.flip_pairs, as the zoo's; docs/edge.md)
-  turn_models: false          # the turn model beside a keypoint model file (turn_<class>_fp32.onnx): lying
-                              #   objects cropped turned upright, their poses free of the floor; off: the
-                              #   recordings' objects all stand, 5 % of standing chairs get a wrong turn (docs/edge.md)
+  turn_models: true           # the turn model beside a keypoint model file (turn_<class>_fp32.onnx): lying
+                              #   objects cropped turned upright, their poses free of the floor (docs/edge.md)
   pnp_slide_m: 0.0            # m, slide the upright PnP pose along the line of sight onto its segment (0: off)
   pnp_min_confidence: 0.3     # keypoints below this heatmap maximum are not used
   pnp_reproj_px: 8.0          # RANSAC inlier threshold, px

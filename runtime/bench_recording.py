@@ -36,7 +36,8 @@ def run(sources: list[str], zoo: Path, precision: str | None, cfg: dict, passes:
     from runtime.bench_edge import StageTimer
     from runtime.edge import EdgeNode
     from runtime.keypoints import KeypointModel
-    from runtime.evaluate import expand_sources, sequence_objects, zoo_models
+    from runtime.evaluate import expand_sources, sequence_objects
+    from runtime.zoo import zoo_models
     from runtime.segmentation import OnnxSegmenter
     from runtime.sources import BehaveSource
 

@@ -1,9 +1,15 @@
 """`runtime` command line: edge, backend, launch.
 
-    runtime edge --source PATH --camera I --object DIR [--object DIR ...] --connect ENDPOINT [--max-frames N]
+    runtime edge --source PATH --camera I --object DIR [--object DIR ...] --connect ENDPOINT [--max-frames N] [MODELS]
     runtime backend --object DIR [...] --cameras CALIB --listen ENDPOINT --out TRACKS.jsonl [--rrd FILE] [--mcap LOG]
     runtime backend --object DIR [...] --cameras CALIB --replay LOG.mcap --out TRACKS.jsonl
-    runtime launch --source PATH --object DIR [...] --out TRACKS.jsonl [--rrd FILE] [--config FILE] [--set K=V]
+    runtime launch --source PATH --object DIR [...] --out TRACKS.jsonl [--rrd FILE] [--config FILE] [--set K=V] [MODELS]
+
+MODELS: the edge runs the published zoo's networks (assets/zoo, or --zoo DIR): segmentation,
+keypoints and turn models. Ground truth from a recording replaces a network only when asked:
+--gt-masks (its masks instead of segmentation), --gt-keypoints (its 2D keypoints instead of the
+keypoint networks); --no-keypoints takes every pose from its segment alone. A model the zoo
+lacks, with no flag that does without it, stops the command with its name.
 
 ENDPOINT is a zenoh locator, e.g. tcp/127.0.0.1:7447. CALIB is a calibration JSON
 (runtime/tracks_io.py) or a BEHAVE sequence folder. Every command reads configs/runtime.yaml
@@ -25,20 +31,29 @@ log = logging.getLogger("runtime")
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--object", dest="objects", action="append", default=[], metavar="DIR",
                    help="object model folder (object.json + mesh); repeat for every object present")
-    p.add_argument("--keypoints", action="append", default=[], metavar="CLASS=MODEL.onnx",
-                   help="edge: keypoint model per class (model card beside it); without one, the recording's "
-                        "ground-truth keypoints or the segment-only pose are used")
-    p.add_argument("--segmenter", default=None, metavar="MODEL.onnx",
-                   help="edge: ONNX segmentation model; without it (and --detector), detections come from the "
-                        "recording's masks")
-    p.add_argument("--detector", default=None, metavar="MODEL.onnx",
-                   help="edge: your own ONNX box detector (card: docs/edge.md); with --segmenter too, each box's "
-                        "pixels are the segmenter's class pixels inside it")
-    p.add_argument("--zoo", default=None, metavar="DIR",
-                   help="edge: take the keypoint and segmentation models from a zoo folder (e.g. assets/zoo) "
-                        "where --keypoints / --segmenter do not name them")
     p.add_argument("-v", "--verbose", action="store_true")
     add_config_args(p, "runtime.yaml")
+
+
+def _models(p: argparse.ArgumentParser) -> None:
+    """The edge's networks: the zoo's by default; ground truth only by an explicit flag."""
+    p.add_argument("--zoo", default=None, metavar="DIR",
+                   help="model zoo folder (default: assets/zoo): segmentation, keypoint and turn models")
+    p.add_argument("--keypoints", action="append", default=[], metavar="CLASS=MODEL.onnx",
+                   help="keypoint model for a class (model card beside it) instead of the zoo's")
+    p.add_argument("--segmenter", default=None, metavar="MODEL.onnx",
+                   help="ONNX segmentation model instead of the zoo's")
+    p.add_argument("--detector", default=None, metavar="MODEL.onnx",
+                   help="your own ONNX box detector (card: docs/edge.md); with --segmenter too, each box's "
+                        "pixels are the segmenter's class pixels inside it")
+    p.add_argument("--precision", default=None, choices=("fp32", "fp16", "int8"),
+                   help="zoo model precision (default: the fastest on this machine's onnxruntime)")
+    p.add_argument("--gt-masks", action="store_true",
+                   help="GROUND TRUTH: detections from the recording's masks instead of the segmentation network")
+    p.add_argument("--gt-keypoints", action="store_true",
+                   help="GROUND TRUTH: the recording's 2D keypoints instead of the keypoint networks")
+    p.add_argument("--no-keypoints", action="store_true",
+                   help="no keypoint network: every pose from its segment alone (class models, yaw starts, ICP)")
 
 
 def parser() -> argparse.ArgumentParser:
@@ -46,6 +61,7 @@ def parser() -> argparse.ArgumentParser:
     sub = ap.add_subparsers(dest="command", required=True)
     e = sub.add_parser("edge", help="run one sensor node and publish its object messages")
     _common(e)
+    _models(e)
     e.add_argument("--source", help="BEHAVE sequence folder or root with one sequence")
     e.add_argument("--camera", type=int, help="camera id within the recording")
     e.add_argument("--connect", action="append", default=[], metavar="ENDPOINT")
@@ -69,6 +85,7 @@ def parser() -> argparse.ArgumentParser:
                    help="apply backend.recording (sync waits for every sensor, for recordings replayed at full speed)")
     la = sub.add_parser("launch", help="backend + one edge process per camera of a recording")
     _common(la)
+    _models(la)
     la.add_argument("--source", required=True, help="BEHAVE sequence folder or root with one sequence")
     la.add_argument("--out", required=True, type=Path)
     la.add_argument("--rrd", type=Path, default=None)
@@ -76,32 +93,24 @@ def parser() -> argparse.ArgumentParser:
     return ap
 
 
-def _apply_zoo(args) -> None:
-    """--zoo DIR: keypoint models for classes --keypoints leaves out, and the segmenter."""
-    if not getattr(args, "zoo", None):
-        return
-    from runtime.evaluate import zoo_models
+def resolve_edge_models(args, objects):
+    """The networks (and any ground truth asked for) the edge runs for these objects' classes;
+    ConfigError naming the missing model."""
+    from runtime.zoo import resolve_models
 
-    if not Path(args.zoo).is_dir():
-        raise ConfigError(f"--zoo {args.zoo}: not a folder")
-    kp, seg = zoo_models(Path(args.zoo))
-    given = {item.partition("=")[0] for item in args.keypoints}
-    args.keypoints = list(args.keypoints) + [f"{c}={p}" for c, p in sorted(kp.items()) if c not in given]
-    if not args.segmenter and not args.detector:
-        if seg is None:
-            raise ConfigError(f"--zoo {args.zoo}: no segmentation model (seg*.onnx with its card) in the zoo")
-        args.segmenter = seg
+    return resolve_models({m.cls for m in objects}, args.zoo, _keypoint_models(args.keypoints), args.segmenter,
+                          args.detector, args.gt_masks, args.gt_keypoints, args.no_keypoints, args.precision)
 
 
-def _detector(args, objects, cfg: dict):
+def _detector(models, objects, cfg: dict):
     from runtime.segmentation import GroundTruthDetector, OnnxDetector, OnnxSegmenter
 
-    segmenter = OnnxSegmenter.from_config(args.segmenter, cfg.get("segmenter")) if args.segmenter else None
-    if args.detector:
-        return OnnxDetector(args.detector, segmenter)
-    if segmenter is not None:
-        return segmenter
-    return GroundTruthDetector({m.name: m.cls for m in objects})
+    if models.gt_masks:
+        return GroundTruthDetector({m.name: m.cls for m in objects}, keypoints=models.gt_keypoints)
+    segmenter = OnnxSegmenter.from_config(models.segmenter, cfg.get("segmenter")) if models.segmenter else None
+    if models.detector:
+        return OnnxDetector(models.detector, segmenter)
+    return segmenter
 
 
 def _keypoint_models(items: list[str]) -> dict:
@@ -154,7 +163,9 @@ def cmd_edge(args, cfg) -> int:
             raise ConfigError("give --source and --camera, or --deployment and --sensor")
         source = BehaveSource(resolve_sequence(args.source), args.camera, objects, max_frames=args.max_frames)
         connect = args.connect
-    node = EdgeNode(cfg.get("edge", {}), objects, _keypoint_models(args.keypoints), _detector(args, objects, cfg))
+    models = resolve_edge_models(args, objects)
+    log.info("edge: %s", models.describe())
+    node = EdgeNode(cfg.get("edge", {}), objects, models.keypoints, _detector(models, objects, cfg))
     with ZenohTransport(connect=_need(connect, "--connect ENDPOINT")) as transport:
         n = run_edge(node, source, transport, args.max_frames)
     log.info("edge: sent %d frames", n)
@@ -195,13 +206,13 @@ def cmd_backend(args, cfg) -> int:
 
 def cmd_launch(args, cfg) -> int:
     from runtime.launch import launch
+    from runtime.objects import load_objects
 
-    _need(args.objects, "--object")
-    extra = [a for k in args.keypoints for a in ("--keypoints", k)]
-    extra += ["--segmenter", args.segmenter] if args.segmenter else []
-    extra += ["--detector", args.detector] if args.detector else []
-    return launch(args.source, args.objects, args.out, args.rrd, args.config, args.overrides, cfg=cfg, extra_args=extra,
-                  mcap=args.mcap)
+    models = resolve_edge_models(args, load_objects(_need(args.objects, "--object")))
+    # Said whatever the log level: a user must see whether ground truth is in the loop.
+    print(f"runtime launch: {models.describe()}", file=sys.stderr, flush=True)
+    return launch(args.source, args.objects, args.out, args.rrd, args.config, args.overrides, cfg=cfg,
+                  extra_args=models.edge_args(), mcap=args.mcap)
 
 
 def main(argv=None) -> int:
@@ -210,7 +221,6 @@ def main(argv=None) -> int:
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
     try:
         cfg = load_config(args.config, args.overrides)
-        _apply_zoo(args)
         return {"edge": cmd_edge, "backend": cmd_backend, "launch": cmd_launch}[args.command](args, cfg)
     except (ConfigError, ValueError, RuntimeError, FileNotFoundError) as e:
         print(f"runtime {args.command}: error: {e}", file=sys.stderr)

@@ -1,15 +1,18 @@
-"""`make demo`: the whole runtime on the short committed recording, with the project's zoo.
+"""`make demo`: the online system on the short committed recording, with the project's zoo.
 
     python -m runtime.demo [--source SEQ] [--object DIR ...] [--zoo DIR] [--out out/demo]
-        [--max-frames N]
+        [--max-frames N] [--online]
 
 Runs `runtime launch` (one edge process per camera and the backend, over zenoh on loopback)
-on assets/recordings/demo/ (until that recording exists: the shared BEHAVE sample), with the
-keypoint models of assets/zoo/ (if the zoo has none: the recording's ground-truth keypoints,
-said loudly), then evaluates the tracks against the ground truth (runtime.evaluate) and
+on the committed recording assets/recordings/demo/ (docs/recordings.md) with the zoo's
+networks (assets/zoo/: segmentation, keypoints, turn models): the system a camera would run.
+For comparison it then runs the same recording with the recording's masks (zoo keypoints), and
+with its masks and 2D keypoints (the upper bound of the keypoint stage); --online runs the
+online system alone. It evaluates the tracks against the ground truth (runtime.evaluate) and
 writes into --out: map .rrd (open with `rerun FILE.rrd`), an overlay picture, report.md and
 TRACKS.jsonl. --max-frames N plays only the first N frames, with the backend in-process
-(runtime launch always plays whole recordings).
+(runtime launch always plays whole recordings). A zoo without the networks stops the demo
+with the name of what is missing.
 """
 from __future__ import annotations
 
@@ -18,26 +21,15 @@ import sys
 import time
 from pathlib import Path
 
-from runtime.config import REPO_ROOT, SHARED_DIR
+from runtime.config import REPO_ROOT
 
 DEMO_RECORDING = REPO_ROOT / "assets" / "recordings" / "demo"
-FIXTURE = SHARED_DIR / "fixtures" / "behave_sample"
-BANNER = "=" * 78
 
 
 def default_source() -> tuple[Path, list[str], str]:
-    """(recording, object folders, description): the committed demo recording, else the
-    shared sample with its object folder."""
-    from runtime.evaluate import expand_sources
-
-    if DEMO_RECORDING.is_dir():
-        try:
-            expand_sources([str(DEMO_RECORDING)])
-            return DEMO_RECORDING, [], f"committed demo recording {DEMO_RECORDING}"
-        except Exception:
-            pass
-    objects = sorted(str(p) for p in (FIXTURE / "object").glob("*") if (p / "object.json").is_file())
-    return FIXTURE, objects, f"shared BEHAVE sample {FIXTURE} (assets/recordings/demo/ is not there yet)"
+    """(recording, object folders, description): the committed demo recording, whose object
+    folders lie inside it (object/<name>/)."""
+    return DEMO_RECORDING, [], f"committed demo recording {DEMO_RECORDING}"
 
 
 def clear_previous(out: Path) -> None:
@@ -50,13 +42,6 @@ def clear_previous(out: Path) -> None:
             p.unlink()
 
 
-def loud(lines: list[str]) -> None:
-    print(BANNER)
-    for line in lines:
-        print(f"!!! {line}")
-    print(BANNER, flush=True)
-
-
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m runtime.demo", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -67,7 +52,7 @@ def main(argv=None) -> int:
     p.add_argument("--max-frames", type=int, default=None,
                    help="first N frames only (backend in-process instead of runtime launch)")
     p.add_argument("--online", action="store_true",
-                   help="detections from the zoo's segmentation model instead of the recording's masks")
+                   help="the online system alone, without the ground-truth comparison rows")
     args = p.parse_args(argv)
 
     from runtime import evaluate
@@ -80,37 +65,29 @@ def main(argv=None) -> int:
         source, objects, what = default_source()
         objects = args.objects or objects
     kp, seg = evaluate.zoo_models(Path(args.zoo))
-    if kp:
-        keypoints, mode_line = args.zoo, f"keypoint models from the zoo: {', '.join(f'{c}: {Path(m).name}' for c, m in kp.items())}"
-    else:
-        keypoints, mode_line = "none", None
-        loud([f"NO KEYPOINT MODELS IN THE ZOO ({args.zoo}).",
-              "The demo runs in GROUND-TRUTH-KEYPOINT MODE: the recording's own 2D keypoints",
-              "replace the network, so the PnP figures below are an upper bound, not the system's.",
-              "Build the zoo (make export-jetson) and run the demo again for the real pipeline."])
-    if args.online and (seg is None or not kp):
-        print(f"demo: error: --online needs a segmentation model and keypoint models in {args.zoo}", file=sys.stderr)
+    if seg is None or not kp:
+        missing = "segmentation model (segmentation_<precision>.onnx)" if seg is None else \
+            "keypoint models (keypoints_<class>_<precision>.onnx)"
+        print(f"demo: error: zoo {args.zoo}: no {missing} with its card; build one with "
+              "`make zoo RECIPE=smoke` and pass --zoo DIR", file=sys.stderr)
         return 2
     backend = "inprocess" if args.max_frames else "launch"
     print(f"demo: {what}")
-    if args.online:
-        print(f"demo: {mode_line}; segmentation: the zoo's {Path(seg).name} (online, no ground truth in the loop)")
-    else:
-        print(f"demo: {mode_line or 'ground-truth keypoints (no zoo)'}; segmentation: recording's masks"
-              + ("" if seg is None else f" (--online: the zoo's {Path(seg).name} instead)"))
+    print(f"demo: online system: segmentation {Path(seg).name}, keypoints "
+          f"{', '.join(f'{c}: {Path(m).name}' for c, m in sorted(kp.items()))}, no ground truth in the loop"
+          + ("" if args.online else "; then the recording's masks and keypoints as comparison rows"))
     print(f"demo: runtime {'launch (edge processes + backend over zenoh)' if backend == 'launch' else 'in-process'}"
           + (f", first {args.max_frames} frames" if args.max_frames else ""), flush=True)
     out = args.out
     clear_previous(out)
     try:
-        # One input configuration family: the recording's masks (default) or the online models.
-        res = evaluate.evaluate([str(source)], objects, out, keypoints, "online" if args.online else "gt-masks",
+        res = evaluate.evaluate([str(source)], objects, out, args.zoo, "online" if args.online else None,
                                 backend, args.max_frames, rrd_dir=out, overlays=1)
     except (evaluate.EvaluationError, ValueError, FileNotFoundError) as e:
         print(f"demo: error: {e}", file=sys.stderr)
         return 2
     configs = [c["name"] for c in res["configs"]]
-    shown = configs[-1]  # zoo keypoints when the zoo has them
+    shown = configs[0]  # the online system
     print()
     print(pose_table_text(res))
     print()
@@ -132,8 +109,6 @@ def main(argv=None) -> int:
     print(f"  report:         {out / 'report.md'}")
     for t in res["tracks"].values():
         print(f"  tracks:         {t}")
-    if not kp:
-        loud(["Ran in GROUND-TRUTH-KEYPOINT MODE (no keypoint models in the zoo)."])
     return 0
 
 

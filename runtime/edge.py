@@ -64,9 +64,7 @@ class EdgeConfig:
     keypoint_flip_test: bool = False  # also run mirrored crops and average (2x network time)
     # Use the turn model beside a keypoint model file (turn_<class>_fp32.onnx, as the zoo has it):
     # a box it finds lying is cropped turned upright, and its pose is not made upright on the floor.
-    # Off by default: the recordings have standing objects only, which a turn model can only turn
-    # wrongly (docs/edge.md).
-    turn_models: bool = False
+    turn_models: bool = True
     pnp_min_confidence: float = 0.3
     pnp_slide_m: float = 0.0  # slide the upright PnP pose along the camera's line of sight to the segment, +- m (0: off)
     pnp_reproj_px: float = 8.0

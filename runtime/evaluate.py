@@ -21,7 +21,7 @@ Writes REPORT_DIR/report.md with tables and pictures (runtime.report), and resul
 transport to the Backend class; --backend launch runs `runtime launch` (edge and backend
 processes over zenoh) with a message log, counts the bytes in that log and replays it into
 an in-process Backend for the sub-maps. Ground truth: t*/objects_gt.json (project
-recordings) or the fit pickles (BEHAVE, and the shared sample's ground_truth.json agrees).
+recordings) or the fit pickles (BEHAVE; the test sample's ground_truth.json agrees).
 """
 from __future__ import annotations
 
@@ -42,34 +42,18 @@ from runtime import geometry
 from runtime.config import REPO_ROOT, add_config_args, load_config
 from runtime.fileio import atomic_write_text
 from runtime.objects import ObjectModel, load_objects
+from runtime.zoo import DEFAULT_ZOO, PRECISIONS, zoo_models
 
 log = logging.getLogger("runtime.evaluate")
 
-DEFAULT_ZOO = REPO_ROOT / "assets" / "zoo"
 TRACK_GATE_M = 0.3
 # A pose farther than this from the ground truth of its object is a false estimate, not a pose
 # error: it counts as a miss of that object and as a false pose (online detections on people
 # or clutter would otherwise enter the error statistics as metre-sized "errors").
 POSE_GATE_M = 0.5
 SUBMAP_DILATE_PX = 10
-PRECISIONS = ("int8", "fp16", "fp32")
 
 
-def preferred_precisions() -> tuple[str, ...]:
-    """The zoo precisions fastest first on this machine's onnxruntime: with TensorRT INT8 (QDQ
-    engines), with CUDA alone FP16, on a CPU FP32 (INT8 QDQ and FP16 run slower there,
-    docs/benchmarks.md). The gate only publishes INT8 that keeps the accuracy."""
-    try:
-        import onnxruntime as ort
-
-        providers = set(ort.get_available_providers())
-    except ImportError:
-        providers = set()
-    if "TensorrtExecutionProvider" in providers:
-        return ("int8", "fp16", "fp32")
-    if "CUDAExecutionProvider" in providers:
-        return ("fp16", "fp32", "int8")
-    return ("fp32", "fp16", "int8")
 STAGES = ("pnp", "icp_sensor", "backend")
 
 
@@ -89,36 +73,6 @@ class InputConfig:
     note: str = ""
 
 
-def zoo_models(zoo: Path | None, precision: str | None = None) -> tuple[dict[str, str], str | None]:
-    """({class: keypoint model}, segmentation model or None) found in a zoo folder.
-
-    Keypoint models are assets/zoo/keypoints_<class>_<precision>.onnx; one precision per
-    class, `precision` if given, else the first present of preferred_precisions() (the fastest
-    on this machine). The segmentation model (seg*.onnx with a card, the zoo's
-    segmentation_<precision>.onnx) is `precision` if present, else the same order (INT8 is
-    published only when it keeps mIoU, so a missing one must not leave the online configuration
-    without a segmenter)."""
-    if zoo is None or not Path(zoo).is_dir():
-        return {}, None
-    zoo = Path(zoo)
-    found: dict[str, dict[str, Path]] = {}
-    for p in sorted(zoo.glob("keypoints_*_*.onnx")):
-        _, cls, prec = p.stem.split("_", 2) if p.stem.count("_") >= 2 else (None, None, None)
-        if cls and p.with_suffix(".json").is_file():
-            found.setdefault(cls, {})[prec] = p
-    kp = {}
-    for cls, by_prec in found.items():
-        order = [precision] if precision else list(preferred_precisions())
-        pick = next((by_prec[q] for q in order if q in by_prec), None)
-        if pick is not None:
-            kp[cls] = str(pick)
-    segs = sorted(p for p in zoo.glob("seg*.onnx") if p.with_suffix(".json").is_file())
-    order = list(dict.fromkeys(([precision] if precision else []) + list(preferred_precisions())))
-    rank = {q: i for i, q in enumerate(order)}
-    segs.sort(key=lambda p: rank.get(p.stem.rsplit("_", 1)[-1], len(order)))  # stable: unknown suffixes by name
-    return kp, (str(segs[0]) if segs else None)
-
-
 def input_configs(keypoints: str | None, mode: str | None, precision: str | None) -> tuple[list[InputConfig], list[str]]:
     """The configurations to run and notes for the report (what could not be run, and why)."""
     zoo = None if keypoints == "none" else Path(keypoints) if keypoints else DEFAULT_ZOO
@@ -126,11 +80,7 @@ def input_configs(keypoints: str | None, mode: str | None, precision: str | None
     notes, out = [], []
     if zoo is not None and not kp:
         notes.append(f"zoo keypoints: no keypoint models (keypoints_<class>_<precision>.onnx with card) in {zoo}")
-    if mode in (None, "gt-masks"):
-        out.append(InputConfig("gt-masks+gt-keypoints", None, {},
-                               "recording's masks and its ground-truth 2D keypoints (upper bound of the keypoint stage)"))
-        if kp:
-            out.append(InputConfig("gt-masks+zoo-keypoints", None, kp, "recording's masks, zoo keypoint models"))
+    # The online system first: it is what a user runs; the ground-truth rows are its comparison.
     if mode in (None, "online"):
         if seg is None:
             notes.append("online segmentation: no model in the zoo" + (f" ({zoo})" if zoo else ""))
@@ -138,6 +88,11 @@ def input_configs(keypoints: str | None, mode: str | None, precision: str | None
             notes.append("online models: a segmentation model but no keypoint models in the zoo")
         else:
             out.append(InputConfig("online", seg, kp, "zoo segmentation and keypoint models"))
+    if mode in (None, "gt-masks"):
+        if kp:
+            out.append(InputConfig("gt-masks+zoo-keypoints", None, kp, "recording's masks, zoo keypoint models"))
+        out.append(InputConfig("gt-masks+gt-keypoints", None, {},
+                               "recording's masks and its ground-truth 2D keypoints (upper bound of the keypoint stage)"))
     return out, notes
 
 
@@ -375,8 +330,10 @@ def _launch(seq_dir, objects, icfg: InputConfig, cfg, tracks: Path, max_frames, 
     from runtime.tracks_io import read_mcap_messages
 
     mcap = tracks.with_suffix(".mcap")
+    # The launch's edges get the configuration as explicit flags: ground truth only where it says so.
     extra = [a for c, p in icfg.keypoints.items() for a in ("--keypoints", f"{c}={p}")]
-    extra += ["--segmenter", icfg.segmenter] if icfg.segmenter else []
+    extra += ["--segmenter", icfg.segmenter] if icfg.segmenter else ["--gt-masks"]
+    extra += [] if icfg.keypoints else ["--gt-keypoints"]
     if max_frames is not None:
         raise EvaluationError("--max-frames works with --backend inprocess only (runtime launch plays whole recordings)")
     code = launch(seq_dir, [str(m.folder) for m in objects], tracks, rrd, cfg=cfg, extra_args=extra, mcap=mcap)

@@ -43,7 +43,10 @@ def pose_rows(results: dict) -> list[list[str]]:
         m = missed.get((config, stage), (0, 0, 0))
         rows.append([config, STAGE_TITLES.get(stage, stage), str(s["n"]), f"{m[0]} / {m[1]}", str(m[2]),
                      _fmt(s["t_mean_cm"], s["t_std_cm"]), _fmt(s["r_mean_deg"], s["r_std_deg"]), "not retrieved"])
-    rows.sort(key=lambda r: (r[0], [STAGE_TITLES[s] for s in STAGE_ORDER].index(r[1])))
+    # Configurations in the order they ran (the online system first), stages in pipeline order.
+    order = [c["name"] for c in results.get("configs", [])]
+    rows.sort(key=lambda r: (order.index(r[0]) if r[0] in order else len(order), r[0],
+                             [STAGE_TITLES[s] for s in STAGE_ORDER].index(r[1])))
     return rows
 
 
@@ -157,7 +160,7 @@ def write_report(path: Path, results: dict) -> Path:
             "each other; sub-map: occupied voxel centres projected and dilated 10x10 px. Against the "
             "full object silhouette (BEHAVE obj_rend_mask, or the project's instance mask).", "",
             "*mesh IoU at GT pose*: the same rendering at the ground-truth pose, the ceiling that the "
-            "masks allow (the shared BEHAVE sample's obj_rend_mask, for one, has holes inside the seat).", "",
+            "masks allow (the BEHAVE sample's obj_rend_mask, for one, has holes inside the seat).", "",
             _table(["input", "camera", "views", "mesh IoU", "sub-map IoU", "mesh IoU at GT pose"], iou_rows(results)), ""]
     out += ["## Bandwidth (bytes the backend received)", "",
             "Object messages are the 84-byte ObjectMessage; a frame packet adds the transport's "

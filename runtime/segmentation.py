@@ -69,11 +69,14 @@ def mask_box(mask: np.ndarray) -> np.ndarray | None:
 
 class GroundTruthDetector:
     """Detections from a recording's masks. classes: object name -> class, for recordings whose
-    object names are not BEHAVE's (e.g. {model.name: model.cls for model in objects})."""
+    object names are not BEHAVE's (e.g. {model.name: model.cls for model in objects}).
+    keypoints: attach the recording's 2D keypoints too (False: masks only, so classes without
+    a keypoint model get segment-only poses, not ground-truth keypoints)."""
 
-    def __init__(self, classes: dict[str, str] | None = None, min_pixels: int = 50):
+    def __init__(self, classes: dict[str, str] | None = None, min_pixels: int = 50, keypoints: bool = True):
         self.classes = dict(classes or {})
         self.min_pixels = min_pixels
+        self.keypoints = keypoints
 
     def _class(self, name: str | None, fallback: str | None = None) -> str | None:
         cls = self.classes.get(name) or fallback or CATEGORY_OF_OBJECT.get(name or "")
@@ -102,7 +105,7 @@ class GroundTruthDetector:
         box = mask_box(full)
         if cls is None or box is None or visible.sum() < self.min_pixels:
             return
-        out.append(Detection2D(cls, box, visible, 1.0, name, keypoints))
+        out.append(Detection2D(cls, box, visible, 1.0, name, keypoints if self.keypoints else None))
 
 
 def _read_card(onnx_path: Path) -> dict:

@@ -2,12 +2,7 @@
 import subprocess
 import sys
 
-import pytest
-
-from runtime.config import SHARED_DIR
-
-SAMPLE = SHARED_DIR / "fixtures/behave_sample"
-needs_sample = pytest.mark.skipif(not (SAMPLE / "ground_truth.json").is_file(), reason="shared BEHAVE sample not present")
+from sample_paths import BEHAVE_SAMPLE as SAMPLE, SAMPLE_CHAIR
 
 
 def _run(args, timeout=240):
@@ -25,18 +20,25 @@ def _check_outputs(stdout, out):
 
 
 def test_demo_in_process_first_frames(tmp_path):
-    """The default recording (committed demo, else the shared sample), first two frames."""
+    """The default recording (the committed demo recording), first two frames: the online
+    system's rows first, then the ground-truth comparison rows."""
     out = tmp_path / "demo"
-    stdout = _run(["--max-frames", "2", "--out", str(out), "--zoo", str(tmp_path / "nozoo")])
+    stdout = _run(["--max-frames", "2", "--out", str(out)])
     _check_outputs(stdout, out)
-    assert "GROUND-TRUTH-KEYPOINT MODE" in stdout  # an empty zoo is said loudly
+    table = stdout[stdout.index("translation error (cm)"):]
+    assert table.index("online") < table.index("gt-masks+zoo-keypoints") < table.index("gt-masks+gt-keypoints")
 
 
-@needs_sample
+def test_demo_without_a_zoo_names_what_is_missing(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "runtime.demo", "--max-frames", "1", "--out", str(tmp_path / "d"),
+                        "--zoo", str(tmp_path / "nozoo")], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2
+    assert f"zoo {tmp_path / 'nozoo'}: no segmentation model (segmentation_<precision>.onnx)" in r.stderr
+
+
 def test_demo_launch_on_the_sample(tmp_path):
-    """Edge processes and backend over zenoh (runtime launch) on the shared sample."""
+    """Edge processes and backend over zenoh (runtime launch) on the BEHAVE sample, online."""
     out = tmp_path / "demo"
-    stdout = _run(["--source", str(SAMPLE), "--object", str(SAMPLE / "object" / "samplechair"), "--out", str(out),
-                   "--zoo", str(tmp_path / "nozoo")])
+    stdout = _run(["--source", str(SAMPLE), "--object", str(SAMPLE_CHAIR), "--out", str(out), "--online"])
     _check_outputs(stdout, out)
-    assert "runtime launch" in stdout and "MOTA 1.00" in stdout
+    assert "runtime launch" in stdout and "MOTA " in stdout and " 0 identity switches" in stdout

@@ -252,7 +252,7 @@ def test_instance_metrics_hook(seg_zoo, monkeypatch):
 
 
 def test_zoo_models_picks_segmentation_by_precision(tmp_path):
-    from runtime.evaluate import zoo_models
+    from runtime.zoo import zoo_models
 
     for p in ("fp16", "fp32", "int8"):
         (tmp_path / f"segmentation_{p}.onnx").write_bytes(b"")
@@ -297,9 +297,9 @@ def test_training_data_describes_recording_sets_and_they_validate(tiny_coco):
     """A folder of BEHAVE recordings (format behave) in the run config: the card counts its
     frames and sequences, and the export's validation reads it."""
     from export.segmentation import seg_training_data, split_sets
-    from runtime.config import SHARED_DIR
+    from sample_paths import BEHAVE_SAMPLE
 
-    sample = str(SHARED_DIR / "fixtures/behave_sample")
+    sample = str(BEHAVE_SAMPLE)
     ckpt = tiny_seg_checkpoint(tiny_coco)
     ckpt["config"]["data"]["sets"].append({"root": sample, "format": "behave", "train_split": "all", "val_split": "all"})
     td = seg_training_data(ckpt, "tiny")

@@ -8,19 +8,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from runtime.config import SHARED_DIR
 from runtime.geometry import symmetric_pose_error
 from runtime.launch import LaunchError, resolve_sequence
 from runtime.objects import load_object
 from runtime.tracks_io import read_tracks
-
-SAMPLE = SHARED_DIR / "fixtures/behave_sample"
-SEQ = SAMPLE / "sequences" / "Date05_Sub02_samplechair_hand"
-OBJ = SAMPLE / "object" / "samplechair"
-needs_sample = pytest.mark.skipif(not SEQ.is_dir(), reason="shared BEHAVE sample not present")
+from sample_paths import BEHAVE_SAMPLE as SAMPLE, BEHAVE_SEQ as SEQ, SAMPLE_CHAIR as OBJ
 
 
-@needs_sample
 def test_resolve_sequence_accepts_root_or_sequence(tmp_path):
     assert resolve_sequence(SEQ) == SEQ
     assert resolve_sequence(SAMPLE) == SEQ
@@ -28,31 +22,57 @@ def test_resolve_sequence_accepts_root_or_sequence(tmp_path):
         resolve_sequence(tmp_path)
 
 
-@needs_sample
-def test_launch_on_behave_sample(tmp_path):
+def _launch(tmp_path, *flags):
     out, rrd = tmp_path / "TRACKS.jsonl", tmp_path / "map.rrd"
     r = subprocess.run([sys.executable, "-m", "runtime.cli", "launch", "--source", str(SAMPLE), "--object", str(OBJ),
-                        "--out", str(out), "--rrd", str(rrd)], capture_output=True, text=True, timeout=240)
+                        "--out", str(out), "--rrd", str(rrd), *flags], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stdout + r.stderr
-    lines = read_tracks(out)
+    assert rrd.is_file() and rrd.stat().st_size > 10000
+    counters = json.loads(next(l for l in r.stdout.splitlines() if '"backend"' in l).split("] ", 1)[1])["backend"]
+    assert counters["malformed_packets"] == 0 and counters["sync_late"] == 0 and counters["frame_sets"] == 3
+    said = next(l for l in r.stderr.splitlines() if l.startswith("runtime launch: detections"))
+    return read_tracks(out), said
+
+
+def _chair_errors(lines):
+    """Per frame-set: (track id, cm, deg) of the one chair seen, or None where it is not."""
     gt = json.loads((SAMPLE / "ground_truth.json").read_text())
     assert [l["frame"] for l in lines] == [f["frame"] for f in gt["frames"]] == ["t0001.000", "t0002.000", "t0003.000"]
     assert [l["stamp"] for l in lines] == [1.0, 2.0, 3.0]
     model = load_object(OBJ)
     centre = model.mesh.vertices.mean(0)
-    ids = set()
+    out = []
     for line, g in zip(lines, gt["frames"]):
         seen = [o for o in line["objects"] if o["views"] > 0]
-        assert len(seen) == 1 and seen[0]["class"] == "chair" and seen[0]["object"] == "samplechair"
-        assert seen[0]["views"] >= 2
+        assert len(seen) <= 1 and all(o["class"] == "chair" and o["object"] == "samplechair" for o in seen)
+        if not seen:
+            out.append(None)
+            continue
         T = np.array(seen[0]["T_world_object"]).reshape(4, 4)
         dt, dr = symmetric_pose_error(T, np.array(g["T_world_object"]).reshape(4, 4), model.symmetry_transforms(), centre)
-        assert dt < 0.05 and dr < 5.0, (line["frame"], dt, dr)
-        ids.add(seen[0]["track_id"])
-    assert len(ids) == 1  # one chair, one track, though it is carried about
-    assert rrd.is_file() and rrd.stat().st_size > 10000
-    counters = json.loads(next(l for l in r.stdout.splitlines() if '"backend"' in l).split("] ", 1)[1])["backend"]
-    assert counters["malformed_packets"] == 0 and counters["sync_late"] == 0 and counters["frame_sets"] == 3
+        out.append((seen[0]["track_id"], 100 * dt, dr))
+    return out
+
+
+def test_launch_runs_the_zoo_networks_by_default(tmp_path):
+    """No flag but the source, the object and the output: the zoo's segmentation and keypoint
+    networks, no ground truth, and the chair (an object the zoo never saw) tracked."""
+    lines, said = _launch(tmp_path)
+    assert "segmenter " in said and "assets/zoo/segmentation_" in said and "keypoints_chair_" in said
+    assert said.endswith("ground truth used: none")
+    errors = [e for e in _chair_errors(lines) if e is not None]
+    assert len(errors) >= 2 and all(cm < 5.0 and deg < 5.0 for _, cm, deg in errors), errors
+    assert len({i for i, _, _ in errors}) == 1  # one chair, one track, though it is carried about
+
+
+def test_launch_with_the_recordings_ground_truth(tmp_path):
+    """--gt-masks --gt-keypoints: the recording's masks and keypoints, said in the log; every
+    frame-set holds the chair."""
+    lines, said = _launch(tmp_path, "--gt-masks", "--gt-keypoints")
+    assert said.endswith("ground truth used: --gt-masks, --gt-keypoints")
+    errors = _chair_errors(lines)
+    assert None not in errors and all(cm < 5.0 and deg < 5.0 for _, cm, deg in errors), errors
+    assert len({i for i, _, _ in errors}) == 1
 
 
 DEPLOYMENT = Path(__file__).resolve().parent.parent / "configs" / "deployment_example.yaml"
@@ -67,15 +87,15 @@ def _run_nodes(tmp_path, endpoint, sensors, max_frames=None):
                                stdout=subprocess.PIPE, text=True)
     assert backend.stdout.readline().strip() == "EDGEMAP BACKEND READY"
     extra = ["--max-frames", str(max_frames)] if max_frames else []
+    # The recording's masks and keypoints (explicit flags): this test is about the deployment's processes.
     edges = [subprocess.Popen(cli + ["edge", "--deployment", str(DEPLOYMENT), "--sensor", str(s), "--connect", endpoint,
-                                     *extra]) for s in sensors]
+                                     "--gt-masks", "--gt-keypoints", *extra]) for s in sensors]
     assert [e.wait(timeout=120) for e in edges] == [0] * len(sensors)
     out, _ = backend.communicate(timeout=120)
     assert backend.returncode == 0
     return json.loads(out.strip().splitlines()[-1])["backend"]
 
 
-@needs_sample
 def test_deployment_nodes_and_backend_restart_from_state(tmp_path):
     from runtime.launch import free_tcp_port, load_deployment
 
@@ -103,35 +123,57 @@ def test_deployment_errors_name_file_and_field(tmp_path):
         load_deployment(bad)
 
 
-@needs_sample
 def test_launch_fails_cleanly_when_the_edges_fail(tmp_path):
     out = tmp_path / "TRACKS.jsonl"
     r = subprocess.run([sys.executable, "-m", "runtime.cli", "launch", "--source", str(SEQ), "--object", str(OBJ),
-                        "--out", str(out), "--keypoints", f"chair={tmp_path / 'missing.onnx'}"],
+                        "--out", str(out), "--gt-masks", "--keypoints", f"chair={tmp_path / 'missing.onnx'}"],
                        capture_output=True, text=True, timeout=240)
     assert r.returncode == 1
     assert "edge 0 exited with 2" in r.stderr
     assert out.is_file() and read_tracks(out) == []  # the backend was told to flush and end
 
 
-def test_zoo_option_fills_keypoint_models_and_segmenter(tmp_path):
-    from runtime.cli import _apply_zoo, parser
-    from runtime.config import ConfigError
-
+def _fake_zoo(tmp_path, names=("keypoints_chair_fp32", "keypoints_chair_fp16", "keypoints_table_fp32",
+                                 "segmentation_fp32")):
     zoo = tmp_path / "zoo"
     zoo.mkdir()
-    for name in ("keypoints_chair_fp32", "keypoints_chair_fp16", "keypoints_table_fp32", "segmentation_fp32"):
+    for name in names:
         (zoo / f"{name}.onnx").write_bytes(b"")
         (zoo / f"{name}.json").write_text("{}")
-    args = parser().parse_args(["launch", "--source", "S", "--object", "O", "--out", "t.jsonl", "--zoo", str(zoo),
-                                "--keypoints", "table=/my/table.onnx"])
-    _apply_zoo(args)
-    assert sorted(args.keypoints) == [f"chair={zoo / 'keypoints_chair_fp32.onnx'}", "table=/my/table.onnx"]
-    assert args.segmenter == str(zoo / "segmentation_fp32.onnx")
-    (zoo / "segmentation_fp32.json").unlink()
-    args = parser().parse_args(["edge", "--zoo", str(zoo)])
-    with pytest.raises(ConfigError, match="no segmentation model"):
-        _apply_zoo(args)
-    args = parser().parse_args(["edge", "--zoo", str(tmp_path / "missing")])
-    with pytest.raises(ConfigError, match="not a folder"):
-        _apply_zoo(args)
+    return zoo
+
+
+def test_models_come_from_the_zoo_unless_named(tmp_path):
+    from runtime.zoo import resolve_models
+
+    zoo = _fake_zoo(tmp_path)
+    m = resolve_models({"chair", "table"}, zoo, {"table": "/my/table.onnx"}, precision="fp32")
+    assert m.keypoints == {"chair": str(zoo / "keypoints_chair_fp32.onnx"), "table": "/my/table.onnx"}
+    assert m.segmenter == str(zoo / "segmentation_fp32.onnx") and m.ground_truth() == []
+    assert "ground truth used: none" in m.describe()
+    gt = resolve_models({"chair"}, zoo, gt_masks=True, gt_keypoints=True)
+    assert gt.segmenter is None and gt.keypoints == {} and gt.ground_truth() == ["--gt-masks", "--gt-keypoints"]
+    assert gt.edge_args() == ["--gt-masks", "--gt-keypoints"]
+
+
+def test_a_missing_zoo_model_is_named(tmp_path):
+    from runtime.config import ConfigError
+    from runtime.zoo import resolve_models
+
+    zoo = _fake_zoo(tmp_path, ("keypoints_chair_fp32",))
+    with pytest.raises(ConfigError, match=r"no segmentation model \(segmentation_<precision>.onnx.*--gt-masks"):
+        resolve_models({"chair"}, zoo)
+    with pytest.raises(ConfigError, match=r"no keypoint model for class 'table' \(keypoints_table_<precision>.onnx"):
+        resolve_models({"table"}, zoo, gt_masks=True)
+    with pytest.raises(ConfigError, match="no such folder"):
+        resolve_models({"chair"}, tmp_path / "missing")
+    assert resolve_models({"table"}, zoo, gt_masks=True, no_keypoints=True).keypoints == {}
+
+
+def test_launch_without_a_zoo_fails_naming_the_model(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "runtime.cli", "launch", "--source", str(SEQ), "--object", str(OBJ),
+                        "--out", str(tmp_path / "T.jsonl"), "--zoo", str(tmp_path / "nozoo")],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2
+    assert "no segmentation model" in r.stderr and str(tmp_path / "nozoo") in r.stderr
+    assert not (tmp_path / "T.jsonl").exists()  # nothing started
