@@ -1,15 +1,16 @@
 # A deployment: the sensors, where they are, the objects, where the backend listens and writes,
-# and thresholds over configs/runtime.yaml. Paths are relative to this file; $SHARED is the
-# project's shared folder (runtime.config.SHARED_DIR: $EDGEMAP_SHARED, else ../shared).
+# and thresholds over configs/runtime.yaml. Paths are relative to this file
+# (docs/formats/cli.md, section Deployment files).
 #   runtime backend --deployment configs/deployment_example.yaml
 #   runtime edge --deployment configs/deployment_example.yaml --sensor 0     (one per sensor)
-# This example plays the shared BEHAVE sample as four "live" sensors on this machine. For
+# This example plays the BEHAVE sample committed with the tests (tests/fixtures/behave_sample,
+# four cameras, three frames) as four "live" sensors on this machine. For
 # RealSense cameras, give a sensor `source: realsense` and its `calibration` (YAML with
 # sensor_id and T_world_cam; optional `recording` for a .bag/.db3), and put the same cameras
 # in the backend's calibration JSON (runtime/tracks_io.py).
-calibration: $SHARED/fixtures/behave_sample/sequences/Date05_Sub02_samplechair_hand
+calibration: ../tests/fixtures/behave_sample/sequences/Date05_Sub02_samplechair_hand
 objects:
-  - $SHARED/fixtures/behave_sample/object/samplechair
+  - ../tests/fixtures/behave_sample/object/samplechair
 backend:
   listen: [tcp/127.0.0.1:7447]
   out: ../out/deployment_example/TRACKS.jsonl
@@ -17,10 +18,10 @@ backend:
   rrd: ../out/deployment_example/map.rrd
   mcap: null
 sensors:
-  - {id: 0, source: behave, path: $SHARED/fixtures/behave_sample, camera: 0, connect: [tcp/127.0.0.1:7447]}
-  - {id: 1, source: behave, path: $SHARED/fixtures/behave_sample, camera: 1, connect: [tcp/127.0.0.1:7447]}
-  - {id: 2, source: behave, path: $SHARED/fixtures/behave_sample, camera: 2, connect: [tcp/127.0.0.1:7447]}
-  - {id: 3, source: behave, path: $SHARED/fixtures/behave_sample, camera: 3, connect: [tcp/127.0.0.1:7447]}
+  - {id: 0, source: behave, path: ../tests/fixtures/behave_sample, camera: 0, connect: [tcp/127.0.0.1:7447]}
+  - {id: 1, source: behave, path: ../tests/fixtures/behave_sample, camera: 1, connect: [tcp/127.0.0.1:7447]}
+  - {id: 2, source: behave, path: ../tests/fixtures/behave_sample, camera: 2, connect: [tcp/127.0.0.1:7447]}
+  - {id: 3, source: behave, path: ../tests/fixtures/behave_sample, camera: 3, connect: [tcp/127.0.0.1:7447]}
 config:
   backend:
     # Recorded sensors replay faster than real time: wait for every camera.

@@ -1,4 +1,4 @@
-"""Model cards: the JSON beside every exported model (shared/spec/interfaces.md section 2).
+"""Model cards: the JSON beside every exported model (docs/formats/model_cards.md).
 
 A card says everything a reader needs to run the model without this repository's Python:
 how to cut and normalise the input crop, what the output is and how to decode it, the
@@ -18,7 +18,7 @@ CARD_VERSION = "1.0"
 UNKNOWN = "unknown"
 PRECISIONS = ("fp32", "fp16", "int8")
 
-# Every field the interfaces spec asks for, as a dotted path into the card.
+# Every field a card must have (docs/formats/model_cards.md), as a dotted path into the card.
 SPEC_FIELDS = (
     "class", "keypoint_names", "input_width", "input_height", "color_order", "mean", "std",
     "crop.padding", "crop.aspect_ratio", "output.type", "output.stride", "precision",

@@ -1,6 +1,5 @@
-"""Read and write recordings in the BEHAVE layout (`shared/formats/behave.md`), plus the
-project's documented extensions (several objects, keypoints, instance masks, floor plane;
-see docs/edge.md, "BEHAVE extensions").
+"""Read and write recordings in the BEHAVE layout, plus the project's extensions (several
+objects, keypoints, instance masks, floor plane): both specified in docs/formats/behave.md.
 
 Every `load_*` has its `save_*` (the BOP toolkit's inout style). Readers raise BehaveError
 naming the file and the field; writers are atomic (runtime.fileio).
@@ -280,7 +279,7 @@ def save_info(seq_dir: str | Path, date: str, object_name: str, kinects: list[in
 def save_objects(seq_dir: str | Path, objects: list[dict]) -> Path:
     """Extension: sequences/<seq>/objects.json, `{"objects": [{"name", "class", "folder"}]}`.
 
-    `folder` is the object model folder (spec/objects.md), relative to the sequence folder.
+    `folder` is the object model folder (docs/formats/objects.md), relative to the sequence folder.
     """
     for i, o in enumerate(objects):
         for key in ("name", "class", "folder"):

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import os
 from pathlib import Path
 
 import yaml
@@ -14,40 +13,6 @@ from runtime.fileio import atomic_write_text
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 CONFIG_DIR = REPO_ROOT / "configs"
-
-
-def _origin_path() -> Path | None:
-    """The local path this checkout was cloned from (.git/config, remote origin), if any."""
-    try:
-        text = (REPO_ROOT / ".git" / "config").read_text()
-    except OSError:
-        return None
-    section = None
-    for line in text.splitlines():
-        line = line.strip()
-        if line.startswith("["):
-            section = line
-        elif section == '[remote "origin"]' and line.startswith("url") and "=" in line:
-            url = line.split("=", 1)[1].strip()
-            return Path(url) if url.startswith("/") else None
-    return None
-
-
-def _shared_dir() -> Path:
-    """The contracts and fixtures shared beside the project: $EDGEMAP_SHARED, else `../shared`,
-    else, for a clone of a local checkout (`git clone /path/main /tmp/x`), the `shared` beside
-    the checkout it was cloned from."""
-    if os.environ.get("EDGEMAP_SHARED"):
-        return Path(os.environ["EDGEMAP_SHARED"])
-    beside = REPO_ROOT.parent / "shared"
-    if not beside.is_dir():
-        origin = _origin_path()
-        if origin is not None and (origin.parent / "shared").is_dir():
-            return origin.parent / "shared"
-    return beside
-
-
-SHARED_DIR = _shared_dir()
 
 
 class ConfigError(ValueError):

@@ -1,6 +1,6 @@
 """Top-down keypoint inference with ONNX Runtime, described by the model card beside MODEL.onnx.
 
-Card fields read here (shared/spec/interfaces.md, section 2):
+Card fields read here (docs/formats/model_cards.md):
     class, keypoint_names, input_width, input_height, color_order ("RGB" or "BGR"),
     mean, std: pixel values are scaled to 0-1, then (x - mean) / std (3 numbers each;
         values above 1 are taken as 0-255 scale and divided by 255),

@@ -20,7 +20,7 @@ import threading
 import time
 from pathlib import Path
 
-from runtime.config import SHARED_DIR, save_config
+from runtime.config import save_config
 from runtime.objects import load_objects
 from runtime.transport import FramePacket, SegmentPacket, ZenohTransport, objects_key, segments_key
 
@@ -229,8 +229,7 @@ def load_deployment(path: str | Path) -> dict:
     if not isinstance(d, dict):
         raise _deployment_error(path, "-", "top level must be a mapping")
     def rel(p):
-        # `$SHARED` stands for the project's shared folder (runtime.config.SHARED_DIR).
-        return None if p is None else str((path.parent / str(p).replace("$SHARED", str(SHARED_DIR))).resolve())
+        return None if p is None else str((path.parent / str(p)).resolve())
 
     if not isinstance(d.get("calibration"), str):
         raise _deployment_error(path, "calibration", "missing or not a path (calibration JSON or BEHAVE sequence)")

@@ -1,4 +1,4 @@
-"""Object model folders (`shared/spec/objects.md`): load, validate, canonical frame, symmetry.
+"""Object model folders (docs/formats/objects.md): load, validate, canonical frame, symmetry.
 
 An object folder holds a mesh and an `object.json`. The mesh may be in any frame (scans,
 dataset templates); `up` and the keypoints, given in the mesh's own coordinates, define the

@@ -1,4 +1,4 @@
-"""The keypoint schema of `shared/spec/objects.md`, in one place that every stage reads.
+"""The keypoint schema of docs/formats/objects.md, in one place that every stage reads.
 
 Nothing here may be hard-coded elsewhere: flip permutations, skeletons, sigmas and the
 symmetry groups are all derived from the tables below.

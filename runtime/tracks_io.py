@@ -1,4 +1,4 @@
-"""Files the backend reads and writes: TRACKS.jsonl (interfaces spec section 3), the camera
+"""Files the backend reads and writes: TRACKS.jsonl (docs/formats/tracks.md), the camera
 calibration of a deployment, and the backend's state file for restarts.
 
 TRACKS.jsonl: one JSON object per fused frame-set, in time order:

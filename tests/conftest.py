@@ -16,9 +16,7 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from runtime.config import SHARED_DIR  # noqa: E402
-
-SAMPLE_OBJECT = SHARED_DIR / "fixtures/behave_sample/object/samplechair"
+from sample_paths import SAMPLE_CHAIR as SAMPLE_OBJECT  # noqa: E402
 WIDTH, HEIGHT = 128, 96
 FOCAL = 110.0
 

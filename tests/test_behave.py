@@ -13,14 +13,9 @@ import pytest
 from runtime import behave, geometry
 from runtime.objects import load_object
 from runtime.sources import BehaveSource
-from runtime.config import SHARED_DIR
-
-FIXTURE = SHARED_DIR / "fixtures/behave_sample"
-SEQ = FIXTURE / "sequences" / "Date05_Sub02_samplechair_hand"
-needs_fixture = pytest.mark.skipif(not SEQ.is_dir(), reason="shared BEHAVE fixture not present")
+from sample_paths import BEHAVE_SAMPLE as FIXTURE, BEHAVE_SEQ as SEQ
 
 
-@needs_fixture
 def test_fixture_reads():
     seq = behave.load_sequence(SEQ)
     assert sorted(seq.cameras) == [0, 1, 2, 3]
@@ -36,7 +31,6 @@ def test_fixture_reads():
     assert depth.dtype == np.float32 and depth.max() < 10 and (depth == 0).any()
 
 
-@needs_fixture
 def test_fixture_fit_matches_ground_truth():
     gt = json.loads((FIXTURE / "ground_truth.json").read_text())["frames"]
     model = load_object(FIXTURE / "object" / "samplechair")
@@ -167,7 +161,6 @@ def test_bad_files_name_file_and_field(tmp_path):
         behave.load_sequence(seq_dir)
 
 
-@needs_fixture
 def test_fixture_category_folder_and_jpg_masks(tmp_path):
     """A frame's object folder may be the category, masks may be JPEG named obj_mask."""
     root = tmp_path / "behave"

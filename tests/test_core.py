@@ -1,15 +1,14 @@
-"""The shared contract modules: schema, geometry, config, messages."""
+"""The contract modules every stage imports: schema, geometry, config, messages."""
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
 from runtime import geometry
-from runtime.config import SHARED_DIR, ConfigError, apply_overrides, load_config, save_config
+from runtime.config import ConfigError, apply_overrides, load_config, save_config
 from runtime.messages import MessageError, ObjectMessage, SegmentMessage, object_id
 from runtime.objects import load_object
 from runtime.schema import class_schema
-
-FIXTURE_OBJECT = SHARED_DIR / "fixtures/behave_sample/object/samplechair"
+from sample_paths import SAMPLE_CHAIR as FIXTURE_OBJECT
 
 
 def test_flip_permutation_is_derived_from_pairs_and_is_an_involution():

@@ -17,11 +17,9 @@ from runtime.messages import MessageError, ObjectMessage, SegmentMessage, object
 from runtime.objects import load_object
 from runtime.segmentation import GroundTruthDetector
 from runtime.sources import BehaveSource, gt_keypoints_2d
-from runtime.config import SHARED_DIR
+from sample_paths import BEHAVE_SAMPLE as FIXTURE, BEHAVE_SEQ as SEQ
 
 REPO = Path(__file__).resolve().parent.parent
-FIXTURE = SHARED_DIR / "fixtures/behave_sample"
-SEQ = FIXTURE / "sequences" / "Date05_Sub02_samplechair_hand"
 
 
 @pytest.fixture(scope="module")
@@ -201,7 +199,6 @@ def _fixture_errors(mode: str, cameras=(0, 1, 2, 3), frames=None):
     return rows
 
 
-@pytest.mark.skipif(not SEQ.is_dir(), reason="shared BEHAVE fixture not present")
 def test_fixture_gt_keypoints_mode():
     rows = _fixture_errors("gt_keypoints")
     found = [(dt, dr) for _, _, dt, dr in rows if dt is not None]
@@ -209,7 +206,6 @@ def test_fixture_gt_keypoints_mode():
     assert max(dt for dt, _ in found) < 0.03 and max(dr for _, dr in found) < 2.0
 
 
-@pytest.mark.skipif(not SEQ.is_dir(), reason="shared BEHAVE fixture not present")
 def test_fixture_segment_mode():
     rows = _fixture_errors("segment", frames={1})  # t0002.000 on every camera (about 1 s a frame)
     found = [(dt, dr) for _, _, dt, dr in rows if dt is not None]

@@ -1,4 +1,4 @@
-"""Evaluation: the metric code, the CLI of shared/spec/interfaces.md section 1, ONNX models."""
+"""Evaluation: the metric code, the CLI of docs/formats/cli.md, ONNX models."""
 import json
 import subprocess
 import sys

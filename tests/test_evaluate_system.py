@@ -1,4 +1,4 @@
-"""System evaluation (runtime.evaluate, runtime.report) on the shared BEHAVE sample, and the
+"""System evaluation (runtime.evaluate, runtime.report) on the BEHAVE sample, and the
 benchmark runner (runtime.bench) on its fast subset."""
 import json
 import math
@@ -8,14 +8,10 @@ import sys
 import numpy as np
 import pytest
 
-from runtime.config import SHARED_DIR
 from runtime.evaluate import bandwidth, evaluate, match_by_name, submap_mask
 from runtime.messages import ObjectMessage, SegmentMessage
 from runtime.transport import FramePacket, SegmentPacket, objects_key, segments_key
-
-SAMPLE = SHARED_DIR / "fixtures/behave_sample"
-OBJ = SAMPLE / "object" / "samplechair"
-needs_sample = pytest.mark.skipif(not (SAMPLE / "ground_truth.json").is_file(), reason="shared BEHAVE sample not present")
+from sample_paths import BEHAVE_SAMPLE as SAMPLE, SAMPLE_CHAIR as OBJ
 
 
 @pytest.fixture(scope="module")
@@ -25,7 +21,6 @@ def fixture_report(tmp_path_factory):
     return out, res
 
 
-@needs_sample
 def test_pose_tables_on_the_sample(fixture_report):
     out, res = fixture_report
     s = res["summary"]
@@ -51,7 +46,6 @@ def test_pose_tables_on_the_sample(fixture_report):
         assert dt < 0.05 and dr < 5.0
 
 
-@needs_sample
 def test_iou_bandwidth_tracking_and_report(fixture_report):
     out, res = fixture_report
     assert len(res["iou"]) == 12  # 3 frame-sets x 4 cameras

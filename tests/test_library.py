@@ -15,10 +15,9 @@ from runtime.objects import ObjectModelError, load_object
 from scenegen.library.catalogue import build_instance, write_catalogue, write_instance
 from scenegen.library.check import check_folder, run_check
 from scenegen.library.split import SPLITS, list_split, split_of_seed, styles_of
-from runtime.config import SHARED_DIR
+from sample_paths import SAMPLE_CHAIR as FIXTURE_CHAIR
 
 REPO = Path(__file__).resolve().parents[1]
-FIXTURE_CHAIR = SHARED_DIR / "fixtures/behave_sample/object/samplechair"
 ALL_STYLES = styles_of()
 SEEDS = (0, 1, 8001, 9002)
 

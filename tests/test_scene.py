@@ -9,15 +9,14 @@ import pytest
 import trimesh
 import yaml
 
-from runtime.config import SHARED_DIR
 from runtime.geometry import invert_T, make_T, project, transform_points
 from runtime.objects import load_object
+from sample_paths import SAMPLE_CHAIR
 from scenegen import people
 from scenegen.labels import labelled_pose, visibility
 from scenegen.scene import Floor, Scene, intrinsics, look_at, sample_scene
 
 REPO = Path(__file__).resolve().parent.parent
-SAMPLE_CHAIR = SHARED_DIR / "fixtures/behave_sample/object/samplechair"
 
 
 def scene_cfg() -> dict:

@@ -321,13 +321,12 @@ def test_training_on_several_datasets_with_a_warm_start(tiny_coco, tmp_path):
 
 
 def test_segmentation_reads_the_public_behave_layout():
-    """The shared BEHAVE sample (another writer, no instance masks): the object mask labelled
+    """The BEHAVE sample (another writer, no instance masks): the object mask labelled
     with the class from the root's object folder, the person's pixels over it."""
     from runtime import behave
-    from runtime.config import SHARED_DIR
+    from sample_paths import BEHAVE_SAMPLE as root
     from training import segmentation as seg
 
-    root = SHARED_DIR / "fixtures/behave_sample"
     ds = seg.RecordingSegDataset(root, seg.SegModelConfig(input_width=64, input_height=48))
     s = behave.load_sequence(behave.find_sequences(root)[0])
     assert len(ds) == len(s.frames) * len(s.cameras) and seg.sequence_class(s) == "chair"

@@ -1,4 +1,4 @@
-"""Top-down keypoint evaluation with ground-truth boxes (shared/spec/interfaces.md section 1).
+"""Top-down keypoint evaluation with ground-truth boxes (docs/formats/cli.md).
 
     python -m training.evaluate --model MODEL --ann ANN.json --images DIR --out RESULTS.json
         [--flip-test] [--overlays DIR] [--metrics-out M.json] [--plot BREAKDOWN.png]

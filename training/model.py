@@ -120,7 +120,7 @@ def load_checkpoint_model(path: str | Path) -> tuple[SimpleBaseline, dict]:
 
 
 def checkpoint_card(ckpt: dict) -> dict:
-    """The model-card fields (shared/spec/interfaces.md section 2) that follow from a
+    """The model-card fields (docs/formats/model_cards.md) that follow from a
     checkpoint: how to make the input and read the output. The exporter adds precision,
     training data and measured metrics."""
     mc = ckpt["model_config"]

@@ -147,7 +147,7 @@ def prepare(ds, index: int) -> dict:
 
 def sequence_class(seq) -> str | None:
     """The class of a BEHAVE sequence's object: its object folder's (objects.json's folder,
-    else <root>/object/<name>/, shared/spec/objects.md), else BEHAVE's category table."""
+    else <root>/object/<name>/, docs/formats/objects.md), else BEHAVE's category table."""
     from runtime import behave
     from runtime.objects import load_object
 

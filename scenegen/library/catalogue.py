@@ -1,6 +1,6 @@
 """Build library instances, write them as object folders, and write the committed catalogue.
 
-An object folder is exactly what `shared/spec/objects.md` defines: `mesh.glb` and
+An object folder is exactly what docs/formats/objects.md defines: `mesh.glb` and
 `object.json` (name, class, mesh, up, keypoints, symmetry, source) plus the extra fields
 `style`, `seed`, `split` and `params` (the style's sampled parameters).
 """

@@ -1,7 +1,7 @@
 """Procedural chairs: one parameter dataclass per style, sampled from a seeded Generator.
 
 Every chair is built in the canonical frame (z = 0 floor, +z up, +x the direction a seated
-person faces, +y their left). Keypoints follow `shared/spec/objects.md` (chair, K = 6):
+person faces, +y their left). Keypoints follow docs/formats/objects.md (chair, K = 6):
 the seat's top corners front-left, front-right, back-right, back-left, then the backrest's
 top-left and top-right corners. Rounded corners use the bounding-rectangle corner moved onto
 the outline (`parts.rounded_corner_point`); backrest corners are taken at the middle of the

@@ -34,7 +34,7 @@ KP_COLOURS = [(0, 0, 255), (0, 160, 255), (0, 200, 0), (255, 160, 0), (255, 0, 1
 
 
 def spec_faults(model: ObjectModel) -> list[str]:
-    """Faults against shared/spec/objects.md that load_object does not check (field: problem)."""
+    """Faults against docs/formats/objects.md that load_object does not check (field: problem)."""
     faults = []
     kc = model.keypoints_canonical
     if model.cls == "chair" and model.symmetry != "none":

@@ -1,7 +1,7 @@
 """Procedural tables: one parameter dataclass per style, sampled from a seeded Generator.
 
 Built in the canonical frame: z = 0 floor, +z up, +x along the longer side of the top.
-Keypoints follow `shared/spec/objects.md` (table, K = 8): the tabletop's upper corners in
+Keypoints follow docs/formats/objects.md (table, K = 8): the tabletop's upper corners in
 quadrant order (front-left +x+y, front-right +x-y, back-right, back-left), then the feet of
 the legs under those corners, at z = 0 in the centre of each leg's floor face.
 
