@@ -51,7 +51,7 @@ augment:
   jpeg_prob: 0.3
   occlusion_prob: 0.3
   downscale_prob: 0.0             # shrink the crop by a factor in downscale_range and enlarge it back
-  downscale_range: [0.2, 0.5]     #   (far objects come at a fraction of the pixels; docs/training.md item 16)
+  downscale_range: [0.2, 0.5]     #   (far objects come at a fraction of the pixels; docs/training.md)
 qat:                              # quantization-aware fine-tuning (training/qat.py; configs/train_qat.yaml)
   enabled: false
   freeze_observers_step: 0        # activation ranges stop moving after this step (0: never)

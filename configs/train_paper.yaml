@@ -5,10 +5,13 @@ name: "{cls}_paper"
 seed: 0
 data:
   root: cache/datasets/{cls}
+  extra_roots: []
+  val_root: null
   cls: chair
   train_split: train
   val_split: val
   workers: 8                      # per process
+  turns: none
 model:
   backbone: mobilenet_v3_large
   head: deconv
@@ -16,6 +19,7 @@ model:
   input_width: 192
   input_height: 256
   backbone_weights: null          # local ImageNet weights for MobileNetV3-Large, when available
+  init_from: null
 codec:
   sigma: 2.0
   blur_kernel: 11                 # DARK's modulation at 64x48 heatmaps
@@ -46,6 +50,8 @@ augment:
   noise_prob: 0.2
   jpeg_prob: 0.3
   occlusion_prob: 0.4
+  downscale_prob: 0.0             # shrink the crop by a factor in downscale_range and enlarge it back
+  downscale_range: [0.2, 0.5]
 qat:                              # quantization-aware fine-tuning (training/qat.py; configs/train_qat.yaml)
   enabled: false
   freeze_observers_step: 0

@@ -53,6 +53,8 @@ augment:
   noise_prob: 0.2
   jpeg_prob: 0.3
   occlusion_prob: 0.3
+  downscale_prob: 0.0             # shrink the crop by a factor in downscale_range and enlarge it back
+  downscale_range: [0.2, 0.5]
 qat:                              # quantization-aware fine-tuning (training/qat.py; configs/train_qat.yaml)
   enabled: true
   freeze_observers_step: 1600     # activation ranges stop moving after this step (0: never)

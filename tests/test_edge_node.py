@@ -154,8 +154,10 @@ def test_turn_model_turns_the_crop_and_frees_the_pose_from_the_floor(cfg, chair,
     write_turn_onnx(tmp_path / "turn_chair_fp32.onnx", turn=1)
     node = EdgeNode({**cfg["edge"], "turn_models": True}, [chair], {"chair": tmp_path / "chair.onnx"}, detector)
     assert set(node.turn_models) == {"chair"}
-    off = EdgeNode(cfg, [chair], {"chair": tmp_path / "chair.onnx"}, detector)  # edge.turn_models: false
+    off = EdgeNode({**cfg["edge"], "turn_models": False}, [chair], {"chair": tmp_path / "chair.onnx"}, detector)
     assert off.turn_models == {}
+    default = EdgeNode(cfg, [chair], {"chair": tmp_path / "chair.onnx"}, detector)  # runtime.yaml: on
+    assert set(default.turn_models) == {"chair"}
     dets = node.process(frame)
     assert len(dets) == 2
     for d, T_gt in zip(dets, poses):
