@@ -14,7 +14,7 @@ DEB_PACKAGES := libosmesa6 libgl1 libegl1 libxrender1 libxi6 libxkbcommon0 libsm
 export PYOPENGL_PLATFORM ?= osmesa
 export OPENCV_IO_ENABLE_OPENEXR := 1
 
-.PHONY: help setup lock test demo objects dataset recording seg-recordings segment train qat export-jetson bench launch clean
+.PHONY: help setup lock test demo objects dataset recording seg-recordings segment train qat export-jetson bench results launch clean
 
 help:
 	@grep -E '^## ' Makefile | sed 's/^## //'
@@ -84,6 +84,10 @@ export-jetson: $(STAMP)
 ## bench          run every benchmark and record the figures in docs/benchmarks.md
 bench: $(STAMP)
 	$(PY) -m runtime.bench $(ARGS)
+
+## results        docs/results.md and the README's results table from the zoo's cards, docs/benchmarks.json and docs/report
+results: $(STAMP)
+	$(PY) -m evaluation.results $(ARGS)
 
 ## launch         run the runtime against a recording: make launch ARGS="--source ... --object ..."
 launch: $(STAMP)
