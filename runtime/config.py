@@ -1,5 +1,11 @@
 """Stage configs: one YAML file per stage in configs/, every value overridable from the
 command line as `--set key.sub=value`, and the loaded config written next to each output.
+
+A stage's own file (configs/train.yaml, dataset.yaml, recording.yaml, segment.yaml, export.yaml,
+runtime.yaml) is its schema: it holds every key the stage reads, with its default. A variant
+names its stage file as `base:` and holds only the values it changes (configs/train_qat.yaml,
+train_paper.yaml); a key its base does not have is an error naming the file and the key, like
+a `--set` of an unknown key.
 """
 from __future__ import annotations
 
@@ -37,7 +43,25 @@ def load_config(path: str | Path, overrides: list[str] = ()) -> dict:
         raise ConfigError(f"{path}: not valid YAML: {e}") from None
     if not isinstance(cfg, dict):
         raise ConfigError(f"{path}: top level must be a mapping")
+    if "base" in cfg:
+        base = cfg.pop("base")
+        if not isinstance(base, str):
+            raise ConfigError(f"{path}: field 'base' must name the stage's config file")
+        cfg = merge_into(load_config(path.parent / base), cfg, f"{path} (base {base})")
     return apply_overrides(cfg, overrides, source=str(path))
+
+
+def merge_into(base: dict, values: dict, source: str, prefix: str = "") -> dict:
+    """`values` laid over `base`, mapping by mapping; every key must exist in `base`."""
+    out = copy.deepcopy(base)
+    for k, v in values.items():
+        if k not in out:
+            raise ConfigError(f"{source}: field '{prefix}{k}' is not a key of its base; known: {sorted(out)}")
+        if isinstance(v, dict) and isinstance(out[k], dict):
+            out[k] = merge_into(out[k], v, source, f"{prefix}{k}.")
+        else:
+            out[k] = copy.deepcopy(v)
+    return out
 
 
 def apply_overrides(cfg: dict, overrides, source: str = "config") -> dict:

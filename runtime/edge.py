@@ -61,7 +61,7 @@ class EdgeConfig:
     floor_stride: int = 4
     floor_refresh_frames: int = 30  # re-estimate the floor every N frames (cameras are static)
     upright: bool = True
-    keypoint_flip_test: bool = False  # also run mirrored crops and average (2x network time)
+    keypoint_flip_test: bool = True  # also run mirrored crops and average (2x network time)
     # Use the turn model beside a keypoint model file (turn_<class>_fp32.onnx, as the zoo has it):
     # a box it finds lying is cropped turned upright, and its pose is not made upright on the floor.
     turn_models: bool = True
@@ -69,7 +69,7 @@ class EdgeConfig:
     pnp_slide_m: float = 0.0  # slide the upright PnP pose along the camera's line of sight to the segment, +- m (0: off)
     pnp_reproj_px: float = 8.0
     pnp_iterations: int = 300
-    model_candidates: int = 1  # keypoint poses: ICP the N models of the class PnP fits best, keep the lowest view cost
+    model_candidates: int = 3  # keypoint poses: ICP the N models of the class PnP fits best, keep the lowest view cost
     icp_iterations: int = 30
     icp_max_dist: float = 0.15
     icp_max_dist_final: float = 0.03
@@ -80,12 +80,12 @@ class EdgeConfig:
     icp_tolerance: float = 0.0005  # m, ICP stops once a step moves the model's box less
     icp_coarse_stride: int = 2  # every n-th subset point while the ICP radius shrinks
     icp_relative_tolerance: float = 0.01  # ICP stops once its mean distance changes less (final radius)
-    icp_min_fitness: float = 0.0  # poses whose ICP fitness (segment points within icp_max_dist_final) is lower are dropped
+    icp_min_fitness: float = 0.3  # poses whose ICP fitness (segment points within icp_max_dist_final) is lower are dropped
     segment_yaw_hypotheses: int = 8
-    segment_screen_iterations: int = 0  # > 0: hypotheses screened by this many ICP iterations, the best refined (0: full ICP each)
+    segment_screen_iterations: int = 6  # > 0: hypotheses screened by this many ICP iterations, the best refined (0: full ICP each)
     segment_screen_points: int = 200  # segment points a screening ICP uses
     segment_fallback: bool = False  # segment mode also when a keypoint model found no pose
-    segment_fallback_unassociated: bool = False  # segment mode also for segments eq. 2 gives no skeleton
+    segment_fallback_unassociated: bool = True  # segment mode also for segments eq. 2 gives no skeleton
     segment_fallback_max_models: int = 1  # ... where the class has at most this many models (0: any)
     max_segment_points: int = 2000  # points sent in a SegmentMessage
     send_segments: bool = True
