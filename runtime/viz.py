@@ -39,6 +39,9 @@ class RerunRecorder:
         self.floor = floor
         self._meshes_logged: set[int] = set()
         self._trajectories: dict[int, list] = {}
+        # The recordings' world frame is right-handed with z up: said once, so the viewer's
+        # camera and grid start the right way up instead of guessing.
+        self.rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         for cam in cameras.values():
             self._log_camera(cam)
         if floor is not None:  # plane n . p + d = 0 from the calibration; else from the first track

@@ -198,8 +198,12 @@ def test_rerun_floor_from_calibration_plane(scene, tmp_path):
     _, _, cams = scene
     rec = RerunRecorder(tmp_path / "f.rrd", cams, floor=np.array([0, 0, 1.0, 0.0]))
     rec.close()
-    paths = {c.entity_path for c in rr.dataframe.load_recording(str(tmp_path / "f.rrd")).schema().component_columns()}
+    recording = rr.dataframe.load_recording(str(tmp_path / "f.rrd"))
+    paths = {c.entity_path for c in recording.schema().component_columns()}
     assert "/world/floor" in paths
+    # The world frame says z is up (rerun's ViewCoordinates at /world, right-handed).
+    columns = [c for c in recording.schema().component_columns() if c.entity_path == "/world"]
+    assert any("ViewCoordinates" in str(c) for c in columns), columns
 
 
 def test_run_loop_ends_when_every_sensor_ended(scene, tmp_path):
