@@ -226,25 +226,6 @@ def _rgb(color_frame, rs, where: str) -> np.ndarray:
     raise RealSenseError(where, "color format", f"{fmt} is not one of rgb8, bgr8, rgba8, bgra8, yuyv")
 
 
-def recorded_frame_count(path: Path) -> int | None:
-    """Frames a ROS 2 (.db3, sqlite) RealSense recording holds: the fewer of its depth and
-    colour image messages. None for other files (ROS 1 .bag) or when it cannot be read."""
-    import contextlib
-    import sqlite3
-
-    if Path(path).suffix != ".db3":
-        return None
-    try:
-        with contextlib.closing(sqlite3.connect(f"file:{path}?mode=ro", uri=True)) as con:
-            rows = con.execute("select t.name, count(*) from messages m join topics t on m.topic_id = t.id "
-                               "where t.name like '%/image/data%' group by t.name").fetchall()
-    except sqlite3.Error:
-        return None
-    depth = sum(c for name, c in rows if "/Depth_" in name)
-    color = sum(c for name, c in rows if "/Color_" in name)
-    return min(depth, color) if depth and color else None
-
-
 class RealSenseSource:
     """Live Intel RealSense frames, or a recording (.db3 / .bag), depth aligned to colour.
 
@@ -255,8 +236,6 @@ class RealSenseSource:
     own timestamps in seconds (global time on live D400 cameras, so sensors share a clock).
     timeout_s: how long to wait for a frame before a live camera counts as failed.
     """
-
-    END_GRACE_S = 2.0  # a recording ends after this long without frames once its reader stopped
 
     def __init__(self, calibration: str | Path, recording: str | Path | None = None,
                  width: int = 640, height: int = 480, fps: int = 30, max_frames: int | None = None,
@@ -283,10 +262,7 @@ class RealSenseSource:
         rs = self.rs
         pipeline, config = rs.pipeline(rs.context()), rs.config()
         if self.recording is not None:
-            # Played in a loop, and stopped where it starts again (_framesets): librealsense stops
-            # the sensors of a playback that reaches the end of its file and drops the frames
-            # still in flight, which on a busy machine were most of a short file's.
-            config.enable_device_from_file(str(self.recording), repeat_playback=True)
+            config.enable_device_from_file(str(self.recording), repeat_playback=False)
             config.enable_stream(rs.stream.depth)
             config.enable_stream(rs.stream.color)
         else:
@@ -296,18 +272,27 @@ class RealSenseSource:
             resolved = config.resolve(pipeline)
             playback = resolved.get_device().as_playback() if self.recording is not None else None
             if playback is not None:
-                # Before start: pipeline.start() reuses this device, so playback is never in real
-                # time. Switched after start, a short recording can end before the switch.
+                # Set on the resolved device, which pipeline.start() uses. Not in real time, the
+                # reader hands each frame on and waits until the pipeline has taken it; the
+                # pipeline holds one frameset, so the reader goes at the consumer's pace and
+                # drops nothing however slow the consumer is.
                 playback.set_real_time(False)
+                # Paused until both sensors have started: pipeline.start() starts the depth and
+                # the colour sensor one after the other, librealsense starts reading the file as
+                # soon as the first one has started, and drops the frames of a sensor that has
+                # not started yet (its debug log: "stream 1 is not longer active, frame
+                # dropped!"). On a busy machine that lost a recording's first frames, up to all
+                # but the last one.
+                playback.pause()
             profile = pipeline.start(config)
         except RuntimeError as e:
             field = "recording" if self.recording is not None else "device"
             raise RealSenseError(self._where, field, f"cannot start depth + color streams ({e})") from None
         if playback is not None:
             playback = profile.get_device().as_playback()
-            playback.set_real_time(False)
-            # librealsense may hand the same playback device to the next play of a file, still
-            # paused from the last one's end (_play): go on.
+            # From the file's start. resume() returns once the reader thread has run it, after
+            # the sensors' start actions queued before it: the status reads "playing" from
+            # here until the reader has handed on the file's last frame (_framesets).
             playback.resume()
         return pipeline, profile, playback
 
@@ -316,88 +301,49 @@ class RealSenseSource:
 
         The pipeline hands out a frameset whenever either stream has a new frame, repeating
         the other stream's last one; a sensor frame is a (depth, colour) pair of new frames.
-        A recording plays in a loop (_start): it has ended when the depth frame number goes
-        back, or a frameset repeats the one before in both streams (a one-frame file)."""
+        A recording has ended when its reader has stopped and the pipeline holds no frameset:
+        the reader stops at the end of the file only after the pipeline has taken the last
+        frame (not in real time, _start), and it holds at most one frameset. A recording is
+        waited on as long as it plays, however long the machine keeps the reader from running;
+        timeout_s is for live cameras."""
         rs = self.rs
-        last, prev, waited, silent_after_end = (None, None), None, 0.0, 0.0
+        last, waited = (None, None), 0.0
         while True:
             ok, frames = pipeline.try_wait_for_frames(250)
             if not ok:
-                if playback is not None and playback.current_status() == rs.playback_status.stopped:
-                    # The reader has reached the recording's end, but frames it read just before
-                    # may still be on their way through the sensors' dispatchers and the syncer;
-                    # on a busy machine that took more than 0.75 s (a test read 1 of 5 frames).
-                    silent_after_end += 0.25
-                    if silent_after_end >= self.END_GRACE_S:
-                        return
-                else:
+                if playback is None:
                     waited += 0.25
                     if waited >= self.timeout_s:
                         raise RealSenseError(self._where, "frames", f"no frame for {self.timeout_s:g} s")
-                continue
-            silent_after_end = 0.0
+                    continue
+                if playback.current_status() != rs.playback_status.stopped:
+                    continue
+                frames = pipeline.poll_for_frames()  # taken between the wait and the stop
+                if not frames:
+                    return
             waited = 0.0
             d, c = frames.get_depth_frame(), frames.get_color_frame()
             if not d or not c:
                 continue
             key = (d.get_frame_number(), c.get_frame_number())
-            if playback is not None and prev is not None and (key[0] < prev[0] or key == prev):
-                return  # the loop is back at the start
-            prev = key
             if key[0] == last[0] or key[1] == last[1]:
                 continue
             last = key
             yield frames
 
-    PLAYBACK_PASSES = 4  # a recording that came out short is played again this often at most
-
     def __iter__(self) -> Iterator[Frame]:
-        # librealsense stops a playback's sensors when its reader reaches the end of the file,
-        # and frames still queued in the sensors' dispatchers are dropped then: on a busy
-        # machine 1 of 5 frames of a short recording came out (measured with the pipeline
-        # and with sensor callbacks alike). So recordings play in a loop (_start), which never
-        # stops the sensors, and end where the loop starts again (_framesets). As a second
-        # guard, where the file says how many frames it holds (the ROS 2 .db3 recordings), a
-        # short pass is followed by another that skips the frames already handed out (by
-        # depth frame number) and delivers the rest. A pass that brings nothing new ends it
-        # too (frames lost in the middle of a file cannot be handed out later without
-        # breaking time order).
-        expected = recorded_frame_count(self.recording) if self.recording is not None else None
-        n, last_number = 0, -1
-        for _ in range(self.PLAYBACK_PASSES if expected else 1):
-            before = n
-            passes = self._play(skip_through=last_number)
-            try:  # closed here, so the pipeline stops when the caller stops early too
-                for frame, number in passes:
-                    if self.max_frames is not None and n >= self.max_frames:
-                        return
-                    frame.seq = n
-                    yield frame
-                    n, last_number = n + 1, number
-            finally:
-                passes.close()
-            if expected is None or n >= expected or n == before:
-                return
-
-    def _play(self, skip_through: int) -> Iterator[tuple[Frame, int]]:
-        """One pass: (frame, depth frame number) for the frames numbered above skip_through."""
+        """Each iteration starts the camera, or plays the recording from its start."""
         rs = self.rs
         pipeline, profile, playback = self._start()
-        try:
+        try:  # the pipeline stops when the caller stops early too
             depth_p, color_p = profile.get_stream(rs.stream.depth), profile.get_stream(rs.stream.color)
             align = None if _same_geometry(depth_p, color_p) else rs.align(rs.stream.color)
             K, dist = _K_dist(color_p.as_video_stream_profile().intrinsics, rs, self._where)
-            for frames in self._framesets(pipeline, playback):
-                number = frames.get_depth_frame().get_frame_number()
-                if number <= skip_through:
-                    continue
-                yield self._frame(frames if align is None else align.process(frames), K, dist, 0), number
+            for n, frames in enumerate(self._framesets(pipeline, playback)):
+                if self.max_frames is not None and n >= self.max_frames:
+                    return
+                yield self._frame(frames if align is None else align.process(frames), K, dist, n)
         finally:
-            if playback is not None:
-                # Paused first: a reader still running when the pipeline stops goes on handing
-                # frames into the next play of the same file (seen on a busy machine: a replay
-                # that began mid-file, or with depth and colour frames of different passes).
-                playback.pause()
             pipeline.stop()
 
     def _frame(self, frames, K: np.ndarray, dist: np.ndarray, n: int) -> Frame:

@@ -90,9 +90,8 @@ def record(path, depth_intr, color_intr, units=0.001, translation=(0.0, 0.0, 0.0
             c = color(i) if color_fmt == "rgb8" else np.ascontiguousarray(color(i)[..., ::-1])
             kept.append(c)
             push(cs, cp, c, 3, i)
-    # The sensors hand frames on (through the recorder) from their own threads; stopping them
-    # drops what they have not dispatched yet, which on a busy machine left recordings of one
-    # frame. Wait until every frame has come out at the far end of the recorder.
+    # Every frame has to have passed the recorder before the sensors stop: check that each one
+    # came out at its far end (in pyrealsense2 2.59 they all have by the time the pushes return).
     expected, got, deadline = len(STAMPS_MS) * len(sensors), 0, time.monotonic() + 20.0
     while got < expected and time.monotonic() < deadline:
         if queue.poll_for_frame():
@@ -114,8 +113,8 @@ def record(path, depth_intr, color_intr, units=0.001, translation=(0.0, 0.0, 0.0
 def wait_for_file(path, n, with_color, timeout_s=20.0):
     """Wait until the .db3 (rosbag2 sqlite) holds n image messages per stream.
 
-    The recorder writes from its own thread; on a busy machine a test read a file that held one
-    frame. Counting the rows tells a short file from a playback that loses frames."""
+    The recorder writes from its own thread and writes out what is pending when it is
+    destroyed. Counting the rows tells a short file from a playback that loses frames."""
     want = {"Depth_0": n, **({"Color_0": n} if with_color else {})}
     deadline, got = time.monotonic() + timeout_s, {}
     while time.monotonic() < deadline:
@@ -275,26 +274,14 @@ def test_live_without_camera_names_the_device(calibration):
         list(RealSenseSource(calibration, width=64, height=48))
 
 
-def test_a_short_playback_is_completed_by_another_pass(shared_geometry, calibration, monkeypatch):
-    """librealsense drops the frames still queued when its reader reaches the end of a file
-    (seen on a busy machine). A pass that comes out short, as forced here by ending the first
-    pass after two frames, is followed by another that hands out the rest, in order, once."""
-    from runtime import sources
-
-    assert sources.recorded_frame_count(shared_geometry) == len(STAMPS_MS)
-    original, passes = RealSenseSource._framesets, []
-
-    def lossy(self, pipeline, playback):
-        passes.append(0)
-        for i, frames in enumerate(original(self, pipeline, playback)):
-            if len(passes) == 1 and i == 2:
-                return  # the first pass "loses" its last three frames
-            yield frames
-
-    monkeypatch.setattr(RealSenseSource, "_framesets", lossy)
-    frames = list(RealSenseSource(calibration, shared_geometry))
-    # Two passes; on a busy machine the second may come out short too, and a third completes it.
-    assert 2 <= len(passes) <= RealSenseSource.PLAYBACK_PASSES
+def test_a_slow_consumer_gets_every_frame(shared_geometry, calibration):
+    """Playback is not in real time: the reader waits for the consumer, so a node that takes
+    longer per frame than the recording's frame interval (33 ms) still gets every frame, once,
+    in order (a real-time playback would skip frames to keep up)."""
+    frames = []
+    for f in RealSenseSource(calibration, shared_geometry):
+        frames.append(f)
+        time.sleep(0.1)  # the slow node
     assert [f.seq for f in frames] == list(range(len(STAMPS_MS)))
     for i, f in enumerate(frames):
         np.testing.assert_array_equal(f.color, color(i))
