@@ -41,6 +41,7 @@ lock: $(STAMP)
 
 ## test           the test suite (what CI runs)
 test: $(STAMP)
+	$(VENV)/bin/lint-imports --no-cache  # no cache folder in the tree; the check takes under a second
 	$(PY) -m pytest -q $(ARGS)
 
 ## demo           the main job on a small built-in default

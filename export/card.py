@@ -8,11 +8,11 @@ the rest and checks that nothing the spec asks for is missing.
 """
 from __future__ import annotations
 
-import hashlib
 import json
 from pathlib import Path
 
 from export.onnx_export import BATCH_AXIS, INPUT_NAME, OUTPUT_NAME
+from runtime.fileio import sha256_file  # noqa: F401  (export.zoo and export.segmentation take it from here)
 
 CARD_VERSION = "1.0"
 UNKNOWN = "unknown"
@@ -32,14 +32,6 @@ CROP_METHOD = ("box [x, y, w, h] -> centre (x + w/2 - 0.5, y + h/2 - 0.5); grow 
 DECODE_METHOD = ("per keypoint: argmax of the heatmap cell (u, v); DARK sub-pixel refinement (Gaussian blur of "
                  "blur_kernel, second-order Taylor step on the log-heatmap); crop pixel x = (u + 0.5) * stride - "
                  "0.5; confidence = heatmap maximum; map back to the image with the inverse crop affine")
-
-
-def sha256_file(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def describe_dataset(ann_file: str | Path) -> dict:

@@ -1,5 +1,6 @@
-"""Turn models in the zoo: export one with its card, or add one to a published zoo.
+"""Turn models: export one with its card, or add one to a published zoo.
 
+    python -m export.turns --checkpoint RUN/last.pt --out turn_chair_fp32.onnx [--compute "..."]
     python -m export.zoo --add-turn chair --set classes.chair.turn_checkpoint=RUN/last.pt \
         [--set classes.chair.turn_compute="..."] [--set classes.chair.turn_min_prob=0.5]
 
@@ -14,9 +15,11 @@ outside the INT8 gate: a turn model is published only where it helps.
 """
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import shutil
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -24,9 +27,35 @@ import numpy as np
 from export.card import check_card
 from export.gate import gate_both, int8_gate
 from export.latency import machine_description, measure_latency
-from runtime.fileio import atomic_write_text
+from export.onnx_export import export_onnx
+from runtime.fileio import atomic_write_text, sha256_file
 
 PRECISIONS = ("fp32", "fp16", "int8")
+
+
+def export_turn_model(checkpoint: str | Path, out: str | Path, compute: str | None = None) -> dict:
+    """Write the ONNX turn model of a training.orientation checkpoint and its card
+    (runtime.orientation's fields) beside it; atomic. Returns the card."""
+    from training.orientation import load_net
+
+    net, ckpt = load_net(checkpoint)
+    out = Path(out)
+    s = int(ckpt["input_size"])
+    export_onnx(net, out, (s, s), output_name="logits")
+    card = {"model_file": out.name, "task": "upright_turn", "class": ckpt["class"], "precision": "fp32",
+            "input_width": s, "input_height": s, "color_order": "RGB", "mean": ckpt["mean"], "std": ckpt["std"],
+            "pixel_scale": "pixel / 255 then (x - mean) / std", "type": "turn",
+            "crop": {"padding": ckpt["padding"], "shape": "square of the box's longer side, unturned"},
+            "output": {"type": "turn_logits", "name": "logits",
+                       "turns": "softmax over 4 classes: quarter turns counter-clockwise in the image (0-3) that "
+                                "make the object upright; take a turn other than 0 only when sure (min_prob)"},
+            "sha256": sha256_file(out),
+            "source_checkpoint": {"path": str(checkpoint), "sha256": sha256_file(checkpoint), "step": ckpt["step"],
+                                  "args": ckpt.get("args")},
+            "training_data": {**ckpt["data"], "compute": compute or "unknown"},
+            "training_metrics": ckpt.get("metrics")}
+    atomic_write_text(out.with_suffix(".json"), json.dumps(card, indent=1) + "\n")
+    return card
 
 
 def export_turn(turn_ckpt: Path, path: Path, cls: str, entry: dict, paths: dict, threads: int = 0
@@ -38,7 +67,7 @@ def export_turn(turn_ckpt: Path, path: Path, cls: str, entry: dict, paths: dict,
     from runtime.orientation import choose_turns
     from training.data import TopDownDataset
     from training.evaluate import tilt_deg, turn_probabilities
-    from training.orientation import export_turn_model, turn_metrics
+    from training.orientation import turn_metrics
     from training.transforms import CropConfig
 
     card = export_turn_model(turn_ckpt, path, entry.get("turn_compute"))
@@ -173,3 +202,24 @@ def add_turn_model(cfg: dict, out: Path, cls: str, progress: bool = True) -> dic
     write_index(out, cfg)
     print(f"{cls}: turn model {turn_file.name} published from {shown(turn_ckpt)}; {reason}")
     return {"published": True, "reason": reason, "metrics": summary}
+
+
+def get_args_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m export.turns",
+                                description="write a turn model's ONNX file and its card (export_turn_model)")
+    p.add_argument("--checkpoint", required=True, help="training.orientation run checkpoint (RUN/last.pt)")
+    p.add_argument("--out", required=True, help="the .onnx file; its card is written beside it")
+    p.add_argument("--compute", default=None, help="the machine and time that trained it, for the card")
+    return p
+
+
+def main(argv=None) -> int:
+    args = get_args_parser().parse_args(argv)
+    export_turn_model(args.checkpoint, args.out, args.compute)
+    out = Path(args.out)
+    print(f"wrote {out} and {out.with_suffix('.json')}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

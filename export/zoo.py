@@ -44,7 +44,7 @@ from runtime.fileio import atomic_write_text
 
 EXPORTER_VERSION = "1.0"
 SEG_TASK = "semantic_segmentation"  # the `task` of the segmentation model's cards (export.segmentation)
-TURN_TASK = "upright_turn"  # the `task` of the turn models' cards (training.orientation.export_turn_model)
+TURN_TASK = "upright_turn"  # the `task` of the turn models' cards (export.turns.export_turn_model)
 EVALUATED_WITH = ("training.evaluate: top-down on ground-truth boxes, no flip test, pycocotools OKS AP; "
                   "flip_test: the same with the mirrored crop's heatmaps averaged in (training.evaluate "
                   "--flip-test; the runtime's edge.keypoint_flip_test)")

@@ -1,6 +1,8 @@
-"""Atomic file writes: a reader sees the old file or the new one, never half of it."""
+"""Atomic file writes (a reader sees the old file or the new one, never half of it) and file
+digests (the sha256 that model cards and zoo checksums record of every model and checkpoint)."""
 from __future__ import annotations
 
+import hashlib
 import os
 import tempfile
 from pathlib import Path
@@ -31,3 +33,12 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
     return path
 
 
+
+
+def sha256_file(path: str | Path) -> str:
+    """Hex sha256 of a file, read in 1 MiB blocks (checkpoints run to hundreds of MB)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()

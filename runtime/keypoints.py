@@ -8,11 +8,11 @@ Card fields read here (docs/formats/model_cards.md):
            aspect_ratio: w / h (default input_width / input_height)},
     output: {type: "heatmaps", stride: 4} (heatmaps (N, K, H/stride, W/stride)),
     precision: fp32 | fp16 | int8.
-Crops and decoding follow the project's codec (training/codec.py), re-written here in numpy so
-the runtime needs no torch: a box [x, y, w, h] has its centre at (x + w/2 - 0.5, y + h/2 - 0.5);
-heatmap cell u maps to input pixel (u + 0.5) * stride - 0.5; sub-pixel refinement is DARK.
-With that convention a horizontally mirrored crop's heatmaps, mirrored back and with left and
-right keypoints swapped, line up exactly with the original's: the flip test averages the two.
+Crops and decoding are runtime.topdown's, the functions training and evaluation use too (numpy,
+no torch): a box [x, y, w, h] has its centre at (x + w/2 - 0.5, y + h/2 - 0.5); heatmap cell u
+maps to input pixel (u + 0.5) * stride - 0.5; sub-pixel refinement is DARK. With that convention
+a horizontally mirrored crop's heatmaps, mirrored back and with left and right keypoints
+swapped, line up exactly with the original's: the flip test averages the two.
 """
 from __future__ import annotations
 
@@ -24,6 +24,7 @@ import cv2
 import numpy as np
 
 from runtime.schema import pair_permutation
+from runtime.topdown import box_center_size, crop_affine, dark_decode, heatmap_to_crop
 
 PROVIDER_ORDER = ("TensorrtExecutionProvider", "CUDAExecutionProvider", "CPUExecutionProvider")
 
@@ -114,81 +115,6 @@ def _blur_kernel(path: Path, v) -> int:
     return v
 
 
-def box_center_size(box: np.ndarray, card: KeypointCard, turn: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """COCO box [x, y, w, h] -> centre (2,), crop size (2,) at the card's aspect ratio and padding.
-    After an odd number of quarter turns the box's width runs along the crop's height."""
-    x, y, w, h = (float(v) for v in box)
-    center = np.array([x + w / 2 - 0.5, y + h / 2 - 0.5])
-    w, h = max(w, 1.0), max(h, 1.0)
-    if turn % 2:
-        w, h = h, w
-    if w / h > card.aspect_ratio:
-        h = w / card.aspect_ratio
-    else:
-        w = h * card.aspect_ratio
-    return center, np.array([w, h]) * card.padding
-
-
-# cos and sin of 0, 90, 180 and 270 degrees, exactly.
-QUARTER_TURNS = ((1, 0), (0, 1), (-1, 0), (0, -1))
-
-
-def crop_affine(center: np.ndarray, size: np.ndarray, out_w: int, out_h: int, turn: int = 0) -> np.ndarray:
-    """(2, 3) affine from image pixels to crop pixels, the crop turned by `turn` quarter turns
-    counter-clockwise about the box centre (training.transforms.crop_affine's convention)."""
-    s = out_w / size[0]
-    c, si = QUARTER_TURNS[int(turn) % 4]
-    A2 = s * np.array([[c, si], [-si, c]], float)
-    out_center = np.array([(out_w - 1) / 2, (out_h - 1) / 2])
-    return np.hstack([A2, (out_center - A2 @ center)[:, None]])
-
-
-def dark_decode(heatmaps: np.ndarray, blur_kernel: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """(N, K, h, w) heatmaps -> (N, K, 2) heatmap coordinates and (N, K) maxima.
-
-    Argmax, then DARK's Newton step on the log-heatmap (kept only where the Hessian is
-    negative definite, clipped to one cell); with `blur_kernel`, the step is taken on the
-    heatmap blurred and rescaled to its maximum first (DARK's modulation), as the card says."""
-    hm = np.asarray(heatmaps, np.float32)
-    n, k, h, w = hm.shape
-    flat = hm.reshape(n, k, -1)
-    idx = flat.argmax(-1)
-    conf = np.take_along_axis(flat, idx[..., None], -1)[..., 0]
-    py, px = idx // w, idx % w
-    taylor = _modulate(hm, blur_kernel) if blur_kernel else hm
-    logh = np.pad(np.log(np.maximum(taylor, 1e-10)).reshape(n * k, h, w), ((0, 0), (1, 1), (1, 1)), mode="edge")
-    b, y, x = np.arange(n * k), py.reshape(-1) + 1, px.reshape(-1) + 1
-
-    def at(dy, dx):
-        return logh[b, y + dy, x + dx]
-
-    dx, dy = 0.5 * (at(0, 1) - at(0, -1)), 0.5 * (at(1, 0) - at(-1, 0))
-    dxx, dyy = at(0, 1) - 2 * at(0, 0) + at(0, -1), at(1, 0) - 2 * at(0, 0) + at(-1, 0)
-    dxy = 0.25 * (at(1, 1) - at(1, -1) - at(-1, 1) + at(-1, -1))
-    det = dxx * dyy - dxy ** 2
-    ok = (det > 1e-12) & (dxx < 0)
-    safe = np.where(ok, det, 1.0)
-    ox = np.where(ok, -(dyy * dx - dxy * dy) / safe, 0.0)
-    oy = np.where(ok, -(dxx * dy - dxy * dx) / safe, 0.0)
-    off = np.clip(np.stack([ox, oy], -1), -1.0, 1.0).reshape(n, k, 2)
-    return np.stack([px, py], -1) + off, conf
-
-
-def _modulate(hm: np.ndarray, kernel: int) -> np.ndarray:
-    """Each map Gaussian-blurred (zero border) and rescaled to its own maximum: training/codec.py's
-    modulation, with all N x K maps in one cv2 call as channels (cv2 takes up to 512)."""
-    n, k, h, w = hm.shape
-    maps = hm.reshape(n * k, h, w)
-    out = np.empty_like(maps)
-    for start in range(0, n * k, 512):
-        part = maps[start:start + 512]
-        blurred = cv2.GaussianBlur(np.ascontiguousarray(part.transpose(1, 2, 0)), (kernel, kernel), 0,
-                                   borderType=cv2.BORDER_CONSTANT).reshape(h, w, -1).transpose(2, 0, 1)
-        scale = part.reshape(len(part), -1).max(1) / np.maximum(blurred.reshape(len(part), -1).max(1), 1e-10)
-        out[start:start + 512] = blurred * scale[:, None, None]
-    return np.maximum(out, 1e-10).reshape(n, k, h, w)
-
-
 def pick_providers(available: list[str]) -> list[str]:
     """TensorRT, then CUDA, then CPU: those of them that this onnxruntime build has."""
     chosen = [p for p in PROVIDER_ORDER if p in available]
@@ -273,7 +199,7 @@ class KeypointModel:
             n = len(boxes)
             heatmaps = 0.5 * (heatmaps[:n] + heatmaps[n:, perm, :, ::-1])
         uv, conf = dark_decode(heatmaps, self.card.blur_kernel)
-        xy_crop = (uv + 0.5) * self.card.stride - 0.5
+        xy_crop = heatmap_to_crop(uv, self.card.stride)
         out = np.empty_like(xy_crop)
         for i, M in enumerate(affines):
             Minv = cv2.invertAffineTransform(M)

@@ -54,3 +54,45 @@ def test_flipped_heatmaps_equal_heatmaps_of_flipped_keypoints(cls):
     flipped, _ = codec.encode(flip_keypoints(kp, 96, schema))
     back = flip_heatmaps(flipped[None], schema.flip_permutation())[0]
     assert np.allclose(back, original, atol=1e-5)
+
+
+class _FixedSession:
+    """An onnxruntime stand-in that returns given heatmaps whatever the input."""
+
+    def __init__(self, heatmaps):
+        self.heatmaps = heatmaps
+
+    def run(self, _outputs, _feeds):
+        return [self.heatmaps]
+
+
+@pytest.mark.parametrize("blur", [0, 5])
+def test_training_and_runtime_decode_the_same_heatmaps_to_the_same_keypoints(blur):
+    """training.evaluate's decode (HeatmapCodec.decode, then the inverse of the training crop's
+    affine) and the edge node's (KeypointModel.predict) give bit-identical image keypoints."""
+    from runtime.keypoints import KeypointCard, KeypointModel
+    from runtime.topdown import box_center_size, crop_affine
+    from training.transforms import CropConfig, apply_affine, invert_affine
+
+    rng = np.random.default_rng(3)
+    schema = class_schema("chair")
+    k, n, w, h = schema.num_keypoints, 40, 64, 96  # 40 x K maps: more than cv2's 512 channels per blur
+    codec = HeatmapCodec(w, h, stride=4, sigma=2.0, blur_kernel=blur)
+    # Network-like maps: Gaussians at random points, noise, some empty and some negative cells.
+    hm = np.stack([codec.encode(_random_keypoints(rng, k, w, h, margin=-4))[0] for _ in range(n)])
+    hm += rng.normal(0, 0.05, hm.shape).astype(np.float32)
+    hm[0, :3] = 0.0
+    boxes = np.concatenate([rng.uniform(0, 300, (n, 2)), rng.uniform(5, 200, (n, 2))], 1)
+
+    km = KeypointModel.__new__(KeypointModel)  # predict() needs the card, a session and its input
+    km.card = KeypointCard("chair", list(schema.keypoints), w, h, "RGB", np.zeros(3), np.ones(3), 1.25,
+                           w / h, 4, "fp32", blur_kernel=blur)
+    km.session, km.input_name, km.input_dtype, km.flip_permutation = _FixedSession(hm), "input", np.float32, None
+    runtime_xy, runtime_conf = km.predict(np.zeros((400, 500, 3), np.uint8), boxes)
+
+    crop = CropConfig(w, h, 1.25)
+    xy, conf = codec.decode(hm)
+    training_xy = np.stack([apply_affine(invert_affine(crop_affine(*box_center_size(b, crop), w, h)), xy[i])
+                            for i, b in enumerate(boxes)])
+    assert np.array_equal(runtime_xy, training_xy)
+    assert np.array_equal(runtime_conf, conf.astype(float))

@@ -173,6 +173,7 @@ def test_breakdown_puts_the_missing_oks_where_the_errors_are(tiny_coco):
 
 
 def test_turns_from_the_labels_or_a_turn_model(tiny_coco, checkpoint, tmp_path):
+    from export import turns
     from training import orientation
 
     base = ["--model", str(checkpoint), "--ann", str(tiny_coco / "annotations" / "val.json"),
@@ -185,7 +186,7 @@ def test_turns_from_the_labels_or_a_turn_model(tiny_coco, checkpoint, tmp_path):
     run = tmp_path / "turn"
     orientation.main(["train", "--class", "chair", "--train", str(tiny_coco), "--val", str(tiny_coco), "--out", str(run),
                       "--steps", "2", "--batch-size", "4", "--eval-every", "2", "--input-size", "64", "--workers", "0"])
-    orientation.main(["export", "--checkpoint", str(run / "last.pt"), "--out", str(run / "turn.onnx")])
+    turns.main(["--checkpoint", str(run / "last.pt"), "--out", str(run / "turn.onnx")])
     m = evaluate.main(evaluate.get_args_parser().parse_args(base + ["--out", str(tmp_path / "c.json"),
                                                                    "--turns", str(run / "turn.onnx")]))
     assert m["turns"]["source"].endswith("turn.onnx") and 0 <= m["turns"]["turned"] <= 8

@@ -6,11 +6,13 @@ import numpy as np
 import pytest
 import torch
 
+from export import turns as export_turns
 from runtime import keypoints as rk
 from runtime.orientation import TurnModel, choose_turns, load_turn_card
 from training import orientation
 from training.data import TopDownDataset
-from training.transforms import CropConfig, crop_affine, turn_of_direction, turned_center_size, upright_turn
+from runtime.topdown import box_center_size, crop_affine
+from training.transforms import CropConfig, turn_of_direction, upright_turn
 from runtime.schema import class_schema
 
 
@@ -57,12 +59,15 @@ def test_runtime_turned_crops_are_the_training_crops():
     card = rk.KeypointCard("chair", ["a"] * 6, 64, 96, "RGB", np.zeros(3), np.ones(3), 1.25, 64 / 96, 4, "fp32")
     box = [30.0, 40.0, 50.0, 20.0]
     for turn in range(4):
-        c_rt, s_rt = rk.box_center_size(box, card, turn)
-        c_tr, s_tr = turned_center_size(box, CropConfig(64, 96, 1.25), turn)
+        c_rt, s_rt = box_center_size(box, card, turn)
+        c_tr, s_tr = box_center_size(box, CropConfig(64, 96, 1.25), turn)
         assert np.allclose(c_rt, c_tr) and np.allclose(s_rt, s_tr)
-        assert np.allclose(rk.crop_affine(c_rt, s_rt, 64, 96, turn), crop_affine(c_tr, s_tr, 90.0 * turn, 64, 96), atol=1e-12)
+        # The edge node's exact quarter turns, and the same turns in degrees as training passes
+        # them (added to its rotation augmentation), give the same crop.
+        assert np.allclose(crop_affine(c_rt, s_rt, 64, 96, turn), crop_affine(c_tr, s_tr, 64, 96, rotation_deg=90.0 * turn),
+                           atol=1e-12)
     # A lying box (wide) fills the tall crop once turned: its long side runs along the crop's height.
-    assert rk.box_center_size(box, card, 1)[1][1] < rk.box_center_size(box, card, 0)[1][1]
+    assert box_center_size(box, card, 1)[1][1] < box_center_size(box, card, 0)[1][1]
 
 
 def test_turned_crop_is_the_rotated_crop(tiny_coco):
@@ -102,7 +107,7 @@ def test_turn_model_trains_resumes_and_exports(turn_run, tiny_coco, capsys):
                       "--out", str(turn_run), "--steps", "3", "--batch-size", "4", "--input-size", "64", "--workers", "0"])
     assert "resumed from" in capsys.readouterr().out
     onnx_path = turn_run / "turn.onnx"
-    orientation.main(["export", "--checkpoint", str(turn_run / "last.pt"), "--out", str(onnx_path)])
+    export_turns.main(["--checkpoint", str(turn_run / "last.pt"), "--out", str(onnx_path)])
     card = load_turn_card(onnx_path.with_suffix(".json"))
     assert (card.cls, card.input_width, card.input_height) == ("chair", 64, 64)
     # onnxruntime on the runtime's crops gives PyTorch's probabilities.

@@ -1,21 +1,19 @@
-"""The one heatmap codec used by training, evaluation and (through the model card) the runtime.
+"""The heatmap codec of training and evaluation; the runtime decodes with the same functions.
 
-Coordinates: pixel centres at integer coordinates in the input crop. A heatmap cell (u, v) at
-stride s covers input pixels [s*u, s*u + s), so its centre is at x = (u + 0.5) * s - 0.5. With
-that convention a horizontal flip of the crop is exactly a flip of the heatmap, which the
-flip test relies on.
+Coordinates and decoding are runtime.topdown's (the edge node has them without torch): pixel
+centres at integer coordinates in the input crop, heatmap cell (u, v) at stride s centred at
+x = (u + 0.5) * s - 0.5, so a horizontal flip of the crop is exactly a flip of the heatmap.
 
 encode(): an unnormalised Gaussian (peak 1) centred at the sub-pixel keypoint position.
-decode(): argmax, then DARK sub-pixel refinement (Zhang et al. 2020: second-order Taylor
-expansion of the log-heatmap at the maximum), written here in vectorised numpy because no
-maintained library exposes it without a framework registry.
+decode(): runtime.topdown.dark_decode (argmax, then DARK sub-pixel refinement), in crop pixels.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
+
+from runtime.topdown import crop_to_heatmap, dark_decode, heatmap_to_crop
 
 
 @dataclass(frozen=True)
@@ -32,10 +30,10 @@ class HeatmapCodec:
         return self.input_width // self.stride, self.input_height // self.stride
 
     def to_heatmap(self, xy: np.ndarray) -> np.ndarray:
-        return (np.asarray(xy, float) + 0.5) / self.stride - 0.5
+        return crop_to_heatmap(xy, self.stride)
 
     def to_input(self, uv: np.ndarray) -> np.ndarray:
-        return (np.asarray(uv, float) + 0.5) * self.stride - 0.5
+        return heatmap_to_crop(uv, self.stride)
 
     def encode(self, keypoints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(K, 3) keypoints [x, y, v] in input-crop pixels -> heatmaps (K, h, w) float32 and
@@ -61,55 +59,11 @@ class HeatmapCodec:
         single = hm.ndim == 3
         if single:
             hm = hm[None]
-        n, k, h, w = hm.shape
-        flat = hm.reshape(n, k, -1)
-        idx = flat.argmax(-1)
-        maxvals = np.take_along_axis(flat, idx[..., None], -1)[..., 0]
-        uv = np.stack([idx % w, idx // w], -1).astype(np.float64)
-        uv += self._dark_offsets(hm, idx // w, idx % w)
+        uv, maxvals = dark_decode(hm, self.blur_kernel)
         xy = self.to_input(uv)
         if single:
             return xy[0], maxvals[0]
         return xy, maxvals
-
-    def _dark_offsets(self, hm: np.ndarray, py: np.ndarray, px: np.ndarray) -> np.ndarray:
-        """Sub-pixel offsets (N, K, 2) from the Taylor expansion of log(heatmap) at (py, px)."""
-        n, k, h, w = hm.shape
-        if self.blur_kernel:
-            hm = self._modulate(hm)
-        logh = np.log(np.maximum(hm, 1e-10)).reshape(n * k, h, w)
-        logh = np.pad(logh, ((0, 0), (1, 1), (1, 1)), mode="edge")
-        b = np.arange(n * k)
-        y, x = py.reshape(-1) + 1, px.reshape(-1) + 1
-
-        def at(dy, dx):
-            return logh[b, y + dy, x + dx]
-
-        dx = 0.5 * (at(0, 1) - at(0, -1))
-        dy = 0.5 * (at(1, 0) - at(-1, 0))
-        dxx = at(0, 1) - 2 * at(0, 0) + at(0, -1)
-        dyy = at(1, 0) - 2 * at(0, 0) + at(-1, 0)
-        dxy = 0.25 * (at(1, 1) - at(1, -1) - at(-1, 1) + at(-1, -1))
-        det = dxx * dyy - dxy ** 2
-        # A maximum has a negative-definite Hessian; elsewhere (flat or border) keep the argmax.
-        ok = (det > 1e-12) & (dxx < 0)
-        safe = np.where(ok, det, 1.0)
-        ox = np.where(ok, -(dyy * dx - dxy * dy) / safe, 0.0)
-        oy = np.where(ok, -(dxx * dy - dxy * dx) / safe, 0.0)
-        off = np.clip(np.stack([ox, oy], -1), -1.0, 1.0)
-        return off.reshape(n, k, 2)
-
-    def _modulate(self, hm: np.ndarray) -> np.ndarray:
-        """DARK's distribution modulation: Gaussian blur, rescaled to the original maximum."""
-        n, k, h, w = hm.shape
-        out = np.empty_like(hm)
-        for i in range(n):
-            for j in range(k):
-                m = hm[i, j].max()
-                blurred = cv2.GaussianBlur(hm[i, j], (self.blur_kernel, self.blur_kernel), 0,
-                                           borderType=cv2.BORDER_CONSTANT)
-                out[i, j] = blurred * (m / max(blurred.max(), 1e-10))
-        return np.maximum(out, 1e-10)
 
 
 def flip_heatmaps(heatmaps: np.ndarray, flip_permutation: np.ndarray) -> np.ndarray:

@@ -22,11 +22,11 @@ from pycocotools.coco import COCO
 from torch.utils.data import Dataset, Sampler
 
 from runtime.schema import ClassSchema, class_schema
+from runtime.topdown import box_center_size, crop_affine
 from scenegen.coco import DatasetError, load_annotations  # noqa: F401  (DatasetError re-exported)
 from training.codec import HeatmapCodec
-from training.transforms import (AugmentConfig, CropConfig, apply_affine, crop_affine, draw_geometry,
-                                 flip_keypoints, labelled_frame, normalize, photometric, relabel_after_flip,
-                                 turned_center_size, upright_turn)
+from training.transforms import (AugmentConfig, CropConfig, apply_affine, draw_geometry, flip_keypoints,
+                                 labelled_frame, normalize, photometric, relabel_after_flip, upright_turn)
 
 
 def load_coco(ann_file: str | Path) -> COCO:
@@ -142,14 +142,14 @@ class TopDownDataset(Dataset):
         image = self.read_image(ann["image_id"])
         kp = self.keypoints(ann)
         turn = int(self.turns[i])
-        center, size = turned_center_size(ann["bbox"], self.crop, turn)
+        center, size = box_center_size(ann["bbox"], self.crop, turn)
         rotation, flip = 0.0, False
         if self.augment:
             g = draw_geometry(center, size, self.augment, rng)
             center, size, rotation, flip = g.center, g.size, g.rotation_deg, g.flip
         rotation += 90.0 * turn
         W, H = self.crop.input_width, self.crop.input_height
-        M = crop_affine(center, size, rotation, W, H)
+        M = crop_affine(center, size, W, H, rotation_deg=rotation)
         crop = cv2.warpAffine(image, M, (W, H), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
         kp_crop = kp.copy()
         kp_crop[:, :2] = apply_affine(M, kp[:, :2])

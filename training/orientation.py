@@ -3,7 +3,7 @@
     python -m training.orientation train --class chair --train DIR [DIR ...] --val DIR --out RUN \
         [--steps 1500] [--init-from KEYPOINT_CHECKPOINT.pt] [--input-size 128]
     python -m training.orientation evaluate --model RUN/last.pt|MODEL.onnx --val DIR
-    python -m training.orientation export --checkpoint RUN/last.pt --out MODEL.onnx
+    python -m export.turns --checkpoint RUN/last.pt --out MODEL.onnx   (the ONNX file and its card)
 
 Why: a lying object is the keypoint networks' largest single loss (docs/training.md item 21),
 and turned upright by the right multiple of 90 degrees it becomes a view they know. The label
@@ -35,11 +35,10 @@ from torch.utils.data import DataLoader, Dataset
 from torchvision.models import mobilenet_v3_small
 from tqdm import tqdm
 
-from runtime.fileio import atomic_write_text
 from runtime.orientation import NUM_TURNS
+from runtime.topdown import crop_affine
 from training.data import EpochConcat, TopDownDataset, make_loader
-from training.transforms import (IMAGENET_MEAN, IMAGENET_STD, AugmentConfig, CropConfig, crop_affine, normalize,
-                                 photometric)
+from training.transforms import IMAGENET_MEAN, IMAGENET_STD, AugmentConfig, CropConfig, normalize, photometric
 
 MAX_UPRIGHT_TILT_DEG = 20.0
 
@@ -98,7 +97,7 @@ class TurnDataset(Dataset):
             side *= rng.uniform(1 - a.scale, 1 + a.scale)
             rot = rng.uniform(-a.rotation_deg, a.rotation_deg) if rng.random() < a.rotation_prob else 0.0
             flip = bool(rng.random() < a.flip_prob)
-        M = crop_affine(center, np.array([side, side]), rot + 90.0 * q, self.size, self.size)
+        M = crop_affine(center, np.array([side, side]), self.size, self.size, rotation_deg=rot + 90.0 * q)
         crop = cv2.warpAffine(image, M, (self.size, self.size), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
         target = augmented_target(label, q, flip)
         if flip:
@@ -274,39 +273,6 @@ def evaluate_cli(args) -> dict:
     return m
 
 
-def export_turn_model(checkpoint: str | Path, out: str | Path, compute: str | None = None) -> dict:
-    """Write the ONNX turn model and its card (runtime.orientation's fields) beside it; atomic.
-    Returns the card."""
-    from export.card import sha256_file
-    from export.onnx_export import export_onnx
-
-    net, ckpt = load_net(checkpoint)
-    out = Path(out)
-    s = int(ckpt["input_size"])
-    export_onnx(net, out, (s, s), output_name="logits")
-    card = {"model_file": out.name, "task": "upright_turn", "class": ckpt["class"], "precision": "fp32",
-            "input_width": s, "input_height": s, "color_order": "RGB", "mean": ckpt["mean"], "std": ckpt["std"],
-            "pixel_scale": "pixel / 255 then (x - mean) / std", "type": "turn",
-            "crop": {"padding": ckpt["padding"], "shape": "square of the box's longer side, unturned"},
-            "output": {"type": "turn_logits", "name": "logits",
-                       "turns": "softmax over 4 classes: quarter turns counter-clockwise in the image (0-3) that "
-                                "make the object upright; take a turn other than 0 only when sure (min_prob)"},
-            "sha256": sha256_file(out),
-            "source_checkpoint": {"path": str(checkpoint), "sha256": sha256_file(checkpoint), "step": ckpt["step"],
-                                  "args": ckpt.get("args")},
-            "training_data": {**ckpt["data"], "compute": compute or "unknown"},
-            "training_metrics": ckpt.get("metrics")}
-    atomic_write_text(out.with_suffix(".json"), json.dumps(card, indent=1) + "\n")
-    return card
-
-
-def export_cli(args) -> Path:
-    export_turn_model(args.checkpoint, args.out, args.compute)
-    out = Path(args.out)
-    print(f"wrote {out} and {out.with_suffix('.json')}")
-    return out
-
-
 def get_args_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -331,11 +297,6 @@ def get_args_parser() -> argparse.ArgumentParser:
     e.add_argument("--min-prob", type=float, default=0.5)
     e.add_argument("--threads", type=int, default=0)
     e.set_defaults(func=evaluate_cli)
-    x = sub.add_parser("export", help="write the ONNX model and its card")
-    x.add_argument("--checkpoint", required=True)
-    x.add_argument("--out", required=True)
-    x.add_argument("--compute", default=None, help="the machine and time that trained it, for the card")
-    x.set_defaults(func=export_cli)
     return p
 
 

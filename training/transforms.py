@@ -1,7 +1,8 @@
 """Top-down crop geometry, augmentation and the symmetry rule for flipped crops.
 
 Crops: a box is grown to the input aspect ratio, scaled by the padding factor, and warped to
-the input size with cv2.warpAffine (optionally rotated about its centre). Photometric
+the input size with cv2.warpAffine (optionally rotated about its centre), by
+runtime.topdown.box_center_size and crop_affine, the edge node's own crop. Photometric
 augmentation, blur, noise, JPEG artefacts and occlusion come from albumentations; each sample
 seeds it from the sample's own numpy Generator, so every draw is reproducible.
 """
@@ -61,35 +62,12 @@ class AugmentConfig:
                              f"0 < low <= high < 1, got {self.downscale_range!r}")
 
 
-def box_to_center_size(bbox, crop: CropConfig) -> tuple[np.ndarray, np.ndarray]:
-    """COCO box [x, y, w, h] -> centre (2,) and crop size (2,) (w, h) at the input aspect ratio
-    with the padding factor applied."""
-    x, y, w, h = (float(v) for v in bbox)
-    center = np.array([x + w / 2 - 0.5, y + h / 2 - 0.5])
-    w, h = max(w, 1.0), max(h, 1.0)
-    if w / h > crop.aspect_ratio:
-        h = w / crop.aspect_ratio
-    else:
-        w = h * crop.aspect_ratio
-    return center, np.array([w, h]) * crop.padding
-
-
-def turned_center_size(bbox, crop: CropConfig, turn: int) -> tuple[np.ndarray, np.ndarray]:
-    """`box_to_center_size` for a crop turned by `turn` quarter turns: after an odd number of
-    them the box's width runs along the crop's height, so the box is fitted with its sides
-    swapped (the centre stays the box's)."""
-    x, y, w, h = (float(v) for v in bbox)
-    if turn % 2 == 0:
-        return box_to_center_size(bbox, crop)
-    _, size = box_to_center_size([x, y, h, w], crop)
-    return np.array([x + w / 2 - 0.5, y + h / 2 - 0.5]), size
-
-
 def upright_turn(ann: dict, image: dict, schema: ClassSchema) -> int | None:
-    """The quarter turns (0-3, each 90 degrees counter-clockwise in the image, as `crop_affine`
-    turns) that bring the object's up axis, projected into the image at the object, closest to
-    the image's up. 0 for an upright object seen by a level camera; 1 for an object lying with
-    its top to the right. None when the annotation has no 3D label or the image no K.
+    """The quarter turns (0-3, each 90 degrees counter-clockwise in the image, as
+    runtime.topdown.crop_affine turns) that bring the object's up axis, projected into the image
+    at the object, closest to the image's up. 0 for an upright object seen by a level camera; 1
+    for an object lying with its top to the right. None when the annotation has no 3D label or
+    the image no K.
 
     An object whose up axis points along the viewing ray has no image direction to turn by;
     it gets 0."""
@@ -111,18 +89,6 @@ def turn_of_direction(d: np.ndarray) -> int:
         return 0
     angle = np.degrees(np.arctan2(d[0], -d[1]))  # 0: up, 90: right, as image directions
     return int(np.round(angle / 90.0)) % 4
-
-
-def crop_affine(center: np.ndarray, size: np.ndarray, rotation_deg: float, out_w: int, out_h: int) -> np.ndarray:
-    """(2, 3) affine from image pixels to crop pixels: `size` (w, h) around `center`, rotated
-    by `rotation_deg` (counter-clockwise in the image), onto an out_w x out_h crop."""
-    s = out_w / size[0]
-    a = np.deg2rad(rotation_deg)
-    c, si = np.cos(a) * s, np.sin(a) * s
-    # Rotation about the box centre, then the centre goes to the crop centre.
-    A2 = np.array([[c, si], [-si, c]])
-    out_center = np.array([(out_w - 1) / 2, (out_h - 1) / 2])
-    return np.hstack([A2, (out_center - A2 @ center)[:, None]])
 
 
 def invert_affine(M: np.ndarray) -> np.ndarray:
