@@ -1,5 +1,6 @@
 # Every target sets up the environment first when it is missing (see `setup`).
-# Variables: CLASS=chair|table, SIZE=small|paper, SHARD=i/N, COUNT=N, ARGS="extra flags".
+# Variables: CLASS=chair|table, SIZE=small|paper, SHARD=i/N, COUNT=N, RECIPE=smoke|cpu|paper, ZOO=DIR,
+# ARGS="extra flags".
 SHELL := /bin/bash
 VENV ?= .venv
 PY := $(VENV)/bin/python
@@ -9,12 +10,14 @@ SIZE ?= small
 SHARD ?= 0/1
 CACHE ?= cache
 COUNT ?= 40
+RECIPE ?= smoke
+ZOO ?=
 ARGS ?=
 DEB_PACKAGES := libosmesa6 libgl1 libegl1 libxrender1 libxi6 libxkbcommon0 libsm6 libxxf86vm1 libxfixes3 libusb-1.0-0
 export PYOPENGL_PLATFORM ?= osmesa
 export OPENCV_IO_ENABLE_OPENEXR := 1
 
-.PHONY: help setup lock test demo objects dataset recording seg-recordings segment train qat export-jetson bench results launch clean
+.PHONY: help setup lock test demo zoo objects dataset recording seg-recordings segment train qat export-jetson bench results launch clean
 
 help:
 	@grep -E '^## ' Makefile | sed 's/^## //'
@@ -48,6 +51,10 @@ test: $(STAMP)
 demo: $(STAMP)
 	$(PY) -m runtime.demo $(ARGS)
 
+## zoo            the whole chain of a recipe, resumable: make zoo RECIPE=smoke|cpu|paper [ZOO=DIR] (default cache/zoo/RECIPE)
+zoo: $(STAMP)
+	$(PY) -m pipeline run --recipe $(RECIPE) $(if $(ZOO),--zoo $(ZOO)) $(ARGS)
+
 ## objects        regenerate the committed object catalogue in assets/objects/
 objects: $(STAMP)
 	$(PY) -m scenegen.library catalogue --out assets/objects $(ARGS)
@@ -78,9 +85,9 @@ train: $(STAMP)
 qat: $(STAMP)
 	$(PY) -m training.train --config configs/train_qat.yaml --set data.cls=$(CLASS) $(ARGS)
 
-## export-jetson  export ONNX FP32/FP16/INT8 models and the zoo folder
+## export-jetson  export what make train / qat / segment wrote: ONNX FP32/FP16/INT8, cards, checkpoints (ZOO=DIR, default cache/zoo)
 export-jetson: $(STAMP)
-	$(PY) -m export.zoo $(ARGS)
+	$(PY) -m export.zoo $(if $(ZOO),--set out=$(ZOO)) $(ARGS)
 
 ## bench          run every benchmark and record the figures in docs/benchmarks.md
 bench: $(STAMP)

@@ -1,58 +1,56 @@
 # Model zoo export (export/zoo.py, `make export-jetson`). Override any value with --set key=value.
-out: assets/zoo                   # the zoo folder: ONNX models, cards, SHA256SUMS, README.md, build_engines.sh
+out: cache/zoo                    # the zoo folder: ONNX models, cards, checkpoints, SHA256SUMS, README.md, build_engines.sh
 opset: 17
+# What made this export, copied into every card (`python -m pipeline` fills it; docs/recipes.md).
+recipe:
+  name: null                      # the recipe's name (configs/recipes/<name>.yaml)
+  file: null
+  sha256: null
+  provenance: null                # the recipe's provenance.json: each stage's wall time and machine
 classes:
-  # One entry per keypoint class; its checkpoint must exist. Data paths left null come from the
-  # checkpoint's own run config (data.root/annotations/<split>.json and data.root/images/<split>).
+  # One entry per keypoint class, as `make train CLASS=<class>` and `make qat CLASS=<class>` write
+  # them. A class whose checkpoint is missing is skipped with a message; null: left out. Data paths
+  # left null come from the checkpoint's own run config (data.root/annotations/<split>.json, or
+  # data.val_root for validation).
   chair:
-    checkpoint: cache/runs/chair_i14/last.pt
+    checkpoint: cache/runs/chair_small/last.pt
     # Quantization-aware fine-tuned copy (configs/train_qat.yaml, `make qat`) that INT8 candidates
-    # with `from: qat` quantize; null: none. The gate still compares with this entry's FP32 model.
-    qat_checkpoint: cache/runs/chair_qat_j15/last.pt
-    qat_compute: "2-core Intel Xeon CPU, no GPU, both cores: 2400 quantization-aware steps x batch 32 (lr 2e-4, warm-up 50, cosine, ranges frozen at step 1600) on the same 3468 images, from chair_i14 (chair_qat_j15, session 15, about 37 min wall); configs/train_qat.yaml"
-    # the compute that trained the checkpoint, copied into the cards (free text)
-    compute: "2-core Intel Xeon CPU, no GPU, 1 thread: rounds a-d (3400, 4000, 4000 and 3500 steps x batch 32 on 480, 960, 1920 and 2760 images, about 3 h in all: the zoo's round-d model), then warm-started from that model's FP32 ONNX file for 1000 steps at lr 1e-4 on 576 images of generator 0.1.1 (chair_e_lowlr, session 6, about 17 min), then 1200 steps x batch 32 at lr 2e-4 on 840 images (rounds e and f, chair_f, session 7, about 35 min wall beside other work); configs/train.yaml, docs/training.md items 1-7; then 1200 steps x batch 32 at lr 2e-4 (warm-up 50, cosine) on 1392 images (r360e and r360g, chair_g13, session 13, 12 min on both cores), then 2000 steps x batch 32 at lr 2e-4 (warm-up 50, cosine) on 3468 images / 13674 crops (r360e, r360g and r360h, chair_i14, session 14, 20 min on both cores); docs/training.md items 17 and 18"
+    # with `from: qat` quantize; missing or null: those candidates are skipped. The gate still
+    # compares with this entry's FP32 model.
+    qat_checkpoint: cache/runs/chair_qat/last.pt
+    qat_compute: null               # free text into the cards where no recipe records the compute
+    compute: null                   # the same for the checkpoint
     # The class's turn model (training.orientation): the quarter turn that sets each box's object
     # upright before the keypoint crop. Exported beside the keypoint models as turn_<class>_fp32.onnx;
     # every keypoint file is then evaluated (and gated) with its turns, and without them as
     # metrics.without_turn_model. null: none.
-    turn_checkpoint: cache/runs/turn_chair_s19/last.pt   # published with `python -m export.zoo --add-turn chair` (session 19)
-    turn_compute: "2-core AMD EPYC CPU, no GPU, both cores; 1200 steps x batch 64 at lr 1e-3 (warm-up 50, cosine) at 128x128 on chair_r360t (600 images / 50 scenes of generator seed 17000, the 24-per-style object pool, scene.tip_prob 0.25), every crop turned by a random quarter turn and half of them mirrored; backbone from the zoo's keypoints_chair_fp32.onnx; last step, no checkpoint selection; training.orientation train, session 19, 18 min wall"
+    turn_checkpoint: null
+    turn_compute: null
     turn_min_prob: 0.5              # a turn other than 0 is taken only at this probability or more
     val_ann: null
     val_images: null
     calib_ann: null
     calib_images: null
   table:
-    checkpoint: cache/runs/table_j15/last.pt
-    # Quantization-aware fine-tuned copy (configs/train_qat.yaml, `make qat`) that INT8 candidates
-    # with `from: qat` quantize; null: none. The gate still compares with this entry's FP32 model.
-    qat_checkpoint: cache/runs/table_qat_j15/last.pt
-    qat_compute: "2-core Intel Xeon CPU, no GPU, both cores: 1200 quantization-aware steps x batch 32 (lr 2e-4, ranges frozen at step 800, distilled from table_j15 with qat.distill_weight 1.0) on the same 1440 images at 224x224, from table_j15 (table_qat_j15, session 15, about 33 min wall); configs/train_qat.yaml"
-    # the compute that trained the checkpoint, copied into the cards (free text)
-    compute: "2-core Intel Xeon CPU, no GPU, 1 thread: rounds a-d (3400, 4000, 4000 and 2500 steps x batch 32 on 504, 864, 1344 and 2196 images, 160x160 from round b, about 2.7 h in all: the zoo's round-d model), then warm-started from that model's FP32 ONNX file for 800 steps at lr 1e-4 on 432 images of generator 0.1.1 (table_e_lowlr, session 6, about 14 min), then 1200 steps x batch 32 at lr 2e-4 on 852 images (rounds e and f, table_f, session 7, about 30 min wall beside other work); then 1200 steps x batch 32 at lr 2e-4 (warm-up 50, cosine) on the same 852 images at 224x224 input instead of 160x160, from table_f (table_h224b, session 12, 23 min wall on both cores); configs/train.yaml, docs/training.md items 1-7 and 15; then 1500 steps x batch 32 at lr 2e-4 (warm-up 50, cosine) at 224x224 on 1440 images (r360e and r360g, table_j15, session 15, 43 min wall on both cores, partly beside the chair export); docs/training.md item 19"
-    # The class's turn model (training.orientation): the quarter turn that sets each box's object
-    # upright before the keypoint crop. Exported beside the keypoint models as turn_<class>_fp32.onnx;
-    # every keypoint file is then evaluated (and gated) with its turns, and without them as
-    # metrics.without_turn_model. null: none.
+    checkpoint: cache/runs/table_small/last.pt
+    qat_checkpoint: cache/runs/table_qat/last.pt
+    qat_compute: null
+    compute: null
     turn_checkpoint: null
-    turn_compute: null              # the compute that trained it (free text, into its card)
-    turn_min_prob: 0.5              # a turn other than 0 is taken only at this probability or more
+    turn_compute: null
+    turn_min_prob: 0.5
     val_ann: null
     val_images: null
     calib_ann: null
     calib_images: null
 segmentation:
   # The segmentation network (training.segmentation, `make segment`) as segmentation_<precision>.onnx;
-  # null (or a missing file) skips it with a message. Its run writes last.pt only, e.g.
-  # --set segmentation.checkpoint=cache/runs/seg_small/last.pt once that run has finished.
-  # Validation and calibration images come from the data.sets of the checkpoint's run config.
-  checkpoint: cache/runs/seg_g/last.pt
-  # the compute that trained the checkpoint, copied into the cards (free text)
-  compute: "2-core Intel Xeon CPU, no GPU, 1 thread: 30 epochs x batch 16 on 984 images (seg_small, about 41 min wall), then warm-started 8 epochs on 1824 images with random zoom (seg_b, about 20 min wall), then 6 epochs at lr 1e-3 on 3264 images (seg_c, about 48 min wall beside two other trainings), all at 320x240; then warm-started from seg_c's 480x352 FP32 export (the zoo's previous model, model.init_from=...onnx) for 4 epochs x batch 16 at lr 5e-4 on 1008 images of generator 0.1.1 at 480x352 with random zoom 0.5 (seg_f, session 7, about 17 min wall beside two renders); configs/segment.yaml, docs/training.md item 7; then warm-started from seg_f for 3 epochs x batch 16 at lr 5e-4 on the 1692 images of rounds e and f (840 chair, 852 table, generator 0.1.1) plus 1928 recording frames (162 recordings of the five scenarios, 3 frame-sets x 4 corner cameras at 480x360, train-split objects, seeds 2000-2164, cache/recordings_train; seg_g, session 8, 25 min wall on 2 cores, data rendered in about 50 min on 2 cores); docs/training.md item 8"
+  # null (or a missing file) skips it with a message. Validation and calibration images come from
+  # the data.sets of the checkpoint's run config.
+  checkpoint: cache/runs/seg_small/last.pt
+  compute: null                   # free text into the cards where no recipe records the compute
   # Export for another input size than training's (fully convolutional); null: the checkpoint's.
-  # Measured on the first 40 validation images of each set: box AP of the grown instances 0.337 at
-  # the training size 320x240, 0.447 at 480x352 (small far objects keep more pixels).
+  # 480x352 keeps more pixels of small far objects than the training size 320x240 (docs/export.md).
   input_width: 480
   input_height: 352
   compare_images: 8               # validation images for the PyTorch vs onnxruntime check
@@ -67,9 +65,6 @@ segmentation:
   # INT8 candidates tried; the best mIoU among those that pass the gate is published; [] skips INT8.
   # Each: a calibration method (minmax, percentile, entropy) or {calibrate: M, float_ends: bool,
   # float_se: bool} (export.quantize: stem and last conv / squeeze-and-excitation blocks left float).
-  # seg_f (session 7): minmax lost 2.93 mIoU points, percentile 1.56, minmax with float ends 2.75,
-  # percentile with float ends 1.01 (published), percentile with float SE blocks 1.04.
-  # seg_g (session 8): percentile with float ends lost 0.60 (published).
   int8_candidates: [percentile, {calibrate: percentile, float_ends: true}, {calibrate: percentile, float_se: true}]
   int8_max_miou_drop_points: 1.5  # the gate: INT8 validation mIoU at most this many points below FP32
 calibration:

@@ -56,7 +56,7 @@ segmenter:
   min_pixels: 150             # px at 640x480, scaled with the image area: smaller class-pixel clusters are no instance
   cluster_radius: 0.05        # m, Euclidean clustering of each class's depth points into instances
   stride: 3                   # px, clustering runs on every stride-th pixel (the rest join their nearest);
-                              #   3 and 150 px (session 12; 2 and 200 before) find more far chairs (docs/edge.md)
+                              #   3 px and 150 px find more far chairs than 2 px and 200 px (docs/edge.md)
   grow: true                  # grow instances over the depth points of the same object the network missed
   class_weights: {chair: 10, table: 10, person: 6}   # prior shift (docs/edge.md): class probability times this before the per-pixel decision; {}: none
 

@@ -38,6 +38,7 @@ from export.engines import build_engines_script
 from export.gate import gate_both, int8_gate
 from export.latency import machine_description, measure_latency
 from export.onnx_export import OPSET, compare, export_onnx
+from export.provenance import publish_provenance
 from export.quantize import dataset_crops, inspect_qdq, quantize_int8, to_fp16
 from runtime.config import REPO_ROOT, add_config_args, load_config, save_config
 from runtime.fileio import atomic_write_text
@@ -598,6 +599,7 @@ def write_index(out: Path, cfg: dict) -> None:
                                                    int(e["max_batch"]), int(e["workspace_mib"]),
                                                    int(e.get("seg_max_batch", 1))))
     save_config(with_published_entries(cfg, out), out, "export_config.yaml")
+    publish_provenance(out, cfg)
     sums = [f"{sha256_file(p)}  {p.name}" for p in sorted(out.iterdir())
             if p.is_file() and not p.name.startswith(".") and p.name != "SHA256SUMS"]
     atomic_write_text(out / "SHA256SUMS", "\n".join(sums) + "\n")
@@ -668,15 +670,21 @@ def main(args) -> dict:
 
         return {args.add_turn: add_turn_model(cfg, out, args.add_turn, not args.no_progress)}
     entries = {cls: e for cls, e in (cfg.get("classes") or {}).items() if e}
-    if not entries and not (cfg.get("segmentation") or {}).get("checkpoint"):
-        raise ZooError(f"{args.config}: field 'classes' names no class to export (and segmentation.checkpoint "
-                       f"is not set)")
     for cls, entry in entries.items():
         if not entry.get("checkpoint"):
             raise ZooError(f"{args.config}: field 'classes.{cls}.checkpoint' missing")
-        if not resolve(entry["checkpoint"]).is_file():
-            raise ZooError(f"classes.{cls}.checkpoint: {resolve(entry['checkpoint'])} not found "
-                           f"(train it with `make train CLASS={cls}` or set the path in {args.config})")
+    # A class not trained yet is left out (`make train CLASS=chair` then `make export-jetson`
+    # exports the chair); with nothing at all to export, the error names every missing file.
+    missing = {cls: resolve(e["checkpoint"]) for cls, e in entries.items() if not resolve(e["checkpoint"]).is_file()}
+    for cls, path in missing.items():
+        print(f"{cls}: classes.{cls}.checkpoint {path} not found; skipped (train it with `make train CLASS={cls}`)")
+        del entries[cls]
+    seg_path = (cfg.get("segmentation") or {}).get("checkpoint")
+    if not entries and not (seg_path and resolve(seg_path).is_file()):
+        named = [f"classes.{c}.checkpoint: {p} not found" for c, p in missing.items()]
+        named += [f"segmentation.checkpoint: {resolve(seg_path)} not found"] if seg_path else []
+        raise ZooError(f"{args.config}: nothing to export (" + ("; ".join(named) or "no class and no segmentation "
+                       "checkpoint configured") + "); train with `make train CLASS=<class>` / `make segment`")
     out.mkdir(parents=True, exist_ok=True)
     results = {}
     for cls, entry in entries.items():

@@ -146,7 +146,8 @@ def _forward(stream, prefix: str, ready: threading.Event) -> None:
 def launch(source, object_dirs, out, rrd=None, config_path=None, overrides=(), cfg: dict | None = None,
            extra_args=(), mcap=None, startup_timeout: float = 120.0, run_timeout: float | None = None,
            backend_grace_s: float = 180.0) -> int:
-    """Backend + one edge process per camera of a recording, over zenoh on 127.0.0.1."""
+    """Backend + one edge process per camera of a recording, over zenoh on 127.0.0.1.
+    extra_args: the edges' model flags (runtime.zoo.EdgeModels.edge_args)."""
     seq_dir = resolve_sequence(source)
     out = Path(out)
     cameras = cameras_from_sequence(seq_dir)
@@ -161,7 +162,6 @@ def launch(source, object_dirs, out, rrd=None, config_path=None, overrides=(), c
         common += ["--config", str(config_path)]
     for o in overrides:
         common += ["--set", o]
-    common += list(extra_args)
     if log.getEffectiveLevel() <= logging.INFO:
         common.append("--verbose")
     cmd_b = [sys.executable, "-m", "runtime.cli", "backend", *common, "--cameras", str(calib), "--listen", endpoint,
@@ -177,7 +177,7 @@ def launch(source, object_dirs, out, rrd=None, config_path=None, overrides=(), c
             if backend.poll() is not None or time.monotonic() > deadline:
                 raise LaunchError(f"backend did not start (exit code {backend.poll()}); command: {' '.join(cmd_b)}")
         for cam in sorted(cameras):
-            cmd_e = [sys.executable, "-m", "runtime.cli", "edge", *common, "--source", str(seq_dir),
+            cmd_e = [sys.executable, "-m", "runtime.cli", "edge", *common, *extra_args, "--source", str(seq_dir),
                      "--camera", str(cam), "--connect", endpoint]
             edges.append(subprocess.Popen(cmd_e))
         codes = [e.wait(timeout=run_timeout) for e in edges]

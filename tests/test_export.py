@@ -14,7 +14,7 @@ from export.card import missing_fields
 from export.gate import int8_gate
 from export.onnx_export import compare, export_onnx
 from export.quantize import dataset_crops, inspect_qdq, quantize_int8, to_fp16
-from runtime.config import CONFIG_DIR
+from runtime.config import CONFIG_DIR, REPO_ROOT
 from runtime.schema import SCHEMA_VERSION, class_schema
 from training.model import ModelConfig, SimpleBaseline, checkpoint_card, load_checkpoint_model
 from training.transforms import IMAGENET_MEAN, IMAGENET_STD
@@ -171,10 +171,10 @@ def test_gate_refuses_a_drop_over_one_and_a_half_points():
         int8_gate(0.7, 69.0)
 
 
-def zoo_args(config: Path, out: Path, *extra: str, flags=()):
+def zoo_args(config: Path, out: Path, *extra: str, flags=(), table: str = "classes.table=null"):
     from export.zoo import get_args_parser
 
-    sets = [f"out={out}", "classes.table=null", "segmentation.checkpoint=null", "calibration.count=16",
+    sets = [f"out={out}", table, "segmentation.checkpoint=null", "calibration.count=16",
             "classes.chair.qat_checkpoint=null", "classes.chair.turn_checkpoint=null",
             "int8.candidates=[{calibrate: minmax, deconv: per_tensor}, {calibrate: minmax, deconv: exclude}]",
             "evaluation.compare_crops=4", "latency.warmup=1", "latency.runs=3", *extra]
@@ -193,7 +193,9 @@ def zoo(tiny_coco, tmp_path_factory):
     torch.save(tiny_checkpoint(tiny_coco), ckpt_path)
     config = CONFIG_DIR / "export.yaml"
     out = root / "zoo"
-    args = zoo_args(config, out, f"classes.chair.checkpoint={ckpt_path}")
+    # The table's checkpoint is not there (as after `make train CLASS=chair` alone): skipped.
+    args = zoo_args(config, out, f"classes.chair.checkpoint={ckpt_path}",
+                    table=f"classes.table.checkpoint={root / 'no_table.pt'}")
     results = main(args)
     return {"out": out, "args": args, "results": results, "ckpt": ckpt_path, "config": config}
 
@@ -202,7 +204,8 @@ def test_zoo_writes_models_cards_sums_and_engine_script(zoo):
     from training.evaluate import load_card
 
     out = zoo["out"]
-    assert zoo["results"]["chair"]["published"] == ["fp32", "fp16", "int8"]
+    assert zoo["results"]["chair"]["published"] == ["fp32", "fp16", "int8"] and "table" not in zoo["results"]
+    assert not list(out.glob("keypoints_table_*"))
     for p in ("fp32", "fp16", "int8"):
         onnx_path = out / f"keypoints_chair_{p}.onnx"
         card = json.loads(onnx_path.with_suffix(".json").read_text())
@@ -346,7 +349,8 @@ def test_zoo_quantizes_a_quantization_aware_checkpoint(zoo, tiny_coco, tmp_path)
     fp32 = json.loads((out / "keypoints_chair_fp32.json").read_text())
     assert int8["quantization"]["from"] == "qat" and int8["quantization"]["graph"]["zero_points"]["nonzero"] == 0
     src = int8["source_checkpoint"]
-    assert src["path"] == str(qat_path) and src["fine_tuned_from"]["sha256"] == fp32["source_checkpoint"]["sha256"]
+    assert src["file"] == int8["checkpoint_file"] == "keypoints_chair_qat.pt" and (out / src["file"]).is_file()
+    assert src["fine_tuned_from"]["sha256"] == fp32["source_checkpoint"]["sha256"]
     assert src["quantization_aware"]["compute"] == "a test"
     assert int8["quantization"]["gate"]["fp32_ap"] == fp32["metrics"]["oks_ap"]  # judged against the published FP32
     again = main(zoo_args(zoo["config"], out, f"classes.chair.checkpoint={zoo['ckpt']}",
@@ -505,38 +509,33 @@ def test_sensitivity_scores_nodes_resumes_and_merges(tiny_coco, tmp_path, capsys
         sensitivity.main(args[:3] + ["percentile"] + args[4:] + ["--out", str(tmp_path / "a.json")])
 
 
-def test_a_lost_checkpoint_is_rebuilt_from_the_zoo(zoo, tiny_coco, tmp_path):
-    """training.onnx_import rescue: the zoo's FP32 file and card give back a checkpoint that
-    computes the same function, re-exports with the same scores and card data, and warm-starts
-    a run (the folded BatchNorms re-scaled)."""
-    from export.zoo import main
-    from training import onnx_import, train
+def test_zoo_publishes_the_checkpoint_and_a_fine_tune_starts_from_it(zoo, tiny_coco, tmp_path):
+    """keypoints_chair.pt beside the ONNX files: named and checksummed in the cards and in
+    SHA256SUMS, the same function as the trained checkpoint, no optimizer state, no path of
+    this machine in the cards; a training run starts from it."""
+    from training import train
     from tests.test_training import _train_args
 
-    fp32 = zoo["out"] / "keypoints_chair_fp32.onnx"
-    rescued = onnx_import.main(["rescue", "--onnx", str(fp32), "--out", str(tmp_path / "runs" / "r.pt")])
-    ck, orig = torch.load(rescued, weights_only=False), torch.load(zoo["ckpt"], weights_only=False)
-    card = json.loads(fp32.with_suffix(".json").read_text())
-    assert ck["step"] == orig["step"] and ck["class"] == "chair" and ck["model_config"] == orig["model_config"]
-    assert ck["rescued_from"]["lost_checkpoint_sha256"] == card["source_checkpoint"]["sha256"]
-    assert ck["config"]["data"]["root"] == orig["config"]["data"]["root"] and ck["folded_batchnorms"]
+    out = zoo["out"]
+    published = out / "keypoints_chair.pt"
+    sums = dict(line.split("  ")[::-1] for line in (out / "SHA256SUMS").read_text().splitlines())
+    for p in ("fp32", "fp16", "int8"):
+        card = json.loads((out / f"keypoints_chair_{p}.json").read_text())
+        assert card["checkpoint_file"] == published.name and card["checkpoint_sha256"] == sums[published.name]
+        assert "path" not in card["source_checkpoint"] and card["source_checkpoint"]["file"] == published.name
+        assert str(REPO_ROOT) not in json.dumps(card)  # paths in the checkout are relative to it
+    ck = torch.load(published, weights_only=False)
+    assert "optimizer" not in ck and ck["published_from_sha256"] == hashlib.sha256(zoo["ckpt"].read_bytes()).hexdigest()
     a, _ = load_checkpoint_model(zoo["ckpt"])
-    b, _ = load_checkpoint_model(rescued)
-    x = torch.randn(3, 3, SIZE, SIZE)
+    b, _ = load_checkpoint_model(published)
+    x = torch.randn(2, 3, SIZE, SIZE)
     with torch.no_grad():
-        assert (a.eval()(x) - b.eval()(x)).abs().max() < 1e-4
-    args = zoo_args(zoo["config"], tmp_path / "zoo", f"classes.chair.checkpoint={rescued}", "int8.candidates=[]")
-    main(args)
-    again = json.loads((tmp_path / "zoo" / "keypoints_chair_fp32.json").read_text())
-    assert again["metrics"]["oks_ap"] == pytest.approx(card["metrics"]["oks_ap"], abs=1e-6)
-    for field in ("image_count", "seed_range", "root", "initialised_from"):
-        assert again["training_data"][field] == card["training_data"][field], field
-    train.main(train.get_args_parser().parse_args(_train_args(tiny_coco, tmp_path, "warm", **{
-        "schedule.max_steps": 1, "model.init_from": str(rescued), "optim.lr": 1e-9, "schedule.warmup_steps": 0,
-        "model.input_width": SIZE, "model.input_height": SIZE})))
-    warm = torch.load(tmp_path / "warm" / "last.pt", weights_only=False)["state_dict"]
-    name = ck["folded_batchnorms"][0]
-    assert float((warm[f"{name}.weight"] - 1.0).abs().max()) > 1e-3  # re-scaled from the data, not identity
+        assert torch.equal(a.eval()(x), b.eval()(x))
+    train.main(train.get_args_parser().parse_args(_train_args(tiny_coco, tmp_path, "fine", **{
+        "schedule.max_steps": 2, "model.init_from": str(published), "model.input_width": SIZE,
+        "model.input_height": SIZE})))
+    fine = torch.load(tmp_path / "fine" / "last.pt", weights_only=False)
+    assert fine["step"] == 2 and fine["config"]["model"]["init_from"] == str(published)
 
 
 def test_zoo_index_keeps_the_entry_of_a_class_left_out(zoo, tmp_path):

@@ -129,3 +129,68 @@ def test_unknown_recipe_lists_the_known_ones(capsys):
 
     assert main(["run", "--recipe", "nosuch"]) == 2
     assert "recipe not found (recipes: " in capsys.readouterr().err
+
+
+TINY_RENDER = ["scene.width=64", "scene.height=48", "render.samples=1", "render.denoiser=none", "render.max_bounces=1",
+               "scene.frames=2", "scene.cameras.mounted=1", "scene.cameras.free=0", "scene.people=[1,1]",
+               "labels.min_pixels=300", "render.threads=1"]
+
+
+@pytest.mark.slow
+def test_a_tiny_recipe_makes_a_zoo_that_launch_runs(tmp_path):
+    """The whole chain in miniature, every stage real: Blender datasets, keypoint training, a
+    quantization-aware copy, the segmentation network, a turn model, the export with cards and
+    checkpoints; a second run skips every stage; `runtime launch` runs the zoo it made."""
+    import subprocess
+
+    import yaml
+
+    from pipeline.run import main
+    from sample_paths import BEHAVE_SAMPLE, SAMPLE_CHAIR
+
+    tiny_train = ["model.input_width=64", "model.input_height=96", "optim.batch_size=4", "data.workers=0",
+                  "schedule.warmup_steps=1", "eval.every_epochs=1000", "output.log_every=1"]
+    recipe = {
+        "name": "tiny", "work": str(tmp_path / "work"),
+        "data": {"workers": 1, "set": TINY_RENDER, "chair": {"train_images": 4, "val_images": 2, "seed": 7}},
+        "train": {"set": tiny_train + ["schedule.steps=2"], "chair": {"init_from": None}},
+        "qat": {"set": ["schedule.steps=2", "qat.freeze_observers_step=1"], "chair": {}},
+        "segment": {"init_from": None, "set": ["model.input_width=64", "model.input_height=64", "optim.batch_size=2",
+                                                "schedule.epochs=1", "schedule.max_steps=1", "data.workers=0"]},
+        "turn": {"chair": {"steps": 2, "batch_size": 4, "eval_every": 2}},
+        "export": {"set": ["calibration.count=4", "evaluation.compare_crops=2", "latency.warmup=1", "latency.runs=2",
+                           "latency.batch_sizes=[1]",
+                           "int8.candidates=[{calibrate: minmax, deconv: per_tensor, from: qat}]",
+                           "int8.max_ap_drop_points=100", "segmentation.compare_images=1",
+                           "segmentation.instance_images=1", "segmentation.calibration_images=2",
+                           "segmentation.int8_candidates=[minmax]", "segmentation.int8_max_miou_drop_points=100",
+                           "segmentation.input_width=null", "segmentation.input_height=null"]},
+    }
+    path = tmp_path / "tiny.yaml"
+    path.write_text(yaml.safe_dump(recipe))
+    zoo = tmp_path / "zoo"
+    assert main(["run", "--recipe", str(path), "--zoo", str(zoo)]) == 0
+    stems = {"keypoints_chair_fp32", "keypoints_chair_fp16", "keypoints_chair_int8", "segmentation_fp32",
+             "turn_chair_fp32"}
+    assert stems <= {p.stem for p in zoo.glob("*.onnx")}
+    assert {"keypoints_chair.pt", "keypoints_chair_qat.pt", "segmentation.pt", "turn_chair.pt"} <= \
+        {p.name for p in zoo.glob("*.pt")}
+    card = json.loads((zoo / "keypoints_chair_fp32.json").read_text())
+    assert card["recipe"]["name"] == "tiny" and card["checkpoint_file"] == "keypoints_chair.pt"
+    assert {"data-chair-train", "data-chair-val", "train-chair"} <= set(card["recipe"]["stages"])
+    assert card["training_data"]["compute"].startswith("recipe tiny: ")
+    assert str(Path(__file__).resolve().parent.parent) not in json.dumps(card)  # checkout paths are relative
+    sums = (zoo / "SHA256SUMS").read_text()
+    assert "keypoints_chair.pt" in sums and "segmentation.pt" in sums
+
+    again = subprocess.run([sys.executable, "-m", "pipeline", "run", "--recipe", str(path), "--zoo", str(zoo)],
+                           capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0 and again.stdout.count("skipped (complete)") == 7, again.stdout
+
+    out = tmp_path / "T.jsonl"
+    r = subprocess.run([sys.executable, "-m", "runtime.cli", "launch", "--source", str(BEHAVE_SAMPLE), "--object",
+                        str(SAMPLE_CHAIR), "--out", str(out), "--zoo", str(zoo)], capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert f"segmenter {zoo}/segmentation_" in r.stderr and "ground truth used: none" in r.stderr
+    assert len(out.read_text().splitlines()) == 3  # one line per frame-set, whatever a tiny zoo finds

@@ -231,10 +231,9 @@ def architecture(path: str | Path) -> dict:
 
 
 def rescue_checkpoint(onnx_path: str | Path, card_path: str | Path, config_path: str | Path) -> dict:
-    """A run checkpoint in training.train's layout, rebuilt from a zoo model and its card: for a
-    machine whose run folders are gone (the zoo's ONNX files are committed, its checkpoints
-    are not), so that `python -m export.zoo` can re-export the class and a quantization-aware or
-    distilled run can start from it as from the lost run.
+    """A checkpoint in training.train's layout, rebuilt from an exported FP32 keypoint model and
+    its card: what a run needs to start from a zoo that ships ONNX files only (a zoo exported
+    before the export published checkpoints; training.orientation --init-from MODEL.onnx).
 
     The weights are exact in eval mode (load_onnx_weights). The BatchNorms the exporter folded
     are listed in `folded_batchnorms`; training.train re-scales them on its first batches when a
@@ -286,39 +285,3 @@ def rescue_checkpoint(onnx_path: str | Path, card_path: str | Path, config_path:
         "rescued_from": {"onnx": str(onnx_path), "onnx_sha256": sha256_file(onnx_path), "card": str(card_path),
                          "lost_checkpoint": src.get("path"), "lost_checkpoint_sha256": src.get("sha256")},
     }
-
-
-def main(argv=None) -> Path:
-    import argparse
-
-    from training.train import save_checkpoint  # here: training.train imports this module
-
-    p = argparse.ArgumentParser(prog="python -m training.onnx_import", description=(
-        "Rebuild a run checkpoint from a zoo model and its card (the run folder is gone): "
-        "python -m training.onnx_import rescue --onnx assets/zoo/keypoints_table_fp32.onnx "
-        "--out cache/runs/table_j15/last.pt"))
-    p.add_argument("command", choices=("rescue",))
-    p.add_argument("--onnx", required=True, help="the FP32 model (keypoints_<class>_fp32.onnx)")
-    p.add_argument("--card", help="its card (default: the .onnx path with .json)")
-    p.add_argument("--config", default="configs/train.yaml", help="training config the run config starts from")
-    p.add_argument("--out", help="checkpoint to write (default: the card's source_checkpoint.path)")
-    args = p.parse_args(argv)
-    onnx_path = Path(args.onnx)
-    card_path = Path(args.card) if args.card else onnx_path.with_suffix(".json")
-    for path in (onnx_path, card_path):
-        if not path.is_file():
-            raise SystemExit(f"{path}: not found")
-    try:
-        state = rescue_checkpoint(onnx_path, card_path, args.config)
-    except ValueError as e:
-        raise SystemExit(str(e))
-    out = Path(args.out or state["rescued_from"]["lost_checkpoint"])
-    out.parent.mkdir(parents=True, exist_ok=True)
-    save_checkpoint(state, out)  # atomic: a reader never sees half a checkpoint
-    print(f"{out}: {state['class']} step {state['step']}, {len(state['folded_batchnorms'])} folded BatchNorms "
-          f"(re-scaled when a run starts from it), from {onnx_path}")
-    return out
-
-
-if __name__ == "__main__":
-    main()
