@@ -49,7 +49,7 @@ test: $(STAMP)
 
 ## demo           the main job on a small built-in default
 demo: $(STAMP)
-	$(PY) -m runtime.demo $(ARGS)
+	$(PY) -m evaluation.demo $(ARGS)
 
 ## zoo            the whole chain of a recipe, resumable: make zoo RECIPE=smoke|cpu|paper [ZOO=DIR] (default cache/zoo/RECIPE)
 zoo: $(STAMP)
@@ -91,7 +91,7 @@ export-jetson: $(STAMP)
 
 ## bench          run every benchmark and record the figures in docs/benchmarks.md
 bench: $(STAMP)
-	$(PY) -m runtime.bench $(ARGS)
+	$(PY) -m evaluation.bench $(ARGS)
 
 ## results        docs/results.md and the README's results table from the zoo's cards, docs/benchmarks.json and docs/report
 results: $(STAMP)

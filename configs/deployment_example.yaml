@@ -7,7 +7,7 @@
 # four cameras, three frames) as four "live" sensors on this machine. For
 # RealSense cameras, give a sensor `source: realsense` and its `calibration` (YAML with
 # sensor_id and T_world_cam; optional `recording` for a .bag/.db3), and put the same cameras
-# in the backend's calibration JSON (runtime/tracks_io.py).
+# in the backend's calibration JSON (edgemap/calibration.py).
 calibration: ../tests/fixtures/behave_sample/sequences/Date05_Sub02_samplechair_hand
 objects:
   - ../tests/fixtures/behave_sample/object/samplechair

@@ -1,4 +1,4 @@
-# Runtime config. The edge sensor node reads `edge:` (runtime/edge.py, EdgeConfig; docs/edge.md).
+# Runtime config. The edge sensor node reads `edge:` (runtime/edge/node.py, EdgeConfig; docs/edge.md).
 # Override any value with --set edge.KEY=VALUE.
 edge:
   tau_dist: 0.15              # m, eq. 2: max skeleton-to-segment distance for an association
@@ -51,7 +51,7 @@ edge:
   send_segments: true
   seed: 0
 
-# The zoo's segmentation as the detector (runtime/segmentation.py OnnxSegmenter; docs/edge.md).
+# The zoo's segmentation as the detector (runtime/edge/segmentation.py OnnxSegmenter; docs/edge.md).
 segmenter:
   min_pixels: 150             # px at 640x480, scaled with the image area: smaller class-pixel clusters are no instance
   cluster_radius: 0.05        # m, Euclidean clustering of each class's depth points into instances
@@ -60,7 +60,7 @@ segmenter:
   grow: true                  # grow instances over the depth points of the same object the network missed
   class_weights: {chair: 10, table: 10, person: 6}   # prior shift (docs/edge.md): class probability times this before the per-pixel decision; {}: none
 
-# The backend (runtime/backend.py; docs/backend.md). Override with --set backend.KEY=VALUE.
+# The backend (runtime/backend/node.py; docs/backend.md). Override with --set backend.KEY=VALUE.
 backend:
   sync:
     tolerance_s: 0.05         # s, frames this close (after offset correction) form one frame-set

@@ -7,9 +7,9 @@ Reads
 - the zoo's model cards (`ZOO/*.json`: keypoint, segmentation and turn models; written by
   `make export-jetson` / `python -m export.zoo`): OKS AP plain and with the flip test, the
   INT8 gate, mIoU, latency, the machines, training and validation image counts;
-- `docs/benchmarks.json` (written by `make bench`, runtime/bench.py): the edge node's stages,
+- `docs/benchmarks.json` (written by `make bench`, evaluation/bench.py): the edge node's stages,
   the online edge over a recording, the backend's scaling, latency per model;
-- the system report's `results.json` (written by `python -m runtime.evaluate --out DIR`):
+- the system report's `results.json` (written by `python -m evaluation.evaluate --out DIR`):
   pose errors per input configuration and stage, missed and false poses, tracking;
 and writes `docs/results.md` (one section per source, each with the command that regenerates
 it and the machine it was measured on) and the README's short table between the markers
@@ -25,7 +25,7 @@ import re
 import sys
 from pathlib import Path
 
-from runtime.fileio import atomic_write_text
+from edgemap.fileio import atomic_write_text
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 BEGIN = "<!-- results:begin -->"
@@ -218,7 +218,7 @@ def zoo_section(zoo: Path, cards: dict[str, list[dict]]) -> list[str]:
 # ----------------------------------------------------------------------------- benchmarks.json
 
 def parse_backend_output(text: str) -> list[list[str]]:
-    """runtime.bench_backend's printed table: sensors, objects, messages, ms/frame-set."""
+    """evaluation.bench_backend's printed table: sensors, objects, messages, ms/frame-set."""
     rows = []
     for line in (text or "").splitlines():
         parts = line.split()
@@ -229,7 +229,7 @@ def parse_backend_output(text: str) -> list[list[str]]:
 
 def bench_section(path: Path, data: dict | None) -> list[str]:
     out = ["## Benchmarks (`" + shown(path) + "`)", "",
-           "Regenerate: `make bench` (`python -m runtime.bench`; `--only NAME` for one). Single runs: figures to "
+           "Regenerate: `make bench` (`python -m evaluation.bench`; `--only NAME` for one). Single runs: figures to "
            "plan with, not to promise; the edge and recording benchmarks run on one core.", ""]
     if data is None:
         return out + [f"{NOT_MEASURED}: no `{shown(path)}`.", ""]
@@ -254,7 +254,7 @@ def bench_section(path: Path, data: dict | None) -> list[str]:
         return lines, True
 
     # edge node stages
-    lines, ok = head("edge", "Edge node stages (runtime.bench_edge)")
+    lines, ok = head("edge", "Edge node stages (evaluation.bench_edge)")
     f = dig(b, "edge", "figures") or {}
     if ok and f.get("runs"):
         runs = f["runs"]
@@ -270,7 +270,7 @@ def bench_section(path: Path, data: dict | None) -> list[str]:
                   "`online`: the zoo's segmentation as the detector).", "", table(["stage"] + cols, rows), ""]
     out += lines
     # online edge over a recording
-    lines, ok = head("recording", "Online edge over a recording (runtime.bench_recording)")
+    lines, ok = head("recording", "Online edge over a recording (evaluation.bench_recording)")
     f = dig(b, "recording", "figures") or {}
     if ok and f.get("sequences"):
         seqs = f["sequences"]
@@ -282,7 +282,7 @@ def bench_section(path: Path, data: dict | None) -> list[str]:
                   table(["sequence", "camera frames", "ms per frame", "poses"] + stages, rows), ""]
     out += lines
     # backend
-    lines, ok = head("backend", "Backend scaling (runtime.bench_backend)")
+    lines, ok = head("backend", "Backend scaling (evaluation.bench_backend)")
     rows = parse_backend_output(dig(b, "backend", "output") or "")
     if ok and rows:
         lines += ["Every sensor sees every object; ms per frame-set:", "",
@@ -326,7 +326,7 @@ def pm(mean, std) -> str:
 
 
 def report_command(results: dict, report_dir: Path) -> str:
-    cmd = "python -m runtime.evaluate " + " ".join(f"--source {s}" for s in results.get("sources", []))
+    cmd = "python -m evaluation.evaluate " + " ".join(f"--source {s}" for s in results.get("sources", []))
     cmd += f" --out {shown(report_dir)}"
     precisions = {Path(p).stem.rsplit("_", 1)[-1] for c in results.get("configs", [])
                   for p in list((c.get("keypoints") or {}).values()) + ([c["segmenter"]] if c.get("segmenter") else [])}
@@ -355,7 +355,7 @@ def report_section(path: Path, results: dict | None) -> list[str]:
     report_dir = path.parent
     out = ["## The system (`" + shown(path) + "`)", ""]
     if results is None:
-        return out + ["Regenerate: `python -m runtime.evaluate --source SEQ ... --out " + shown(report_dir) + "`.", "",
+        return out + ["Regenerate: `python -m evaluation.evaluate --source SEQ ... --out " + shown(report_dir) + "`.", "",
                       f"{NOT_MEASURED}: no `{shown(path)}`.", ""]
     machine = results.get("machine")
     out += ["Regenerate: `" + report_command(results, report_dir) + "` (docs/evaluation.md says how the held-out "

@@ -12,7 +12,7 @@ import json
 from pathlib import Path
 
 from export.onnx_export import BATCH_AXIS, INPUT_NAME, OUTPUT_NAME
-from runtime.fileio import sha256_file  # noqa: F401  (export.zoo and export.segmentation take it from here)
+from edgemap.fileio import sha256_file  # noqa: F401  (export.zoo and export.segmentation take it from here)
 
 CARD_VERSION = "1.0"
 UNKNOWN = "unknown"

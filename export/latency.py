@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from export.onnx_export import INPUT_NAME, onnx_session
-from runtime.bench import cpu_model
+from evaluation.bench import cpu_model
 
 
 def machine_description(threads: int = 1) -> dict:
@@ -89,7 +89,7 @@ def main(args) -> dict:
         report["models"][m] = lat
         print(m + ": " + ", ".join(f"{k.replace('_', ' ')} {v['median_ms']:.1f} ms" for k, v in lat.items()))
     if args.json:
-        from runtime.fileio import atomic_write_text
+        from edgemap.fileio import atomic_write_text
 
         atomic_write_text(args.json, json.dumps(report, indent=1))
     return report

@@ -22,8 +22,8 @@ import os
 from pathlib import Path
 
 from export.card import sha256_file
-from runtime.config import REPO_ROOT
-from runtime.fileio import atomic_write_text
+from edgemap.config import REPO_ROOT
+from edgemap.fileio import atomic_write_text
 
 # Optimizer and scheduler state: what a resumed run needs, not what a fine-tune starts from.
 TRAINING_STATE = ("optimizer", "scheduler", "scaler", "rng")

@@ -49,8 +49,8 @@ from export.quantize import inspect_qdq, quantize_int8, to_fp16
 from export.gate import accuracy_drop
 from export.zoo import (SEG_TASK, ZooError, _loud, _plain, publish_staged, resolve, shown, up_to_date,
                         write_index)
-from runtime.config import add_config_args, load_config
-from runtime.fileio import atomic_write_bytes, atomic_write_text
+from edgemap.config import add_config_args, load_config
+from edgemap.fileio import atomic_write_bytes, atomic_write_text
 
 OUTPUT_NAME = "logits"
 TASK = SEG_TASK  # the cards' `task`
@@ -231,7 +231,7 @@ def describe_recordings(root: Path) -> dict:
     and object splits their config.yaml files name."""
     import yaml
 
-    from runtime import behave
+    from edgemap import behave
 
     seqs = behave.find_sequences(root)
     images, cfgs = 0, []
@@ -360,7 +360,7 @@ class SegExport:
                        "resolution": resolution_note(self.input_hw, out_shape),
                        "decode": "class index = argmax over C (index into classes); at the image's own size: "
                                  "softmax over C, resize the probabilities bilinearly to the image, argmax "
-                                 "(runtime.segmentation.OnnxSegmenter, training.segmentation.torch_probabilities)"},
+                                 "(runtime.edge.segmentation.OnnxSegmenter, training.segmentation.torch_probabilities)"},
             "training_data": self.train_data,
             "compute": self.train_data["compute"],
             "metrics": metrics if metrics is not None else {"mIoU": UNKNOWN, "split": UNKNOWN},

@@ -36,7 +36,7 @@ from tqdm import tqdm
 from export.onnx_export import export_onnx
 from export.quantize import CALIBRATION_METHODS, dataset_crops, quantize_int8
 from export.zoo import data_paths, evaluate_model
-from runtime.fileio import atomic_write_text
+from edgemap.fileio import atomic_write_text
 from training.model import checkpoint_card, load_checkpoint_model
 
 

@@ -28,14 +28,14 @@ from export.card import check_card
 from export.gate import gate_both, int8_gate
 from export.latency import machine_description, measure_latency
 from export.onnx_export import export_onnx
-from runtime.fileio import atomic_write_text, sha256_file
+from edgemap.fileio import atomic_write_text, sha256_file
 
 PRECISIONS = ("fp32", "fp16", "int8")
 
 
 def export_turn_model(checkpoint: str | Path, out: str | Path, compute: str | None = None) -> dict:
     """Write the ONNX turn model of a training.orientation checkpoint and its card
-    (runtime.orientation's fields) beside it; atomic. Returns the card."""
+    (runtime.edge.orientation's fields) beside it; atomic. Returns the card."""
     from training.orientation import load_net
 
     net, ckpt = load_net(checkpoint)
@@ -64,7 +64,7 @@ def export_turn(turn_ckpt: Path, path: Path, cls: str, entry: dict, paths: dict,
     against the labels' turns), and its turns for the validation annotations in the order
     export.zoo.evaluate_model's dataset reads them."""
     from export.zoo import shown
-    from runtime.orientation import choose_turns
+    from runtime.edge.orientation import choose_turns
     from training.data import TopDownDataset
     from training.evaluate import tilt_deg, turn_probabilities
     from training.orientation import turn_metrics

@@ -40,8 +40,8 @@ from export.latency import machine_description, measure_latency
 from export.onnx_export import OPSET, compare, export_onnx
 from export.provenance import publish_provenance
 from export.quantize import dataset_crops, inspect_qdq, quantize_int8, to_fp16
-from runtime.config import REPO_ROOT, add_config_args, load_config, save_config
-from runtime.fileio import atomic_write_text
+from edgemap.config import REPO_ROOT, add_config_args, load_config, save_config
+from edgemap.fileio import atomic_write_text
 
 EXPORTER_VERSION = "1.0"
 SEG_TASK = "semantic_segmentation"  # the `task` of the segmentation model's cards (export.segmentation)
@@ -537,7 +537,7 @@ def readme(cards: list[dict]) -> str:
                          f"| {c['input_width']}x{c['input_height']} | {_fmt(m.get('mIoU'))} "
                          f"| {_fmt(m.get('pixel_accuracy'))} | {_ms(lat, 'batch_1')} | {_machine(c)} |")
     if turn:
-        lines += ["", "Turn models (runtime.orientation, training.orientation): the quarter turn that sets each box's "
+        lines += ["", "Turn models (runtime.edge.orientation, training.orientation): the quarter turn that sets each box's "
                   "object upright before the keypoint crop; the keypoint cards' `metrics` are measured with them "
                   "(`metrics.turns`; `metrics.without_turn_model`: the same file on unturned crops):", "",
                   "| model | class | input (WxH) | turn accuracy: all / upright / lying (val) | lying objects turned "

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import yaml
 
-from runtime.config import REPO_ROOT
+from edgemap.config import REPO_ROOT
 
 RECIPE_DIR = REPO_ROOT / "configs" / "recipes"
 CLASSES = ("chair", "table")

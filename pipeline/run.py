@@ -22,8 +22,8 @@ import time
 from pathlib import Path
 
 from pipeline.recipe import RecipeError, Stage, build_stages, load_recipe, resolve
-from runtime.config import REPO_ROOT
-from runtime.fileio import atomic_write_text
+from edgemap.config import REPO_ROOT
+from edgemap.fileio import atomic_write_text
 
 
 def machine() -> str:

@@ -12,7 +12,7 @@ keypoint networks); --no-keypoints takes every pose from its segment alone. A mo
 lacks, with no flag that does without it, stops the command with its name.
 
 ENDPOINT is a zenoh locator, e.g. tcp/127.0.0.1:7447. CALIB is a calibration JSON
-(runtime/tracks_io.py) or a BEHAVE sequence folder. Every command reads configs/runtime.yaml
+(edgemap/calibration.py) or a BEHAVE sequence folder. Every command reads configs/runtime.yaml
 (`edge:` and `backend:` sections) unless --config names another file.
 """
 from __future__ import annotations
@@ -23,7 +23,7 @@ import logging
 import sys
 from pathlib import Path
 
-from runtime.config import ConfigError, add_config_args, apply_overrides, load_config
+from edgemap.config import ConfigError, add_config_args, apply_overrides, load_config
 
 log = logging.getLogger("runtime")
 
@@ -103,7 +103,7 @@ def resolve_edge_models(args, objects):
 
 
 def _detector(models, objects, cfg: dict):
-    from runtime.segmentation import GroundTruthDetector, OnnxDetector, OnnxSegmenter
+    from runtime.edge.segmentation import GroundTruthDetector, OnnxDetector, OnnxSegmenter
 
     if models.gt_masks:
         return GroundTruthDetector({m.name: m.cls for m in objects}, keypoints=models.gt_keypoints)
@@ -142,9 +142,9 @@ def _need(value, what: str):
 
 
 def cmd_edge(args, cfg) -> int:
-    from runtime.edge import EdgeNode
+    from runtime.edge.node import EdgeNode
     from runtime.launch import resolve_sequence, run_edge, sensor_source
-    from runtime.objects import load_objects
+    from edgemap.objects import load_objects
     from runtime.sources import BehaveSource
     from runtime.transport import ZenohTransport
 
@@ -191,7 +191,7 @@ def cmd_backend(args, cfg) -> int:
     cameras = load_cameras(args.cameras)
     floor = None
     if not Path(args.cameras).is_file():
-        from runtime import behave
+        from edgemap import behave
 
         floor = behave.load_sequence(resolve_sequence(args.cameras)).floor_world
 
@@ -206,7 +206,7 @@ def cmd_backend(args, cfg) -> int:
 
 def cmd_launch(args, cfg) -> int:
     from runtime.launch import launch
-    from runtime.objects import load_objects
+    from edgemap.objects import load_objects
 
     models = resolve_edge_models(args, load_objects(_need(args.objects, "--object")))
     # Said whatever the log level: a user must see whether ground truth is in the loop.

@@ -20,8 +20,8 @@ import threading
 import time
 from pathlib import Path
 
-from runtime.config import save_config
-from runtime.objects import load_objects
+from edgemap.config import save_config
+from edgemap.objects import load_objects
 from runtime.transport import FramePacket, SegmentPacket, ZenohTransport, objects_key, segments_key
 
 log = logging.getLogger(__name__)
@@ -48,17 +48,17 @@ def resolve_sequence(path: str | Path) -> Path:
 
 
 def cameras_from_sequence(seq_dir: Path) -> dict:
-    """The backend's cameras (runtime.tracks_io.Camera) from a BEHAVE sequence's calibration."""
-    from runtime import behave
-    from runtime.tracks_io import Camera
+    """The backend's cameras (edgemap.calibration.Camera) from a BEHAVE sequence's calibration."""
+    from edgemap import behave
+    from edgemap.calibration import Camera
 
     seq = behave.load_sequence(seq_dir)
     return {k: Camera(k, c.K, c.T_world_cam, c.width, c.height, c.dist) for k, c in seq.cameras.items()}
 
 
 def load_cameras(path: str | Path) -> dict:
-    """--cameras: a calibration JSON (runtime.tracks_io) or a BEHAVE sequence / root."""
-    from runtime.tracks_io import load_calibration
+    """--cameras: a calibration JSON (edgemap.calibration) or a BEHAVE sequence / root."""
+    from edgemap.calibration import load_calibration
 
     path = Path(path)
     return load_calibration(path) if path.is_file() else cameras_from_sequence(resolve_sequence(path))
@@ -112,13 +112,13 @@ def run_backend(cfg_backend: dict, object_dirs, cameras, listen: list[str], out:
                 replay: Path | None = None) -> dict:
     """Run the backend on zenoh until the streams end (or on a recorded MCAP message log);
     returns its counters."""
-    from runtime.backend import Backend
-    from runtime.tracks_io import McapMessageLog, read_mcap_messages
+    from runtime.backend.node import Backend
+    from edgemap.message_log import McapMessageLog, read_mcap_messages
 
     objects = load_objects(object_dirs)
     viz = None
     if rrd is not None:
-        from runtime.viz import RerunRecorder
+        from runtime.backend.viz import RerunRecorder
 
         viz = RerunRecorder(rrd, cameras, floor=floor, **cfg_backend.get("viz", {}))
     backend = Backend(cfg_backend, objects, cameras, out_path=out, state_path=state, viz=viz,
@@ -151,7 +151,7 @@ def launch(source, object_dirs, out, rrd=None, config_path=None, overrides=(), c
     seq_dir = resolve_sequence(source)
     out = Path(out)
     cameras = cameras_from_sequence(seq_dir)
-    from runtime.tracks_io import save_calibration
+    from edgemap.calibration import save_calibration
 
     calib = save_calibration(cameras, out.with_name(out.stem + ".calibration.json"))
     if cfg is not None:

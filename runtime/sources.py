@@ -12,8 +12,8 @@ from typing import Iterator
 import cv2
 import numpy as np
 
-from runtime import behave, geometry
-from runtime.objects import ObjectModel
+from edgemap import behave, geometry
+from edgemap.objects import ObjectModel
 
 
 @dataclass

@@ -25,7 +25,7 @@ import time
 import zlib
 from dataclasses import dataclass, field
 
-from runtime.messages import OBJECT_MESSAGE_SIZE, MessageError, ObjectMessage, SegmentMessage
+from edgemap.messages import OBJECT_MESSAGE_SIZE, MessageError, ObjectMessage, SegmentMessage
 
 log = logging.getLogger(__name__)
 

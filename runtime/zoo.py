@@ -13,7 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from runtime.config import REPO_ROOT, ConfigError
+from edgemap.config import REPO_ROOT, ConfigError
 
 DEFAULT_ZOO = REPO_ROOT / "assets" / "zoo"
 PRECISIONS = ("int8", "fp16", "fp32")

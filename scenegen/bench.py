@@ -14,7 +14,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from runtime.config import add_config_args, load_config
+from edgemap.config import add_config_args, load_config
 from scenegen import dataset
 
 

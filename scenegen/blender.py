@@ -37,7 +37,7 @@ except ImportError as e:  # pragma: no cover - depends on the environment
         "scenegen.blender needs Blender as a Python module: pip install 'bpy>=4.5,<4.6' "
         f"(Python 3.11, numpy<2). Import failed with: {e}") from e
 
-from runtime.objects import load_object  # noqa: E402
+from edgemap.objects import load_object  # noqa: E402
 from scenegen.scene import Scene  # noqa: E402
 
 # Blender cameras look down -Z with +Y up; OpenCV cameras look down +Z with +Y down.

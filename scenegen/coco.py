@@ -20,8 +20,8 @@ import numpy as np
 os.environ.setdefault("OPENCV_IO_ENABLE_OPENEXR", "1")
 import cv2  # noqa: E402
 
-from runtime.fileio import atomic_write_bytes, atomic_write_text  # noqa: E402
-from runtime.schema import SCHEMA_VERSION, class_schema  # noqa: E402
+from edgemap.fileio import atomic_write_bytes, atomic_write_text  # noqa: E402
+from edgemap.schema import SCHEMA_VERSION, class_schema  # noqa: E402
 
 FORMAT_VERSION = "1.0"
 JPEG_QUALITY = 95

@@ -26,10 +26,10 @@ import numpy as np
 from tqdm import tqdm
 
 import scenegen
-from runtime.config import add_config_args, load_config, save_config
-from runtime.fileio import atomic_write_text
-from runtime.objects import load_object
-from runtime.schema import CLASSES, class_schema
+from edgemap.config import add_config_args, load_config, save_config
+from edgemap.fileio import atomic_write_text
+from edgemap.objects import load_object
+from edgemap.schema import CLASSES, class_schema
 from scenegen import coco
 
 SPLITS = ("train", "val")
@@ -43,7 +43,7 @@ def object_folders(cfg: dict, cls: str, split: str) -> list[str]:
     oc = cfg["objects"]
     cat = Path(oc.get("catalogue") or "")
     if oc.get("catalogue") and not cat.is_absolute():
-        from runtime.config import REPO_ROOT
+        from edgemap.config import REPO_ROOT
 
         cat = REPO_ROOT / cat
     if oc.get("catalogue") and cat.is_file():
@@ -237,7 +237,7 @@ def _scene_class(path: Path, rec: dict, expected: str | None) -> str | None:
 
 def check_annotation(a: dict, img: dict, mask: np.ndarray, depth: np.ndarray | None, model, lab_cfg: dict) -> list[str]:
     """Problems found in one annotation (empty list: all good)."""
-    from runtime.geometry import transform_points
+    from edgemap.geometry import transform_points
     from scenegen.labels import depth_tolerance
 
     errs = []

@@ -9,9 +9,9 @@ from __future__ import annotations
 import numpy as np
 from pycocotools import mask as mask_utils
 
-from runtime.geometry import canonical_label_index, invert_T, project, transform_points
-from runtime.objects import ObjectModel
-from runtime.schema import class_schema, symmetry_order
+from edgemap.geometry import canonical_label_index, invert_T, project, transform_points
+from edgemap.objects import ObjectModel
+from edgemap.schema import class_schema, symmetry_order
 from scenegen.scene import Scene
 
 UP_WORLD = np.array([0.0, 0.0, 1.0])

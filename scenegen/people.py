@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from runtime.geometry import make_T
+from edgemap.geometry import make_T
 from scenegen.materials import OBJECT_KINDS, sample_material
 
 POSES = ("stand", "walk", "sit", "push")

@@ -7,7 +7,7 @@
 A recording is one BEHAVE dataset root, OUT/<name>/ (name: <scenario>_s<seed>, or --name):
 static calibrated cameras mounted high towards the room corners, all looking at the central
 area where the scenario's objects stand, move and are used by people, rendered with Cycles
-(scenegen/blender.py) at every stamp t0001.000, t0002.000, ... Written with runtime/behave.py:
+(scenegen/blender.py) at every stamp t0001.000, t0002.000, ... Written with edgemap/behave.py:
 the plain BEHAVE files (colour, depth in mm with sensor noise, the primary object's mask and
 pose pickle, person masks, calibration) plus the project's extensions (objects.json,
 objects_gt.json with every object's pose and 2D keypoints, instance masks, floor.json); see
@@ -35,10 +35,10 @@ import numpy as np
 import trimesh
 from tqdm import tqdm
 
-from runtime import behave, geometry
-from runtime.config import REPO_ROOT, add_config_args, load_config, save_config
-from runtime.fileio import atomic_write_bytes, atomic_write_text
-from runtime.objects import ObjectModel, load_object
+from edgemap import behave, geometry
+from edgemap.config import REPO_ROOT, add_config_args, load_config, save_config
+from edgemap.fileio import atomic_write_bytes, atomic_write_text
+from edgemap.objects import ObjectModel, load_object
 from scenegen import scene as S
 from scenegen.depthnoise import DepthNoise
 from scenegen.labels import depth_tolerance, labelled_pose, visibility
@@ -348,7 +348,7 @@ def write_static(root: Path, seq_dir: Path, cfg: dict, scene: S.Scene, scenario:
             continue
         done.add(str(m.folder))
         dst = copy_object(m, root)
-        # The pickles pose the centred template exactly as runtime.behave reads them back.
+        # The pickles pose the centred template exactly as edgemap.behave reads them back.
         centres[str(m.folder)] = behave.template_centre(root, behave_name(m.name))
         entries.append({"name": behave_name(m.name), "class": m.cls,
                         "folder": os.path.relpath(dst, seq_dir), "catalogue_name": m.name})

@@ -23,9 +23,9 @@ import numpy as np
 from tqdm import tqdm
 
 import scenegen
-from runtime import behave, geometry
-from runtime.fileio import atomic_write_bytes
-from runtime.objects import load_object
+from edgemap import behave, geometry
+from edgemap.fileio import atomic_write_bytes
+from edgemap.objects import load_object
 from scenegen import coco
 from scenegen.labels import REF_PIXELS, annotation, labelled_pose
 

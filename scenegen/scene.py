@@ -18,8 +18,8 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from runtime.geometry import make_T, transform_points
-from runtime.objects import ObjectModel
+from edgemap.geometry import make_T, transform_points
+from edgemap.objects import ObjectModel
 from scenegen import people as P
 from scenegen.materials import (CEILING_KINDS, FLOOR_KINDS, OBJECT_KINDS, WALL_KINDS, blackbody_rgb,
                                 sample_material, sample_of)

@@ -9,11 +9,11 @@ import numpy as np
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from runtime.geometry import invert_T, make_T
-from runtime.messages import ObjectMessage, object_id
-from runtime.objects import load_object
-from runtime.schema import CATEGORY_IDS
-from runtime.tracks_io import Camera
+from edgemap.geometry import invert_T, make_T
+from edgemap.messages import ObjectMessage, object_id
+from edgemap.objects import load_object
+from edgemap.schema import CATEGORY_IDS
+from edgemap.calibration import Camera
 
 
 def make_table(folder: Path, name: str = "boxtable", size=(1.2, 0.8, 0.75)):

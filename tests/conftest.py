@@ -47,9 +47,9 @@ def render_coco_set(root: Path, split: str, count: int, seed: int) -> Path:
     import pyrender
     from pycocotools import mask as mask_utils
 
-    from runtime.geometry import invert_T, make_T, project, rotation_about_axis
-    from runtime.objects import load_object
-    from runtime.schema import class_schema
+    from edgemap.geometry import invert_T, make_T, project, rotation_about_axis
+    from edgemap.objects import load_object
+    from edgemap.schema import class_schema
 
     obj = load_object(SAMPLE_OBJECT)
     schema = class_schema(obj.cls)

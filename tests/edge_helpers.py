@@ -11,8 +11,8 @@ import trimesh
 import onnx
 from onnx import TensorProto, helper, numpy_helper
 
-from runtime import geometry
-from runtime.objects import load_object
+from edgemap import geometry
+from edgemap.objects import load_object
 from runtime.sources import Frame
 
 SEAT_H, SEAT_HALF, BACK_TOP = 0.47, 0.225, 0.92
@@ -127,7 +127,7 @@ def write_keypoint_onnx(path, k=6, w=64, h=64):
 
 
 def write_turn_onnx(path, turn: int, size: int = 64, cls: str = "chair"):
-    """A turn model (runtime.orientation's layout) that gives every box quarter turn `turn`:
+    """A turn model (runtime.edge.orientation's layout) that gives every box quarter turn `turn`:
     the crop's mean colour times zero plus a bias that favours `turn`."""
     bias = np.zeros(4, np.float32)
     bias[turn] = 10.0

@@ -3,12 +3,12 @@ import numpy as np
 import pytest
 
 from backend_helpers import make_chair, make_table, message, pose, ring_cameras
-from runtime.backend import Backend
-from runtime.geometry import symmetric_pose_error
-from runtime.messages import SegmentMessage
-from runtime.tracks_io import read_tracks
+from runtime.backend.node import Backend
+from edgemap.geometry import symmetric_pose_error
+from edgemap.messages import SegmentMessage
+from edgemap.tracks import read_tracks
 from runtime.transport import FramePacket, SegmentPacket, objects_key, segments_key
-from runtime.geometry import invert_T
+from edgemap.geometry import invert_T
 
 
 CFG = dict(sync=dict(max_lag_s=None, timeout_s=None), tracking=dict(tau_track=0.5))
@@ -138,7 +138,7 @@ def test_sensor_that_stops_lags_and_has_clock_offset(scene, tmp_path):
 
 
 def test_rerun_recording_is_written(scene, tmp_path):
-    from runtime.viz import RerunRecorder
+    from runtime.backend.viz import RerunRecorder
 
     chair, table, cams = scene
     rrd = tmp_path / "map.rrd"
@@ -158,7 +158,7 @@ def test_rerun_recording_is_written(scene, tmp_path):
 
 
 def test_mcap_message_log_replays_to_the_same_tracks(scene, tmp_path):
-    from runtime.tracks_io import McapMessageLog, read_mcap_messages
+    from edgemap.message_log import McapMessageLog, read_mcap_messages
 
     chair, table, cams = scene
     log_path = tmp_path / "msgs.mcap"
@@ -193,7 +193,7 @@ def test_sensor_restart_resets_seq_and_keeps_the_track(scene, tmp_path):
 
 def test_rerun_floor_from_calibration_plane(scene, tmp_path):
     import rerun as rr
-    from runtime.viz import RerunRecorder
+    from runtime.backend.viz import RerunRecorder
 
     _, _, cams = scene
     rec = RerunRecorder(tmp_path / "f.rrd", cams, floor=np.array([0, 0, 1.0, 0.0]))
@@ -231,8 +231,8 @@ def test_run_loop_ends_when_every_sensor_ended(scene, tmp_path):
 def test_fusion_settings_are_checked_by_name():
     import pytest
 
-    from runtime.backend import merged_config
-    from runtime.config import ConfigError
+    from runtime.backend.node import merged_config
+    from edgemap.config import ConfigError
 
     assert merged_config({"fusion": {"identity_radius": 0.2}})["fusion"] == {"cluster_distance": 0.5, "identity_radius": 0.2}
     with pytest.raises(ConfigError, match=r"backend\.fusion\.identity_radius"):

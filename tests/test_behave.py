@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from runtime import behave, geometry
-from runtime.objects import load_object
+from edgemap import behave, geometry
+from edgemap.objects import load_object
 from runtime.sources import BehaveSource
 from sample_paths import BEHAVE_SAMPLE as FIXTURE, BEHAVE_SEQ as SEQ
 

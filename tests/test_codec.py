@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from runtime.schema import class_schema
+from edgemap.schema import class_schema
 from training.codec import HeatmapCodec, flip_heatmaps
 from training.transforms import flip_keypoints
 
@@ -70,8 +70,8 @@ class _FixedSession:
 def test_training_and_runtime_decode_the_same_heatmaps_to_the_same_keypoints(blur):
     """training.evaluate's decode (HeatmapCodec.decode, then the inverse of the training crop's
     affine) and the edge node's (KeypointModel.predict) give bit-identical image keypoints."""
-    from runtime.keypoints import KeypointCard, KeypointModel
-    from runtime.topdown import box_center_size, crop_affine
+    from runtime.edge.keypoints import KeypointCard, KeypointModel
+    from edgemap.topdown import box_center_size, crop_affine
     from training.transforms import CropConfig, apply_affine, invert_affine
 
     rng = np.random.default_rng(3)

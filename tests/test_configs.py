@@ -8,7 +8,7 @@ import dataclasses
 import pytest
 import yaml
 
-from runtime.config import CONFIG_DIR, ConfigError, load_config
+from edgemap.config import CONFIG_DIR, ConfigError, load_config
 
 VARIANTS = sorted(p.name for p in CONFIG_DIR.glob("*.yaml") if "base" in (yaml.safe_load(p.read_text()) or {}))
 
@@ -35,7 +35,7 @@ def test_a_variant_key_its_base_lacks_is_named(tmp_path):
 
 
 def test_edge_config_defaults_are_runtime_yaml():
-    from runtime.edge import EdgeConfig
+    from runtime.edge.node import EdgeConfig
 
     section = load_config(CONFIG_DIR / "runtime.yaml")["edge"]
     fields = {f.name: f.default for f in dataclasses.fields(EdgeConfig)}

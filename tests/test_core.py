@@ -3,11 +3,11 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from runtime import geometry
-from runtime.config import ConfigError, apply_overrides, load_config, save_config
-from runtime.messages import MessageError, ObjectMessage, SegmentMessage, object_id
-from runtime.objects import load_object
-from runtime.schema import class_schema
+from edgemap import geometry
+from edgemap.config import ConfigError, apply_overrides, load_config, save_config
+from edgemap.messages import MessageError, ObjectMessage, SegmentMessage, object_id
+from edgemap.objects import load_object
+from edgemap.schema import class_schema
 from sample_paths import SAMPLE_CHAIR as FIXTURE_OBJECT
 
 

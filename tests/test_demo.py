@@ -1,4 +1,4 @@
-"""`make demo` (runtime.demo): the runtime on a recording, the pose table, .rrd and overlay."""
+"""`make demo` (evaluation.demo): the runtime on a recording, the pose table, .rrd and overlay."""
 import subprocess
 import sys
 
@@ -6,7 +6,7 @@ from sample_paths import BEHAVE_SAMPLE as SAMPLE, SAMPLE_CHAIR
 
 
 def _run(args, timeout=240):
-    r = subprocess.run([sys.executable, "-m", "runtime.demo", *args], capture_output=True, text=True, timeout=timeout)
+    r = subprocess.run([sys.executable, "-m", "evaluation.demo", *args], capture_output=True, text=True, timeout=timeout)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     return r.stdout
 
@@ -30,7 +30,7 @@ def test_demo_in_process_first_frames(tmp_path):
 
 
 def test_demo_without_a_zoo_names_what_is_missing(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "runtime.demo", "--max-frames", "1", "--out", str(tmp_path / "d"),
+    r = subprocess.run([sys.executable, "-m", "evaluation.demo", "--max-frames", "1", "--out", str(tmp_path / "d"),
                         "--zoo", str(tmp_path / "nozoo")], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2
     assert f"zoo {tmp_path / 'nozoo'}: no segmentation model (segmentation_<precision>.onnx)" in r.stderr

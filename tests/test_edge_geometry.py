@@ -13,11 +13,12 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from edge_helpers import make_chair_folder, scene_frame, write_keypoint_onnx
-from runtime import association, geometry, icp, pointcloud, pose
-from runtime.config import REPO_ROOT
-from runtime.keypoints import KeypointModel, dark_decode, pick_providers
-from runtime.objects import load_object
-from runtime.segmentation import OnnxSegmenter
+from edgemap import geometry
+from runtime.edge import association, icp, pointcloud, pose
+from edgemap.config import REPO_ROOT
+from runtime.edge.keypoints import KeypointModel, dark_decode, pick_providers
+from edgemap.objects import load_object
+from runtime.edge.segmentation import OnnxSegmenter
 from runtime.sources import project_points
 
 
@@ -217,7 +218,7 @@ def test_keypoint_model_onnx_crop_decode(tmp_path):
 
 
 def test_keypoint_card_flip_pairs_decide_the_flip_test(tmp_path):
-    from runtime.keypoints import ModelCardError, load_card
+    from runtime.edge.keypoints import ModelCardError, load_card
 
     write_keypoint_onnx(tmp_path / "kp.onnx")
     card = json.loads((tmp_path / "kp.json").read_text())
@@ -265,7 +266,7 @@ def test_onnx_segmenter_splits_instances_by_depth(tmp_path, chair):
         assert len(owners) == 1 and owners[0] >= 0
     # People: online, the network's person pixels (none here), never the recording's mask;
     # the ground-truth detector passes the recording's on.
-    from runtime.segmentation import GroundTruthDetector, detector_person_mask
+    from runtime.edge.segmentation import GroundTruthDetector, detector_person_mask
 
     frame.person_mask = np.ones(frame.depth_m.shape, bool)
     seg = OnnxSegmenter(tmp_path / "seg.onnx", cluster_radius=0.1, min_pixels=50)
@@ -274,7 +275,7 @@ def test_onnx_segmenter_splits_instances_by_depth(tmp_path, chair):
     assert detector_person_mask(GroundTruthDetector(), frame).all()
     assert detector_person_mask(object(), frame) is None
     # configs/runtime.yaml `segmenter:`; min_pixels is given at 640x480 and scales with the area.
-    from runtime.config import ConfigError
+    from edgemap.config import ConfigError
 
     assert OnnxSegmenter.from_config(tmp_path / "seg.onnx", {"min_pixels": 200}).instance_min_pixels((240, 320)) == 50
     with pytest.raises(ConfigError, match="segmenter.min_pixel'"):
@@ -302,7 +303,7 @@ def write_box_detector(path: Path, boxes, scores, labels, w: int, h: int, classe
 
 
 def test_onnx_detector_boxes_to_instances(tmp_path, chair):
-    from runtime.segmentation import OnnxDetector, mask_box
+    from runtime.edge.segmentation import OnnxDetector, mask_box
 
     poses = [(chair, np.eye(4)), (chair, geometry.make_T(np.eye(3), [0, 0.65, 0]))]
     frame, ids = scene_frame(poses, w=200, h=150, eye=(2.0, 0.3, 1.4), target=(0, 0.3, 0.4))
@@ -323,8 +324,8 @@ def test_onnx_detector_boxes_to_instances(tmp_path, chair):
 
 
 def test_onnx_detector_card_errors_name_the_field(tmp_path):
-    from runtime.keypoints import ModelCardError
-    from runtime.segmentation import OnnxDetector
+    from runtime.edge.keypoints import ModelCardError
+    from runtime.edge.segmentation import OnnxDetector
 
     write_box_detector(tmp_path / "det.onnx", [[0, 0, 1, 1]], [1.0], [0], 32, 32, ["chair"])
     card = json.loads((tmp_path / "det.json").read_text())
@@ -337,7 +338,7 @@ def test_onnx_detector_card_errors_name_the_field(tmp_path):
 
 
 def test_grown_instances_recover_the_parts_the_network_missed(chair):
-    from runtime.segmentation import Detection2D, grow_detections, grow_instance, mask_box
+    from runtime.edge.segmentation import Detection2D, grow_detections, grow_instance, mask_box
 
     # Two chairs 0.65 m apart; the "network" found only the seat top of the first one.
     poses = [(chair, np.eye(4)), (chair, geometry.make_T(np.eye(3), [0, 0.65, 0]))]
@@ -373,7 +374,7 @@ def test_instance_labels_match_tree_query_everywhere():
     from scipy.sparse import csr_matrix
     from scipy.sparse.csgraph import connected_components
 
-    from runtime import pointcloud, segmentation
+    from runtime.edge import pointcloud, segmentation
 
     rng = np.random.default_rng(3)
     h, w, f = 90, 120, 300.0

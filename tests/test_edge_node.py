@@ -10,12 +10,12 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from edge_helpers import draw_keypoint_blobs, make_chair_folder, scene_frame, write_keypoint_onnx, write_turn_onnx
-from runtime import geometry
-from runtime.config import ConfigError, load_config
-from runtime.edge import SEGMENT_MODE_MAX_CONFIDENCE, EdgeConfig, EdgeNode
-from runtime.messages import MessageError, ObjectMessage, SegmentMessage, object_id
-from runtime.objects import load_object
-from runtime.segmentation import GroundTruthDetector
+from edgemap import geometry
+from edgemap.config import ConfigError, load_config
+from runtime.edge.node import SEGMENT_MODE_MAX_CONFIDENCE, EdgeConfig, EdgeNode
+from edgemap.messages import MessageError, ObjectMessage, SegmentMessage, object_id
+from edgemap.objects import load_object
+from runtime.edge.segmentation import GroundTruthDetector
 from runtime.sources import BehaveSource, gt_keypoints_2d
 from sample_paths import BEHAVE_SAMPLE as FIXTURE, BEHAVE_SEQ as SEQ
 

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import torch
 
-from runtime.config import REPO_ROOT
-from runtime.schema import class_schema
+from edgemap.config import REPO_ROOT
+from edgemap.schema import class_schema
 from training import evaluate, train
 from training.data import load_coco
 from training.model import checkpoint_card, load_checkpoint_model

@@ -1,5 +1,5 @@
-"""System evaluation (runtime.evaluate, runtime.report) on the BEHAVE sample, and the
-benchmark runner (runtime.bench) on its fast subset."""
+"""System evaluation (evaluation.evaluate, evaluation.report) on the BEHAVE sample, and the
+benchmark runner (evaluation.bench) on its fast subset."""
 import json
 import math
 import subprocess
@@ -8,8 +8,8 @@ import sys
 import numpy as np
 import pytest
 
-from runtime.evaluate import bandwidth, evaluate, match_by_name, submap_mask
-from runtime.messages import ObjectMessage, SegmentMessage
+from evaluation.evaluate import bandwidth, evaluate, match_by_name, submap_mask
+from edgemap.messages import ObjectMessage, SegmentMessage
 from runtime.transport import FramePacket, SegmentPacket, objects_key, segments_key
 from sample_paths import BEHAVE_SAMPLE as SAMPLE, SAMPLE_CHAIR as OBJ
 
@@ -33,9 +33,9 @@ def test_pose_tables_on_the_sample(fixture_report):
     assert s["gt-masks+gt-keypoints|backend"]["n"] == 3  # one chair, three frame-sets
     # Cross-check the backend stage against the sample's own ground_truth.json.
     gt = {f["frame"]: np.array(f["T_world_object"]).reshape(4, 4) for f in json.loads((SAMPLE / "ground_truth.json").read_text())["frames"]}
-    from runtime.geometry import symmetric_pose_error
-    from runtime.objects import load_object
-    from runtime.tracks_io import read_tracks
+    from edgemap.geometry import symmetric_pose_error
+    from edgemap.objects import load_object
+    from edgemap.tracks import read_tracks
 
     model = load_object(OBJ)
     lines = read_tracks(next(iter(res["tracks"].values())))
@@ -71,7 +71,7 @@ def test_iou_bandwidth_tracking_and_report(fixture_report):
 
 
 def test_input_configs_never_fake_online_models(tmp_path):
-    from runtime.evaluate import input_configs
+    from evaluation.evaluate import input_configs
 
     configs, notes = input_configs(str(tmp_path), None, None)  # an empty zoo
     assert [c.name for c in configs] == ["gt-masks+gt-keypoints"]
@@ -116,12 +116,12 @@ def test_submap_mask_is_dilated():
 
 
 def test_bench_records_ok_and_failed(tmp_path):
-    from runtime.bench import NOTES_MARKER
+    from evaluation.bench import NOTES_MARKER
 
     md, js = tmp_path / "benchmarks.md", tmp_path / "benchmarks.json"
     # A file from an earlier run: its generated part is replaced, its hand-written notes kept.
     md.write_text(f"# Benchmarks\n\n## Stale section\n\n{NOTES_MARKER}\n\n## My notes\n\n| a | 1 |\n")
-    r = subprocess.run([sys.executable, "-m", "runtime.bench", "--only", "backend", "latency", "recording",
+    r = subprocess.run([sys.executable, "-m", "evaluation.bench", "--only", "backend", "latency", "recording",
                         "--zoo", str(tmp_path / "nozoo"), "--md", str(md), "--json", str(js)],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stdout + r.stderr
@@ -139,12 +139,12 @@ def test_bench_records_ok_and_failed(tmp_path):
 
 
 def test_bench_recording_times_every_camera_frame():
-    """runtime.bench_recording on the committed demo recording with the zoo: one figure per
+    """evaluation.bench_recording on the committed demo recording with the zoo: one figure per
     sequence over all its camera frames, the stages of the fastest pass summing to no more
     than the frame, and the online node finds its chairs."""
-    from runtime.bench_edge import STAGES
-    from runtime.bench_recording import run
-    from runtime.config import REPO_ROOT, load_config
+    from evaluation.bench_edge import STAGES
+    from evaluation.bench_recording import run
+    from edgemap.config import REPO_ROOT, load_config
 
     rows = run([str(REPO_ROOT / "assets/recordings/demo")], REPO_ROOT / "assets/zoo", "fp32",
                load_config(REPO_ROOT / "configs/runtime.yaml"), passes=2)
@@ -157,10 +157,10 @@ def test_bench_recording_times_every_camera_frame():
 
 
 def test_bench_training_uses_make_dataset_output_when_there(tiny_coco, tmp_path, monkeypatch):
-    """runtime.bench's training benchmark reads the chair set `make dataset` writes when it has
+    """evaluation.bench's training benchmark reads the chair set `make dataset` writes when it has
     both splits (no arguments added, no note); without it, it renders a tiny set (not run here:
     the render is scenegen's own tests' business)."""
-    from runtime import bench
+    from evaluation import bench
 
     monkeypatch.setattr(bench, "TRAIN_DATA", tiny_coco)
     assert bench.training_data(tmp_path, 60) == ([], "")

@@ -14,8 +14,8 @@ from export.card import missing_fields
 from export.gate import int8_gate
 from export.onnx_export import compare, export_onnx
 from export.quantize import dataset_crops, inspect_qdq, quantize_int8, to_fp16
-from runtime.config import CONFIG_DIR, REPO_ROOT
-from runtime.schema import SCHEMA_VERSION, class_schema
+from edgemap.config import CONFIG_DIR, REPO_ROOT
+from edgemap.schema import SCHEMA_VERSION, class_schema
 from training.model import ModelConfig, SimpleBaseline, checkpoint_card, load_checkpoint_model
 from training.transforms import IMAGENET_MEAN, IMAGENET_STD
 
@@ -371,7 +371,7 @@ def test_runtime_keypoints_match_the_evaluator(zoo, tiny_coco, flip):
     training.evaluate scores, so the cards' OKS AP is what the edge node gets."""
     import cv2
 
-    from runtime.keypoints import KeypointModel
+    from runtime.edge.keypoints import KeypointModel
     from training.data import TopDownDataset
     from training.evaluate import load_predictor, predict
 
@@ -542,7 +542,7 @@ def test_zoo_index_keeps_the_entry_of_a_class_left_out(zoo, tmp_path):
     """A run with classes.chair: null (its checkpoint is not on this machine) rewrites the index
     but export_config.yaml still says what made the chair models that stay in the zoo."""
     from export.zoo import write_index
-    from runtime.config import load_config
+    from edgemap.config import load_config
 
     out = tmp_path / "zoo"
     shutil.copytree(zoo["out"], out)
@@ -565,7 +565,7 @@ def tiny_turn_run(tiny_coco, run: Path) -> Path:
 
 def test_zoo_publishes_a_turn_model_and_measures_with_it(zoo, tiny_coco, tmp_path):
     from export.zoo import main
-    from runtime.orientation import TurnModel
+    from runtime.edge.orientation import TurnModel
 
     run = tiny_turn_run(tiny_coco, tmp_path / "turn")
     out = tmp_path / "zoo"

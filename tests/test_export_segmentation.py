@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 import torch
 
-from runtime.config import CONFIG_DIR
-from runtime.schema import SEG_CLASSES
+from edgemap.config import CONFIG_DIR
+from edgemap.schema import SEG_CLASSES
 from training.segmentation import SegModelConfig, SegNet
 from training.transforms import IMAGENET_MEAN, IMAGENET_STD
 
@@ -131,7 +131,7 @@ def test_dynamic_batch_axis(seg_zoo):
 
 
 def test_runtime_segmenter_reads_the_export(seg_zoo, tiny_coco):
-    from runtime.segmentation import OnnxSegmenter
+    from runtime.edge.segmentation import OnnxSegmenter
 
     bgr = cv2.imread(str(sorted((tiny_coco / "images" / "val").glob("*.jpg"))[0]))
     rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
@@ -151,8 +151,8 @@ def test_runtime_segmenter_reads_the_export(seg_zoo, tiny_coco):
 def test_class_weights_shift_the_decision_towards_a_class(seg_zoo, tiny_coco):
     """segmenter.class_weights multiply the class probabilities (renormalised): a large chair
     weight makes chair every pixel's label, a neutral mapping changes nothing, bad ones are refused."""
-    from runtime.config import ConfigError
-    from runtime.segmentation import OnnxSegmenter
+    from edgemap.config import ConfigError
+    from runtime.edge.segmentation import OnnxSegmenter
 
     rgb = cv2.cvtColor(cv2.imread(str(sorted((tiny_coco / "images" / "val").glob("*.jpg"))[0])), cv2.COLOR_BGR2RGB)
     path = seg_zoo["out"] / "segmentation_fp32.onnx"

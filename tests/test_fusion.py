@@ -3,9 +3,9 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from backend_helpers import make_chair, make_table, message, pose, ring_cameras
-from runtime import fusion
-from runtime.geometry import rotation_angle_deg, symmetric_pose_error
-from runtime.submap import VoxelSubmap, ellipsoid
+from runtime.backend import fusion
+from edgemap.geometry import rotation_angle_deg, symmetric_pose_error
+from runtime.backend.submap import VoxelSubmap, ellipsoid
 
 
 def test_to_world_recovers_the_pose_and_rotates_the_covariance(tmp_path):

@@ -8,10 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from runtime.geometry import symmetric_pose_error
+from edgemap.geometry import symmetric_pose_error
 from runtime.launch import LaunchError, resolve_sequence
-from runtime.objects import load_object
-from runtime.tracks_io import read_tracks
+from edgemap.objects import load_object
+from edgemap.tracks import read_tracks
 from sample_paths import BEHAVE_SAMPLE as SAMPLE, BEHAVE_SEQ as SEQ, SAMPLE_CHAIR as OBJ
 
 
@@ -157,7 +157,7 @@ def test_models_come_from_the_zoo_unless_named(tmp_path):
 
 
 def test_a_missing_zoo_model_is_named(tmp_path):
-    from runtime.config import ConfigError
+    from edgemap.config import ConfigError
     from runtime.zoo import resolve_models
 
     zoo = _fake_zoo(tmp_path, ("keypoints_chair_fp32",))

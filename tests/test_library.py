@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from runtime.objects import ObjectModelError, load_object
+from edgemap.objects import ObjectModelError, load_object
 from scenegen.library.catalogue import build_instance, write_catalogue, write_instance
 from scenegen.library.check import check_folder, run_check
 from scenegen.library.split import SPLITS, list_split, split_of_seed, styles_of

@@ -7,13 +7,13 @@ import pytest
 import torch
 
 from export import turns as export_turns
-from runtime import keypoints as rk
-from runtime.orientation import TurnModel, choose_turns, load_turn_card
+from runtime.edge import keypoints as rk
+from runtime.edge.orientation import TurnModel, choose_turns, load_turn_card
 from training import orientation
 from training.data import TopDownDataset
-from runtime.topdown import box_center_size, crop_affine
+from edgemap.topdown import box_center_size, crop_affine
 from training.transforms import CropConfig, turn_of_direction, upright_turn
-from runtime.schema import class_schema
+from edgemap.schema import class_schema
 
 
 def _rotate_dir(d, quarter_turns):

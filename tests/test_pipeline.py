@@ -12,7 +12,7 @@ import pytest
 
 from pipeline.recipe import RECIPE_DIR, RecipeError, Stage, build_stages, load_recipe
 from pipeline.run import run_stages, states
-from runtime.config import CONFIG_DIR, apply_overrides, load_config
+from edgemap.config import CONFIG_DIR, apply_overrides, load_config
 
 RECIPES = sorted(p.stem for p in RECIPE_DIR.glob("*.yaml"))
 # The config file each stage's --set keys must exist in (strict overrides fail late otherwise).

@@ -4,7 +4,7 @@ give ordinary checkpoints, and their INT8 export has zero-valued zero points."""
 import numpy as np
 import torch
 
-from runtime.config import REPO_ROOT
+from edgemap.config import REPO_ROOT
 from training import qat, train
 from training.model import ModelConfig, SimpleBaseline, load_checkpoint_model
 from test_training import _log, _train_args

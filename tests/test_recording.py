@@ -1,5 +1,5 @@
 """Multi-camera recordings (scenegen/recording.py): scenario scenes, a tiny real Cycles
-recording read back through runtime.behave and runtime.sources, its ground truth checked
+recording read back through edgemap.behave and runtime.sources, its ground truth checked
 against the geometry, and resume."""
 from __future__ import annotations
 
@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 import trimesh
 
-from runtime import behave, geometry
-from runtime.config import CONFIG_DIR, load_config
-from runtime.objects import load_object
+from edgemap import behave, geometry
+from edgemap.config import CONFIG_DIR, load_config
+from edgemap.objects import load_object
 from runtime.sources import BehaveSource
 from scenegen import recording as R
 from scenegen.scenarios import SCENARIOS, check_scenario

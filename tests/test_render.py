@@ -6,8 +6,8 @@ import pytest
 
 pytest.importorskip("bpy")
 
-from runtime.geometry import invert_T, make_T, project, transform_points  # noqa: E402
-from runtime.objects import load_object  # noqa: E402
+from edgemap.geometry import invert_T, make_T, project, transform_points  # noqa: E402
+from edgemap.objects import load_object  # noqa: E402
 from scenegen.blender import BlenderRenderer, RenderSettings  # noqa: E402
 from scenegen.dataset import check_annotation  # noqa: E402
 from scenegen.labels import label_image  # noqa: E402

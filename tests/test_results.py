@@ -31,14 +31,14 @@ def _bench() -> dict:
     mach = {"date": "2030-01-02T03:04:05+00:00", "git_commit": "abc", "cpu": "Bench CPU 7"}
     return {"machine": {"cpu": "Bench CPU 7", "cores": 2, "memory_gib": 8.0, "date": mach["date"], "git_commit": "abc"},
             "benchmarks": {
-                "edge": {"status": "ok", "command": "python -m runtime.bench_edge", "machine": mach,
+                "edge": {"status": "ok", "command": "python -m evaluation.bench_edge", "machine": mach,
                          "figures": {"objects": 6, "visible_objects": 6, "size": [640, 480], "repeats": 8,
                                      "frame": "a test frame",
                                      "runs": {"fp32": {"stages_ms": {"detection": 1.23, "icp": 40.0}, "total_ms": 111.11,
                                                        "detections": 5},
                                               "online fp32 seg + fp32": {"stages_ms": {"detection": 80.0, "icp": 50.0},
                                                                          "total_ms": 222.22, "detections": 3}}}},
-                "backend": {"status": "ok", "command": "python -m runtime.bench_backend", "machine": mach,
+                "backend": {"status": "ok", "command": "python -m evaluation.bench_backend", "machine": mach,
                             "output": " sensors  objects  messages  ms/frame-set\n       4       10        40           5.5\n"
                                       "      16      100      1600          77.7\n"},
                 "latency": {"status": "failed", "command": "python -m export.latency", "machine": mach,
@@ -78,7 +78,7 @@ def test_results_tables_and_readme(tmp_path):
     assert "| 16 | 100 | 1600 | 77.7 |" in md
     assert "Failed: no ONNX models in the zoo to time." in md
     assert "Measured on Bench CPU 7, 2030-01-02T03:04:05+00:00" in md
-    assert "### Online edge over a recording (runtime.bench_recording)\n\nnot measured." in md
+    assert "### Online edge over a recording (evaluation.bench_recording)\n\nnot measured." in md
     # no system report: not measured, never a figure from elsewhere
     assert "not measured: no `" in md
     # the README: the section between the markers rewritten, everything else kept

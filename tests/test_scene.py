@@ -9,8 +9,8 @@ import pytest
 import trimesh
 import yaml
 
-from runtime.geometry import invert_T, make_T, project, transform_points
-from runtime.objects import load_object
+from edgemap.geometry import invert_T, make_T, project, transform_points
+from edgemap.objects import load_object
 from sample_paths import SAMPLE_CHAIR
 from scenegen import people
 from scenegen.labels import labelled_pose, visibility

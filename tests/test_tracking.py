@@ -2,9 +2,9 @@
 import numpy as np
 
 from backend_helpers import pose
-from runtime.fusion import FusedObject
-from runtime.sync import SensorFrame, Synchronizer
-from runtime.tracking import Tracker
+from runtime.backend.fusion import FusedObject
+from runtime.backend.sync import SensorFrame, Synchronizer
+from runtime.backend.tracking import Tracker
 
 
 def fused(x, y, yaw=0.0, views=2, object_id=7, class_id=1):

@@ -11,9 +11,9 @@ import pytest
 import torch
 from torchvision.models import mobilenet_v3_small
 
-from runtime.config import REPO_ROOT
-from runtime.geometry import canonical_label_index, make_T, rotation_about_axis
-from runtime.schema import class_schema
+from edgemap.config import REPO_ROOT
+from edgemap.geometry import canonical_label_index, make_T, rotation_about_axis
+from edgemap.schema import class_schema
 from training import train
 from training.codec import HeatmapCodec
 from training.data import TopDownDataset
@@ -323,7 +323,7 @@ def test_training_on_several_datasets_with_a_warm_start(tiny_coco, tmp_path):
 def test_segmentation_reads_the_public_behave_layout():
     """The BEHAVE sample (another writer, no instance masks): the object mask labelled
     with the class from the root's object folder, the person's pixels over it."""
-    from runtime import behave
+    from edgemap import behave
     from sample_paths import BEHAVE_SAMPLE as root
     from training import segmentation as seg
 

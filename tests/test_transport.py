@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from runtime.launch import free_tcp_port
-from runtime.messages import MessageError, ObjectMessage, SegmentMessage
+from edgemap.messages import MessageError, ObjectMessage, SegmentMessage
 from runtime.transport import (ALL_OBJECTS, ALL_SEGMENTS, FramePacket, InProcessBus, InProcessTransport,
                                SegmentPacket, ZenohTransport, objects_key, segments_key)
 
@@ -63,7 +63,7 @@ def test_in_process_transport_matches_keys():
 PUBLISHER = textwrap.dedent("""
     import sys
     import numpy as np
-    from runtime.messages import ObjectMessage
+    from edgemap.messages import ObjectMessage
     from runtime.transport import FramePacket, ZenohTransport, objects_key, segments_key
     sensor = int(sys.argv[2])
     with ZenohTransport(connect=[sys.argv[1]]) as t:

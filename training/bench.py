@@ -16,9 +16,9 @@ import time
 
 import torch
 
-from runtime.config import add_config_args, load_config
-from runtime.fileio import atomic_write_text
-from runtime.schema import class_schema
+from edgemap.config import add_config_args, load_config
+from edgemap.fileio import atomic_write_text
+from edgemap.schema import class_schema
 from training.codec import HeatmapCodec
 from training.data import make_loader
 from training.model import ModelConfig, SimpleBaseline

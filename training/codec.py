@@ -1,11 +1,11 @@
 """The heatmap codec of training and evaluation; the runtime decodes with the same functions.
 
-Coordinates and decoding are runtime.topdown's (the edge node has them without torch): pixel
+Coordinates and decoding are edgemap.topdown's (the edge node has them without torch): pixel
 centres at integer coordinates in the input crop, heatmap cell (u, v) at stride s centred at
 x = (u + 0.5) * s - 0.5, so a horizontal flip of the crop is exactly a flip of the heatmap.
 
 encode(): an unnormalised Gaussian (peak 1) centred at the sub-pixel keypoint position.
-decode(): runtime.topdown.dark_decode (argmax, then DARK sub-pixel refinement), in crop pixels.
+decode(): edgemap.topdown.dark_decode (argmax, then DARK sub-pixel refinement), in crop pixels.
 """
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from runtime.topdown import crop_to_heatmap, dark_decode, heatmap_to_crop
+from edgemap.topdown import crop_to_heatmap, dark_decode, heatmap_to_crop
 
 
 @dataclass(frozen=True)

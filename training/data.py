@@ -21,8 +21,8 @@ import torch
 from pycocotools.coco import COCO
 from torch.utils.data import Dataset, Sampler
 
-from runtime.schema import ClassSchema, class_schema
-from runtime.topdown import box_center_size, crop_affine
+from edgemap.schema import ClassSchema, class_schema
+from edgemap.topdown import box_center_size, crop_affine
 from scenegen.coco import DatasetError, load_annotations  # noqa: F401  (DatasetError re-exported)
 from training.codec import HeatmapCodec
 from training.transforms import (AugmentConfig, CropConfig, apply_affine, draw_geometry, flip_keypoints,

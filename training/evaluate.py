@@ -5,7 +5,7 @@
 
 MODEL is a training checkpoint (.pt) or an exported .onnx with its model card MODEL.json
 beside it (run with onnxruntime). Writes COCO results and prints OKS AP / AP50 / AP75
-(pycocotools, sigmas from runtime.schema), PCK and the mean pixel error per keypoint,
+(pycocotools, sigmas from edgemap.schema), PCK and the mean pixel error per keypoint,
 and where the OKS is lost: by pose (upright or lying), the image border, occlusion and size.
 """
 from __future__ import annotations
@@ -26,8 +26,8 @@ from pycocotools.coco import COCO
 from pycocotools.cocoeval import COCOeval
 from tqdm import tqdm
 
-from runtime.fileio import atomic_write_bytes, atomic_write_text
-from runtime.schema import ClassSchema, class_schema
+from edgemap.fileio import atomic_write_bytes, atomic_write_text
+from edgemap.schema import ClassSchema, class_schema
 from training.codec import HeatmapCodec, flip_heatmaps
 from training.data import TopDownDataset
 from training.transforms import CropConfig, apply_affine, invert_affine
@@ -159,10 +159,10 @@ def predict(predictor: Predictor, dataset: TopDownDataset, batch_size: int = 16,
 
 def predict_turns(turn_model: str | Path, dataset: TopDownDataset, threads: int = 0, min_prob: float | None = None,
                   progress: bool = True) -> np.ndarray:
-    """(N,) the quarter turns a turn model (training.orientation, run by runtime.orientation)
-    gives the dataset's annotations, as the runtime takes them (runtime.orientation.choose_turns,
+    """(N,) the quarter turns a turn model (training.orientation, run by runtime.edge.orientation)
+    gives the dataset's annotations, as the runtime takes them (runtime.edge.orientation.choose_turns,
     at the card's min_prob unless given)."""
-    from runtime.orientation import choose_turns, load_turn_card
+    from runtime.edge.orientation import choose_turns, load_turn_card
 
     if min_prob is None and Path(turn_model).with_suffix(".json").is_file():
         min_prob = load_turn_card(Path(turn_model).with_suffix(".json")).min_prob
@@ -173,7 +173,7 @@ def turn_probabilities(turn_model: str | Path, dataset: TopDownDataset, threads:
                        progress: bool = True) -> np.ndarray:
     """(N, 4) a turn model's probabilities for the dataset's annotations, one image at a time
     as the runtime sees them."""
-    from runtime.orientation import NUM_TURNS, TurnModel
+    from runtime.edge.orientation import NUM_TURNS, TurnModel
 
     path = Path(turn_model)
     if not path.is_file():

@@ -157,6 +157,6 @@ def flip_fields(ckpt: dict) -> dict:
     flip_prob = ((ckpt.get("config") or {}).get("augment") or {}).get("flip_prob", 0.0)
     if not flip_prob:
         return {}
-    from runtime.schema import class_schema
+    from edgemap.schema import class_schema
 
     return {"flip_pairs": [list(p) for p in class_schema(ckpt["class"]).flip_pairs]}

@@ -240,9 +240,9 @@ def rescue_checkpoint(onnx_path: str | Path, card_path: str | Path, config_path:
     run starts from this file (as for an .onnx init_from). The run config is `config_path`'s
     with what the card says of the lost run (class, data roots, model, initialisation, steps)
     written over it; `rescued_from` says where it all came from."""
-    from runtime.fileio import sha256_file
-    from runtime.config import load_config
-    from runtime.schema import SCHEMA_VERSION
+    from edgemap.fileio import sha256_file
+    from edgemap.config import load_config
+    from edgemap.schema import SCHEMA_VERSION
     from training.model import ModelConfig, SimpleBaseline
 
     onnx_path, card_path = Path(onnx_path), Path(card_path)

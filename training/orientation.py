@@ -13,7 +13,7 @@ and from every object, upright or not: the target is then (turn - q) mod 4, and 
 makes a counter-clockwise turn a clockwise one.
 
 The network is torchvision's MobileNetV3-Small features, global average pooling and one linear
-layer to 4 logits, on a square crop of the box's longer side (runtime.orientation, which runs
+layer to 4 logits, on a square crop of the box's longer side (runtime.edge.orientation, which runs
 the exported model without torch). `--init-from` starts the features from a keypoint
 checkpoint's backbone (trained on the same class). Checkpoints are written atomically; a run
 resumes from RUN/last.pt.
@@ -35,8 +35,8 @@ from torch.utils.data import DataLoader, Dataset
 from torchvision.models import mobilenet_v3_small
 from tqdm import tqdm
 
-from runtime.orientation import NUM_TURNS
-from runtime.topdown import crop_affine
+from runtime.edge.orientation import NUM_TURNS
+from edgemap.topdown import crop_affine
 from training.data import EpochConcat, TopDownDataset, make_loader
 from training.transforms import IMAGENET_MEAN, IMAGENET_STD, AugmentConfig, CropConfig, normalize, photometric
 
@@ -125,7 +125,7 @@ def init_from_keypoints(net: TurnNet, path: str | Path, batches=None) -> None:
         raise SystemExit(f"{path}: --init-from checkpoint not found")
     folded = []
     if path.suffix == ".onnx":
-        from runtime.config import CONFIG_DIR
+        from edgemap.config import CONFIG_DIR
         from training.onnx_import import rescue_checkpoint
 
         rescued = rescue_checkpoint(path, path.with_suffix(".json"), CONFIG_DIR / "train.yaml")
@@ -156,9 +156,9 @@ def predict_probs(net: TurnNet, dataset: TurnDataset, batch_size: int = 64) -> n
 
 
 def turn_metrics(probs: np.ndarray, labels: np.ndarray, tilts: np.ndarray, min_prob: float = 0.5) -> dict:
-    """Accuracy of the turns the runtime would take (runtime.orientation.choose_turns), overall,
+    """Accuracy of the turns the runtime would take (runtime.edge.orientation.choose_turns), overall,
     on upright objects (how many are turned wrongly) and on lying ones."""
-    from runtime.orientation import choose_turns
+    from runtime.edge.orientation import choose_turns
 
     pick = choose_turns(probs, min_prob)
     up = tilts <= MAX_UPRIGHT_TILT_DEG
@@ -258,7 +258,7 @@ def train(args) -> Path:
 
 def evaluate_cli(args) -> dict:
     if str(args.model).endswith(".onnx"):
-        from runtime.orientation import TurnModel
+        from runtime.edge.orientation import TurnModel
 
         model = TurnModel(args.model, threads=args.threads)
         val_set = TurnDataset(Path(args.val), "val", model.card.cls, model.card.input_width, None)

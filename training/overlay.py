@@ -6,8 +6,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from runtime.fileio import atomic_write_bytes
-from runtime.schema import ClassSchema
+from edgemap.fileio import atomic_write_bytes
+from edgemap.schema import ClassSchema
 
 GT_COLOR = (60, 220, 60)  # BGR
 PRED_COLOR = (40, 40, 240)

@@ -34,9 +34,9 @@ from torchvision.models._utils import IntermediateLayerGetter
 from torchvision.models.segmentation.lraspp import LRASPP
 from tqdm import tqdm
 
-from runtime.config import REPO_ROOT, add_config_args, load_config, save_config
-from runtime.fileio import atomic_write_text
-from runtime.schema import SEG_CLASSES
+from edgemap.config import REPO_ROOT, add_config_args, load_config, save_config
+from edgemap.fileio import atomic_write_text
+from edgemap.schema import SEG_CLASSES
 from training.data import EpochConcat, load_coco
 from training.train import JsonlLog, save_checkpoint
 from training.transforms import IMAGENET_MEAN, IMAGENET_STD, AugmentConfig, normalize, photometric
@@ -148,8 +148,8 @@ def prepare(ds, index: int) -> dict:
 def sequence_class(seq) -> str | None:
     """The class of a BEHAVE sequence's object: its object folder's (objects.json's folder,
     else <root>/object/<name>/, docs/formats/objects.md), else BEHAVE's category table."""
-    from runtime import behave
-    from runtime.objects import load_object
+    from edgemap import behave
+    from edgemap.objects import load_object
 
     folders = [seq.folder / o["folder"] for o in seq.objects if o.get("name") == seq.object_name and o.get("folder")]
     for folder in folders + [seq.root / "object" / seq.object_name]:
@@ -168,7 +168,7 @@ class RecordingSegDataset(Dataset):
     silhouette, so where the person stands in front of it the pixels are the person's)."""
 
     def __init__(self, root: str | Path, cfg: SegModelConfig, augment: AugmentConfig | None = None, seed: int = 0):
-        from runtime import behave
+        from edgemap import behave
 
         self.root, self.cfg, self.seed, self.augment = Path(root), cfg, seed, augment
         self.ann_file = self.root  # what cards and logs name as the set's source
@@ -185,7 +185,7 @@ class RecordingSegDataset(Dataset):
         return len(self.items)
 
     def read(self, i: int) -> tuple[np.ndarray, np.ndarray]:
-        from runtime import behave
+        from edgemap import behave
 
         cls, fp, k = self.items[i]
         rgb = behave.load_color(fp.color[k])
@@ -267,13 +267,13 @@ def instances_from_labels(labels: np.ndarray, prob: np.ndarray, depth_m: np.ndar
                           method: str, radius: float = 0.05, min_pixels: int = 200,
                           T_world_cam: np.ndarray | None = None) -> list[tuple[str, np.ndarray, float]]:
     """[(class, mask, score)] of the object classes: `depth` splits each class's pixels by
-    Euclidean clustering of their 3D points (runtime.segmentation.split_instances, what the edge
+    Euclidean clustering of their 3D points (runtime.edge.segmentation.split_instances, what the edge
     runs), `depth_grown` then grows each over the depth points that touch it in 3D
-    (runtime.segmentation.grow_instance: thin parts the network missed; needs T_world_cam with
+    (runtime.edge.segmentation.grow_instance: thin parts the network missed; needs T_world_cam with
     the floor at world z = 0, as the generator's images have), `components` by 2D connected
     components (no depth needed). Score = mean probability over the network's pixels."""
-    from runtime.schema import CLASSES
-    from runtime.segmentation import Detection2D, grow_detections, mask_box, split_instances
+    from edgemap.schema import CLASSES
+    from runtime.edge.segmentation import Detection2D, grow_detections, mask_box, split_instances
     from runtime.sources import Frame
 
     out = []
@@ -312,7 +312,7 @@ def evaluate_instances(predict, sets: list[dict], methods=INSTANCE_METHODS, radi
     generator's COCO boxes are. predict: RGB image -> (C, H, W) probabilities."""
     from pycocotools.coco import COCO
     from pycocotools.cocoeval import COCOeval
-    from runtime.schema import CATEGORY_IDS
+    from edgemap.schema import CATEGORY_IDS
 
     gt = {"images": [], "annotations": [], "categories": [{"id": i, "name": n} for n, i in CATEGORY_IDS.items()]}
     dets = {m: [] for m in methods}

@@ -24,8 +24,8 @@ import torch.distributed as dist
 from torch import nn
 from tqdm import tqdm
 
-from runtime.config import REPO_ROOT, add_config_args, load_config, save_config
-from runtime.schema import SCHEMA_VERSION, class_schema
+from edgemap.config import REPO_ROOT, add_config_args, load_config, save_config
+from edgemap.schema import SCHEMA_VERSION, class_schema
 from training.codec import HeatmapCodec
 from training.data import EpochConcat, TopDownDataset, make_loader
 from training.evaluate import evaluate, torch_predictor

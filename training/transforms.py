@@ -2,7 +2,7 @@
 
 Crops: a box is grown to the input aspect ratio, scaled by the padding factor, and warped to
 the input size with cv2.warpAffine (optionally rotated about its centre), by
-runtime.topdown.box_center_size and crop_affine, the edge node's own crop. Photometric
+edgemap.topdown.box_center_size and crop_affine, the edge node's own crop. Photometric
 augmentation, blur, noise, JPEG artefacts and occlusion come from albumentations; each sample
 seeds it from the sample's own numpy Generator, so every draw is reproducible.
 """
@@ -14,7 +14,7 @@ import albumentations as A
 import cv2
 import numpy as np
 
-from runtime.schema import ClassSchema, symmetry_order
+from edgemap.schema import ClassSchema, symmetry_order
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -64,7 +64,7 @@ class AugmentConfig:
 
 def upright_turn(ann: dict, image: dict, schema: ClassSchema) -> int | None:
     """The quarter turns (0-3, each 90 degrees counter-clockwise in the image, as
-    runtime.topdown.crop_affine turns) that bring the object's up axis, projected into the image
+    edgemap.topdown.crop_affine turns) that bring the object's up axis, projected into the image
     at the object, closest to the image's up. 0 for an upright object seen by a level camera; 1
     for an object lying with its top to the right. None when the annotation has no 3D label or
     the image no K.

@@ -14,8 +14,8 @@ import numpy as np
 import trimesh
 from tqdm import tqdm
 
-from runtime.fileio import atomic_write_bytes, atomic_write_text
-from runtime.objects import ObjectModel, load_object, write_object_json
+from edgemap.fileio import atomic_write_bytes, atomic_write_text
+from edgemap.objects import ObjectModel, load_object, write_object_json
 from scenegen.library import LIBRARY_VERSION
 from scenegen.library.parts import merge
 from scenegen.library.split import STYLES, SPLITS, list_split, split_of_seed, styles_of

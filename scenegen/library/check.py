@@ -1,6 +1,6 @@
 """Check object folders and draw them: mesh, numbered keypoints and skeleton from 4 views.
 
-Validation is runtime.objects.load_object (keypoint count and order, surface distance, up,
+Validation is edgemap.objects.load_object (keypoint count and order, surface distance, up,
 units) plus the spec rules below that it does not cover. The drawing works for any object
 folder, also foreign meshes whose frame is not canonical: the views are posed in the
 canonical frame given by ObjectModel.T_canonical_mesh.
@@ -17,10 +17,10 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
-from runtime import geometry  # noqa: E402
-from runtime.fileio import atomic_write_bytes  # noqa: E402
-from runtime.objects import ObjectModel, ObjectModelError, load_object  # noqa: E402
-from runtime.schema import SKELETONS  # noqa: E402
+from edgemap import geometry  # noqa: E402
+from edgemap.fileio import atomic_write_bytes  # noqa: E402
+from edgemap.objects import ObjectModel, ObjectModelError, load_object  # noqa: E402
+from edgemap.schema import SKELETONS  # noqa: E402
 
 VIEW_SIZE = 400
 YFOV = math.radians(35.0)

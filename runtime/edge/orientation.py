@@ -5,7 +5,7 @@ that lies on its side: the chair's seat is a vertical plane, its back points sid
 by the right multiple of 90 degrees about the box centre, such an object looks like an upright
 one seen with the camera rolled, which the network knows. The turn model (training.orientation)
 classifies each box into turn 0, 1, 2 or 3 (counter-clockwise quarter turns in the image, the
-convention of runtime.topdown.crop_affine); the keypoint model then crops with that turn.
+convention of edgemap.topdown.crop_affine); the keypoint model then crops with that turn.
 
 Card fields (MODEL.json beside MODEL.onnx): type "turn", class, input_width, input_height,
 color_order, mean, std (0-1 scale), crop.padding. Output: logits (N, 4).
@@ -18,8 +18,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from runtime.keypoints import ModelCardError, pick_providers, read_card_json
-from runtime.topdown import crop_affine
+from runtime.edge.keypoints import ModelCardError, pick_providers, read_card_json
+from edgemap.topdown import crop_affine
 
 NUM_TURNS = 4
 

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import yaml
 
-from runtime.fileio import atomic_write_text
+from edgemap.fileio import atomic_write_text
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 CONFIG_DIR = REPO_ROOT / "configs"

@@ -17,9 +17,9 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from runtime import geometry
-from runtime.objects import ObjectModel
-from runtime.pointcloud import kdtree
+from edgemap import geometry
+from edgemap.objects import ObjectModel
+from runtime.edge.pointcloud import kdtree
 
 
 @dataclass

@@ -1,6 +1,6 @@
 """Backend update time against the number of sensors and objects.
 
-    python -m runtime.bench_backend [--sensors 4 16 64] [--objects 10 100] [--frames 8] [--seed 0]
+    python -m evaluation.bench_backend [--sensors 4 16 64] [--objects 10 100] [--frames 8] [--seed 0]
 
 Synthetic but real bytes: every sensor on a ring sees every object (the worst case for the
 fusion), with seeded noise on the poses; each frame-set's packets go through Backend.receive
@@ -16,12 +16,12 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from runtime.backend import Backend
-from runtime.geometry import invert_T, make_T
-from runtime.messages import ObjectMessage, object_id
-from runtime.objects import ObjectModel
-from runtime.schema import CATEGORY_IDS
-from runtime.tracks_io import Camera
+from runtime.backend.node import Backend
+from edgemap.geometry import invert_T, make_T
+from edgemap.messages import ObjectMessage, object_id
+from edgemap.objects import ObjectModel
+from edgemap.schema import CATEGORY_IDS
+from edgemap.calibration import Camera
 from runtime.transport import FramePacket, objects_key
 
 _CHAIR_KP = np.array([[0.25, 0.25, 0.45], [0.25, -0.25, 0.45], [-0.25, -0.25, 0.45], [-0.25, 0.25, 0.45],

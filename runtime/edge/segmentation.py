@@ -23,11 +23,11 @@ import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
-from runtime import pointcloud
-from runtime.behave import CATEGORY_OF_OBJECT
-from runtime.config import ConfigError
-from runtime.keypoints import ModelCardError, pick_providers
-from runtime.schema import CLASSES, SEG_CLASSES
+from runtime.edge import pointcloud
+from edgemap.behave import CATEGORY_OF_OBJECT
+from edgemap.config import ConfigError
+from runtime.edge.keypoints import ModelCardError, pick_providers
+from edgemap.schema import CLASSES, SEG_CLASSES
 from runtime.sources import Frame
 
 

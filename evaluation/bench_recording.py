@@ -1,6 +1,6 @@
 """Online edge time over whole recordings: every camera and every frame, one core.
 
-    python -m runtime.bench_recording SEQ [SEQ ...] [--zoo assets/zoo] [--precision fp32]
+    python -m evaluation.bench_recording SEQ [SEQ ...] [--zoo assets/zoo] [--precision fp32]
         [--passes N] [--json FILE] [--config configs/runtime.yaml] [--set edge.KEY=VALUE ...]
 
 bench_edge times the stages on one frame; this is the other view a user needs: what the
@@ -23,7 +23,7 @@ from pathlib import Path  # noqa: E402
 
 import cv2  # noqa: E402
 
-from runtime.config import add_config_args, load_config  # noqa: E402
+from edgemap.config import add_config_args, load_config  # noqa: E402
 
 WARMUP = 4  # frames processed before the timing starts
 
@@ -31,14 +31,14 @@ WARMUP = 4  # frames processed before the timing starts
 def run(sources: list[str], zoo: Path, precision: str | None, cfg: dict, passes: int = 1) -> list[dict]:
     """[{sequence, frames, ms_per_frame, stages_ms, poses}] per sequence folder: the fastest of
     `passes` timed passes over every frame (the machine's load only ever adds time), and that
-    pass's milliseconds per frame in each stage (runtime.bench_edge's stages)."""
-    from runtime import behave
-    from runtime.bench_edge import StageTimer
-    from runtime.edge import EdgeNode
-    from runtime.keypoints import KeypointModel
-    from runtime.evaluate import expand_sources, sequence_objects
+    pass's milliseconds per frame in each stage (evaluation.bench_edge's stages)."""
+    from edgemap import behave
+    from evaluation.bench_edge import StageTimer
+    from runtime.edge.node import EdgeNode
+    from runtime.edge.keypoints import KeypointModel
+    from evaluation.evaluate import expand_sources, sequence_objects
     from runtime.zoo import zoo_models
-    from runtime.segmentation import OnnxSegmenter
+    from runtime.edge.segmentation import OnnxSegmenter
     from runtime.sources import BehaveSource
 
     cv2.setNumThreads(1)
@@ -86,7 +86,7 @@ def main(argv=None) -> int:
     cfg = load_config(args.config, args.overrides)
     rows = run(args.sources, args.zoo, args.precision, cfg, args.passes)
     if args.json:
-        from runtime.fileio import atomic_write_text
+        from edgemap.fileio import atomic_write_text
 
         atomic_write_text(args.json, json.dumps({"passes": args.passes, "precision": args.precision,
                                                  "sequences": rows}, indent=1) + "\n")

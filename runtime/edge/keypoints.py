@@ -8,7 +8,7 @@ Card fields read here (docs/formats/model_cards.md):
            aspect_ratio: w / h (default input_width / input_height)},
     output: {type: "heatmaps", stride: 4} (heatmaps (N, K, H/stride, W/stride)),
     precision: fp32 | fp16 | int8.
-Crops and decoding are runtime.topdown's, the functions training and evaluation use too (numpy,
+Crops and decoding are edgemap.topdown's, the functions training and evaluation use too (numpy,
 no torch): a box [x, y, w, h] has its centre at (x + w/2 - 0.5, y + h/2 - 0.5); heatmap cell u
 maps to input pixel (u + 0.5) * stride - 0.5; sub-pixel refinement is DARK. With that convention
 a horizontally mirrored crop's heatmaps, mirrored back and with left and right keypoints
@@ -23,8 +23,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from runtime.schema import pair_permutation
-from runtime.topdown import box_center_size, crop_affine, dark_decode, heatmap_to_crop
+from edgemap.schema import pair_permutation
+from edgemap.topdown import box_center_size, crop_affine, dark_decode, heatmap_to_crop
 
 PROVIDER_ORDER = ("TensorrtExecutionProvider", "CUDAExecutionProvider", "CPUExecutionProvider")
 
@@ -151,7 +151,7 @@ class KeypointModel:
     def crops(self, image_rgb: np.ndarray, boxes: np.ndarray,
               turns: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(N, 3, H, W) normalised input batch and (N, 2, 3) image -> crop affines; each crop
-        turned by its entry of `turns` (quarter turns, see runtime.orientation)."""
+        turned by its entry of `turns` (quarter turns, see runtime.edge.orientation)."""
         c = self.card
         img = image_rgb if c.color_order == "RGB" else image_rgb[..., ::-1]
         batch = np.empty((len(boxes), 3, c.input_height, c.input_width), np.float32)
@@ -181,7 +181,7 @@ class KeypointModel:
         time for a few OKS AP points (the zoo cards give both figures). Only for models whose
         card has output.flip_pairs; for others it is ignored.
 
-        turns: (N,) quarter turns to crop each box with (runtime.orientation.TurnModel); a card
+        turns: (N,) quarter turns to crop each box with (runtime.edge.orientation.TurnModel); a card
         with crop.upright_turns was trained on crops turned upright so. Keypoints come back
         in the unturned image either way.
         """

@@ -1,8 +1,8 @@
 """The backend: decoded sensor messages -> synchronised frame-sets -> fused, tracked objects.
 
 Backend.receive(key, payload) takes the raw bytes of one transport sample; every frame-set the
-synchroniser releases is fused (runtime.fusion), tracked (runtime.tracking), merged into the
-tracks' voxel sub-maps (runtime.submap), written as one TRACKS.jsonl line and, when a state
+synchroniser releases is fused (runtime.backend.fusion), tracked (runtime.backend.tracking), merged into the
+tracks' voxel sub-maps (runtime.backend.submap), written as one TRACKS.jsonl line and, when a state
 file is configured, saved atomically so that a restarted backend continues the same tracks.
 Malformed bytes are logged, counted in `Backend.counters` and dropped; nothing a sensor sends
 can stop the backend.
@@ -16,14 +16,16 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from runtime import fusion
-from runtime.config import ConfigError
-from runtime.messages import MessageError, ObjectMessage, SegmentMessage, object_id
-from runtime.schema import CATEGORY_IDS
-from runtime.submap import VoxelSubmap
-from runtime.sync import FrameSet, SensorFrame, Synchronizer
-from runtime.tracking import Tracker
-from runtime.tracks_io import Camera, TracksWriter, load_state, object_record, save_state, track_record
+from runtime.backend import fusion
+from edgemap.config import ConfigError
+from edgemap.messages import MessageError, ObjectMessage, SegmentMessage, object_id
+from edgemap.schema import CATEGORY_IDS
+from runtime.backend.submap import VoxelSubmap
+from runtime.backend.sync import FrameSet, SensorFrame, Synchronizer
+from runtime.backend.tracking import Tracker
+from edgemap.calibration import Camera
+from edgemap.tracks import TracksWriter, object_record, track_record
+from runtime.backend.state import load_state, save_state
 from runtime.transport import ALL_OBJECTS, ALL_SEGMENTS, FramePacket, SegmentPacket
 
 log = logging.getLogger(__name__)
@@ -95,7 +97,7 @@ class Backend:
         self.submaps: dict[int, VoxelSubmap] = {}
         self.counters = Counters()
         self.viz = viz
-        self.message_log = message_log  # tracks_io.McapMessageLog or None
+        self.message_log = message_log  # edgemap.message_log.McapMessageLog or None
         self.state_path = state_path
         self._pending_segments: dict = {}
         self._closed = False

@@ -23,7 +23,7 @@ import numpy as np
 from scipy.cluster.hierarchy import fcluster, linkage
 from scipy.spatial.transform import Rotation
 
-from runtime.geometry import make_T, rotation_angle_deg, transform_points
+from edgemap.geometry import make_T, rotation_angle_deg, transform_points
 
 MIN_DISTANCE_M = 1e-3  # floor on association distances so one perfect view cannot take all weight
 

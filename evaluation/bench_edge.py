@@ -1,6 +1,6 @@
 """Per-stage time of the edge node on one core, on a frame with six objects.
 
-    python -m runtime.bench_edge [--objects N] [--repeats 15] [--zoo assets/zoo] [--size 640 480]
+    python -m evaluation.bench_edge [--objects N] [--repeats 15] [--zoo assets/zoo] [--size 640 480]
         [--json FILE]
 
 The frame: N object models of assets/objects/ (chairs, the test split first) standing on a
@@ -38,10 +38,10 @@ from pathlib import Path  # noqa: E402
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
-from runtime import geometry  # noqa: E402
-from runtime.config import REPO_ROOT, add_config_args, load_config  # noqa: E402
-from runtime.fileio import atomic_write_text  # noqa: E402
-from runtime.objects import ObjectModel, load_object  # noqa: E402
+from edgemap import geometry  # noqa: E402
+from edgemap.config import REPO_ROOT, add_config_args, load_config  # noqa: E402
+from edgemap.fileio import atomic_write_text  # noqa: E402
+from edgemap.objects import ObjectModel, load_object  # noqa: E402
 from runtime.sources import Frame, GtObject, gt_keypoints_2d  # noqa: E402
 
 STAGES = ("detection", "floor", "segments", "keypoints", "pnp", "association", "icp", "encode")
@@ -160,8 +160,8 @@ class StageTimer:
 def bench_node(frame: Frame, models, keypoint_models: dict, repeats: int, cfg: dict, detector=None) -> dict:
     """Median ms per stage and for the whole frame (process + encode), after one warm-up.
     detector: default the ground-truth masks (no network time)."""
-    from runtime.edge import EdgeNode
-    from runtime.segmentation import GroundTruthDetector
+    from runtime.edge.node import EdgeNode
+    from runtime.edge.segmentation import GroundTruthDetector
 
     detector = detector or GroundTruthDetector({m.name: m.cls for m in models})
     node = EdgeNode(cfg.get("edge", {}), models, keypoint_models, detector)
@@ -195,8 +195,8 @@ def recorded_frame(seq_dir: Path, camera: int | None, index: int) -> tuple[Frame
     """Frame `index` of a BEHAVE-layout sequence (its objects from objects.json); camera None:
     the camera that sees the most objects in that frame (ground-truth instance masks > 200 px).
     Returns the frame, the models and the camera."""
-    from runtime import behave
-    from runtime.evaluate import sequence_objects
+    from edgemap import behave
+    from evaluation.evaluate import sequence_objects
     from runtime.sources import BehaveSource
 
     models = sequence_objects(seq_dir, [])
@@ -221,7 +221,7 @@ def visible_objects(frame: Frame) -> int:
 def run(objects: int, repeats: int, zoo: Path, size, seed: int = 0, source: Path | None = None,
         camera: int | None = None, frame_index: int = 0, config: str | Path | None = None,
         overrides: list[str] = ()) -> dict:
-    from runtime.keypoints import KeypointModel
+    from runtime.edge.keypoints import KeypointModel
 
     cv2.setNumThreads(1)
     cfg = load_config(config or REPO_ROOT / "configs" / "runtime.yaml", list(overrides))
@@ -250,7 +250,7 @@ def run(objects: int, repeats: int, zoo: Path, size, seed: int = 0, source: Path
     for seg in segs:
         if not (seg.with_suffix(".json").is_file() and fp32):
             continue
-        from runtime.segmentation import OnnxSegmenter
+        from runtime.edge.segmentation import OnnxSegmenter
 
         # The online edge: the zoo's segmentation finds the instances (detection = the network
         # plus the depth clustering that splits its classes into instances).
@@ -277,7 +277,7 @@ def format_table(result: dict) -> str:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m runtime.bench_edge", description=__doc__,
+    p = argparse.ArgumentParser(prog="python -m evaluation.bench_edge", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--objects", type=int, default=6)
     p.add_argument("--repeats", type=int, default=15)

@@ -8,7 +8,7 @@ from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from runtime import geometry
+from edgemap import geometry
 
 
 def depth_points(depth_m: np.ndarray, mask: np.ndarray, K: np.ndarray,

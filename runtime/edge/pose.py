@@ -10,9 +10,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from runtime import geometry
-from runtime.objects import ObjectModel
-from runtime.schema import class_schema, symmetry_order
+from edgemap import geometry
+from edgemap.objects import ObjectModel
+from edgemap.schema import class_schema, symmetry_order
 
 
 @dataclass

@@ -1,6 +1,6 @@
 """`make demo`: the online system on the short committed recording, with the project's zoo.
 
-    python -m runtime.demo [--source SEQ] [--object DIR ...] [--zoo DIR] [--out out/demo]
+    python -m evaluation.demo [--source SEQ] [--object DIR ...] [--zoo DIR] [--out out/demo]
         [--max-frames N] [--online]
 
 Runs `runtime launch` (one edge process per camera and the backend, over zenoh on loopback)
@@ -8,7 +8,7 @@ on the committed recording assets/recordings/demo/ (docs/recordings.md) with the
 networks (assets/zoo/: segmentation, keypoints, turn models): the system a camera would run.
 For comparison it then runs the same recording with the recording's masks (zoo keypoints), and
 with its masks and 2D keypoints (the upper bound of the keypoint stage); --online runs the
-online system alone. It evaluates the tracks against the ground truth (runtime.evaluate) and
+online system alone. It evaluates the tracks against the ground truth (evaluation.evaluate) and
 writes into --out: map .rrd (open with `rerun FILE.rrd`), an overlay picture, report.md and
 TRACKS.jsonl. --max-frames N plays only the first N frames, with the backend in-process
 (runtime launch always plays whole recordings). A zoo without the networks stops the demo
@@ -21,7 +21,7 @@ import sys
 import time
 from pathlib import Path
 
-from runtime.config import REPO_ROOT
+from edgemap.config import REPO_ROOT
 
 DEMO_RECORDING = REPO_ROOT / "assets" / "recordings" / "demo"
 
@@ -43,7 +43,7 @@ def clear_previous(out: Path) -> None:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m runtime.demo", description=__doc__,
+    p = argparse.ArgumentParser(prog="python -m evaluation.demo", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--source", default=None, help="BEHAVE sequence or root (default: the demo recording)")
     p.add_argument("--object", dest="objects", action="append", default=[], metavar="DIR")
@@ -55,8 +55,8 @@ def main(argv=None) -> int:
                    help="the online system alone, without the ground-truth comparison rows")
     args = p.parse_args(argv)
 
-    from runtime import evaluate
-    from runtime.report import pose_table_text
+    from evaluation import evaluate
+    from evaluation.report import pose_table_text
 
     t0 = time.monotonic()
     if args.source:

@@ -1,6 +1,6 @@
 """System evaluation on BEHAVE-layout recordings: pose errors per stage, IoU, bandwidth, tracking.
 
-    python -m runtime.evaluate --source SEQ [--source SEQ ...] [--object DIR ...] --out REPORT_DIR
+    python -m evaluation.evaluate --source SEQ [--source SEQ ...] [--object DIR ...] --out REPORT_DIR
         [--keypoints ZOO_DIR|none] [--gt-masks | --online] [--backend inprocess|launch]
         [--max-frames N] [--config FILE] [--set key=value ...]
 
@@ -15,7 +15,7 @@ and measures (docs/evaluation.md):
   against the ground-truth masks, per camera and in total (pyrender, offscreen);
 - bytes per object message and per segment message as the backend received them;
 - MOTA, identity switches and fragmentations (motmetrics, 0.3 m gate on centroids).
-Writes REPORT_DIR/report.md with tables and pictures (runtime.report), and results.json.
+Writes REPORT_DIR/report.md with tables and pictures (evaluation.report), and results.json.
 
 --backend inprocess (default) passes the edges' encoded packets through an in-process
 transport to the Backend class; --backend launch runs `runtime launch` (edge and backend
@@ -38,13 +38,13 @@ import cv2
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from runtime import geometry
-from runtime.config import REPO_ROOT, add_config_args, load_config
-from runtime.fileio import atomic_write_text
-from runtime.objects import ObjectModel, load_objects
+from edgemap import geometry
+from edgemap.config import REPO_ROOT, add_config_args, load_config
+from edgemap.fileio import atomic_write_text
+from edgemap.objects import ObjectModel, load_objects
 from runtime.zoo import DEFAULT_ZOO, PRECISIONS, zoo_models
 
-log = logging.getLogger("runtime.evaluate")
+log = logging.getLogger("evaluation.evaluate")
 
 TRACK_GATE_M = 0.3
 # A pose farther than this from the ground truth of its object is a false estimate, not a pose
@@ -99,7 +99,7 @@ def input_configs(keypoints: str | None, mode: str | None, precision: str | None
 def expand_sources(sources: list[str]) -> list[Path]:
     """Sequence folders: each --source is a sequence, a BEHAVE root (all its sequences) or a
     folder of recording roots."""
-    from runtime import behave
+    from edgemap import behave
 
     out = []
     for s in sources:
@@ -112,7 +112,7 @@ def expand_sources(sources: list[str]) -> list[Path]:
 
 def sequence_objects(seq_dir: Path, object_dirs: list[str]) -> list[ObjectModel]:
     """--object folders, else the sequence's objects.json (folders relative to the sequence)."""
-    from runtime import behave
+    from edgemap import behave
 
     if object_dirs:
         return load_objects(object_dirs)
@@ -186,7 +186,7 @@ class SequenceRun:
 
 
 def _detector(cfg: InputConfig, objects, seg_cfg: dict | None = None):
-    from runtime.segmentation import GroundTruthDetector, OnnxSegmenter
+    from runtime.edge.segmentation import GroundTruthDetector, OnnxSegmenter
 
     if cfg.segmenter:
         return OnnxSegmenter.from_config(cfg.segmenter, seg_cfg)
@@ -260,8 +260,8 @@ def run_sequence(seq_dir: Path, objects: list[ObjectModel], icfg: InputConfig, c
                  rrd: Path | None = None) -> SequenceRun:
     """Edges (one EdgeNode per camera, in-process, for the stage errors) and the backend;
     `rrd`: the backend's rerun recording to write."""
-    from runtime import behave
-    from runtime.edge import EdgeNode
+    from edgemap import behave
+    from runtime.edge.node import EdgeNode
     from runtime.sources import BehaveSource
 
     seq = behave.load_sequence(seq_dir)
@@ -327,7 +327,7 @@ def _launch(seq_dir, objects, icfg: InputConfig, cfg, tracks: Path, max_frames, 
     """`runtime launch` (separate processes over zenoh) with the backend's message log; returns
     the samples the backend received over the network."""
     from runtime.launch import launch
-    from runtime.tracks_io import read_mcap_messages
+    from edgemap.message_log import read_mcap_messages
 
     mcap = tracks.with_suffix(".mcap")
     # The launch's edges get the configuration as explicit flags: ground truth only where it says so.
@@ -345,14 +345,14 @@ def _launch(seq_dir, objects, icfg: InputConfig, cfg, tracks: Path, max_frames, 
 def _backend_replay(samples, objects, seq, cfg: dict, tracks: Path | None, rrd: Path | None = None):
     """Feed received samples through a Backend; [(FrameResult, {track_id: (M, 3) world voxel
     centres of its sub-map at that frame-set})]. seq: the behave.Sequence."""
-    from runtime.backend import Backend
+    from runtime.backend.node import Backend
     from runtime.launch import backend_config, cameras_from_sequence
 
     bcfg = backend_config(cfg, recording=True)
     cameras = cameras_from_sequence(seq.folder)
     viz = None
     if rrd is not None:
-        from runtime.viz import RerunRecorder
+        from runtime.backend.viz import RerunRecorder
 
         viz = RerunRecorder(rrd, cameras, floor=seq.floor_world, **bcfg.get("viz", {}))
     backend = Backend(bcfg, objects, cameras, out_path=tracks, viz=viz)
@@ -396,7 +396,7 @@ def _backend_errors(run: SequenceRun, by_name: dict) -> None:
 def bandwidth(samples: list[tuple[str, bytes]]) -> dict:
     """Byte counts of the received payloads: whole packets (with the transport's headers) and
     the object and segment messages inside them."""
-    from runtime.messages import SegmentMessage
+    from edgemap.messages import SegmentMessage
     from runtime.transport import FramePacket, SegmentPacket
 
     b = dict(frame_packets=0, frame_packet_bytes=0, object_messages=0, object_message_bytes=0,
@@ -570,7 +570,7 @@ def evaluate(sources: list[str], object_dirs: list[str], out_dir: Path, keypoint
              rrd_dir: Path | None = None) -> dict:
     """Run everything and write out_dir/report.md, results.json and images/ (and, with
     rrd_dir, the backend's rerun recording per run). Returns the results dict."""
-    from runtime import report
+    from evaluation import report
 
     out_dir = Path(out_dir)
     (out_dir / "images").mkdir(parents=True, exist_ok=True)
@@ -619,7 +619,7 @@ def evaluate(sources: list[str], object_dirs: list[str], out_dir: Path, keypoint
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m runtime.evaluate", description=__doc__,
+    p = argparse.ArgumentParser(prog="python -m evaluation.evaluate", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--source", action="append", required=True, metavar="SEQ",
                    help="BEHAVE sequence folder, or a root (all its sequences); repeat")
@@ -646,9 +646,9 @@ def main(argv=None) -> int:
         res = evaluate(args.source, objects, args.out, args.keypoints, args.mode, args.backend, args.max_frames,
                        args.config, args.overrides, args.precision, args.overlays)
     except (EvaluationError, ValueError, FileNotFoundError) as e:
-        print(f"runtime.evaluate: error: {e}", file=sys.stderr)
+        print(f"evaluation.evaluate: error: {e}", file=sys.stderr)
         return 2
-    from runtime.report import pose_table_text
+    from evaluation.report import pose_table_text
 
     print(pose_table_text(res))
     print(f"report: {args.out / 'report.md'}")

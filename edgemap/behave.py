@@ -2,7 +2,7 @@
 objects, keypoints, instance masks, floor plane): both specified in docs/formats/behave.md.
 
 Every `load_*` has its `save_*` (the BOP toolkit's inout style). Readers raise BehaveError
-naming the file and the field; writers are atomic (runtime.fileio).
+naming the file and the field; writers are atomic (edgemap.fileio).
 
 Layout, relative to the dataset root:
     calibs/intrinsics/<k>/calibration.json, pointcloud_table.npy
@@ -27,8 +27,8 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from runtime import geometry
-from runtime.fileio import atomic_write_bytes, atomic_write_text
+from edgemap import geometry
+from edgemap.fileio import atomic_write_bytes, atomic_write_text
 
 FRAME_FORMAT = "t{:08.3f}"
 MASK_STEMS = ("obj_rend_mask", "obj_mask")

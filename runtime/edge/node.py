@@ -25,14 +25,15 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from runtime import association, geometry, icp, pointcloud, pose
-from runtime.config import ConfigError
-from runtime.keypoints import KeypointModel
-from runtime.messages import ObjectMessage, SegmentMessage, object_id
-from runtime.objects import ObjectModel
-from runtime.orientation import TurnModel
-from runtime.schema import CATEGORY_IDS
-from runtime.segmentation import Detection2D, Detector, detector_person_mask, mask_box
+from edgemap import geometry
+from runtime.edge import association, icp, pointcloud, pose
+from edgemap.config import ConfigError
+from runtime.edge.keypoints import KeypointModel
+from edgemap.messages import ObjectMessage, SegmentMessage, object_id
+from edgemap.objects import ObjectModel
+from runtime.edge.orientation import TurnModel
+from edgemap.schema import CATEGORY_IDS
+from runtime.edge.segmentation import Detection2D, Detector, detector_person_mask, mask_box
 from runtime.sources import Frame
 
 SEGMENT_MODE_MAX_CONFIDENCE = 0.5

@@ -13,9 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime import geometry
-from runtime.fileio import atomic_write_text
-from runtime.schema import CLASSES, SYMMETRIES, class_schema, symmetry_order
+from edgemap import geometry
+from edgemap.fileio import atomic_write_text
+from edgemap.schema import CLASSES, SYMMETRIES, class_schema, symmetry_order
 
 SURFACE_TOLERANCE_M = 0.01
 # Plausible overall sizes of chairs and tables, in metres: catches millimetre or inch meshes.

@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from runtime.geometry import invert_T, transform_points
-from runtime.schema import SKELETONS
+from edgemap.geometry import invert_T, transform_points
+from edgemap.schema import SKELETONS
 
 
 class VoxelSubmap:

@@ -1,6 +1,6 @@
 """The evaluation report: markdown tables, error plots (matplotlib) and overlay pictures.
 
-`write_report(path, results)` turns the results dict of runtime.evaluate into report.md;
+`write_report(path, results)` turns the results dict of evaluation.evaluate into report.md;
 `error_plots` and `overlays` write the pictures it links (PNG under REPORT_DIR/images/).
 matplotlib is a development package: it is imported inside the function that plots.
 """
@@ -12,7 +12,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from runtime.fileio import atomic_write_bytes, atomic_write_text
+from edgemap.fileio import atomic_write_bytes, atomic_write_text
 
 STAGE_ORDER = ("pnp", "icp_sensor", "backend")
 STAGE_TITLES = {"pnp": "PnP only", "icp_sensor": "PnP + ICP on the sensor", "backend": "PnP + ICP fused on the backend"}
@@ -127,7 +127,7 @@ def tracking_rows(results: dict, occlusion=OCCLUSION_SCENARIOS) -> list[list[str
 
 
 def write_report(path: Path, results: dict) -> Path:
-    """REPORT_DIR/report.md from the results of runtime.evaluate."""
+    """REPORT_DIR/report.md from the results of evaluation.evaluate."""
     path = Path(path)
     out = ["# Evaluation report", "",
            f"Sources: {', '.join('`' + s + '`' for s in results['sources'])}. Backend: {results['backend']}.", ""]
@@ -235,7 +235,7 @@ def overlay_image(frame, posed: list[tuple[int, object, np.ndarray]], masks: lis
                   submaps: dict, gt_masks: list[np.ndarray]) -> np.ndarray:
     """(H, W, 3) RGB: the camera image with mesh silhouettes filled (per track colour), the GT
     silhouettes outlined in green and the sub-map voxels as white dots."""
-    from runtime.evaluate import submap_mask
+    from evaluation.evaluate import submap_mask
 
     img = frame.color.astype(np.float32).copy()
     for (tid, _, _), m in zip(posed, masks):
@@ -266,7 +266,7 @@ def mosaic(images: list[np.ndarray], columns: int = 2) -> np.ndarray:
 
 def overlays(run, by_name: dict, renderer, image_dir: Path, count: int = 1) -> list[Path]:
     """Overlay mosaics (all cameras) of `count` frame-sets spread over the run; returns paths."""
-    from runtime.evaluate import gt_mask, track_masks
+    from evaluation.evaluate import gt_mask, track_masks
 
     sets = [fs for fs in run.frame_sets if fs[0] in run.gt_frames]
     if not sets:

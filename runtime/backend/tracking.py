@@ -25,8 +25,8 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial.transform import Rotation
 
-from runtime.fusion import FusedObject, align_symmetric
-from runtime.geometry import make_T
+from runtime.backend.fusion import FusedObject, align_symmetric
+from edgemap.geometry import make_T
 
 DEFAULTS = dict(tau_track=0.75, velocity_window=4, t_lost=10.0, n_min=2, n_window=3, confirm_views=2,
                 position_gain=1.0, rotation_gain=0.8, rotation_snap_deg=20.0, max_speed=2.0,

@@ -17,7 +17,7 @@ import numpy as np
 import rerun as rr
 from scipy.spatial.transform import Rotation
 
-from runtime.submap import ellipsoid, skeleton_world
+from runtime.backend.submap import ellipsoid, skeleton_world
 
 TIMELINE = "stamp"
 
@@ -69,7 +69,7 @@ class RerunRecorder:
         self.floor = np.append(up, -up @ centre)
 
     def log_frame(self, backend, result) -> None:
-        """Log one processed frame-set (runtime.backend.FrameResult)."""
+        """Log one processed frame-set (runtime.backend.node.FrameResult)."""
         self.rec.set_time(TIMELINE, duration=float(result.stamp))
         pts = [o.points for o in result.observations if o.points is not None and len(o.points)]
         self.rec.log("world/observations", rr.Points3D(np.concatenate(pts) if pts else np.zeros((0, 3)),

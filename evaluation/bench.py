@@ -1,6 +1,6 @@
 """`make bench`: every benchmark of the project, each as a subprocess, recorded with the machine.
 
-    python -m runtime.bench [--only render training latency edge backend recording] [--full]
+    python -m evaluation.bench [--only render training latency edge backend recording] [--full]
         [--zoo assets/zoo] [--timeout 600] [--md docs/benchmarks.md] [--json docs/benchmarks.json]
 
 | name | module | what |
@@ -8,9 +8,9 @@
 | render | scenegen.bench | seconds per image of the dataset generator (Blender Cycles) |
 | training | training.bench | training throughput, crops/s (real loader and in-memory batches; on make dataset's chair set, or a tiny one rendered for it) |
 | latency | export.latency | ONNX Runtime latency per precision of the zoo's models, 1 thread |
-| edge | runtime.bench_edge | per-stage time of the edge node, six objects, one core |
-| backend | runtime.bench_backend | backend time per frame-set against sensors and objects |
-| recording | runtime.bench_recording | the online edge (zoo models) per camera frame over the demo recording, per stage, one core |
+| edge | evaluation.bench_edge | per-stage time of the edge node, six objects, one core |
+| backend | evaluation.bench_backend | backend time per frame-set against sensors and objects |
+| recording | evaluation.bench_recording | the online edge (zoo models) per camera frame over the demo recording, per stage, one core |
 
 Defaults are small (the whole run within about 15 minutes on a 2-core machine); --full uses
 each module's own, bigger defaults. A benchmark whose module is missing, fails or runs past
@@ -35,8 +35,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from runtime.config import REPO_ROOT
-from runtime.fileio import atomic_write_text
+from edgemap.config import REPO_ROOT
+from edgemap.fileio import atomic_write_text
 
 PACKAGES = ("numpy", "scipy", "opencv-python-headless", "onnx", "onnxruntime", "torch", "torchvision", "bpy",
             "trimesh", "pyrender", "eclipse-zenoh", "rerun-sdk", "motmetrics")
@@ -45,8 +45,8 @@ NOTES_MARKER = "<!-- notes: everything below is written by hand; make bench keep
 DEMO_RECORDING = REPO_ROOT / "assets" / "recordings" / "demo"
 TITLES = {"render": "Render speed (scenegen.bench)", "training": "Training throughput (training.bench)",
           "latency": "Inference latency per precision (export.latency)",
-          "edge": "Edge node stages (runtime.bench_edge)", "backend": "Backend scaling (runtime.bench_backend)",
-          "recording": "Online edge over a recording (runtime.bench_recording)"}
+          "edge": "Edge node stages (evaluation.bench_edge)", "backend": "Backend scaling (evaluation.bench_backend)",
+          "recording": "Online edge over a recording (evaluation.bench_recording)"}
 
 
 def cpu_model() -> str:
@@ -112,11 +112,11 @@ def commands(full: bool, zoo: Path, tmp: Path) -> dict[str, tuple[str, list[str]
         "latency": ("export.latency", lat + (["--runs", "20", "--warmup", "3"] if small else [])
                     + ["--batch-sizes", "1", "6", "--threads", "1", "--json", str(tmp / "latency.json")],
                     tmp / "latency.json"),
-        "edge": ("runtime.bench_edge", (["--repeats", "8"] if small else ["--repeats", "30"])
+        "edge": ("evaluation.bench_edge", (["--repeats", "8"] if small else ["--repeats", "30"])
                  + ["--zoo", str(zoo), "--json", str(tmp / "edge.json")], tmp / "edge.json"),
-        "backend": ("runtime.bench_backend", ["--sensors", "4", "16", "--objects", "10", "100", "--frames", "5"]
+        "backend": ("evaluation.bench_backend", ["--sensors", "4", "16", "--objects", "10", "100", "--frames", "5"]
                     if small else [], None),
-        "recording": ("runtime.bench_recording", [str(DEMO_RECORDING), "--zoo", str(zoo), "--passes", "2" if small else "5",
+        "recording": ("evaluation.bench_recording", [str(DEMO_RECORDING), "--zoo", str(zoo), "--passes", "2" if small else "5",
                                                   "--json", str(tmp / "recording.json")], tmp / "recording.json"),
     }
 
@@ -186,7 +186,7 @@ def write_markdown(path: Path, data: dict) -> Path:
     m = data["machine"]
     pk = ", ".join(f"{k} {v}" for k, v in m["packages"].items() if v)
     out = ["# Benchmarks", "",
-           "Written by `make bench` (`python -m runtime.bench`); rerun it to refresh. Figures are single "
+           "Written by `make bench` (`python -m evaluation.bench`); rerun it to refresh. Figures are single "
            "runs on the machine below: use them to plan, not to promise.", "",
            f"- Machine (last run): {m['cpu']}, {m['cores']} cores, {m['memory_gib']} GiB, {m['platform']}",
            f"- Python {m['python']}; {pk}", f"- Date {m['date']}, git commit `{m['git_commit']}`", ""]
@@ -201,7 +201,7 @@ def write_markdown(path: Path, data: dict) -> Path:
         if r["status"] != "ok":
             out += ["- error:", "", "```text", r.get("error", "").strip(), "```"]
         if name == "edge" and r.get("figures", {}).get("runs"):
-            from runtime.bench_edge import format_table
+            from evaluation.bench_edge import format_table
 
             f = r["figures"]
             out += ["", f"Milliseconds per frame (median of {f['repeats']}), {f['visible_objects']} of {f['objects']} "
@@ -226,7 +226,7 @@ def _notes(path: Path) -> str:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m runtime.bench", description=__doc__,
+    p = argparse.ArgumentParser(prog="python -m evaluation.bench", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--only", nargs="+", choices=ORDER, default=list(ORDER))
     p.add_argument("--full", action="store_true", help="the modules' own (bigger) default sizes")
