@@ -16,13 +16,29 @@ from edgemap.fileio import atomic_write_bytes, atomic_write_text
 
 STAGE_ORDER = ("pnp", "icp_sensor", "backend")
 STAGE_TITLES = {"pnp": "PnP only", "icp_sensor": "PnP + ICP on the sensor", "backend": "PnP + ICP fused on the backend"}
-# The paper's Tables I and II could not be read with the search tools available to this
-# project (only the abstract and introduction of arXiv 2211.11354 are stored), so the paper's
-# figures are not printed: no number here is invented.
-PAPER_FIGURES_NOTE = ("The paper's figures (Hau, Bultmann, Behnke, IRC 2022, Tables I and II) could not be "
-                      "retrieved here (only the paper's abstract and introduction were reachable), so the "
-                      "tables are printed without them; the paper's abstract reports pose accuracy "
-                      "\"within a few centimeters\" on BEHAVE.")
+# The paper's figures (Hau, Bultmann, Behnke, IRC 2022, Tables I and II): mean translation (cm)
+# and rotation (deg) errors on five BEHAVE sequences (chairblack hand, chairblack sit, chairwood
+# hand, chairwood sit, tablesquare move), per stage, with the dataset's segments (gt) or online.
+PAPER_TABLES = {
+    ("gt", "pnp"): [(5.87, 4.48), (5.23, 5.64), (10.79, 10.09), (13.17, 7.14), (12.56, 17.51)],
+    ("gt", "icp_sensor"): [(3.40, 3.33), (5.03, 5.74), (6.37, 8.23), (5.50, 5.44), (7.82, 3.37)],
+    ("gt", "backend"): [(2.88, 3.52), (6.16, 6.24), (6.35, 6.16), (5.30, 5.38), (8.01, 3.93)],
+    ("online", "pnp"): [(7.48, 7.27), (8.09, 11.34), (9.05, 10.52), (5.42, 8.52), (15.76, 18.34)],
+    ("online", "icp_sensor"): [(6.99, 6.50), (7.54, 8.71), (6.47, 10.51), (5.38, 6.96), (8.65, 6.83)],
+    ("online", "backend"): [(7.42, 6.75), (8.18, 10.79), (7.36, 8.32), (5.50, 6.29), (8.95, 7.52)],
+}
+PAPER_FIGURES_NOTE = ("paper: the mean over the five BEHAVE sequences of Hau, Bultmann, Behnke (IRC 2022), "
+                      "Tables I (the dataset's segments, beside our gt-masks rows) and II (online): the same "
+                      "protocol on different data, not the same experiment")
+
+
+def paper_figure(config: str, stage: str) -> str:
+    """The paper's mean translation / rotation error for a row of ours."""
+    rows = PAPER_TABLES.get(("online" if config == "online" else "gt", stage))
+    if not rows:
+        return "-"
+    t, r = (sum(v[i] for v in rows) / len(rows) for i in (0, 1))
+    return f"{t:.2f} cm / {r:.2f} deg"
 
 
 def _fmt(mean: float, std: float, digits: int = 2) -> str:
@@ -42,7 +58,7 @@ def pose_rows(results: dict) -> list[list[str]]:
         config, stage = key.split("|")
         m = missed.get((config, stage), (0, 0, 0))
         rows.append([config, STAGE_TITLES.get(stage, stage), str(s["n"]), f"{m[0]} / {m[1]}", str(m[2]),
-                     _fmt(s["t_mean_cm"], s["t_std_cm"]), _fmt(s["r_mean_deg"], s["r_std_deg"]), "not retrieved"])
+                     _fmt(s["t_mean_cm"], s["t_std_cm"]), _fmt(s["r_mean_deg"], s["r_std_deg"]), paper_figure(config, stage)])
     # Configurations in the order they ran (the online system first), stages in pipeline order.
     order = [c["name"] for c in results.get("configs", [])]
     rows.sort(key=lambda r: (order.index(r[0]) if r[0] in order else len(order), r[0],
@@ -70,7 +86,7 @@ def pose_table_text(results: dict) -> str:
     widths = [max(len(h), *(len(r[i]) for r in rows)) if rows else len(h) for i, h in enumerate(POSE_HEADER)]
     line = lambda cells: "  ".join(c.ljust(w) for c, w in zip(cells, widths))  # noqa: E731
     out = [line(POSE_HEADER), line(["-" * w for w in widths])] + [line(r) for r in rows]
-    return "\n".join(out + [f"(paper: {PAPER_FIGURES_NOTE})"] + [f"note: {n}" for n in results.get("notes", [])])
+    return "\n".join(out + [f"({PAPER_FIGURES_NOTE})"] + [f"note: {n}" for n in results.get("notes", [])])
 
 
 def iou_rows(results: dict) -> list[list[str]]:

@@ -164,3 +164,13 @@ def test_bench_training_uses_make_dataset_output_when_there(tiny_coco, tmp_path,
 
     monkeypatch.setattr(bench, "TRAIN_DATA", tiny_coco)
     assert bench.training_data(tmp_path, 60) == ([], "")
+
+
+def test_the_paper_figures_stand_beside_our_rows():
+    """The paper's Tables I and II (mean over its five BEHAVE sequences) in the report's paper
+    column: Table I beside the ground-truth-mask rows, Table II beside the online rows."""
+    from evaluation.report import paper_figure
+
+    assert paper_figure("online", "backend") == "7.48 cm / 7.93 deg"
+    assert paper_figure("gt-masks+zoo-keypoints", "pnp") == paper_figure("gt-masks+gt-keypoints", "pnp") \
+        == "9.52 cm / 8.97 deg"
