@@ -170,7 +170,16 @@ def _require(path, data, key, kind):
     return data[key]
 
 
+def _numbers_only(value) -> bool:
+    """JSON numbers all the way down: numpy would read "0.26" (a string) or true as a number."""
+    if isinstance(value, (list, tuple)):
+        return all(_numbers_only(v) for v in value)
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
 def _vector(path, key, value, shape) -> np.ndarray:
+    if not _numbers_only(value):
+        raise ObjectModelError(path, key, "must hold only JSON numbers (not strings or booleans)")
     try:
         arr = np.asarray(value, dtype=float)
     except (TypeError, ValueError):

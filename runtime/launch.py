@@ -148,7 +148,12 @@ def launch(source, object_dirs, out, rrd=None, config_path=None, overrides=(), c
            backend_grace_s: float = 180.0) -> int:
     """Backend + one edge process per camera of a recording, over zenoh on 127.0.0.1.
     extra_args: the edges' model flags (runtime.zoo.EdgeModels.edge_args)."""
+    from edgemap import behave
+
     seq_dir = resolve_sequence(source)
+    if not behave.load_sequence(seq_dir).frames:
+        raise LaunchError(f"{seq_dir}: no frame folders (t<seconds>.<ms>/, docs/formats/behave.md): the recording "
+                          "is empty; nothing was started")
     out = Path(out)
     cameras = cameras_from_sequence(seq_dir)
     from edgemap.calibration import save_calibration
@@ -176,32 +181,84 @@ def launch(source, object_dirs, out, rrd=None, config_path=None, overrides=(), c
         while not ready.wait(0.2):
             if backend.poll() is not None or time.monotonic() > deadline:
                 raise LaunchError(f"backend did not start (exit code {backend.poll()}); command: {' '.join(cmd_b)}")
+        log.info("launch: backend pid %d listening on %s", backend.pid, endpoint)
         for cam in sorted(cameras):
             cmd_e = [sys.executable, "-m", "runtime.cli", "edge", *common, *extra_args, "--source", str(seq_dir),
                      "--camera", str(cam), "--connect", endpoint]
             edges.append(subprocess.Popen(cmd_e))
-        codes = [e.wait(timeout=run_timeout) for e in edges]
-        if any(c != 0 for c in codes):
-            # A failed edge never sends its end of stream: make the backend flush and end now.
-            backend.send_signal(signal.SIGINT)
-        try:
-            code_b = backend.wait(timeout=backend_grace_s)
-        except subprocess.TimeoutExpired:
-            log.warning("launch: backend still running %.0f s after the edges ended; interrupting it", backend_grace_s)
-            backend.send_signal(signal.SIGINT)
-            code_b = backend.wait(timeout=60)
+        codes, code_b = supervise(backend, dict(zip(sorted(cameras), edges)), run_timeout, backend_grace_s)
     except BaseException:
         for p in edges + [backend]:
             if p.poll() is None:
                 p.terminate()
         raise
     fwd.join(timeout=5)
-    failed = [f"edge {cam} exited with {c}" for cam, c in zip(sorted(cameras), codes) if c != 0]
+    failed = [f"edge {cam} exited with {c}" for cam, c in codes.items() if c != 0]
     if code_b != 0:
         failed.append(f"backend exited with {code_b}")
     for f in failed:
         log.error("launch: %s", f)
+        print(f"runtime launch: {f}", file=sys.stderr, flush=True)
     return 1 if failed else 0
+
+
+def supervise(backend, edges: dict, run_timeout: float | None = None, backend_grace_s: float = 180.0,
+              poll_s: float = 0.1) -> tuple[dict, int]:
+    """Watch the backend and every edge until the run ends: ({camera: exit code}, backend's).
+
+    - Every edge exits 0: the backend ends by itself on their end-of-stream packets (after
+      `backend_grace_s` it is interrupted: it flushes and writes its last lines).
+    - An edge fails: the other edges are stopped and the backend interrupted at once, so the
+      run ends within a second or two instead of waiting for a stream that will never end.
+    - The backend dies: every edge is stopped at once (nothing would receive their frames).
+    TRACKS.jsonl stays valid in every case: the backend writes whole lines, flushed one by one."""
+    deadline = None if run_timeout is None else time.monotonic() + run_timeout
+    codes: dict = {}
+    while len(codes) < len(edges):
+        for cam, e in edges.items():
+            if cam not in codes and e.poll() is not None:
+                codes[cam] = e.returncode
+        if any(c != 0 for c in codes.values()) or backend.poll() is not None:
+            break
+        if deadline is not None and time.monotonic() > deadline:
+            raise subprocess.TimeoutExpired("runtime launch", run_timeout)
+        time.sleep(poll_s)
+    running = {cam: e for cam, e in edges.items() if cam not in codes}
+    if running and backend.poll() == 0:
+        # The backend ended on every end of stream; the edges are closing their sessions.
+        for cam, e in running.items():
+            try:
+                codes[cam] = e.wait(timeout=10.0)
+            except subprocess.TimeoutExpired:
+                pass
+        running = {cam: e for cam, e in running.items() if cam not in codes}
+    if running and backend.poll() is not None:
+        log.error("launch: backend exited with %s while %d edge(s) ran; stopping them", backend.returncode, len(running))
+    codes.update(_stop(running))
+    if any(c != 0 for c in codes.values()) and backend.poll() is None:
+        backend.send_signal(signal.SIGINT)  # a failed edge never sends its end of stream: flush and end now
+    try:
+        code_b = backend.wait(timeout=backend_grace_s)
+    except subprocess.TimeoutExpired:
+        log.warning("launch: backend still running %.0f s after the edges ended; interrupting it", backend_grace_s)
+        backend.send_signal(signal.SIGINT)
+        code_b = backend.wait(timeout=60)
+    return dict(sorted(codes.items())), code_b
+
+
+def _stop(procs: dict, grace_s: float = 2.0) -> dict:
+    """Terminate processes, kill those still there after grace_s; their exit codes."""
+    for p in procs.values():
+        p.terminate()
+    end = time.monotonic() + grace_s
+    out = {}
+    for cam, p in procs.items():
+        try:
+            out[cam] = p.wait(timeout=max(0.0, end - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            p.kill()
+            out[cam] = p.wait()
+    return out
 
 
 # ----------------------------------------------------------------------------- deployments

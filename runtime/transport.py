@@ -19,6 +19,7 @@ from __future__ import annotations
 import abc
 import json
 import logging
+import math
 import queue
 import struct
 import time
@@ -87,6 +88,7 @@ class FramePacket:
             raise MessageError("frame packet: field 'crc' does not match the header (corrupted bytes)")
         if len(data) != n_head + count * OBJECT_MESSAGE_SIZE:
             raise MessageError(f"frame packet: field 'count' says {count} messages but {len(data) - n_head} bytes follow the header")
+        _check_stamp("frame packet", stamp)
         body = data[n_head:]
         msgs = [body[i * OBJECT_MESSAGE_SIZE:(i + 1) * OBJECT_MESSAGE_SIZE] for i in range(count)]
         return cls(sensor, seq, stamp, msgs, bool(flags & FLAG_END_OF_STREAM))
@@ -94,6 +96,13 @@ class FramePacket:
     @classmethod
     def from_messages(cls, sensor_id: int, seq: int, stamp: float, messages: list[ObjectMessage]) -> "FramePacket":
         return cls(sensor_id, seq, stamp, [m.encode() for m in messages])
+
+
+def _check_stamp(what: str, stamp: float) -> None:
+    """A stamp must be a finite number of seconds: NaN or infinity would poison the
+    synchroniser's order and cannot be written to TRACKS.jsonl as JSON."""
+    if not math.isfinite(stamp):
+        raise MessageError(f"{what}: field 'stamp' is {stamp}, not a finite number of seconds")
 
 
 @dataclass
@@ -126,6 +135,7 @@ class SegmentPacket:
             raise MessageError(f"segment packet: field 'version' is {version}, this backend reads {PACKET_VERSION}")
         if _CRC.unpack(data[_HEAD.size:n_head])[0] != zlib.crc32(head):
             raise MessageError("segment packet: field 'crc' does not match the header (corrupted bytes)")
+        _check_stamp("segment packet", stamp)
         segs, pos = [], n_head
         for _ in range(count):
             if pos + _LEN.size > len(data):

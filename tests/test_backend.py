@@ -87,6 +87,28 @@ def test_malformed_bytes_are_dropped_and_counted(scene, tmp_path):
     assert lines[0]["objects"] == [] and lines[2]["objects"][0]["views"] == 3
 
 
+@pytest.mark.parametrize("stamp", [float("nan"), float("inf"), float("-inf")])
+def test_a_non_finite_stamp_changes_nothing(scene, tmp_path, stamp):
+    """A well-formed packet of a calibrated sensor with a NaN or infinite stamp is dropped and
+    counted; the tracks of the valid stream are the same as without it, and every line of
+    TRACKS.jsonl is JSON."""
+    chair, _, cams = scene
+    runs = {}
+    for name, poison in (("clean", False), ("poisoned", True)):
+        b = Backend(CFG, [chair], cams, out_path=tmp_path / f"{name}.jsonl")
+        for k in range(3):
+            if poison and k == 1:
+                bad = FramePacket.from_messages(0, 99, stamp, [message(chair, cams[0], pose(0, 0), 99, 1.0)])
+                b.receive(objects_key(0), bad.encode())
+                b.receive(segments_key(0), SegmentPacket(0, 99, stamp, []).encode())
+            send(b, cams, k, [(chair, pose(0.1 * k, 0))])
+        b.flush()
+        b.close()
+        runs[name] = (tmp_path / f"{name}.jsonl").read_text(), b.counters.malformed_packets
+    assert runs["poisoned"][0] == runs["clean"][0] and runs["poisoned"][1] == 2 and runs["clean"][1] == 0
+    assert all("NaN" not in line and "Infinity" not in line for line in runs["poisoned"][0].splitlines())
+
+
 def test_unknown_sensor_and_object_are_dropped(scene, tmp_path):
     chair, table, cams = scene
     b = Backend(CFG, [chair], cams)

@@ -72,6 +72,24 @@ def test_fixture_object_canonical_frame():
     assert v[:, 2].min() == pytest.approx(0.0, abs=1e-9)
 
 
+@pytest.mark.parametrize("bad", ["0.26", True, None])
+def test_object_numbers_must_be_json_numbers(tmp_path, bad):
+    """A keypoint coordinate given as a string ("0.26"), a boolean or null is refused, naming
+    the file and the field: numpy alone would read the first two as numbers."""
+    import json
+    import shutil
+
+    from edgemap.objects import ObjectModelError
+
+    folder = tmp_path / "obj"
+    shutil.copytree(FIXTURE_OBJECT, folder)
+    doc = json.loads((folder / "object.json").read_text())
+    doc["keypoints"][0][0] = bad
+    (folder / "object.json").write_text(json.dumps(doc))
+    with pytest.raises(ObjectModelError, match=r"object.json: field 'keypoints': must hold only JSON numbers"):
+        load_object(folder)
+
+
 def test_config_overrides_and_errors(tmp_path):
     p = tmp_path / "c.yaml"
     p.write_text("a: 1\nb:\n  c: x\n")

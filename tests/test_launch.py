@@ -177,3 +177,40 @@ def test_launch_without_a_zoo_fails_naming_the_model(tmp_path):
     assert r.returncode == 2
     assert "no segmentation model" in r.stderr and str(tmp_path / "nozoo") in r.stderr
     assert not (tmp_path / "T.jsonl").exists()  # nothing started
+
+
+def test_a_killed_backend_ends_launch_at_once(tmp_path):
+    """launch watches its children: the backend killed right after it is ready stops every
+    edge, launch exits 1 naming the backend and its exit code, and TRACKS.jsonl stays valid."""
+    import os
+    import signal
+
+    out = tmp_path / "T.jsonl"
+    p = subprocess.Popen([sys.executable, "-m", "runtime.cli", "launch", "--source", str(SEQ), "--object", str(OBJ),
+                          "--out", str(out), "--gt-masks", "--gt-keypoints", "-v"],
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    pid = None
+    for line in p.stderr:
+        if "launch: backend pid" in line:
+            pid = int(line.split("backend pid ")[1].split()[0])
+            break
+    assert pid is not None, "launch never said its backend's pid"
+    os.kill(pid, signal.SIGKILL)
+    rest = p.stderr.read()
+    assert p.wait(timeout=120) == 1
+    assert "runtime launch: backend exited with -9" in rest
+    assert "edge(s) ran; stopping them" in rest  # nothing waits for streams that can no longer end
+    assert not out.exists() or all(isinstance(l, dict) for l in read_tracks(out))  # whole lines only
+
+
+def test_an_empty_recording_fails_at_once_naming_the_folder(tmp_path):
+    import shutil
+
+    root = tmp_path / "sample"
+    shutil.copytree(SAMPLE, root, ignore=lambda d, names: [n for n in names if n.startswith("t0")])
+    empty = root / "sequences" / SEQ.name
+    r = subprocess.run([sys.executable, "-m", "runtime.cli", "launch", "--source", str(empty), "--object", str(OBJ),
+                        "--out", str(tmp_path / "T.jsonl"), "--gt-masks", "--gt-keypoints"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and f"{empty}: no frame folders" in r.stderr
+    assert not (tmp_path / "T.jsonl").exists()
