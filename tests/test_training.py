@@ -207,6 +207,20 @@ def test_resume_continues_from_the_same_step(tiny_coco, tmp_path):
     assert np.allclose(losses_a, losses_b, rtol=1e-4)
 
 
+def test_resume_after_a_kill_logs_each_step_once(tiny_coco, tmp_path):
+    """A run killed after its last checkpoint had logged steps past it (and half a line): the
+    resumed run drops those records and logs each step once."""
+    parser = train.get_args_parser()
+    train.main(parser.parse_args(_train_args(tiny_coco, tmp_path, "cut", **{"schedule.max_steps": 2})))
+    log = tmp_path / "cut" / "log.jsonl"
+    with open(log, "a") as f:  # what the killed process wrote after its step-2 checkpoint
+        f.write(json.dumps({"kind": "train", "step": 3, "epoch": 0, "loss": 1.0}) + "\n")
+        f.write('{"kind": "train", "st')
+    train.main(parser.parse_args(_train_args(tiny_coco, tmp_path, "cut", **{"schedule.max_steps": 4}) + ["--resume"]))
+    steps = [r["step"] for r in _log(tmp_path, "cut") if r["kind"] == "train"]
+    assert steps == [1, 2, 3, 4]
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

@@ -25,6 +25,7 @@ from torch import nn
 from tqdm import tqdm
 
 from edgemap.config import REPO_ROOT, add_config_args, load_config, save_config
+from edgemap.fileio import atomic_write_text
 from edgemap.schema import SCHEMA_VERSION, class_schema
 from training.codec import HeatmapCodec
 from training.data import EpochConcat, TopDownDataset, make_loader
@@ -164,8 +165,23 @@ def save_checkpoint(state: dict, path: Path) -> None:
 
 
 class JsonlLog:
-    def __init__(self, path: Path, enabled: bool):
+    def __init__(self, path: Path, enabled: bool, resume_step: int | None = None):
         self.path, self.enabled = path, enabled
+        if enabled and resume_step is not None and path.is_file():
+            self.truncate_after(resume_step)
+
+    def truncate_after(self, step: int) -> None:
+        """Drop the records of steps after `step`: a run resumed from its checkpoint at `step`
+        logs them again, and a log must say each step once. Written atomically."""
+        kept = []
+        for line in self.path.read_text().splitlines():
+            try:
+                record = json.loads(line)
+            except json.JSONDecodeError:
+                continue  # the torn last line of a killed run
+            if not isinstance(record.get("step"), int) or record["step"] <= step:
+                kept.append(line)
+        atomic_write_text(self.path, "".join(f"{line}\n" for line in kept))
 
     def write(self, **record) -> None:
         if self.enabled:
@@ -350,7 +366,7 @@ def main(args) -> dict:
     elif args.resume and rank == 0:
         print(f"no {last} yet; starting a new run")
     net = nn.parallel.DistributedDataParallel(model) if world > 1 else model
-    log = JsonlLog(out_dir / "log.jsonl", rank == 0)
+    log = JsonlLog(out_dir / "log.jsonl", rank == 0, step if ckpt is not None else None)
     dataset_info = {"root": str(cfg["data"]["root"]), "extra_roots": cfg["data"]["extra_roots"], "train_annotations": len(train_set),
                     "train_images": getattr(train_set, "num_images", None) or len(train_set.coco.imgs), "val_annotations": len(val_set)}
 
