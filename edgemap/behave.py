@@ -111,7 +111,20 @@ class _RestrictedUnpickler(pickle.Unpickler):
     def find_class(self, module, name):
         if (module, name) in self._ALLOWED:
             return super().find_class(module, name)
+        if (module, name) == ("_codecs", "encode"):
+            # Protocols 0-2 store an array's bytes as a latin-1 text and call codecs.encode on it.
+            return _latin1_bytes
+        if module in ("numpy.core.numeric", "numpy._core.numeric") and name == "_frombuffer":
+            # Protocol 5 rebuilds an array from its raw bytes, dtype, shape and order.
+            return super().find_class(module, name)
         raise pickle.UnpicklingError(f"global '{module}.{name}' is not allowed in a pose pickle")
+
+
+def _latin1_bytes(text, encoding="latin1"):
+    """codecs.encode as protocols 0-2 use it (text to bytes), and nothing else."""
+    if not isinstance(text, str) or encoding not in ("latin1", "latin-1"):
+        raise pickle.UnpicklingError(f"codecs.encode({type(text).__name__}, {encoding!r}) is not a pickled array's bytes")
+    return text.encode("latin1")
 
 
 def load_pickle(path: str | Path):

@@ -61,6 +61,20 @@ def test_restricted_unpickler_refuses_code(tmp_path):
     assert np.allclose(angle, [0.1, 0.2, 0.3]) and np.allclose(trans, [1, 2, 3])
 
 
+@pytest.mark.parametrize("protocol", range(pickle.HIGHEST_PROTOCOL + 1))
+def test_data_only_fit_pickles_load_with_every_protocol(tmp_path, protocol):
+    """Real-world fit pickles: plain numpy arrays (float64 and float32, C and Fortran order)
+    load whatever protocol wrote them; the same with a code-carrying object is refused."""
+    p = tmp_path / "x_fit.pkl"
+    angle, trans = np.asfortranarray(np.array([[0.1, 0.2, 0.3]])), np.array([1, 2, 3], np.float32)
+    p.write_bytes(pickle.dumps({"angle": angle, "trans": trans}, protocol=protocol))
+    a, t = behave.load_fit_pkl(p)
+    assert np.allclose(a, [0.1, 0.2, 0.3]) and np.allclose(t, [1, 2, 3])
+    p.write_bytes(pickle.dumps({"angle": _Evil(), "trans": trans}, protocol=protocol))
+    with pytest.raises(behave.BehaveError, match="not allowed"):
+        behave.load_fit_pkl(p)
+
+
 def _write_recording(root: Path, rng: np.random.Generator):
     K = np.array([[300.0, 0, 79.5], [0, 300.0, 59.5], [0, 0, 1]])
     cams = [behave.Camera(k, K, np.zeros(8), 160, 120,
