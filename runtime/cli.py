@@ -168,7 +168,12 @@ def cmd_edge(args, cfg) -> int:
     node = EdgeNode(cfg.get("edge", {}), objects, models.keypoints, _detector(models, objects, cfg))
     with ZenohTransport(connect=_need(connect, "--connect ENDPOINT")) as transport:
         n = run_edge(node, source, transport, args.max_frames)
+    skipped = getattr(source, "skipped", [])
     log.info("edge: sent %d frames", n)
+    if skipped:
+        # Said whatever the log level: a user must learn which files of the recording are bad.
+        print(f"runtime edge: camera {args.camera if args.camera is not None else args.sensor}: "
+              f"{len(skipped)} frame(s) skipped, unreadable: " + "; ".join(skipped), file=sys.stderr, flush=True)
     return 0
 
 

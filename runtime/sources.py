@@ -5,6 +5,7 @@ camera's calibration and, from recordings, the ground truth the recording carrie
 """
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator
@@ -14,6 +15,8 @@ import numpy as np
 
 from edgemap import behave, geometry
 from edgemap.objects import ObjectModel
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -101,13 +104,29 @@ class BehaveSource:
         return n if self.max_frames is None else min(n, self.max_frames)
 
     def __iter__(self) -> Iterator[Frame]:
+        """The camera's frames; one whose colour or depth image is missing or unreadable is
+        skipped (logged with its file, counted in `skipped`) and the recording goes on: the
+        backend fuses that frame-set from the other cameras."""
+        self.skipped: list[str] = []
         for i, fp in enumerate(self.sequence.frames[: len(self)]):
-            yield self.read(i, fp)
+            try:
+                frame = self.read(i, fp)
+            except behave.BehaveError as e:
+                self.skipped.append(str(e))
+                log.warning("camera %d, frame %s skipped: %s", self.camera.camera_id, fp.name, e)
+                continue
+            yield frame
 
     def read(self, index: int, fp: behave.FramePaths) -> Frame:
         cam, k = self.camera, self.camera.camera_id
-        depth = behave.load_depth(fp.depth[k]) if fp.depth[k].is_file() else np.zeros((cam.height, cam.width), np.float32)
-        color = behave.load_color(fp.color[k]) if fp.color[k].is_file() else np.zeros((cam.height, cam.width, 3), np.uint8)
+        for path in (fp.color[k], fp.depth[k]):
+            if not path.is_file():
+                raise behave.BehaveError(path, "-", "image missing")
+        depth, color = behave.load_depth(fp.depth[k]), behave.load_color(fp.color[k])
+        for path, img in ((fp.depth[k], depth), (fp.color[k], color)):
+            if img.shape[:2] != (cam.height, cam.width):
+                raise behave.BehaveError(path, "-", f"image is {img.shape[1]}x{img.shape[0]}, the calibration says "
+                                                    f"{cam.width}x{cam.height}")
         frame = Frame(k, fp.stamp, color, depth, cam.K, cam.dist, cam.T_world_cam, index, fp.name,
                       cam.pointcloud_table, self.sequence.floor_world,
                       behave.load_mask(fp.object_mask[k]), self.sequence.object_name,

@@ -214,3 +214,26 @@ def test_an_empty_recording_fails_at_once_naming_the_folder(tmp_path):
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and f"{empty}: no frame folders" in r.stderr
     assert not (tmp_path / "T.jsonl").exists()
+
+
+def test_a_missing_or_corrupt_image_skips_that_frame_of_that_camera(tmp_path):
+    """Camera 0's depth of frame 2 missing and its colour of frame 3 corrupt: those two frames
+    of that camera are skipped with the files named, every frame-set is still fused from the
+    other cameras, and the run ends normally."""
+    import shutil
+
+    root = tmp_path / "sample"
+    shutil.copytree(SAMPLE, root)
+    seq = root / "sequences" / SEQ.name
+    depth = next((seq / "t0002.000").glob("k0.depth.*"))
+    depth.unlink()
+    colour = next((seq / "t0003.000").glob("k0.color.*"))
+    colour.write_bytes(b"not an image")
+    out = tmp_path / "T.jsonl"
+    r = subprocess.run([sys.executable, "-m", "runtime.cli", "launch", "--source", str(root), "--object", str(OBJ),
+                        "--out", str(out), "--gt-masks", "--gt-keypoints"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "camera 0: 2 frame(s) skipped" in r.stderr and str(depth) in r.stderr and str(colour) in r.stderr
+    lines = read_tracks(out)
+    assert [l["frame"] for l in lines] == ["t0001.000", "t0002.000", "t0003.000"]
+    assert all(len([o for o in l["objects"] if o["views"] > 0]) == 1 for l in lines)
