@@ -39,17 +39,17 @@ export:
         "int8.candidates=[{calibrate: minmax, deconv: per_tensor, conv_only: true, float_conv_outputs: true, from: qat}]",
         segmentation.compare_images=2, segmentation.instance_images=4, segmentation.calibration_images=4,
         "segmentation.int8_candidates=[{calibrate: percentile, float_ends: true}]"]
-# Measured on the reference machine (2-core CPU), for the ETA.
+# Measured on a 2-core AMD EPYC with nothing else running (9.4 min in all), for the ETA.
 expected_minutes:
-  data-chair-train: 2
-  data-chair-val: 1
-  data-table-train: 2
-  data-table-val: 1
-  data-recordings: 1
-  train-chair: 1
-  qat-chair: 1
-  train-table: 1
-  qat-table: 1
-  segment: 1
-  turn-chair: 1
-  export: 5
+  data-chair-train: 1.2
+  data-chair-val: 0.4
+  data-table-train: 1.4
+  data-table-val: 0.6
+  data-recordings: 0.2
+  train-chair: 0.9
+  qat-chair: 0.8
+  train-table: 1.4
+  qat-table: 1.0
+  segment: 0.6
+  turn-chair: 0.2
+  export: 0.7
