@@ -28,7 +28,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from edgemap import geometry
-from edgemap.fileio import atomic_write_bytes, atomic_write_text
+from edgemap.fileio import atomic_write_bytes, atomic_write_text, json_numbers
 
 FRAME_FORMAT = "t{:08.3f}"
 MASK_STEMS = ("obj_rend_mask", "obj_mask")
@@ -132,7 +132,9 @@ def load_pickle(path: str | Path):
     path = Path(path)
     try:
         return _RestrictedUnpickler(io.BytesIO(path.read_bytes())).load()
-    except (pickle.UnpicklingError, EOFError, AttributeError, ValueError, TypeError) as e:
+    except (pickle.UnpicklingError, EOFError, AttributeError, ValueError, TypeError, OverflowError, IndexError,
+            KeyError, MemoryError, RecursionError) as e:
+        # Every way a truncated or hostile stream makes the unpickler give up (none runs code).
         raise BehaveError(path, "-", f"not a plain pickle of containers and arrays ({e})") from None
 
 
@@ -164,6 +166,9 @@ def T_world_mesh_to_fit(T_world_mesh: np.ndarray, template_centre: np.ndarray) -
 # ----------------------------------------------------------------------- helpers
 
 def _vec(path, key, value, n) -> np.ndarray:
+    # JSON lists must hold numbers, not numeric strings; a pickle's numpy array passes as it is.
+    if isinstance(value, (str, bool)) or isinstance(value, (list, tuple)) and not json_numbers(value):
+        raise BehaveError(path, key, "must hold only numbers")
     try:
         arr = np.asarray(value, dtype=float).reshape(-1)
     except (TypeError, ValueError):
@@ -179,8 +184,8 @@ def _read_json(path: Path) -> dict:
     if not path.is_file():
         raise BehaveError(path, "-", "file not found")
     try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
+        data = json.loads(path.read_bytes())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise BehaveError(path, "-", f"not valid JSON ({e})") from None
     if not isinstance(data, dict):
         raise BehaveError(path, "-", "top level must be a JSON object")

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from edgemap.fileio import atomic_write_text
+from edgemap.fileio import atomic_write_text, json_numbers
 
 
 class CalibrationError(ValueError):
@@ -37,6 +37,8 @@ class Camera:
 
 
 def _matrix(path, i, key, value, shape) -> np.ndarray:
+    if not json_numbers(value):
+        raise CalibrationError(f"{path}: sensors[{i}].{key}: must hold only JSON numbers")
     try:
         a = np.asarray(value, float)
     except (TypeError, ValueError):
@@ -50,17 +52,17 @@ def load_calibration(path: str | Path) -> dict[int, Camera]:
     """Calibration JSON -> {sensor id: Camera}; errors name the file and field."""
     path = Path(path)
     try:
-        data = json.loads(path.read_text())
+        data = json.loads(path.read_bytes())
     except FileNotFoundError:
         raise CalibrationError(f"{path}: calibration file not found") from None
-    except json.JSONDecodeError as e:
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise CalibrationError(f"{path}: not valid JSON ({e})") from None
     sensors = data.get("sensors") if isinstance(data, dict) else None
     if not isinstance(sensors, list) or not sensors:
         raise CalibrationError(f"{path}: field 'sensors' must be a non-empty list")
     cams = {}
     for i, s in enumerate(sensors):
-        if not isinstance(s, dict) or not isinstance(s.get("id"), int):
+        if not isinstance(s, dict) or not isinstance(s.get("id"), int) or isinstance(s.get("id"), bool):
             raise CalibrationError(f"{path}: sensors[{i}].id: must be an integer")
         for key in ("K", "T_world_cam"):
             if key not in s:
@@ -69,9 +71,18 @@ def load_calibration(path: str | Path) -> dict[int, Camera]:
         R = T[:3, :3]
         if not np.allclose(R @ R.T, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0:
             raise CalibrationError(f"{path}: sensors[{i}].T_world_cam: rotation part is not a rotation")
-        dist = np.asarray(s["dist"], float) if s.get("dist") is not None else None
-        cams[s["id"]] = Camera(s["id"], _matrix(path, i, "K", s["K"], (3, 3)), T, int(s.get("width", 0)),
-                               int(s.get("height", 0)), dist)
+        dist = None
+        if s.get("dist") is not None:
+            if not isinstance(s["dist"], list) or not s["dist"] or len(s["dist"]) > 14:
+                raise CalibrationError(f"{path}: sensors[{i}].dist: must be a list of up to 14 numbers")
+            dist = _matrix(path, i, "dist", s["dist"], (len(s["dist"]),))
+        size = []
+        for key in ("width", "height"):
+            v = s.get(key, 0)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+                raise CalibrationError(f"{path}: sensors[{i}].{key}: must be a non-negative integer")
+            size.append(v)
+        cams[s["id"]] = Camera(s["id"], _matrix(path, i, "K", s["K"], (3, 3)), T, size[0], size[1], dist)
     return cams
 
 

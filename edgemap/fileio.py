@@ -42,3 +42,11 @@ def sha256_file(path: str | Path) -> str:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
+
+
+def json_numbers(value) -> bool:
+    """Whether a parsed JSON value holds numbers only, at any nesting depth: numpy would read a
+    string such as "0.26", or true, as a number, and a file that says so is not well-formed."""
+    if isinstance(value, (list, tuple)):
+        return all(json_numbers(v) for v in value)
+    return isinstance(value, (int, float)) and not isinstance(value, bool)

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from edgemap import geometry
-from edgemap.fileio import atomic_write_text
+from edgemap.fileio import atomic_write_text, json_numbers
 from edgemap.schema import CLASSES, SYMMETRIES, class_schema, symmetry_order
 
 SURFACE_TOLERANCE_M = 0.01
@@ -151,8 +151,8 @@ def load_object(folder: str | Path, check_mesh: bool = True) -> ObjectModel:
     if not path.is_file():
         raise ObjectModelError(path, "-", "no object.json in the object folder")
     try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
+        data = json.loads(path.read_bytes())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise ObjectModelError(path, "-", f"not valid JSON ({e})") from None
     if not isinstance(data, dict):
         raise ObjectModelError(path, "-", "top level must be a JSON object")
@@ -170,15 +170,8 @@ def _require(path, data, key, kind):
     return data[key]
 
 
-def _numbers_only(value) -> bool:
-    """JSON numbers all the way down: numpy would read "0.26" (a string) or true as a number."""
-    if isinstance(value, (list, tuple)):
-        return all(_numbers_only(v) for v in value)
-    return isinstance(value, (int, float)) and not isinstance(value, bool)
-
-
 def _vector(path, key, value, shape) -> np.ndarray:
-    if not _numbers_only(value):
+    if not json_numbers(value):
         raise ObjectModelError(path, key, "must hold only JSON numbers (not strings or booleans)")
     try:
         arr = np.asarray(value, dtype=float)

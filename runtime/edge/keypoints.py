@@ -23,6 +23,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from edgemap.fileio import json_numbers
 from edgemap.schema import pair_permutation
 from edgemap.topdown import box_center_size, crop_affine, dark_decode, heatmap_to_crop
 
@@ -55,9 +56,12 @@ class KeypointCard:
 def read_card_json(path: Path) -> dict:
     """A model card's JSON, or a ModelCardError that names the file."""
     try:
-        return json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as e:
+        card = json.loads(path.read_bytes())
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as e:
         raise ModelCardError(path, "-", f"cannot read the model card ({e})") from None
+    if not isinstance(card, dict):
+        raise ModelCardError(path, "-", "top level must be a JSON object")
+    return card
 
 
 def load_card(path: str | Path) -> KeypointCard:
@@ -71,23 +75,35 @@ def load_card(path: str | Path) -> KeypointCard:
         return v
 
     w, h = need("input_width", int), need("input_height", int)
-    mean = np.asarray(need("mean", list), float)
-    std = np.asarray(need("std", list), float)
+    if w < 1 or h < 1:
+        raise ModelCardError(path, "input_width/input_height", f"{w}x{h}: must be positive")
+    mean, std = need("mean", list), need("std", list)
+    if not (json_numbers(mean) and json_numbers(std)):
+        raise ModelCardError(path, "mean/std", "must hold only JSON numbers")
+    mean, std = np.asarray(mean, float), np.asarray(std, float)
     if mean.shape != (3,) or std.shape != (3,) or np.any(std <= 0):
         raise ModelCardError(path, "mean/std", "need 3 numbers each, std > 0")
     if mean.max() > 1.0 or std.max() > 1.0:  # given on the 0-255 scale
         mean, std = mean / 255.0, std / 255.0
     crop = c.get("crop", {}) or {}
     output = c.get("output", {}) or {}
+    for name, node in (("crop", crop), ("output", output)):
+        if not isinstance(node, dict):
+            raise ModelCardError(path, name, "must be a JSON object")
+    padding, aspect = crop.get("padding", 1.25), crop.get("aspect_ratio", w / h)
+    stride = output.get("stride", 4)
+    if not (json_numbers([padding, aspect]) and padding > 0 and aspect > 0):
+        raise ModelCardError(path, "crop.padding/crop.aspect_ratio", "must be positive numbers")
+    if not isinstance(stride, int) or isinstance(stride, bool) or stride < 1:
+        raise ModelCardError(path, "output.stride", f"{stride!r} is not a positive integer")
     if output.get("type", "heatmaps") != "heatmaps":
         raise ModelCardError(path, "output.type", f"{output.get('type')!r}: only 'heatmaps' is supported")
     order = c.get("color_order", "RGB")
     if order not in ("RGB", "BGR"):
         raise ModelCardError(path, "color_order", f"{order!r} is not RGB or BGR")
     names = need("keypoint_names", list)
-    return KeypointCard(need("class", str), names, w, h, order, mean, std,
-                        float(crop.get("padding", 1.25)), float(crop.get("aspect_ratio", w / h)),
-                        int(output.get("stride", 4)), str(c.get("precision", "fp32")),
+    return KeypointCard(need("class", str), names, w, h, order, mean, std, float(padding), float(aspect),
+                        stride, str(c.get("precision", "fp32")),
                         _blur_kernel(path, output.get("blur_kernel", 0)), _flip_pairs(path, output.get("flip_pairs"), len(names)),
                         _flag(path, crop, "upright_turns", "crop.upright_turns"))
 

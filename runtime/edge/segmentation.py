@@ -111,8 +111,8 @@ class GroundTruthDetector:
 def _read_card(onnx_path: Path) -> dict:
     card_path = onnx_path.with_suffix(".json")
     try:
-        card = json.loads(card_path.read_text())
-    except (OSError, json.JSONDecodeError) as e:
+        card = json.loads(card_path.read_bytes())
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as e:
         raise ModelCardError(card_path, "-", f"cannot read the card ({e})") from None
     for key in ("input_width", "input_height"):
         if not isinstance(card.get(key), int):
