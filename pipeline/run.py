@@ -26,6 +26,9 @@ from edgemap.config import REPO_ROOT
 from edgemap.fileio import atomic_write_text
 
 
+PRIOR_MIN = 10.0
+
+
 def machine() -> str:
     """The CPU model and core count, for the record of what a stage cost."""
     cpu = platform.processor() or platform.machine()
@@ -131,7 +134,9 @@ def run_stages(stages: list[Stage], markers: Path, on_done=lambda: None) -> int:
             print(f"[{i}/{len(stages)}] {st.name}: its inputs or command changed since it started; "
                   f"the old output moved to {aside}")
         remaining = sum(s.expect_min for s in stages[i - 1:] if state[s.name] != "done")
-        pace = spent / expected_spent if expected_spent > 0 else 1.0  # this machine against the recipe's
+        # This machine against the recipe's figures, after PRIOR_MIN of evidence at pace 1: a few
+        # short stages must not swing the ETA of hours.
+        pace = (spent + PRIOR_MIN) / (expected_spent + PRIOR_MIN)
         print(f"\n[{i}/{len(stages)}] {st.name}{' (resuming)' if state[st.name] == 'resume' else ''}: expected "
               f"{st.expect_min * pace:.1f} min; ETA {_clock(remaining * pace)} for the rest "
               f"({remaining * pace:.0f} min)", flush=True)

@@ -40,8 +40,8 @@ export:
   set: []
 # Measured or estimated on a 2-core AMD EPYC, for the ETA.
 expected_minutes:
-  objects-train: 5
-  objects-val: 2
+  objects-train: 0.5
+  objects-val: 0.2
   data-chair-train: 33
   data-chair-val: 20
   data-table-train: 25
