@@ -22,6 +22,7 @@ import logging
 import math
 import queue
 import struct
+import threading
 import time
 import zlib
 from dataclasses import dataclass, field
@@ -158,25 +159,39 @@ class SegmentPacket:
 class Transport(abc.ABC):
     """The interface both transports offer: publish bytes on a key, receive from key patterns.
 
-    Received samples are (key, payload bytes) in one bounded queue; `receive` waits at most
-    `timeout` seconds, so every caller's loop stays bounded.
+    Received samples are (key, payload bytes) in one queue bounded in samples (`queue_size`) and
+    in bytes (`queue_bytes`), so a flood of large packets cannot hold gigabytes; what does not
+    fit is dropped and counted (`dropped_full`). `receive` waits at most `timeout` seconds, so
+    every caller's loop stays bounded.
     """
 
-    def __init__(self, queue_size: int = 10000):
+    def __init__(self, queue_size: int = 10000, queue_bytes: int = 64 << 20):
         self._inbox: queue.Queue = queue.Queue(maxsize=queue_size)
+        self.queue_bytes = int(queue_bytes)
+        self._queued_bytes = 0
+        self._lock = threading.Lock()  # samples arrive on the transport's own threads
         self.dropped_full = 0
 
     def _deliver(self, key: str, payload: bytes) -> None:
-        try:
-            self._inbox.put_nowait((key, payload))
-        except queue.Full:
-            self.dropped_full += 1  # a backend that cannot keep up loses the newest samples
+        with self._lock:
+            if self._queued_bytes + len(payload) > self.queue_bytes:
+                self.dropped_full += 1  # a backend that cannot keep up loses the newest samples
+                return
+            try:
+                self._inbox.put_nowait((key, payload))
+            except queue.Full:
+                self.dropped_full += 1
+                return
+            self._queued_bytes += len(payload)
 
     def receive(self, timeout: float = 0.1) -> tuple[str, bytes] | None:
         try:
-            return self._inbox.get(timeout=timeout)
+            key, payload = self._inbox.get(timeout=timeout)
         except queue.Empty:
             return None
+        with self._lock:
+            self._queued_bytes -= len(payload)
+        return key, payload
 
     @abc.abstractmethod
     def publish(self, key: str, payload: bytes) -> None:
@@ -215,8 +230,8 @@ class InProcessBus:
 class InProcessTransport(Transport):
     """Same interface as ZenohTransport, delivering within the process (unit tests only)."""
 
-    def __init__(self, bus: InProcessBus, queue_size: int = 10000):
-        super().__init__(queue_size)
+    def __init__(self, bus: InProcessBus, queue_size: int = 10000, queue_bytes: int = 64 << 20):
+        super().__init__(queue_size, queue_bytes)
         self.bus, self.patterns = bus, []
         bus.members.append(self)
 
@@ -244,8 +259,8 @@ class ZenohTransport(Transport):
     """
 
     def __init__(self, listen: list[str] = (), connect: list[str] = (), mode: str = "peer",
-                 multicast_scouting: bool = False, queue_size: int = 10000):
-        super().__init__(queue_size)
+                 multicast_scouting: bool = False, queue_size: int = 10000, queue_bytes: int = 64 << 20):
+        super().__init__(queue_size, queue_bytes)
         import zenoh
 
         self._zenoh = zenoh

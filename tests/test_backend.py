@@ -263,3 +263,34 @@ def test_fusion_settings_are_checked_by_name():
         merged_config({"fusion": {"cluster_distance": -1}})
     with pytest.raises(ConfigError, match=r"'backend\.fusion' has unknown key 'radius'"):
         merged_config({"fusion": {"radius": 0.3}})
+
+
+def test_a_megabyte_of_garbage_messages_writes_one_line(scene, tmp_path, caplog):
+    """A packet with a valid header and a megabyte of garbage messages: every message counted,
+    one warning for the packet, later ones within a second held back and counted."""
+    import logging
+
+    chair, _, cams = scene
+    b = Backend(CFG, [chair], cams, out_path=tmp_path / "T.jsonl")
+    garbage = [bytes([i % 251]) * 84 for i in range(12000)]  # 12000 x 84 bytes, about 1 MB
+    with caplog.at_level(logging.WARNING, logger="runtime.backend.node"):
+        for seq in range(3):
+            b.receive(objects_key(0), FramePacket(0, seq, float(seq), garbage).encode())
+    b.close()
+    assert b.counters.malformed_messages == 3 * 12000
+    lines = [r for r in caplog.records if "object messages" in r.getMessage()]
+    assert len(lines) == 1 and "dropped 12000 of 12000 object messages" in lines[0].getMessage()
+
+
+def test_the_inbox_is_bounded_in_bytes():
+    from runtime.transport import InProcessBus, InProcessTransport
+
+    bus = InProcessBus()
+    rx, tx = InProcessTransport(bus, queue_bytes=10_000), InProcessTransport(bus)
+    rx.subscribe("edgemap/sensors/*/objects")
+    for _ in range(5):
+        tx.publish("edgemap/sensors/0/objects", b"x" * 3000)
+    assert rx.dropped_full == 2  # three fit in 10 kB
+    assert rx.receive(0.01) is not None
+    tx.publish("edgemap/sensors/0/objects", b"x" * 3000)  # room again for one
+    assert rx.dropped_full == 2

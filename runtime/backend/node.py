@@ -69,6 +69,7 @@ class Counters:
     unknown_sensor: int = 0
     frame_sets: int = 0
     messages: int = 0
+    inbox_full: int = 0  # samples the transport dropped: its inbox was full (samples or bytes)
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
@@ -96,6 +97,7 @@ class Backend:
         self.tracker = Tracker(self.cfg["tracking"], self.symmetries_of)
         self.submaps: dict[int, VoxelSubmap] = {}
         self.counters = Counters()
+        self._warned: dict[int, tuple[float, int]] = {}  # sensor (-1: any key) -> (last warning, held back)
         self.viz = viz
         self.message_log = message_log  # edgemap.message_log.McapMessageLog or None
         self.state_path = state_path
@@ -116,7 +118,7 @@ class Backend:
             packet = FramePacket.decode(payload)
         except MessageError as e:
             self.counters.malformed_packets += 1
-            log.warning("backend: dropped malformed sample on %s: %s", key, e)
+            self._warn(-1, "dropped malformed sample on %s: %s", key, e)
             return []
         if packet.sensor_id not in self.cameras:
             self.counters.unknown_sensor += 1
@@ -131,23 +133,35 @@ class Backend:
         return self._process_all(self.sync.add(frame))
 
     def _decode_messages(self, packet: FramePacket) -> list[ObjectMessage]:
-        out = []
+        out, bad, first = [], 0, None
         for raw in packet.messages:
             try:
                 msg = ObjectMessage.decode(raw)
+                if msg.sensor_id != packet.sensor_id:
+                    raise MessageError(f"a message of sensor {msg.sensor_id} inside a frame of sensor {packet.sensor_id}")
             except MessageError as e:
-                self.counters.malformed_messages += 1
-                log.warning("backend: sensor %d seq %d: dropped malformed object message: %s",
-                            packet.sensor_id, packet.seq, e)
-                continue
-            if msg.sensor_id != packet.sensor_id:
-                self.counters.malformed_messages += 1
-                log.warning("backend: message of sensor %d inside a frame of sensor %d; dropped",
-                            msg.sensor_id, packet.sensor_id)
+                bad, first = bad + 1, first or e
                 continue
             out.append(msg)
+        if bad:
+            # One line per packet, however many of its messages are bad: a hostile packet of a
+            # megabyte must not write a million lines.
+            self.counters.malformed_messages += bad
+            self._warn(packet.sensor_id, "sensor %d seq %d: dropped %d of %d object messages (first: %s)",
+                       packet.sensor_id, packet.seq, bad, len(packet.messages), first)
         self.counters.messages += len(out)
         return out
+
+    def _warn(self, sensor: int, fmt: str, *args) -> None:
+        """log.warning at most once per second per sensor; the lines held back are counted in
+        the next one that is written."""
+        now = time.monotonic()
+        last, held = self._warned.get(sensor, (-1e9, 0))
+        if now - last < 1.0:
+            self._warned[sensor] = (last, held + 1)
+            return
+        self._warned[sensor] = (now, 0)
+        log.warning("backend: " + fmt + (f" ({held} similar lines held back)" if held else ""), *args)
 
     def _receive_segments(self, packet: SegmentPacket) -> None:
         segs = {}
@@ -156,7 +170,7 @@ class Backend:
                 s = SegmentMessage.decode(raw)
             except MessageError as e:
                 self.counters.malformed_segments += 1
-                log.warning("backend: sensor %d: dropped malformed segment message: %s", packet.sensor_id, e)
+                self._warn(packet.sensor_id, "sensor %d: dropped malformed segment message: %s", packet.sensor_id, e)
                 continue
             segs[s.detection] = s.points
         key = (packet.sensor_id, packet.seq, packet.stamp)
@@ -279,6 +293,7 @@ class Backend:
                     break
         except KeyboardInterrupt:
             log.info("backend: interrupted; flushing")
+        self.counters.inbox_full = int(getattr(transport, "dropped_full", 0))
         self.flush()
         self.close()
 
