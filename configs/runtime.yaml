@@ -69,6 +69,7 @@ backend:
     alive_s: 5.0              # s, a sensor this far behind the newest stamp counts as stopped
     offsets: {}               # sensor id -> clock offset in s (its stamps minus the common clock)
     estimate_offsets: false   # estimate offsets online from arrival times (live sensors only)
+    max_jump_s: 60.0          # s, a stamp this far from the sensors' latest stamps (their median) is dropped as an outlier (null: off)
   fusion:
     cluster_distance: 0.5     # m, views of one object model closer than this are one object
     identity_radius: 0.3      # m, views of one class this close naming different models: the best-supported model keeps them (0: off)

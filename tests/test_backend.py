@@ -294,3 +294,24 @@ def test_the_inbox_is_bounded_in_bytes():
     assert rx.receive(0.01) is not None
     tx.publish("edgemap/sensors/0/objects", b"x" * 3000)  # room again for one
     assert rx.dropped_full == 2
+
+
+@pytest.mark.parametrize("stamp", [1e9, -1e9])
+def test_a_stamp_far_from_the_others_changes_nothing(scene, tmp_path, stamp):
+    """One well-formed packet of a calibrated sensor, stamped far in the future (or past), is
+    dropped as an outlier: the valid stream gives the same tracks and nothing is late after it."""
+    chair, _, cams = scene
+    cfg = {**CFG, "sync": {**CFG.get("sync", {}), "max_lag_s": 1.0, "timeout_s": 2.0, "alive_s": 5.0}}
+    runs = {}
+    for name, poison in (("clean", False), ("poisoned", True)):
+        b = Backend(cfg, [chair], cams, out_path=tmp_path / f"{name}.jsonl")
+        for k in range(4):
+            if poison and k == 2:
+                bad = FramePacket.from_messages(0, 99, stamp, [message(chair, cams[0], pose(0, 0), 99, stamp)])
+                b.receive(objects_key(0), bad.encode())
+            send(b, cams, k, [(chair, pose(0.1 * k, 0))])
+        b.flush()
+        b.close()
+        runs[name] = (tmp_path / f"{name}.jsonl").read_text(), b.sync.stats
+    assert runs["poisoned"][0] == runs["clean"][0]
+    assert runs["poisoned"][1].outlier == 1 and runs["poisoned"][1].late == 0

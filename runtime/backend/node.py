@@ -31,7 +31,8 @@ from runtime.transport import ALL_OBJECTS, ALL_SEGMENTS, FramePacket, SegmentPac
 log = logging.getLogger(__name__)
 
 DEFAULTS = dict(
-    sync=dict(tolerance_s=0.05, max_lag_s=1.0, timeout_s=2.0, alive_s=5.0, offsets={}, estimate_offsets=False),
+    sync=dict(tolerance_s=0.05, max_lag_s=1.0, timeout_s=2.0, alive_s=5.0, offsets={}, estimate_offsets=False,
+              max_jump_s=60.0),
     fusion=dict(cluster_distance=0.5, identity_radius=0.0),
     tracking={},
     submap=dict(voxel_size=0.05, tau_occ=3),

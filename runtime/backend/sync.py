@@ -9,7 +9,9 @@ is emitted, always in time order, when
 - stamps newer than `max_lag_s` beyond it arrived (a lagging or stopped sensor cannot hold the
   others back), or
 - it waited `timeout_s` of wall time (all streams went quiet), or `flush()` is called.
-Frames for a frame-set already emitted are late: dropped, logged and counted. A repeat of
+Frames for a frame-set already emitted are late: dropped, logged and counted. A stamp more than
+`max_jump_s` from the consensus of the sensors' latest stamps is an outlier: dropped and
+counted, so one bad stamp cannot move the watermark. A repeat of
 the same (sensor, seq, stamp) is a duplicate: dropped and counted. A restarted sensor resets
 its seq but its stamps go on, so it is neither late nor a duplicate.
 """
@@ -60,6 +62,7 @@ class SyncStats:
     unknown_sensor: int = 0
     emitted: int = 0
     incomplete: int = 0
+    outlier: int = 0  # stamps that jumped more than max_jump_s away from the sensors' consensus
 
 
 class Synchronizer:
@@ -68,7 +71,8 @@ class Synchronizer:
 
     def __init__(self, sensors, tolerance_s: float = 0.05, max_lag_s: float = 1.0,
                  timeout_s: float = 2.0, offsets: dict | None = None, estimate_offsets: bool = False,
-                 alive_s: float = 5.0, dedup_window: int = 256, clock=time.monotonic):
+                 alive_s: float = 5.0, max_jump_s: float | None = 60.0, dedup_window: int = 256,
+                 clock=time.monotonic):
         self.sensors = sorted(int(s) for s in sensors)
         # None disables a rule: recordings replayed as fast as the nodes run have no real lag.
         self.tolerance_s = tolerance_s
@@ -77,6 +81,7 @@ class Synchronizer:
         self.offsets = {int(k): float(v) for k, v in (offsets or {}).items()}
         self.estimate_offsets = estimate_offsets
         self.alive_s = np.inf if alive_s is None else float(alive_s)
+        self.max_jump_s = np.inf if max_jump_s is None else float(max_jump_s)
         self.clock = clock
         self.pending: list[FrameSet] = []
         self.last_emitted: float = -np.inf
@@ -113,6 +118,11 @@ class Synchronizer:
         if self.estimate_offsets:
             self._update_offset_estimate(frame)
         t = self.corrected(frame.sensor_id, frame.stamp)
+        if not self._plausible(frame.sensor_id, t):
+            self.stats.outlier += 1
+            log.warning("sync: sensor %d seq %d stamp %.3f is more than %.0f s from the sensors' stamps; dropped",
+                        frame.sensor_id, frame.seq, t, self.max_jump_s)
+            return []
         if t <= self.last_emitted + self.tolerance_s:
             self.stats.late += 1
             log.warning("sync: late frame sensor %d seq %d stamp %.3f (frame-set %.3f already out); dropped",
@@ -121,6 +131,15 @@ class Synchronizer:
         self.latest_stamp[frame.sensor_id] = max(t, self.latest_stamp.get(frame.sensor_id, -np.inf))
         self._insert(frame, t)
         return self.poll()
+
+    def _plausible(self, sensor: int, t: float) -> bool:
+        """Whether stamp t of `sensor` lies within max_jump_s of the consensus: the median of
+        the other sensors' latest stamps (of its own latest while it is the only one). One
+        packet with a stamp far in the future (or past) must not move the synchroniser's
+        watermark and make every real frame after it late."""
+        others = [v for s, v in self.latest_stamp.items() if s != sensor]
+        ref = float(np.median(others)) if others else self.latest_stamp.get(sensor)
+        return ref is None or abs(t - ref) <= self.max_jump_s
 
     def _insert(self, frame: SensorFrame, t: float) -> None:
         best = None
