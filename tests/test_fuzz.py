@@ -32,8 +32,10 @@ FUZZ = settings(max_examples=_EXPLORE or 150, derandomize=not _EXPLORE, database
                 suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 
 # JSON values of any shape: what a hostile or broken file may hold where a field is expected.
+# No subnormal floats: a native library loaded earlier in the test session may have switched the
+# CPU to flush-to-zero, where hypothesis refuses to draw them (and JSON readers never see them).
 JSON = st.recursive(st.none() | st.booleans() | st.integers(-2**40, 2**40) |
-                    st.floats(allow_nan=False, allow_infinity=False) | st.text(max_size=8),
+                    st.floats(allow_nan=False, allow_infinity=False, allow_subnormal=False) | st.text(max_size=8),
                     lambda inner: st.lists(inner, max_size=5) | st.dictionaries(st.text(max_size=8), inner, max_size=5),
                     max_leaves=20)
 

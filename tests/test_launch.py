@@ -1,6 +1,7 @@
 """`runtime launch` on the independent BEHAVE sample: backend and four edge nodes as separate
 processes over zenoh on loopback; TRACKS.jsonl against ground_truth.json."""
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -129,7 +130,8 @@ def test_launch_fails_cleanly_when_the_edges_fail(tmp_path):
                         "--out", str(out), "--gt-masks", "--keypoints", f"chair={tmp_path / 'missing.onnx'}"],
                        capture_output=True, text=True, timeout=240)
     assert r.returncode == 1
-    assert "edge 0 exited with 2" in r.stderr
+    # The first edge to fail is named with its code; launch stopped the others (-15) at once.
+    assert re.search(r"runtime launch: edge \d exited with 2", r.stderr), r.stderr[-2000:]
     assert out.is_file() and read_tracks(out) == []  # the backend was told to flush and end
 
 
