@@ -74,6 +74,9 @@ def parser() -> argparse.ArgumentParser:
     b.add_argument("--deployment", type=Path,
                    help="deployment file: fills --object, --cameras, --listen, --out, --state, --rrd, --mcap not given")
     b.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help="zenoh endpoint to listen on")
+    b.add_argument("--allow-wildcard-listen", action="store_true",
+                   help="accept a listen endpoint on every interface (0.0.0.0, [::]): anyone who reaches the "
+                        "port can then send as a sensor; the default is to refuse it")
     b.add_argument("--replay", type=Path, default=None, metavar="LOG.mcap",
                    help="instead of listening, feed a recorded message log (written with --mcap) through")
     b.add_argument("--out", type=Path, help="TRACKS.jsonl")
@@ -135,6 +138,12 @@ def _apply_deployment(args, cfg: dict) -> tuple[dict | None, dict]:
     return dep, apply_overrides(merge_config(load_config(args.config), dep["config"]), args.overrides)
 
 
+def is_wildcard_endpoint(endpoint: str) -> bool:
+    """Whether a zenoh locator (tcp/HOST:PORT, udp/..., tls/...) listens on every interface."""
+    host = endpoint.split("/", 1)[-1].rsplit(":", 1)[0].strip("[]")
+    return host in ("0.0.0.0", "::", "")
+
+
 def _need(value, what: str):
     if not value:
         raise ConfigError(f"missing {what}")
@@ -193,6 +202,11 @@ def cmd_backend(args, cfg) -> int:
     _need(args.out, "--out (or a deployment's backend.out)")
     if bool(args.listen) == bool(args.replay):
         raise ConfigError("runtime backend: give --listen ENDPOINT or --replay LOG.mcap (one of them)")
+    wildcard = [e for e in args.listen if is_wildcard_endpoint(e)]
+    if wildcard and not args.allow_wildcard_listen:
+        raise ConfigError(f"--listen {wildcard[0]}: listens on every network interface, and the sensor links carry "
+                          "no authentication: name the interface's address (e.g. tcp/192.0.2.10:7447), or pass "
+                          "--allow-wildcard-listen on a network you trust")
     cameras = load_cameras(args.cameras)
     floor = None
     if not Path(args.cameras).is_file():

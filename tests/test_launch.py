@@ -239,3 +239,14 @@ def test_a_missing_or_corrupt_image_skips_that_frame_of_that_camera(tmp_path):
     lines = read_tracks(out)
     assert [l["frame"] for l in lines] == ["t0001.000", "t0002.000", "t0003.000"]
     assert all(len([o for o in l["objects"] if o["views"] > 0]) == 1 for l in lines)
+
+
+def test_a_wildcard_listen_endpoint_is_refused_unless_allowed(tmp_path):
+    from runtime.cli import is_wildcard_endpoint, main
+
+    assert is_wildcard_endpoint("tcp/0.0.0.0:7447") and is_wildcard_endpoint("tcp/[::]:7447")
+    assert not is_wildcard_endpoint("tcp/127.0.0.1:7447") and not is_wildcard_endpoint("tcp/[::1]:7447")
+    args = ["backend", "--object", str(OBJ), "--cameras", str(SEQ), "--listen", "tcp/0.0.0.0:7447",
+            "--out", str(tmp_path / "T.jsonl")]
+    assert main(args) == 2  # refused before anything listens
+    assert not (tmp_path / "T.jsonl").exists()
