@@ -28,7 +28,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from edgemap import geometry
-from edgemap.fileio import atomic_write_bytes, atomic_write_text, json_numbers
+from edgemap.fileio import FieldError, atomic_write_bytes, atomic_write_text, json_numbers
 
 FRAME_FORMAT = "t{:08.3f}"
 MASK_STEMS = ("obj_rend_mask", "obj_mask")
@@ -39,12 +39,8 @@ CATEGORY_OF_OBJECT = {"chairblack": "chair", "chairwood": "chair", "tablesquare"
                       "basketball": "sports ball"}
 
 
-class BehaveError(ValueError):
+class BehaveError(FieldError):
     """A fault in a BEHAVE recording; the message names the file and the field."""
-
-    def __init__(self, path: Path | str, fieldname: str, problem: str):
-        super().__init__(f"{path}: field '{fieldname}': {problem}")
-        self.path, self.field, self.problem = str(path), fieldname, problem
 
 
 # ----------------------------------------------------------------------------- data

@@ -50,3 +50,12 @@ def json_numbers(value) -> bool:
     if isinstance(value, (list, tuple)):
         return all(json_numbers(v) for v in value)
     return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+class FieldError(ValueError):
+    """A fault in a file a user gave: the message names the file and the field (`-` for the
+    file as a whole), so the user knows what to mend. Each reader has its own subclass."""
+
+    def __init__(self, path: Path | str, fieldname: str, problem: str):
+        super().__init__(f"{path}: field '{fieldname}': {problem}")
+        self.path, self.field, self.problem = str(path), fieldname, problem

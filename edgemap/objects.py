@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from edgemap import geometry
-from edgemap.fileio import atomic_write_text, json_numbers
+from edgemap.fileio import FieldError, atomic_write_text, json_numbers
 from edgemap.schema import CLASSES, SYMMETRIES, class_schema, symmetry_order
 
 SURFACE_TOLERANCE_M = 0.01
@@ -22,12 +22,8 @@ SURFACE_TOLERANCE_M = 0.01
 SIZE_RANGE_M = (0.2, 4.0)
 
 
-class ObjectModelError(ValueError):
+class ObjectModelError(FieldError):
     """A fault in an object folder; the message names the file and the field."""
-
-    def __init__(self, path: Path | str, fieldname: str, problem: str):
-        super().__init__(f"{path}: field '{fieldname}': {problem}")
-        self.path, self.field, self.problem = str(path), fieldname, problem
 
 
 @dataclass

@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 
 from edgemap import behave, geometry
+from edgemap.fileio import FieldError
 from edgemap.objects import ObjectModel
 
 log = logging.getLogger(__name__)
@@ -159,12 +160,8 @@ class BehaveSource:
         return out
 
 
-class RealSenseError(ValueError):
+class RealSenseError(FieldError):
     """A fault in a RealSense calibration file, recording or camera; names the file and field."""
-
-    def __init__(self, path: Path | str, fieldname: str, problem: str):
-        super().__init__(f"{path}: field '{fieldname}': {problem}")
-        self.path, self.field, self.problem = str(path), fieldname, problem
 
 
 def load_realsense_calibration(path: str | Path) -> tuple[int, np.ndarray]:

@@ -54,19 +54,35 @@ def _mutations(valid: bytes):
                      st.binary(max_size=40).map(lambda tail: valid + tail))
 
 
-@FUZZ
-@given(_mutations(_valid_frame_packet()))
-def test_frame_packets(data):
+def _valid_segment_packet() -> bytes:
+    seg = SegmentMessage(2, 5, 1.5, 0, np.zeros((5, 3), np.float32))
+    return SegmentPacket(2, 5, 1.5, [seg.encode()]).encode()
+
+
+def _decode_packet(packet_cls, message_cls, data: bytes) -> None:
+    """A packet decodes or raises MessageError; so does every message it holds."""
     try:
-        p = FramePacket.decode(data)
+        p = packet_cls.decode(data)
     except MessageError:
         return
     assert math.isfinite(p.stamp)
-    for m in p.messages:
+    for raw in getattr(p, "messages", None) or getattr(p, "segments", []):
         try:
-            ObjectMessage.decode(m)
+            message_cls.decode(raw)
         except MessageError:
             pass
+
+
+@FUZZ
+@given(_mutations(_valid_frame_packet()))
+def test_frame_packets(data):
+    _decode_packet(FramePacket, ObjectMessage, data)
+
+
+@FUZZ
+@given(_mutations(_valid_segment_packet()))
+def test_segment_packets_and_messages(data):
+    _decode_packet(SegmentPacket, SegmentMessage, data)
 
 
 @FUZZ
@@ -77,26 +93,6 @@ def test_object_messages(data):
     except MessageError:
         return
     assert np.all(np.isfinite(m.position)) and np.all(np.isfinite(m.quaternion))
-
-
-def _valid_segment_packet() -> bytes:
-    seg = SegmentMessage(2, 5, 1.5, 0, np.zeros((5, 3), np.float32))
-    return SegmentPacket(2, 5, 1.5, [seg.encode()]).encode()
-
-
-@FUZZ
-@given(_mutations(_valid_segment_packet()))
-def test_segment_packets_and_messages(data):
-    try:
-        p = SegmentPacket.decode(data)
-    except MessageError:
-        return
-    assert math.isfinite(p.stamp)
-    for s in p.segments:
-        try:
-            SegmentMessage.decode(s)
-        except MessageError:
-            pass
 
 
 def _write(tmp_path_factory, name: str, text: str | bytes) -> Path:

@@ -23,16 +23,15 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from edgemap.fileio import json_numbers
+from edgemap.fileio import FieldError, json_numbers
 from edgemap.schema import pair_permutation
 from edgemap.topdown import box_center_size, crop_affine, dark_decode, heatmap_to_crop
 
 PROVIDER_ORDER = ("TensorrtExecutionProvider", "CUDAExecutionProvider", "CPUExecutionProvider")
 
 
-class ModelCardError(ValueError):
-    def __init__(self, path, fieldname, problem):
-        super().__init__(f"{path}: field '{fieldname}': {problem}")
+class ModelCardError(FieldError):
+    """A fault in a model card; names the card and the field."""
 
 
 @dataclass
