@@ -37,10 +37,12 @@ $(STAMP): requirements/lock.txt pyproject.toml
 	$(PY) -m pip install -q --no-deps --no-build-isolation -e .
 	touch $(STAMP)
 
-## lock           re-resolve and rewrite requirements/lock.txt from pyproject.toml
+## lock           pin the environment as installed into requirements/lock.txt (add a package first with
+##                `.venv/bin/pip install --no-deps NAME==VERSION` and its dependencies, then `make lock`)
 lock: $(STAMP)
-	$(PY) -m pip install -q -e '.[dev]' && $(PY) -m pip freeze --all --exclude-editable | grep -v "^pip==" | \
-	  (echo "# Pinned lock of the full environment (Python 3.11, x86_64), installed with --no-deps."; cat) > requirements/lock.txt
+	@head=$$(grep '^#' requirements/lock.txt); \
+	$(PY) -m pip freeze --all --exclude-editable | grep -v "^pip==" | sort -f > requirements/lock.txt.tmp && \
+	  (echo "$$head"; cat requirements/lock.txt.tmp) > requirements/lock.txt && rm requirements/lock.txt.tmp
 
 ## test           the test suite (what CI runs)
 test: $(STAMP)
