@@ -13,7 +13,7 @@ Layout, relative to the dataset root:
     sequences/<seq>/t{:08.3f}/k<k>.color.jpg, k<k>.depth.png (uint16 mm),
         k<k>.obj_rend_mask.{jpg,png} | k<k>.obj_mask.{jpg,png}, k<k>.person_mask.{jpg,png},
         k<k>.instance_mask.png (extension, uint16 instance ids, 0 = none),
-        objects_gt.json (extension), <obj or category>/fit01/<obj or category>_fit.pkl
+        objects_gt.json (extension), <obj or category>/fit01/<obj or category>_fit.{pkl,ply}
 """
 from __future__ import annotations
 
@@ -37,6 +37,16 @@ MASK_EXTS = (".png", ".jpg")
 CATEGORY_OF_OBJECT = {"chairblack": "chair", "chairwood": "chair", "tablesquare": "table",
                       "tablesmall": "table", "stool": "chair", "yogaball": "sports ball",
                       "basketball": "sports ball"}
+
+
+def fit_category(object_name: str) -> str:
+    """The folder BEHAVE's own tools look for a frame's object fit in: the detector category
+    for chairs and balls (any name holding 'chair' or 'ball'), else the object name itself."""
+    if "chair" in object_name:
+        return "chair"
+    if "ball" in object_name:
+        return "sports ball"
+    return object_name
 
 
 class BehaveError(FieldError):
@@ -147,6 +157,33 @@ def save_fit_pkl(path: str | Path, angle: np.ndarray, trans: np.ndarray) -> Path
     return atomic_write_bytes(path, pickle.dumps(data, protocol=4))
 
 
+def posed_template(vertices: np.ndarray, angle: np.ndarray, trans: np.ndarray) -> np.ndarray:
+    """The fit mesh's vertices: the simplified template centred on its mean vertex, then posed
+    by the fit, `R(angle) @ (v - mean) + trans` (BEHAVE's `<obj>_fit.ply`, vertex order kept)."""
+    v = np.asarray(vertices, np.float64)
+    R = Rotation.from_rotvec(np.asarray(angle, float)).as_matrix()
+    return (v - v.mean(0)) @ R.T + np.asarray(trans, float)
+
+
+def save_fit(frame_dir: str | Path, object_name: str, angle: np.ndarray, trans: np.ndarray,
+             template=None) -> list[Path]:
+    """A frame's object fit as BEHAVE stores it: `<obj>/fit01/<obj>_fit.pkl` and, given the
+    simplified template (a trimesh), the posed template `<obj>_fit.ply` beside it; the same
+    pair under the category folder too where that differs (`chair/fit01/chair_fit.*`), which
+    is where BEHAVE's tools look for chairs. Returns the files written."""
+    written = []
+    for name in dict.fromkeys((object_name, fit_category(object_name))):
+        folder = Path(frame_dir) / name / "fit01"
+        written.append(save_fit_pkl(folder / f"{name}_fit.pkl", angle, trans))
+        if template is not None:
+            import trimesh
+
+            mesh = trimesh.Trimesh(posed_template(template.vertices, angle, trans), np.asarray(template.faces),
+                                   process=False)
+            written.append(atomic_write_bytes(folder / f"{name}_fit.ply", mesh.export(file_type="ply")))
+    return written
+
+
 def fit_to_T_world_mesh(angle: np.ndarray, trans: np.ndarray, template_centre: np.ndarray) -> np.ndarray:
     """BEHAVE's fit (posing the template after centring it) as a (4, 4) mesh -> world transform."""
     R = Rotation.from_rotvec(np.asarray(angle, float)).as_matrix()
@@ -247,12 +284,17 @@ def save_calibration(root: str | Path, date: str, cameras: list[Camera]) -> None
         _write_json(intr / "calibration.json", {"color": block, "depth": block,
                                                  "color_to_depth": ident, "depth_to_color": ident})
         if cam.pointcloud_table is not None:
-            buf = io.BytesIO()
-            np.save(buf, np.asarray(cam.pointcloud_table, np.float32))
-            atomic_write_bytes(intr / "pointcloud_table.npy", buf.getvalue())
+            save_pointcloud_table(intr / "pointcloud_table.npy", cam.pointcloud_table)
         R, t = cam.T_world_cam[:3, :3], cam.T_world_cam[:3, 3]
         _write_json(root / "calibs" / date / "config" / str(cam.camera_id) / "config.json",
                     {"rotation": [float(v) for v in R.reshape(-1)], "translation": [float(v) for v in t]})
+
+
+def save_pointcloud_table(path: str | Path, table: np.ndarray) -> Path:
+    """calibs/intrinsics/<k>/pointcloud_table.npy: (H, W, 2) float32 rays at depth 1."""
+    buf = io.BytesIO()
+    np.save(buf, np.asarray(table, np.float32))
+    return atomic_write_bytes(path, buf.getvalue())
 
 
 def save_floor(root: str | Path, date: str, plane_world: np.ndarray) -> Path:
@@ -325,7 +367,7 @@ def _find_mask(folder: Path, cam: int, stems) -> Path | None:
 
 def _find_fit(folder: Path, object_name: str) -> Path | None:
     """The object folder inside a frame: the object name first, then its category."""
-    for name in (object_name, CATEGORY_OF_OBJECT.get(object_name)):
+    for name in dict.fromkeys((object_name, fit_category(object_name), CATEGORY_OF_OBJECT.get(object_name))):
         if name:
             p = folder / name / "fit01" / f"{name}_fit.pkl"
             if p.is_file():
@@ -469,23 +511,34 @@ def save_frame(seq_dir: str | Path, stamp: float, camera_id: int, color: np.ndar
     """Write one camera's images of a frame; returns the frame folder.
 
     color (H, W, 3) uint8 RGB; depth_m (H, W) metres (0 = missing), stored as uint16 mm;
-    masks (H, W) bool stored as PNG 0/255 (lossless, so edges stay exact); instance_mask
-    (H, W) uint16 ids.
+    masks (H, W) bool, each stored twice, as JPEG 0/255 (what BEHAVE ships and its loader's
+    get_person_mask reads) and as lossless PNG (exact edges, which this reader prefers);
+    instance_mask (H, W) uint16 ids.
     """
     folder = Path(seq_dir) / frame_name(stamp)
-    ok, jpg = cv2.imencode(".jpg", cv2.cvtColor(np.asarray(color, np.uint8), cv2.COLOR_RGB2BGR),
-                           [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
-    atomic_write_bytes(folder / f"k{camera_id}.color.jpg", jpg.tobytes())
+    atomic_write_bytes(folder / f"k{camera_id}.color.jpg",
+                       _jpeg(cv2.cvtColor(np.asarray(color, np.uint8), cv2.COLOR_RGB2BGR), jpeg_quality))
     mm = np.clip(np.round(np.nan_to_num(np.asarray(depth_m, float)) * 1000.0), 0, 65535).astype(np.uint16)
     atomic_write_bytes(folder / f"k{camera_id}.depth.png", cv2.imencode(".png", mm)[1].tobytes())
     for stem, mask in (("obj_rend_mask", object_mask), ("person_mask", person_mask)):
         if mask is not None:
-            img = (np.asarray(mask, bool) * 255).astype(np.uint8)
-            atomic_write_bytes(folder / f"k{camera_id}.{stem}.png", cv2.imencode(".png", img)[1].tobytes())
+            save_mask(folder / f"k{camera_id}.{stem}", mask, jpeg_quality)
     if instance_mask is not None:
         atomic_write_bytes(folder / f"k{camera_id}.instance_mask.png",
                            cv2.imencode(".png", np.asarray(instance_mask, np.uint16))[1].tobytes())
     return folder
+
+
+def _jpeg(img: np.ndarray, quality: int) -> bytes:
+    return cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])[1].tobytes()
+
+
+def save_mask(stem_path: str | Path, mask: np.ndarray, jpeg_quality: int = 95,
+              exts: tuple[str, ...] = (".png", ".jpg")) -> list[Path]:
+    """A bool mask as `<stem>.png` (lossless) and `<stem>.jpg` (BEHAVE's), both 0/255."""
+    img = (np.asarray(mask, bool) * 255).astype(np.uint8)
+    data = {".png": lambda: cv2.imencode(".png", img)[1].tobytes(), ".jpg": lambda: _jpeg(img, jpeg_quality)}
+    return [atomic_write_bytes(f"{stem_path}{ext}", data[ext]()) for ext in exts]
 
 
 def save_objects_gt(seq_dir: str | Path, stamp: float, objects: list[dict]) -> Path:
@@ -500,14 +553,19 @@ def save_objects_gt(seq_dir: str | Path, stamp: float, objects: list[dict]) -> P
     return _write_json(Path(seq_dir) / frame_name(stamp) / "objects_gt.json", {"stamp": float(stamp), "objects": out})
 
 
-def template_centre(root: Path, object_name: str) -> np.ndarray | None:
-    """Mean vertex of the simplified template objects/<obj>/<obj>_f*.ply that BEHAVE's fits
-    centre on (None when the dataset has no template for the object)."""
-    folder = root / "objects" / object_name
+def load_template(root: Path, object_name: str):
+    """The simplified template objects/<obj>/<obj>_f*.ply that BEHAVE's fits pose (a trimesh,
+    vertex order as stored), or None when the dataset has none for the object."""
+    folder = Path(root) / "objects" / object_name
     candidates = sorted(folder.glob(f"{object_name}_f*.ply")) if folder.is_dir() else []
     if not candidates:
         return None
     import trimesh
 
-    mesh = trimesh.load(candidates[0], force="mesh", process=False)
-    return np.asarray(mesh.vertices, float).mean(0)
+    return trimesh.load(candidates[0], force="mesh", process=False)
+
+
+def template_centre(root: Path, object_name: str) -> np.ndarray | None:
+    """Mean vertex of the simplified template that BEHAVE's fits centre on (None without one)."""
+    mesh = load_template(root, object_name)
+    return None if mesh is None else np.asarray(mesh.vertices, float).mean(0)

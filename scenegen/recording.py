@@ -45,7 +45,7 @@ from scenegen.labels import depth_tolerance, labelled_pose, visibility
 from scenegen.materials import blackbody_rgb
 from scenegen.scenarios import HELD_OUT_SEEDS, SCENARIOS, Scenario, check_scenario, get_scenario
 
-GENERATOR = "scenegen.recording 1.0"
+GENERATOR = "scenegen.recording 1.1"
 PARTIAL = ".partial"
 
 
@@ -334,22 +334,22 @@ def copy_object(model: ObjectModel, root: Path) -> Path:
 def write_static(root: Path, seq_dir: Path, cfg: dict, scene: S.Scene, scenario: Scenario,
                  models: list[ObjectModel]) -> dict:
     """Calibration, floor, object folders and templates, info.json, objects.json, scene.json.
-    Returns {object folder: template centre (3,)} for the pose pickles."""
-    # BEHAVE's per-pixel ray table (2.4 MB a camera at 640x480); without it readers use K,
-    # which is the same for these undistorted cameras.
+    Returns {object folder: its BEHAVE template (trimesh)} for the pose fits."""
+    # BEHAVE's per-pixel ray table (2.4 MB a camera at 640x480): its loader's KinectTransform
+    # needs it; this project's reader falls back to K, the same for these undistorted cameras.
     cams = [behave.Camera(k, c.K_np, np.zeros(0), c.width, c.height, c.T_np,
                           behave.pointcloud_table_from_K(c.K_np, c.width, c.height) if cfg["pointcloud_table"] else None)
             for k, c in enumerate(scene.cameras)]
     behave.save_calibration(root, cfg["date"], cams)
     behave.save_floor(root, cfg["date"], np.array([0.0, 0.0, 1.0, 0.0]))  # z up, floor z = 0
-    entries, centres, done = [], {}, set()
+    entries, templates, done = [], {}, set()
     for m in models:
         if str(m.folder) in done:
             continue
         done.add(str(m.folder))
         dst = copy_object(m, root)
-        # The pickles pose the centred template exactly as edgemap.behave reads them back.
-        centres[str(m.folder)] = behave.template_centre(root, behave_name(m.name))
+        # The fits pose the centred template exactly as edgemap.behave reads them back.
+        templates[str(m.folder)] = behave.load_template(root, behave_name(m.name))
         entries.append({"name": behave_name(m.name), "class": m.cls,
                         "folder": os.path.relpath(dst, seq_dir), "catalogue_name": m.name})
     seq_dir.mkdir(parents=True, exist_ok=True)
@@ -357,7 +357,7 @@ def write_static(root: Path, seq_dir: Path, cfg: dict, scene: S.Scene, scenario:
     behave.save_info(seq_dir, cfg["date"], behave_name(models[0].name), list(range(len(cams))),
                      generator=GENERATOR, scenario=scenario.name, seed=int(scene.seed), world="z up, floor z = 0")
     atomic_write_text(root / "scene.json", json.dumps(scene.to_dict()))
-    return centres
+    return templates
 
 
 # ---------------------------------------------------------------- frame-sets
@@ -367,7 +367,7 @@ def frame_done(seq_dir: Path, stamp: float) -> bool:
 
 
 def write_frame_set(renderer, scene: S.Scene, frame: int, stamp: float, seq_dir: Path, cfg: dict,
-                    models: dict, centres: dict, noise: DepthNoise | None) -> list[float]:
+                    models: dict, templates: dict, noise: DepthNoise | None) -> list[float]:
     """Render every camera at one frame and write the frame folder atomically (built under
     .partial/, then renamed). Returns the render seconds per camera."""
     name = behave.frame_name(stamp)
@@ -394,8 +394,9 @@ def write_frame_set(renderer, scene: S.Scene, frame: int, stamp: float, seq_dir:
     behave.save_objects_gt(tmp_seq, stamp, list(gt.values()))
     first = targets[0]
     pname = behave_name(models[first.shape["folder"]].name)
-    angle, trans = behave.T_world_mesh_to_fit(first.pose(frame), centres[first.shape["folder"]])
-    behave.save_fit_pkl(tmp_seq / name / pname / "fit01" / f"{pname}_fit.pkl", angle, trans)
+    template = templates[first.shape["folder"]]
+    angle, trans = behave.T_world_mesh_to_fit(first.pose(frame), np.asarray(template.vertices, float).mean(0))
+    behave.save_fit(tmp_seq / name, pname, angle, trans, template)
     final = seq_dir / name
     if final.exists():  # an incomplete folder from an older writer: replace it whole
         shutil.rmtree(final)
@@ -436,7 +437,7 @@ def record(cfg: dict, out: Path, name: str | None = None) -> Path:
     seq_dir = root / "sequences" / sequence_name(cfg, scenario, models[0])
     _check_same_config(root, {**cfg, "seed": seed})
     save_config({**cfg, "seed": seed}, root, "config.yaml")
-    centres = write_static(root, seq_dir, cfg, scene, scenario, models)
+    templates = write_static(root, seq_dir, cfg, scene, scenario, models)
     stamps = [(f + 1) * float(cfg["period_s"]) for f in range(scene.num_frames)]
     pending = [f for f, s in enumerate(stamps) if not frame_done(seq_dir, s)]
     C = len(scene.cameras)
@@ -451,13 +452,78 @@ def record(cfg: dict, out: Path, name: str | None = None) -> Path:
         bar = tqdm(total=len(stamps) * C, initial=(len(stamps) - len(pending)) * C, unit="image", desc=scenario.name)
         times = []
         for f in pending:
-            times += write_frame_set(renderer, scene, f, stamps[f], seq_dir, cfg, by_folder, centres, noise)
+            times += write_frame_set(renderer, scene, f, stamps[f], seq_dir, cfg, by_folder, templates, noise)
             bar.update(C)
         bar.close()
         print(f"rendered {len(times)} images: {np.mean(times):.2f} s per image "
               f"(min {np.min(times):.2f}, max {np.max(times):.2f})")
     shutil.rmtree(seq_dir / PARTIAL, ignore_errors=True)
     return root
+
+
+# ---------------------------------------------------------------- upgrade
+
+def upgrade(path: Path) -> list[Path]:
+    """Bring recordings of an older generator up to the current layout without rendering:
+    the ray tables, the JPEG copies of the masks, the fit meshes beside the pose pickles and
+    the fits' category folder (what BEHAVE's own loader and tools read). Files that are
+    already there are kept. `path`: anything edgemap.behave.find_sequences takes. Returns the
+    files written."""
+    written = []
+    for seq_dir in behave.find_sequences(path):
+        seq = behave.load_sequence(seq_dir)
+        written += _upgrade_tables(seq)
+        quality = _upgrade_config(seq.root, written)
+        template = behave.load_template(seq.root, seq.object_name)
+        for fp in seq.frames:
+            written += _upgrade_frame(seq, fp, template, quality)
+        info = dict(seq.info, generator=GENERATOR)
+        if seq.info.get("generator", GENERATOR) != GENERATOR:
+            written.append(atomic_write_text(seq_dir / "info.json", json.dumps(info, indent=1) + "\n"))
+    return written
+
+
+def _upgrade_tables(seq: behave.Sequence) -> list[Path]:
+    intr = (seq.folder / seq.info["intrinsic"]).resolve()
+    out = []
+    for k, cam in seq.cameras.items():
+        if cam.pointcloud_table is not None:
+            continue
+        if np.any(cam.dist):  # a pinhole table would not be the camera's rays
+            raise SystemExit(f"{intr / str(k) / 'calibration.json'}: field 'color.opencv': has distortion; "
+                             "cannot write its ray table from K")
+        table = behave.pointcloud_table_from_K(cam.K, cam.width, cam.height)
+        out.append(behave.save_pointcloud_table(intr / str(k) / "pointcloud_table.npy", table))
+    return out
+
+
+def _upgrade_config(root: Path, written: list[Path]) -> int:
+    """config.yaml says the tables are there now; returns its JPEG quality for the masks."""
+    import yaml
+
+    path = root / "config.yaml"
+    cfg = (yaml.safe_load(path.read_text()) or {}) if path.is_file() else {}
+    if cfg and not cfg.get("pointcloud_table", True):
+        cfg["pointcloud_table"] = True
+        written.append(save_config(cfg, root, "config.yaml"))
+    return int(cfg.get("jpeg_quality", 90))
+
+
+def _upgrade_frame(seq: behave.Sequence, fp: behave.FramePaths, template, quality: int) -> list[Path]:
+    out = []
+    for k in seq.cameras:
+        for src in (fp.object_mask[k], fp.person_mask[k]):
+            if src is not None and src.suffix == ".png" and not src.with_suffix(".jpg").is_file():
+                out += behave.save_mask(src.with_suffix(""), behave.load_mask(src), quality, (".jpg",))
+    if fp.fit is None:
+        return out
+    name, cat = seq.object_name, behave.fit_category(seq.object_name)
+    wanted = [fp.folder / n / "fit01" / f"{n}_fit.{ext}" for n in {name, cat} for ext in ("pkl", "ply")]
+    if all(p.is_file() for p in wanted):
+        return out
+    if template is None:
+        raise SystemExit(f"{seq.root / 'objects' / name}: no simplified template {name}_f*.ply to pose the fit mesh")
+    return out + behave.save_fit(fp.folder, name, *behave.load_fit_pkl(fp.fit), template)
 
 
 # ---------------------------------------------------------------- CLI
@@ -479,6 +545,9 @@ def get_args_parser() -> argparse.ArgumentParser:
                         "(a comma-separated list; default: every scenario): training data for the segmentation "
                         "(docs/recordings.md); finished ones are skipped")
     p.add_argument("--list", action="store_true", help="list the scenarios and exit")
+    p.add_argument("--upgrade", nargs="+", metavar="ROOT",
+                   help="bring existing recordings up to the current layout without rendering (ray tables, "
+                        "JPEG masks, fit meshes, category fit folders) and exit")
     add_config_args(p, "recording.yaml")
     return p
 
@@ -489,6 +558,10 @@ def main(argv=None) -> int:
         for s in SCENARIOS.values():
             print(f"{s.name:12s} seed {s.seed:3d}  {s.description}")
         print(f"held-out seeds (never used for tuning): {HELD_OUT_SEEDS.start}-{HELD_OUT_SEEDS.stop - 1}")
+        return 0
+    if args.upgrade:
+        for root in args.upgrade:
+            print(f"{root}: {len(upgrade(Path(root)))} files written")
         return 0
     if not args.out:
         raise SystemExit("--out is required")

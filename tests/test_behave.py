@@ -10,7 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import behave_loader_files
 from edgemap import behave, geometry
+from edgemap.config import REPO_ROOT
 from edgemap.objects import load_object
 from runtime.sources import BehaveSource
 from sample_paths import BEHAVE_SAMPLE as FIXTURE, BEHAVE_SEQ as SEQ
@@ -197,3 +199,19 @@ def test_fixture_category_folder_and_jpg_masks(tmp_path):
     fp = s.frames[0]
     assert fp.fit.name == "chair_fit.pkl" and fp.object_mask[2].name == "k2.obj_mask.jpg"
     assert behave.load_mask(fp.object_mask[2]).sum() > 1000
+
+
+@pytest.mark.parametrize("name, category", [("chairarmchair9000", "chair"), ("chairwood", "chair"),
+                                            ("yogaball", "sports ball"), ("tabletapered9000", "tabletapered9000")])
+def test_fit_in_the_category_folder_alone_is_found(tmp_path, name, category):
+    """BEHAVE's tools keep a chair's fit under chair/fit01/: the reader finds it there for any
+    chair name, and under the name itself for other objects (BEHAVE's rule)."""
+    assert behave.fit_category(name) == category
+    frame = tmp_path / "t0001.000"
+    behave.save_fit_pkl(frame / category / "fit01" / f"{category}_fit.pkl", [0, 0, 0.5], [1, 2, 0])
+    assert behave._find_fit(frame, name) == frame / category / "fit01" / f"{category}_fit.pkl"
+
+
+def test_committed_demo_has_every_file_the_official_behave_loader_reads():
+    seq = REPO_ROOT / "assets" / "recordings" / "demo" / "sequences" / "Date01_Sub01_chairarmchair9000_two"
+    assert behave_loader_files.check_sequence(seq) == 5

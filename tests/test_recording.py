@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import trimesh
 
+import behave_loader_files
 from edgemap import behave, geometry
 from edgemap.config import CONFIG_DIR, load_config
 from edgemap.objects import load_object
@@ -109,6 +110,51 @@ def test_pose_pickle_matches_objects_gt(recording):
         T_gt = next(o["T_world_object"] for o in gt["objects"] if o["name"] == s.object_name)
         assert np.abs(T_fit - T_gt).max() < 1e-6
         assert abs(T_gt[:3, :3].T @ [0, 0, 1.0] @ model.up - 1) < 1e-6  # upright in the z-up world
+
+
+def test_recording_has_every_file_the_official_behave_loader_reads(recording):
+    """Ray tables, JPEG masks, the fit pickle and the posed template where BEHAVE's loader and
+    tools look (tests/behave_loader_files.py); the fit mesh is the object at its true pose."""
+    root, seq = recording
+    assert behave_loader_files.check_sequence(seq) == FRAMES
+    s = behave.load_sequence(seq)
+    assert (seq / "t0001.000" / "chair" / "fit01" / "chair_fit.ply").is_file()  # a chair: its category folder
+    mesh = _models(seq)[s.object_name].mesh
+    for fp in s.frames:
+        _, _, fit_vertices = behave_loader_files.check_fit(fp.folder, root, s.object_name)
+        gt = behave.load_objects_gt(fp.objects_gt)
+        T_gt = next(o["T_world_object"] for o in gt["objects"] if o["name"] == s.object_name)
+        assert np.abs(geometry.transform_points(T_gt, np.asarray(mesh.vertices)) - fit_vertices).max() < 1e-6
+
+
+def _files_an_older_writer_lacked(root: Path) -> list[Path]:
+    seqs = root / "sequences"
+    return sorted([*root.glob("calibs/intrinsics/*/pointcloud_table.npy"), *seqs.glob("*/t*/k*_mask.jpg"),
+                   *seqs.glob("*/t*/*/fit01/*_fit.ply"), *seqs.glob("*/t*/chair/fit01/chair_fit.pkl")])
+
+
+def test_upgrade_writes_what_the_writer_writes(recording, tmp_path):
+    """--upgrade on a recording without the files the official loader needs (as an older
+    generator wrote them) writes them byte for byte as the renderer does, and then nothing."""
+    import yaml
+
+    root, seq = recording
+    old = tmp_path / "old"
+    shutil.copytree(root, old)
+    made = {p.relative_to(old): p.read_bytes() for p in _files_an_older_writer_lacked(old)}
+    assert len(made) == CAMS + FRAMES * (CAMS * 2 + 3)  # tables; per frame 2 JPEG masks a camera, 2 meshes, 1 pickle
+    for rel in made:
+        (old / rel).unlink()
+    cfg = yaml.safe_load((old / "config.yaml").read_text())
+    (old / "config.yaml").write_text(yaml.safe_dump({**cfg, "pointcloud_table": False}, sort_keys=False))
+    info = old / "sequences" / seq.name / "info.json"
+    info.write_text(info.read_text().replace(R.GENERATOR, "scenegen.recording 1.0"))
+    assert R.main(["--upgrade", str(old)]) == 0
+    assert {p.relative_to(old): p.read_bytes() for p in _files_an_older_writer_lacked(old)} == made
+    assert (old / "config.yaml").read_bytes() == (root / "config.yaml").read_bytes()
+    assert info.read_bytes() == (seq / "info.json").read_bytes()
+    assert behave_loader_files.check_sequence(old / "sequences" / seq.name) == FRAMES
+    assert R.upgrade(old) == []
 
 
 def test_visible_keypoints_on_own_mask_and_depth_matches_geometry(recording):

@@ -5,7 +5,7 @@ period_s: 1.0
 width: 480
 height: 360
 jpeg_quality: 90
-pointcloud_table: false
+pointcloud_table: true
 date: Date01
 subject: Sub01
 objects:
