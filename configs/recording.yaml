@@ -8,7 +8,7 @@ period_s: 1.0             # stamps t0001.000, t0002.000, ... like BEHAVE's 1 Hz 
 width: 640
 height: 480
 jpeg_quality: 90
-pointcloud_table: true    # write calibs/intrinsics/<k>/pointcloud_table.npy (BEHAVE's ray table; readers fall back to K)
+pointcloud_table: true    # write calibs/intrinsics/<k>/pointcloud_table.npy (BEHAVE's ray table: its loader needs it; edgemap's reader falls back to K)
 date: Date01              # calibs/<date>/ and the sequence name <date>_<sub>_<obj>_<action>
 subject: Sub01
 objects:

@@ -8,10 +8,11 @@ A recording is one BEHAVE dataset root, OUT/<name>/ (name: <scenario>_s<seed>, o
 static calibrated cameras mounted high towards the room corners, all looking at the central
 area where the scenario's objects stand, move and are used by people, rendered with Cycles
 (scenegen/blender.py) at every stamp t0001.000, t0002.000, ... Written with edgemap/behave.py:
-the plain BEHAVE files (colour, depth in mm with sensor noise, the primary object's mask and
-pose pickle, person masks, calibration) plus the project's extensions (objects.json,
-objects_gt.json with every object's pose and 2D keypoints, instance masks, floor.json); see
-docs/recordings.md and docs/edge.md.
+the plain BEHAVE files that BEHAVE's own loader reads (colour, depth in mm with sensor noise,
+the primary object's mask, pose pickle and posed template, person masks, calibration with ray
+tables) plus the project's extensions (objects.json, objects_gt.json with every object's pose
+and 2D keypoints, instance masks, floor.json); see docs/recordings.md and docs/edge.md.
+`--upgrade ROOT` adds what an older generator did not write, without rendering.
 
 World frame: the scene's own (z up, floor z = 0, the room spans [0, W] x [0, D]).
 
