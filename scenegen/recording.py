@@ -474,7 +474,8 @@ def upgrade(path: Path) -> list[Path]:
     for seq_dir in behave.find_sequences(path):
         seq = behave.load_sequence(seq_dir)
         written += _upgrade_tables(seq)
-        quality = _upgrade_config(seq.root, written)
+        quality, cfg_written = _upgrade_config(seq.root)
+        written += cfg_written
         template = behave.load_template(seq.root, seq.object_name)
         for fp in seq.frames:
             written += _upgrade_frame(seq, fp, template, quality)
@@ -498,16 +499,17 @@ def _upgrade_tables(seq: behave.Sequence) -> list[Path]:
     return out
 
 
-def _upgrade_config(root: Path, written: list[Path]) -> int:
-    """config.yaml says the tables are there now; returns its JPEG quality for the masks."""
+def _upgrade_config(root: Path) -> tuple[int, list[Path]]:
+    """config.yaml says the tables are there now: (its JPEG quality for the masks, files written)."""
     import yaml
 
     path = root / "config.yaml"
     cfg = (yaml.safe_load(path.read_text()) or {}) if path.is_file() else {}
+    written = []
     if cfg and not cfg.get("pointcloud_table", True):
         cfg["pointcloud_table"] = True
         written.append(save_config(cfg, root, "config.yaml"))
-    return int(cfg.get("jpeg_quality", 90))
+    return int(cfg.get("jpeg_quality", 90)), written
 
 
 def _upgrade_frame(seq: behave.Sequence, fp: behave.FramePaths, template, quality: int) -> list[Path]:

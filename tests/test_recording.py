@@ -157,6 +157,20 @@ def test_upgrade_writes_what_the_writer_writes(recording, tmp_path):
     assert R.upgrade(old) == []
 
 
+def test_upgrade_refuses_a_ray_table_for_a_distorted_camera(recording, tmp_path):
+    root, _ = recording
+    old = tmp_path / "old"
+    shutil.copytree(root, old)
+    intr = old / "calibs" / "intrinsics" / "1"
+    (intr / "pointcloud_table.npy").unlink()
+    calib = json.loads((intr / "calibration.json").read_text())
+    calib["color"]["opencv"][4] = 0.1  # k1
+    (intr / "calibration.json").write_text(json.dumps(calib))
+    with pytest.raises(SystemExit, match=r"intrinsics/1/calibration.json: field 'color.opencv': has distortion"):
+        R.upgrade(old)
+    assert not (intr / "pointcloud_table.npy").exists()
+
+
 def test_visible_keypoints_on_own_mask_and_depth_matches_geometry(recording):
     root, seq = recording
     s = behave.load_sequence(seq)
