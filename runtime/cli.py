@@ -1,9 +1,9 @@
 """`runtime` command line: edge, backend, launch.
 
     runtime edge --source PATH --camera I --object DIR [--object DIR ...] --connect ENDPOINT [--max-frames N] [MODELS]
-    runtime backend --object DIR [...] --cameras CALIB --listen ENDPOINT --out TRACKS.jsonl [--rrd FILE] [--mcap LOG]
+    runtime backend --object DIR [...] --cameras CALIB --listen ENDPOINT --out TRACKS.jsonl [--rrd FILE] [--mcap LOG] [--ros2]
     runtime backend --object DIR [...] --cameras CALIB --replay LOG.mcap --out TRACKS.jsonl
-    runtime launch --source PATH --object DIR [...] --out TRACKS.jsonl [--rrd FILE] [--config FILE] [--set K=V] [MODELS]
+    runtime launch --source PATH --object DIR [...] --out TRACKS.jsonl [--rrd FILE] [--mcap LOG] [--ros2] [--config FILE] [--set K=V] [MODELS]
 
 MODELS: the edge runs the published zoo's networks (assets/zoo, or --zoo DIR): segmentation,
 keypoints and turn models. Ground truth from a recording replaces a network only when asked:
@@ -82,6 +82,9 @@ def parser() -> argparse.ArgumentParser:
     b.add_argument("--out", type=Path, help="TRACKS.jsonl")
     b.add_argument("--rrd", type=Path, default=None, help="rerun recording to write")
     b.add_argument("--mcap", type=Path, default=None, metavar="LOG.mcap", help="write every received sample to an MCAP file")
+    b.add_argument("--ros2", action="store_true",
+                   help="publish the tracks as ROS 2 messages (vision_msgs, tf, markers) on the zenoh session, "
+                        "for zenoh-bridge-ros2dds or rmw_zenoh (docs/backend.md, 'ROS 2')")
     b.add_argument("--state", type=Path, default=None,
                    help="state file: written after every frame-set, read at start (backend restarts)")
     b.add_argument("--recording", action="store_true",
@@ -93,6 +96,7 @@ def parser() -> argparse.ArgumentParser:
     la.add_argument("--out", required=True, type=Path)
     la.add_argument("--rrd", type=Path, default=None)
     la.add_argument("--mcap", type=Path, default=None, metavar="LOG.mcap", help="the backend logs every sample it received")
+    la.add_argument("--ros2", action="store_true", help="the backend publishes its tracks as ROS 2 messages (see backend --ros2)")
     return ap
 
 
@@ -218,7 +222,8 @@ def cmd_backend(args, cfg) -> int:
         print(READY_LINE, flush=True)
 
     counters = run_backend(backend_config(cfg, args.recording), args.objects, cameras, args.listen, args.out,
-                           args.rrd, args.state, floor, ready, args.mcap, args.replay)
+                           args.rrd, args.state, floor, ready, args.mcap, args.replay,
+                           args.ros2 or None)
     print(json.dumps({"backend": counters}), flush=True)
     return 0
 
@@ -231,7 +236,7 @@ def cmd_launch(args, cfg) -> int:
     # Said whatever the log level: a user must see whether ground truth is in the loop.
     print(f"runtime launch: {models.describe()}", file=sys.stderr, flush=True)
     return launch(args.source, args.objects, args.out, args.rrd, args.config, args.overrides, cfg=cfg,
-                  extra_args=models.edge_args(), mcap=args.mcap)
+                  extra_args=models.edge_args(), mcap=args.mcap, ros2=args.ros2)
 
 
 def main(argv=None) -> int:

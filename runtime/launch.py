@@ -20,7 +20,7 @@ import threading
 import time
 from pathlib import Path
 
-from edgemap.config import save_config
+from edgemap.config import ConfigError, save_config
 from edgemap.objects import load_objects
 from runtime.transport import FramePacket, SegmentPacket, ZenohTransport, objects_key, segments_key
 
@@ -109,24 +109,39 @@ def run_edge(node, source, transport, max_frames: int | None = None, subscriber_
 
 def run_backend(cfg_backend: dict, object_dirs, cameras, listen: list[str], out: Path, rrd: Path | None = None,
                 state: Path | None = None, floor=None, ready=None, mcap: Path | None = None,
-                replay: Path | None = None) -> dict:
+                replay: Path | None = None, ros2: bool | None = None) -> dict:
     """Run the backend on zenoh until the streams end (or on a recorded MCAP message log);
-    returns its counters."""
+    returns its counters. ros2 (or backend.ros2.enabled) publishes the tracks as ROS 2 messages
+    on the backend's zenoh session (runtime.backend.ros2); an MCAP log holds them in any case."""
+    from runtime.backend import ros2 as ros2_out
     from runtime.backend.node import Backend
     from edgemap.message_log import McapMessageLog, read_mcap_messages
 
     objects = load_objects(object_dirs)
+    ros = ros2_out.settings(cfg_backend, ros2)
+    if ros["enabled"] and replay is not None:
+        raise ConfigError("--ros2 publishes on the backend's zenoh session: it needs --listen, not --replay")
     viz = None
     if rrd is not None:
         from runtime.backend.viz import RerunRecorder
 
         viz = RerunRecorder(rrd, cameras, floor=floor, **cfg_backend.get("viz", {}))
-    backend = Backend(cfg_backend, objects, cameras, out_path=out, state_path=state, viz=viz,
-                      message_log=McapMessageLog(mcap) if mcap else None)
+    message_log = McapMessageLog(mcap, describe=ros2_out.describe_sample) if mcap else None
+
+    def make_backend(transport=None):
+        publisher = None
+        if ros["enabled"]:
+            publisher = ros2_out.ZenohRos2Publisher(transport.session, ros["keys"], ros["domain_id"], ros["node_name"])
+        outputs = [ros2_out.Ros2Outputs(publisher, message_log, ros["mesh_period_s"])] if publisher or message_log else []
+        return Backend(cfg_backend, objects, cameras, out_path=out, state_path=state, viz=viz,
+                       message_log=message_log, outputs=outputs)
+
     if replay is not None:
+        backend = make_backend()
         backend.replay(read_mcap_messages(replay))
     else:
         with ZenohTransport(listen=listen) as transport:
+            backend = make_backend(transport)
             backend.run(transport, ready=ready)
     counters = backend.counters.as_dict()
     counters.update({f"sync_{k}": v for k, v in backend.sync.stats.__dict__.items()})
@@ -144,7 +159,7 @@ def _forward(stream, prefix: str, ready: threading.Event) -> None:
 
 
 def launch(source, object_dirs, out, rrd=None, config_path=None, overrides=(), cfg: dict | None = None,
-           extra_args=(), mcap=None, startup_timeout: float = 120.0, run_timeout: float | None = None,
+           extra_args=(), mcap=None, ros2: bool = False, startup_timeout: float = 120.0, run_timeout: float | None = None,
            backend_grace_s: float = 180.0) -> int:
     """Backend + one edge process per camera of a recording, over zenoh on 127.0.0.1.
     extra_args: the edges' model flags (runtime.zoo.EdgeModels.edge_args)."""
@@ -171,6 +186,7 @@ def launch(source, object_dirs, out, rrd=None, config_path=None, overrides=(), c
         common.append("--verbose")
     cmd_b = [sys.executable, "-m", "runtime.cli", "backend", *common, "--cameras", str(calib), "--listen", endpoint,
              "--out", str(out), "--recording"] + (["--rrd", str(rrd)] if rrd else []) + (["--mcap", str(mcap)] if mcap else [])
+    cmd_b += ["--ros2"] if ros2 else []
     backend = subprocess.Popen(cmd_b, stdout=subprocess.PIPE, text=True, bufsize=1)
     ready = threading.Event()
     fwd = threading.Thread(target=_forward, args=(backend.stdout, "[backend] ", ready), daemon=True)

@@ -88,7 +88,7 @@ class FrameResult:
 
 class Backend:
     def __init__(self, config: dict | None, objects: list, cameras: dict[int, Camera], out_path=None,
-                 state_path=None, viz=None, message_log=None, clock=time.monotonic):
+                 state_path=None, viz=None, message_log=None, clock=time.monotonic, outputs=()):
         self.cfg = merged_config(config)
         self.cameras = cameras
         self.models = {object_id(m.name): m for m in objects}
@@ -101,6 +101,7 @@ class Backend:
         self._warned: dict[int, tuple[float, int]] = {}  # sensor (-1: any key) -> (last warning, held back)
         self.viz = viz
         self.message_log = message_log  # edgemap.message_log.McapMessageLog or None
+        self.outputs = list(outputs)  # more consumers of each FrameResult (runtime.backend.ros2.Ros2Outputs)
         self.state_path = state_path
         self._pending_segments: dict = {}
         self._closed = False
@@ -242,6 +243,8 @@ class Backend:
             save_state(self.state(), self.state_path)
         if self.viz:
             self.viz.log_frame(self, result)
+        for out in self.outputs:
+            out.log_frame(self, result)
         return result
 
     # ----- restart -----
@@ -309,6 +312,8 @@ class Backend:
         if self._closed:
             return
         self._closed = True
+        for out in self.outputs:
+            out.close()
         if self.message_log is not None:
             self.message_log.close()
         if self.writer:
