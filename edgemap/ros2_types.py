@@ -87,7 +87,12 @@ def typestore():
 
 def msg(typename: str, **fields):
     """A message object of `typename` (rosbags dataclass)."""
-    return typestore().types[typename](**fields)
+    return _classes()[typename](**fields)
+
+
+@lru_cache(maxsize=1)
+def _classes() -> dict:
+    return typestore().types
 
 
 def serialize(message, typename: str) -> bytes:

@@ -1,11 +1,15 @@
 """Backend update time against the number of sensors and objects.
 
-    python -m evaluation.bench_backend [--sensors 4 16 64] [--objects 10 100] [--frames 8] [--seed 0]
+    python -m evaluation.bench_backend [--sensors 4 16 64] [--objects 10 100] [--frames 8] [--seed 0] [--ros2]
 
 Synthetic but real bytes: every sensor on a ring sees every object (the worst case for the
 fusion), with seeded noise on the poses; each frame-set's packets go through Backend.receive
 (decoding, synchronisation, world transform, clustering, symmetry alignment, fusion, tracking)
-without file output. Prints the median time per frame-set.
+without file output. Prints the median time per frame-set. --ros2 adds what the ROS 2 outputs
+cost on top (runtime.backend.ros2: building and CDR-encoding the tracks, tf and markers of a
+frame-set, no network; every object carries the mesh of the catalogue's office chair or apron
+table, sent once, when its track appears): median CPU ms and bytes per frame-set, and the bytes of
+the frame-set that carried the meshes.
 """
 from __future__ import annotations
 
@@ -68,14 +72,16 @@ def frame_packets(cams, models, poses, k: int, rng: np.random.Generator) -> list
     return out
 
 
-def bench(n_sensors: int, n_objects: int, frames: int, seed: int) -> float:
-    """Median seconds per frame-set."""
+def bench(n_sensors: int, n_objects: int, frames: int, seed: int, ros2: bool = False):
+    """Median seconds per frame-set; with ros2 also (median ROS 2 output CPU s, median bytes,
+    bytes of the first frame-set's outputs)."""
     rng = np.random.default_rng(seed)
     cams, models = ring(n_sensors), objects(n_objects)
     side = int(np.ceil(np.sqrt(n_objects)))
     poses = [make_T(Rotation.from_euler("z", rng.uniform(0, 360), degrees=True).as_matrix(),
                     [1.5 * (i % side), 1.5 * (i // side), 0.0]) for i in range(n_objects)]
-    backend = Backend(dict(sync=dict(max_lag_s=None, timeout_s=None)), models, cams)
+    sink = _Ros2Cost(models) if ros2 else None
+    backend = Backend(dict(sync=dict(max_lag_s=None, timeout_s=None)), models, cams, outputs=[sink] if sink else [])
     times = []
     for k in range(frames):
         packets = frame_packets(cams, models, poses, k, rng)
@@ -84,7 +90,36 @@ def bench(n_sensors: int, n_objects: int, frames: int, seed: int) -> float:
             backend.receive(key, data)
         times.append(time.perf_counter() - t0)
     assert backend.counters.frame_sets == frames and len(backend.tracker.confirmed()) == n_objects
-    return float(np.median(times[1:] if frames > 1 else times))
+    med = float(np.median(times[1:] if frames > 1 else times))
+    if sink is None:
+        return med
+    return med, float(np.median(sink.cpu[1:] or sink.cpu)), float(np.median(sink.bytes[1:] or sink.bytes)), sink.bytes[0]
+
+
+class _Ros2Cost:
+    """A backend output that times runtime.backend.ros2's messages of each frame-set."""
+
+    def __init__(self, models):
+        from edgemap.objects import load_object
+        from runtime.backend import ros2
+
+        assets = Path(__file__).resolve().parent.parent / "assets" / "objects"
+        meshes = {c: load_object(assets / f).mesh for c, f in (("chair", "chair_office_0000"), ("table", "table_apron_0000"))}
+        for m in models:  # the bench's models have no mesh file: lend them the catalogue's
+            m.__dict__["mesh"] = meshes[m.cls]
+        self.ros2, self.out = ros2, ros2.Ros2Outputs(mesh_period_s=float("inf"))
+        self.cpu, self.bytes = [], []
+
+    def log_frame(self, backend, result) -> None:
+        from edgemap import ros2_types
+
+        t0 = time.process_time()
+        n = sum(len(ros2_types.serialize(m, t)) for _, t, m in self.out.messages(backend, result))
+        self.cpu.append(time.process_time() - t0)
+        self.bytes.append(n)
+
+    def close(self) -> None:
+        pass
 
 
 def main(argv=None) -> None:
@@ -93,12 +128,17 @@ def main(argv=None) -> None:
     ap.add_argument("--objects", type=int, nargs="+", default=[10, 100])
     ap.add_argument("--frames", type=int, default=8)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--ros2", action="store_true", help="also what the ROS 2 outputs cost per frame-set")
     args = ap.parse_args(argv)
-    print(f"{'sensors':>8} {'objects':>8} {'messages':>9} {'ms/frame-set':>13}")
+    head = f"{'sensors':>8} {'objects':>8} {'messages':>9} {'ms/frame-set':>13}"
+    print(head + (f" {'ros2 cpu ms':>12} {'ros2 kB':>8} {'ros2 kB, meshes':>16}" if args.ros2 else ""))
     for s in args.sensors:
         for o in args.objects:
-            ms = 1000 * bench(s, o, args.frames, args.seed)
-            print(f"{s:>8} {o:>8} {s * o:>9} {ms:>13.1f}", flush=True)
+            r = bench(s, o, args.frames, args.seed, args.ros2)
+            line = f"{s:>8} {o:>8} {s * o:>9} {1000 * (r[0] if args.ros2 else r):>13.1f}"
+            if args.ros2:
+                line += f" {1000 * r[1]:>12.1f} {r[2] / 1000:>8.1f} {r[3] / 1000:>16.1f}"
+            print(line, flush=True)
 
 
 if __name__ == "__main__":

@@ -23,6 +23,7 @@ import hashlib
 import logging
 import struct
 import time
+from functools import lru_cache
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -87,12 +88,23 @@ def _quat(R):
     return rt.msg("geometry_msgs/msg/Quaternion", x=float(x), y=float(y), z=float(z), w=float(w))
 
 
-def _pose(T):
-    return rt.msg("geometry_msgs/msg/Pose", position=_point(T[:3, 3]), orientation=_quat(T[:3, :3]))
+def _pose(position, orientation=None):
+    """Pose at `position` with a Quaternion message (identity when None)."""
+    return rt.msg("geometry_msgs/msg/Pose", position=_point(position),
+                  orientation=orientation if orientation is not None else _constants()["identity"])
+
+
+@lru_cache(maxsize=1)
+def _constants() -> dict:
+    """Message parts every marker shares, built once (message objects are only read when encoded)."""
+    return dict(identity=rt.msg("geometry_msgs/msg/Quaternion", x=0.0, y=0.0, z=0.0, w=1.0),
+                forever=rt.msg("builtin_interfaces/msg/Duration", sec=0, nanosec=0),
+                no_mesh=rt.msg("visualization_msgs/msg/MeshFile", filename="", data=np.zeros(0, np.uint8)),
+                clear=rt.msg("std_msgs/msg/ColorRGBA", r=1.0, g=1.0, b=1.0, a=0.0))
 
 
 def _identity_pose():
-    return _pose(np.eye(4))
+    return _pose((0.0, 0.0, 0.0))
 
 
 def _colour(rgb, a: float = 1.0):
@@ -101,16 +113,14 @@ def _colour(rgb, a: float = 1.0):
 
 def _marker(hdr, ns: str, mid: int, mtype: int, action: int = ADD, pose=None, scale=(1.0, 1.0, 1.0),
             colour=None, points=(), text: str = ""):
+    c = _constants()
     return rt.msg(
         "visualization_msgs/msg/Marker", header=hdr, ns=ns, id=int(mid), type=mtype, action=action,
         pose=pose if pose is not None else _identity_pose(), scale=_vec(scale),
-        color=colour if colour is not None else _colour((1, 1, 1), 0.0),
-        lifetime=rt.msg("builtin_interfaces/msg/Duration", sec=0, nanosec=0), frame_locked=True,
+        color=colour if colour is not None else c["clear"], lifetime=c["forever"], frame_locked=True,
         points=list(points), colors=[], texture_resource="",
         texture=rt.msg("sensor_msgs/msg/CompressedImage", header=hdr, format="", data=np.zeros(0, np.uint8)),
-        uv_coordinates=[], text=text, mesh_resource="",
-        mesh_file=rt.msg("visualization_msgs/msg/MeshFile", filename="", data=np.zeros(0, np.uint8)),
-        mesh_use_embedded_materials=False)
+        uv_coordinates=[], text=text, mesh_resource="", mesh_file=c["no_mesh"], mesh_use_embedded_materials=False)
 
 
 class Ros2Outputs:
@@ -123,6 +133,7 @@ class Ros2Outputs:
         self.clock = clock
         self._live: dict[int, str] = {}  # track id -> its tf frame, as last published
         self._mesh_sent: dict[int, float] = {}  # track id -> frame-set stamp its mesh was last sent
+        self._mesh_points: dict[str, list] = {}  # object name -> its TRIANGLE_LIST points
 
     def log_frame(self, backend, result) -> None:
         t_ns = self.clock()
@@ -141,13 +152,14 @@ class Ros2Outputs:
             frame = track_frame(model.cls, t.track_id)
             live[t.track_id] = frame
             lo, hi = np.asarray(model.mesh.bounds, float)
-            T_box = T.copy()
-            T_box[:3, 3] = T[:3, :3] @ ((lo + hi) / 2) + T[:3, 3]
+            q = _quat(T[:3, :3])  # one rotation per track: scipy calls dominate otherwise
+            box_centre = T[:3, :3] @ ((lo + hi) / 2) + T[:3, 3]
             score = t.views / max(len(backend.cameras), 1)
-            detections.append(self._detection(world, t.track_id, model.cls, T, T_box, hi - lo, score))
+            detections.append(self._detection(world, t.track_id, model.cls, _pose(T[:3, 3], q), _pose(box_centre, q),
+                                              hi - lo, score))
             transforms.append(rt.msg("geometry_msgs/msg/TransformStamped", header=world, child_frame_id=frame,
                                      transform=rt.msg("geometry_msgs/msg/Transform", translation=_vec(T[:3, 3]),
-                                                      rotation=_quat(T[:3, :3]))))
+                                                      rotation=q)))
             markers += self._track_markers(rt.header(stamp, frame), t, model, lo, hi, backend.submaps.get(t.track_id),
                                            stamp)
         for tid, frame in self._live.items():
@@ -162,21 +174,20 @@ class Ros2Outputs:
                 ("/edgemap/markers", rt.MARKERS, rt.msg(rt.MARKERS, markers=markers))]
 
     @staticmethod
-    def _detection(world, track_id, cls, T, T_box, size, score):
+    def _detection(world, track_id, cls, pose, box_pose, size, score):
         # The pose covariance is not estimated (the tracker keeps the segment points' spread,
         # not a pose uncertainty): all zeros, as docs/backend.md says.
         hyp = rt.msg("vision_msgs/msg/ObjectHypothesisWithPose",
                      hypothesis=rt.msg("vision_msgs/msg/ObjectHypothesis", class_id=cls, score=float(score)),
-                     pose=rt.msg("geometry_msgs/msg/PoseWithCovariance", pose=_pose(T), covariance=np.zeros(36)))
-        bbox = rt.msg("vision_msgs/msg/BoundingBox3D", center=_pose(T_box), size=_vec(size))
+                     pose=rt.msg("geometry_msgs/msg/PoseWithCovariance", pose=pose, covariance=np.zeros(36)))
+        bbox = rt.msg("vision_msgs/msg/BoundingBox3D", center=box_pose, size=_vec(size))
         return rt.msg("vision_msgs/msg/Detection3D", header=world, results=[hyp], bbox=bbox, id=str(int(track_id)))
 
     def _track_markers(self, hdr, t, model, lo, hi, submap, stamp) -> list:
         tid, rgb = t.track_id, track_colour(t.track_id)
-        centre = np.eye(4)
-        centre[:3, 3] = (lo + hi) / 2
-        out = [_marker(hdr, "edgemap/box", tid, CUBE, pose=_pose(centre), scale=hi - lo, colour=_colour(rgb, 0.3)),
-               _marker(hdr, "edgemap/label", tid, TEXT_VIEW_FACING, pose=_pose(_lifted(hi)), scale=(0.1, 0.1, 0.1),
+        above = ((lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, hi[2] + 0.15)
+        out = [_marker(hdr, "edgemap/box", tid, CUBE, pose=_pose((lo + hi) / 2), scale=hi - lo, colour=_colour(rgb, 0.3)),
+               _marker(hdr, "edgemap/label", tid, TEXT_VIEW_FACING, pose=_pose(above), scale=(0.1, 0.1, 0.1),
                        colour=_colour((1, 1, 1)), text=f"{model.cls} {tid} ({model.name})")]
         if submap is not None:
             occ = submap.occupied()
@@ -188,21 +199,21 @@ class Ros2Outputs:
             # The mesh is the heaviest marker (3 points a face): sent when the track appears and
             # then every mesh_period_s, for viewers that join late; frame_locked keeps it on the
             # track's tf frame in between.
-            v, f = np.asarray(model.mesh.vertices, float), np.asarray(model.mesh.faces)
             out.append(_marker(hdr, "edgemap/mesh", tid, TRIANGLE_LIST, colour=_colour(rgb, 0.8),
-                               points=[_point(p) for p in v[f.reshape(-1)]]))
+                               points=self._triangles(model)))
             self._mesh_sent[tid] = stamp
         return out
+
+    def _triangles(self, model) -> list:
+        """The mesh as TRIANGLE_LIST points (3 a face, mesh frame), built once per model."""
+        if model.name not in self._mesh_points:
+            v, f = np.asarray(model.mesh.vertices, float), np.asarray(model.mesh.faces)
+            self._mesh_points[model.name] = [_point(p) for p in v[f.reshape(-1)]]
+        return self._mesh_points[model.name]
 
     def close(self) -> None:
         if self.publisher is not None:
             self.publisher.close()
-
-
-def _lifted(hi) -> np.ndarray:
-    T = np.eye(4)
-    T[2, 3] = float(hi[2]) + 0.15
-    return T
 
 
 # ----------------------------------------------------------------------------- zenoh publisher
@@ -301,8 +312,7 @@ def _observation(raw: bytes):
                       pose=_identity_pose(), assoc_distance=0.0, covariance=np.zeros(9), confidence=0.0,
                       num_points=0, valid=False)
     q = np.asarray(m.quaternion, float)
-    pose = rt.msg("geometry_msgs/msg/Pose", position=_point(m.position),
-                  orientation=rt.msg("geometry_msgs/msg/Quaternion", x=q[0], y=q[1], z=q[2], w=q[3]))
+    pose = _pose(m.position, rt.msg("geometry_msgs/msg/Quaternion", x=q[0], y=q[1], z=q[2], w=q[3]))
     return rt.msg("edgemap_msgs/msg/ObjectObservation", class_id=m.class_id, detection=m.detection,
                   object_id=m.object_id, pose=pose, assoc_distance=float(m.assoc_distance),
                   covariance=np.asarray(m.covariance, float).reshape(9), confidence=float(m.confidence),
