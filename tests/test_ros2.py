@@ -158,3 +158,38 @@ def test_config_errors_name_the_field():
     with pytest.raises(ConfigError, match="backend.ros2.keys"):
         ros2.settings({"ros2": {"keys": ["dds"]}})
     assert ros2.settings({}, True)["enabled"] and not ros2.settings({})["enabled"]
+
+
+@pytest.mark.slow
+def test_launch_with_ros2_and_mcap_then_replay_gives_the_same_tracks(tmp_path):
+    """The command lines: `runtime launch --mcap --ros2` on the BEHAVE sample, then
+    `runtime backend --replay` of its log (with --recording, as launch runs the backend)."""
+    import subprocess
+    import sys
+
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+    from sample_paths import BEHAVE_SAMPLE, SAMPLE_CHAIR
+
+    out, log_path = tmp_path / "T.jsonl", tmp_path / "T.mcap"
+    cli = [sys.executable, "-m", "runtime.cli"]
+    r = subprocess.run(cli + ["launch", "--source", str(BEHAVE_SAMPLE), "--object", str(SAMPLE_CHAIR), "--out", str(out),
+                              "--mcap", str(log_path), "--ros2", "--gt-masks", "--gt-keypoints"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    with open(log_path, "rb") as f:
+        topics = {}
+        for _, channel, _, m in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages():
+            topics.setdefault(channel.topic, []).append(m)
+    assert len(topics["/edgemap/tracks"]) == len(read_tracks(out)) == 3
+    assert {d.results[0].hypothesis.class_id for d in topics["/edgemap/tracks"][-1].detections} == {"chair"}
+    replayed = tmp_path / "R.jsonl"
+    r = subprocess.run(cli + ["backend", "--object", str(SAMPLE_CHAIR), "--cameras", str(tmp_path / "T.calibration.json"),
+                              "--replay", str(log_path), "--out", str(replayed), "--recording"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert read_tracks(replayed) == read_tracks(out)
+    r = subprocess.run(cli + ["backend", "--object", str(SAMPLE_CHAIR), "--cameras", str(tmp_path / "T.calibration.json"),
+                              "--replay", str(log_path), "--out", str(replayed), "--ros2"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2 and "--ros2" in r.stderr and "--listen" in r.stderr
