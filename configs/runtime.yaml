@@ -94,6 +94,12 @@ backend:
     ellipsoid_sigma: 2.0
     show_mesh: true
     show_submap: true
+  ros2:                       # ROS 2 messages on the zenoh session (runtime/backend/ros2.py, docs/backend.md "ROS 2")
+    enabled: false            # or `--ros2`; the MCAP log (--mcap) holds the same messages either way
+    keys: [ros2dds, rmw_zenoh]  # key conventions: zenoh-bridge-ros2dds, rmw_zenoh
+    domain_id: 0              # ROS_DOMAIN_ID of the rmw_zenoh keys
+    node_name: edgemap_backend  # the node rmw_zenoh's graph shows
+    mesh_period_s: 2.0        # s between re-sends of a track's mesh marker (sent when the track appears)
   recording:                  # applied by `runtime launch` / `runtime backend --recording`
     sync:
       max_lag_s: null         # nodes replay as fast as they run: wait for every sensor,

@@ -193,3 +193,9 @@ def test_launch_with_ros2_and_mcap_then_replay_gives_the_same_tracks(tmp_path):
                               "--replay", str(log_path), "--out", str(replayed), "--ros2"],
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 2 and "--ros2" in r.stderr and "--listen" in r.stderr
+
+
+def test_ros2_defaults_are_runtime_yaml():
+    from edgemap.config import CONFIG_DIR, load_config
+
+    assert load_config(CONFIG_DIR / "runtime.yaml")["backend"]["ros2"] == ros2.DEFAULTS
