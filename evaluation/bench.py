@@ -114,7 +114,7 @@ def commands(full: bool, zoo: Path, tmp: Path) -> dict[str, tuple[str, list[str]
                     tmp / "latency.json"),
         "edge": ("evaluation.bench_edge", (["--repeats", "8"] if small else ["--repeats", "30"])
                  + ["--zoo", str(zoo), "--json", str(tmp / "edge.json")], tmp / "edge.json"),
-        "backend": ("evaluation.bench_backend", ["--sensors", "4", "16", "--objects", "10", "100", "--frames", "5"]
+        "backend": ("evaluation.bench_backend", ["--sensors", "4", "16", "--objects", "10", "100", "--frames", "5", "--ros2"]
                     if small else [], None),
         "recording": ("evaluation.bench_recording", [str(DEMO_RECORDING), "--zoo", str(zoo), "--passes", "2" if small else "5",
                                                   "--json", str(tmp / "recording.json")], tmp / "recording.json"),

@@ -67,6 +67,8 @@ def test_a_zenoh_subscriber_receives_the_tracks_as_ros2_messages(scene):
         n_frames = b.counters.frame_sets
         _wait(lambda: len([g for g in got if g[0] == "edgemap/tracks"]) == n_frames, "every frame-set's tracks")
         _wait(lambda: len([g for g in got if g[0].startswith("0/")]) == n_frames, "the rmw_zenoh copies")
+        tokens = sorted(str(r.ok.key_expr) for r in ros_side.session.liveliness().get("@ros2_lv/**") if r.ok)
+        zid = str(backend_side.session.zid())
         b.close()
         for s in subs:
             s.undeclare()
@@ -86,6 +88,9 @@ def test_a_zenoh_subscriber_receives_the_tracks_as_ros2_messages(scene):
     tf = [rt.deserialize(p, rt.TF) for k, p, _ in got if k == "tf"][-1]
     assert sorted(t.child_frame_id for t in tf.transforms) == sorted(
         f"edgemap/{d.results[0].hypothesis.class_id}_{d.id}" for d in last.detections)
+    assert f"@ros2_lv/0/{zid}/0/0/NN/%/%/edgemap_backend" in tokens
+    assert f"@ros2_lv/0/{zid}/0/1/MP/%/%/edgemap_backend/%edgemap%tracks/vision_msgs::msg::dds_::Detection3DArray_/" \
+           f"{rt.type_hash(rt.DETECTIONS)}/::,10:,:,:,," in tokens and len(tokens) == 4
     rmw = [(k, p, a) for k, p, a in got if k.startswith("0/")]
     assert rmw[0][0] == ros2.rmw_zenoh_key("/edgemap/tracks", rt.DETECTIONS)
     assert [struct.unpack("<q", a[:8])[0] for _, _, a in rmw] == list(range(1, n_frames + 1))
