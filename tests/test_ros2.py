@@ -204,3 +204,19 @@ def test_ros2_defaults_are_runtime_yaml():
     from edgemap.config import CONFIG_DIR, load_config
 
     assert load_config(CONFIG_DIR / "runtime.yaml")["backend"]["ros2"] == ros2.DEFAULTS
+
+
+def test_a_failing_publisher_costs_messages_not_the_backend(scene):
+    chair, table, cams = scene
+
+    class Broken:
+        def publish(self, *a):
+            raise RuntimeError("session closed")
+
+        def close(self):
+            pass
+
+    out = ros2.Ros2Outputs(Broken())
+    b = Backend(CFG, [chair, table], cams, outputs=[out])
+    results = [r for k in range(2) for r in send(b, cams, k, [(chair, pose(0, 0, 0))])]
+    assert len(results) == 2 and out.dropped == 2 * len(ros2.TOPICS)

@@ -134,14 +134,25 @@ class Ros2Outputs:
         self._live: dict[int, str] = {}  # track id -> its tf frame, as last published
         self._mesh_sent: dict[int, float] = {}  # track id -> frame-set stamp its mesh was last sent
         self._mesh_points: dict[str, list] = {}  # object name -> its TRIANGLE_LIST points
+        self.dropped = 0  # messages the publisher failed to send
 
     def log_frame(self, backend, result) -> None:
         t_ns = self.clock()
         for topic, typename, message in self.messages(backend, result):
             if self.publisher is not None:
-                self.publisher.publish(topic, typename, message, t_ns)
+                self._publish(topic, typename, message, t_ns)
             if self.message_log is not None:
                 self.message_log.write_message(topic, typename, message, t_ns)
+
+    def _publish(self, topic, typename, message, t_ns) -> None:
+        """A failed put (a closing session, a network fault) costs that message, counted in
+        `dropped`, never the backend."""
+        try:
+            self.publisher.publish(topic, typename, message, t_ns)
+        except Exception as e:  # zenoh raises its own ZError
+            self.dropped += 1
+            if self.dropped == 1 or self.dropped % 100 == 0:
+                log.warning("backend: ROS 2 output on %s failed (%d dropped so far): %s", topic, self.dropped, e)
 
     def messages(self, backend, result) -> list[tuple[str, str, object]]:
         stamp = float(result.stamp)
