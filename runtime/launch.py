@@ -145,6 +145,8 @@ def run_backend(cfg_backend: dict, object_dirs, cameras, listen: list[str], out:
             backend.run(transport, ready=ready)
     counters = backend.counters.as_dict()
     counters.update({f"sync_{k}": v for k, v in backend.sync.stats.__dict__.items()})
+    if ros["enabled"]:
+        counters["ros2_dropped"] = sum(o.dropped for o in backend.outputs)
     return counters
 
 

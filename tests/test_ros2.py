@@ -182,6 +182,10 @@ def test_launch_with_ros2_and_mcap_then_replay_gives_the_same_tracks(tmp_path):
                               "--mcap", str(log_path), "--ros2", "--gt-masks", "--gt-keypoints"],
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stdout + r.stderr
+    import json
+
+    counters = json.loads(next(l for l in r.stdout.splitlines() if '"backend"' in l).split("] ", 1)[1])["backend"]
+    assert counters["ros2_dropped"] == 0 and counters["frame_sets"] == 3
     with open(log_path, "rb") as f:
         topics = {}
         for _, channel, _, m in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages():
