@@ -224,3 +224,25 @@ def test_a_failing_publisher_costs_messages_not_the_backend(scene):
     b = Backend(CFG, [chair, table], cams, outputs=[out])
     results = [r for k in range(2) for r in send(b, cams, k, [(chair, pose(0, 0, 0))])]
     assert len(results) == 2 and out.dropped == 2 * len(ros2.TOPICS)
+
+
+def test_any_bytes_are_logged_and_read_back(tmp_path):
+    from hypothesis import given, settings as hsettings, strategies as st
+
+    from runtime.transport import FramePacket, segments_key
+
+    valid = FramePacket(1, 2, 3.0).encode()
+
+    @hsettings(max_examples=60, deadline=None)
+    @given(st.binary(max_size=300), st.booleans(), st.integers(0, len(valid)))
+    def check(noise, segments, cut):
+        payload = valid[:cut] + noise
+        fields = ros2.describe_sample(segments_key(1) if segments else objects_key(1), payload)
+        assert isinstance(fields["decoded"], bool)
+        path = tmp_path / "fuzz.mcap"
+        log = McapMessageLog(path, describe=ros2.describe_sample)
+        log.write(objects_key(1), payload, 5)
+        log.close()
+        assert list(read_mcap_messages(path)) == [(objects_key(1), payload, 5)]
+
+    check()

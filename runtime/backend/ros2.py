@@ -307,7 +307,7 @@ def describe_sample(key: str, payload: bytes) -> dict:
             return dict(_head(p), segments=[_segment(raw) for raw in p.segments])
         p = FramePacket.decode(payload)
         return dict(_head(p), end_of_stream=p.end_of_stream, objects=[_observation(raw) for raw in p.messages])
-    except MessageError as e:
+    except (MessageError, ValueError, struct.error) as e:  # the log keeps what the backend drops
         return dict(decoded=False, error=str(e))
 
 
@@ -318,7 +318,7 @@ def _head(p) -> dict:
 def _observation(raw: bytes):
     try:
         m = ObjectMessage.decode(raw)
-    except MessageError:
+    except (MessageError, ValueError, struct.error):
         return rt.msg("edgemap_msgs/msg/ObjectObservation", class_id=0, detection=0, object_id=0,
                       pose=_identity_pose(), assoc_distance=0.0, covariance=np.zeros(9), confidence=0.0,
                       num_points=0, valid=False)
@@ -334,6 +334,6 @@ def _segment(raw: bytes):
     try:
         s = SegmentMessage.decode(raw)
         det, pts = s.detection, np.asarray(s.points, np.float32).reshape(-1)
-    except MessageError:
+    except (MessageError, ValueError, struct.error):
         det, pts = 0, np.zeros(0, np.float32)
     return rt.msg("edgemap_msgs/msg/Segment", detection=int(det), points=pts)
