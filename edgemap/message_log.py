@@ -68,6 +68,10 @@ class McapMessageLog:
             self._f.close()
 
 
+# Channels without a schema whose messages are the bare packet bytes, topic = key: read too.
+RAW_ENCODINGS = ("edgemap.frame_packet.v1", "edgemap.segment_packet.v1")
+
+
 def read_mcap_messages(path: str | Path):
     """Yield (key, payload bytes, log time ns) of every received sample in a message log, in
     log-time order; the channels of what the backend published are skipped."""
@@ -76,6 +80,9 @@ def read_mcap_messages(path: str | Path):
     with open(path, "rb") as f:
         reader = make_reader(f)
         for schema, channel, message in reader.iter_messages(log_time_order=True):
+            if schema is None and channel.message_encoding in RAW_ENCODINGS:
+                yield channel.topic, bytes(message.data), message.log_time
+                continue
             if schema is None or schema.name != ros2_types.SENSOR_PACKET:
                 continue
             try:

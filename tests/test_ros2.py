@@ -246,3 +246,20 @@ def test_any_bytes_are_logged_and_read_back(tmp_path):
         assert list(read_mcap_messages(path)) == [(objects_key(1), payload, 5)]
 
     check()
+
+
+def test_logs_of_bare_packet_bytes_replay_too(scene, tmp_path):
+    from mcap.writer import Writer
+
+    from runtime.transport import FramePacket
+
+    samples = [(objects_key(s), FramePacket(s, 0, 0.0).encode(), 10 + s) for s in range(3)]
+    path = tmp_path / "bare.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start(profile="", library="test")
+        ids = {k: w.register_channel(k, "edgemap.frame_packet.v1", 0) for k, _, _ in samples}
+        for k, p, t in samples:
+            w.add_message(ids[k], t, p, t)
+        w.finish()
+    assert list(read_mcap_messages(path)) == samples
