@@ -5,14 +5,17 @@
         [--deconv per_tensor|exclude|per_channel|subpixel]
 
 FP16: onnxruntime.transformers.float16 with keep_io_types=True, so the model still takes and
-returns float32 and a reader feeds it exactly as the FP32 model.
+returns float32 and a reader feeds it exactly as the FP32 model; its nodes are then sorted
+(export.graph_passes) so the file passes onnx.checker's full check.
 
 INT8: the explicit-quantization (QDQ) form that TensorRT builds INT8 engines from without a
 calibration cache. quant_pre_process first (shape inference and graph optimisation; it folds
 the BatchNorms that follow the ConvTranspose layers into their weights), then quantize_static
 with QuantFormat.QDQ, per-channel weights, signed 8-bit activations and weights, symmetric
 ranges (every zero point 0, as TensorRT requires), calibrated on crops made exactly as in
-training (training.data.TopDownDataset without augmentation).
+training (training.data.TopDownDataset without augmentation). Conv biases stay float
+(QuantizeBias False; export.graph_passes folds any INT32 bias DequantizeLinear left), and the
+file passes onnx.checker's full check.
 
 ConvTranspose weights (ONNX layout (Cin, Cout/g, kh, kw)): onnxruntime quantizes them per
 output channel, i.e. on axis 1. TensorRT's INT8 deconvolution kernels only take per-tensor or
@@ -38,6 +41,7 @@ import numpy as np
 import onnx
 from onnx import numpy_helper
 
+from export.graph_passes import clean
 from export.onnx_export import INPUT_NAME
 from export.subpixel import rewrite_conv_transpose
 
@@ -51,6 +55,9 @@ def to_fp16(src: str | Path, dst: str | Path) -> Path:
     from onnxruntime.transformers.float16 import convert_float_to_float16
 
     model = convert_float_to_float16(onnx.load(str(src)), keep_io_types=True)
+    # The converter appends the input Cast after the nodes that read it: sort, then check fully.
+    model, _ = clean(model)
+    onnx.checker.check_model(model, full_check=True)
     return _save_atomic(model, dst)
 
 
@@ -149,7 +156,9 @@ def quantize_int8(src: str | Path, dst: str | Path, crops: np.ndarray, calibrate
             onnx.save(model, str(pre))
         nodes = onnx.load(str(pre)).graph.node
         deconvs = [n for n in nodes if n.op_type == "ConvTranspose"]
-        extra = {"ActivationSymmetric": True, "WeightSymmetric": True}
+        # QuantizeBias False: Conv biases stay float (no INT32 DequantizeLinear), as TensorRT's
+        # explicit quantization takes them.
+        extra = {"ActivationSymmetric": True, "WeightSymmetric": True, "QuantizeBias": False}
         if float_conv_outputs:
             extra["OpTypesToExcludeOutputQuantization"] = ["Conv", "ConvTranspose"]
         # Not CalibMaxIntermediateOutputs: in onnxruntime 1.32 MinMaxCalibrater clears the held
@@ -185,9 +194,11 @@ def quantize_int8(src: str | Path, dst: str | Path, crops: np.ndarray, calibrate
                         per_channel=True, activation_type=QuantType.QInt8, weight_type=QuantType.QInt8,
                         calibrate_method=method, nodes_to_exclude=exclude, extra_options=extra,
                         op_types_to_quantize=["Conv", "ConvTranspose"] if conv_only else None)
-        onnx.checker.check_model(str(tmp))
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, dst)
+        # A QDQ source (a graph that already held DequantizeLinear) can still bring INT32 biases;
+        # fold them, sort, and check fully.
+        model, _ = clean(onnx.load(str(tmp)))
+        onnx.checker.check_model(model, full_check=True)
+        _save_atomic(model, dst)
     return dst
 
 

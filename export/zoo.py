@@ -2,6 +2,7 @@
 
     python -m export.zoo [--config configs/export.yaml] [--set key=value ...] [--force]
     python -m export.zoo --add-turn CLASS --set classes.CLASS.turn_checkpoint=RUN/last.pt   (export.turns)
+    python -m export.zoo --clean-graphs | --remeasure-latency   (a published zoo's files, in place)
     make export-jetson
 
 For each class in the config: rebuild the model from its checkpoint, export FP32 ONNX and
@@ -630,6 +631,34 @@ def remeasure_latency(out: Path, cfg: dict) -> list[str]:
     return done
 
 
+def clean_graphs(out: Path, cfg: dict) -> list[str]:
+    """Rewrite every ONNX file of the zoo that is not TensorRT-clean (export.graph_passes: nodes
+    sorted, INT32 bias DequantizeLinear folded into float initializers; the values the model
+    computes stay the same) and bring its card along: `sha256` and, for INT8, the
+    `quantization.graph` inspect_qdq reports. Then the index. For a zoo exported before the
+    exporter wrote clean files; the latency is re-timed with --remeasure-latency."""
+    from export.graph_passes import clean_file
+
+    done = []
+    for card_path in sorted(out.glob("*.json")):
+        card = json.loads(card_path.read_text())
+        model = out / str(card.get("model_file", ""))
+        if not (isinstance(card, dict) and model.suffix == ".onnx" and model.is_file()):
+            continue
+        changes = clean_file(model)
+        if not changes["rewritten"]:
+            continue
+        card["sha256"] = sha256_file(model)
+        if isinstance(card.get("quantization"), dict) and "graph" in card["quantization"]:
+            card["quantization"]["graph"] = inspect_qdq(model)
+        atomic_write_text(card_path, json.dumps(card, indent=1) + "\n")
+        make_readable(card_path)
+        done.append(model.name)
+        print(f"{model.name}: rewritten ({changes})")
+    write_index(out, cfg)
+    return done
+
+
 def segmentation_entry(cfg: dict, out: Path, force: bool = False, progress: bool = True) -> dict | None:
     """The segmentation model (`segmentation.checkpoint`, a training.segmentation checkpoint) into
     the zoo by export.segmentation; None when none is configured or the file is missing."""
@@ -655,14 +684,19 @@ def get_args_parser() -> argparse.ArgumentParser:
                         "the class's published keypoint files (export.turns); the keypoint models stay")
     p.add_argument("--remeasure-latency", action="store_true",
                    help="only time the zoo's models again on this machine and rewrite their cards' latency")
+    p.add_argument("--clean-graphs", action="store_true",
+                   help="only rewrite the zoo's ONNX files that fail onnx.checker's full check or carry INT32 "
+                        "bias DequantizeLinear (export.graph_passes) and update their cards' sha256 and graph")
     return p
 
 
 def main(args) -> dict:
     cfg = load_config(args.config, args.overrides)
     out = resolve(cfg["out"])
-    if (args.remeasure_latency or args.add_turn) and not out.is_dir():
+    if (args.remeasure_latency or args.add_turn or args.clean_graphs) and not out.is_dir():
         raise ZooError(f"{args.config}: field 'out': {out} is not a zoo folder")
+    if args.clean_graphs:
+        return {"rewritten": clean_graphs(out, cfg)}
     if args.remeasure_latency:
         return {"remeasured": remeasure_latency(out, cfg)}
     if args.add_turn:

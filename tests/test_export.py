@@ -99,6 +99,22 @@ def test_every_precision_matches_pytorch_on_real_crops(exported):
         assert r["max_abs_diff"] > res["fp32"]["max_abs_diff"]  # it really is quantized
 
 
+def test_every_export_is_tensorrt_clean(exported):
+    """Full onnx.checker check (sorted nodes, consistent shapes) and float Conv biases in INT8."""
+    import onnx
+
+    for precision, path in exported["files"].items():
+        model = onnx.load(str(path))
+        onnx.checker.check_model(model, full_check=True)
+        inits = {i.name: i.data_type for i in model.graph.initializer}
+        int32 = [n.name for n in model.graph.node
+                 if n.op_type == "DequantizeLinear" and inits.get(n.input[0]) == onnx.TensorProto.INT32]
+        assert int32 == [], precision
+        if precision.startswith("int8"):
+            convs = [n for n in model.graph.node if n.op_type == "Conv" and len(n.input) > 2]
+            assert convs and all(inits.get(n.input[2]) == onnx.TensorProto.FLOAT for n in convs), precision
+
+
 def test_dynamic_batch_axis(exported):
     from export.onnx_export import onnx_session, run_onnx
 
