@@ -26,6 +26,7 @@ import sys
 from pathlib import Path
 
 from edgemap.fileio import atomic_write_text
+from edgemap.model_card import PRECISION_ORDER, ModelCardError, kind_of, read_card
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 BEGIN = "<!-- results:begin -->"
@@ -108,19 +109,18 @@ def load_cards(zoo: Path) -> dict[str, list[dict]]:
     if not zoo.is_dir():
         return out
     for path in sorted(zoo.glob("*.json")):
-        card = read_json(path)
-        if not card or "model_file" not in card:
+        try:
+            card = read_card(path)
+        except ModelCardError as e:
+            raise ResultsError(str(e)) from e
+        if "model_file" not in card:
             continue
         card["_file"] = path.name
-        name = str(card["model_file"])
-        kind = ("segmentation" if card.get("task") == "semantic_segmentation" or name.startswith("seg")
-                else "turn" if card.get("task") == "upright_turn" or name.startswith("turn_")
-                else "keypoints" if name.startswith("keypoints_") else None)
+        kind = kind_of(card)
         if kind:
             out[kind].append(card)
-    order = {"fp32": 0, "fp16": 1, "int8": 2}
     for cards in out.values():
-        cards.sort(key=lambda c: (str(c.get("class", "")), order.get(c.get("precision"), 3), c["model_file"]))
+        cards.sort(key=lambda c: (str(c.get("class", "")), PRECISION_ORDER.get(c.get("precision"), 3), c["model_file"]))
     return out
 
 

@@ -4,7 +4,7 @@ A card says everything a reader needs to run the model without this repository's
 how to cut and normalise the input crop, what the output is and how to decode it, the
 precision, what data trained it, and what was measured on which machine. The input and
 output fields come from the checkpoint (training.model.checkpoint_card); this module adds
-the rest and checks that nothing the spec asks for is missing.
+the rest; edgemap.model_card checks that nothing the spec asks for is missing and writes it.
 """
 from __future__ import annotations
 
@@ -13,18 +13,10 @@ from pathlib import Path
 
 from export.onnx_export import BATCH_AXIS, INPUT_NAME, OUTPUT_NAME
 from edgemap.fileio import sha256_file  # noqa: F401  (export.zoo and export.segmentation take it from here)
+# The card format itself (version, required fields, reading, writing) is the contract's.
+from edgemap.model_card import CARD_VERSION, PRECISIONS, SPEC_FIELDS, check_card, missing_fields  # noqa: F401
 
-CARD_VERSION = "1.0"
 UNKNOWN = "unknown"
-PRECISIONS = ("fp32", "fp16", "int8")
-
-# Every field a card must have (docs/formats/model_cards.md), as a dotted path into the card.
-SPEC_FIELDS = (
-    "class", "keypoint_names", "input_width", "input_height", "color_order", "mean", "std",
-    "crop.padding", "crop.aspect_ratio", "output.type", "output.stride", "precision",
-    "training_data.generator_version", "training_data.seed_range", "training_data.image_count",
-    "metrics.oks_ap", "metrics.split", "latency", "machine",
-)
 
 CROP_METHOD = ("box [x, y, w, h] -> centre (x + w/2 - 0.5, y + h/2 - 0.5); grow the shorter side until "
                "w/h = aspect_ratio; multiply both sides by padding; affine warp (bilinear, constant 0 border) "
@@ -128,24 +120,4 @@ def model_card(base: dict, precision: str, model_file: str, *, sha256: str, trai
         card["quantization"] = quantization
     if notes:
         card["notes"] = list(notes)
-    return card
-
-
-def missing_fields(card: dict) -> list[str]:
-    """The SPEC_FIELDS a card lacks (a dotted path that does not resolve)."""
-    missing = []
-    for path in SPEC_FIELDS:
-        node = card
-        for part in path.split("."):
-            if not isinstance(node, dict) or part not in node:
-                missing.append(path)
-                break
-            node = node[part]
-    return missing
-
-
-def check_card(card: dict, source: str = "model card") -> dict:
-    missing = missing_fields(card)
-    if missing:
-        raise ValueError(f"{source}: fields missing from the model card: {', '.join(missing)}")
     return card

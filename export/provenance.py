@@ -23,7 +23,7 @@ from pathlib import Path
 
 from export.card import sha256_file
 from edgemap.config import REPO_ROOT
-from edgemap.fileio import atomic_write_text
+from edgemap.model_card import ModelCardError, read_card, write_card
 
 # Optimizer and scheduler state: what a resumed run needs, not what a fine-tune starts from.
 TRAINING_STATE = ("optimizer", "scheduler", "scaler", "rng")
@@ -160,15 +160,14 @@ def publish_provenance(out: Path, cfg: dict) -> list[str]:
     files = []
     for card_path in sorted(out.glob("*.json")):
         try:
-            card = json.loads(card_path.read_text())
-        except (OSError, json.JSONDecodeError):
+            card = read_card(card_path)
+        except ModelCardError:  # not a card: the zoo's other JSON files
             continue
-        if not isinstance(card, dict) or "model_file" not in card:
+        if "model_file" not in card:
             continue
         done = finalize_card(card, out, cfg)
         if done is None:
             continue
-        atomic_write_text(card_path, json.dumps(done, indent=1) + "\n")
-        card_path.chmod(0o644)
+        write_card(card_path, done)
         files.append(done["checkpoint_file"])
     return sorted(set(files))

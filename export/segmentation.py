@@ -32,29 +32,26 @@ import contextlib
 import hashlib
 import io
 import json
-import os
-import shutil
 import sys
 from pathlib import Path
 
 import numpy as np
 import onnx
 import torch
-from tqdm import tqdm
 
 from export.card import CARD_VERSION, UNKNOWN, describe_dataset, generator_fields, sha256_file
-from export.latency import machine_description, measure_latency
+from export.latency import measure_latency
 from export.onnx_export import BATCH_AXIS, INPUT_NAME, OPSET, export_onnx, onnx_session
-from export.quantize import inspect_qdq, quantize_int8, to_fp16
+from export.quantize import quantize_int8, to_fp16
 from export.gate import accuracy_drop
-from export.zoo import (SEG_TASK, ZooError, _loud, _plain, publish_staged, resolve, shown, up_to_date,
+from export.sequence import ExportSequence
+from export.zoo import (SEG_TASK, ZooError, _plain, publish_staged, resolve, shown, up_to_date,
                         write_index)
 from edgemap.config import add_config_args, load_config
-from edgemap.fileio import atomic_write_bytes, atomic_write_text
+from edgemap.fileio import atomic_write_bytes
 
 OUTPUT_NAME = "logits"
 TASK = SEG_TASK  # the cards' `task`
-PRECISIONS = ("fp32", "fp16", "int8")
 EXPORTER_VERSION = "1.0"
 MAX_MIOU_DROP_POINTS = 1.5
 EVALUATED_WITH = ("training.segmentation.evaluate through an onnxruntime predictor: whole images resized to the "
@@ -296,9 +293,9 @@ def resolution_note(input_hw: tuple[int, int], out_shape: list) -> str:
 
 
 # ---------------------------------------------------------------- the export
-class SegExport:
-    """Exports, checks, evaluates and measures the segmentation model into a staging folder,
-    then publishes it into the zoo folder `out`."""
+class SegExport(ExportSequence):
+    """The segmentation model through the export sequence (export.sequence): exported, checked,
+    evaluated and measured in a staging folder, then published into the zoo folder `out`."""
 
     def __init__(self, entry: dict, cfg: dict, out: Path):
         from training.segmentation import load_seg_checkpoint
@@ -379,95 +376,85 @@ class SegExport:
             card["zoo"] = zoo
         return card
 
-    def run(self, progress: bool = True) -> dict:
+    # ------------------------------------------------------------ the export sequence's hooks (export.sequence)
+    label = "zoo segmentation"
+    score_key, score_name = "mIoU", "mIoU"
+
+    def int8_candidates(self) -> list:
+        return list(self.entry["int8_candidates"] or [])
+
+    def int8_path(self) -> Path:
+        return self.stage / f"{seg_stem('int8')}.onnx"
+
+    def export_float(self, step) -> tuple[dict, dict]:
         e = self.entry
-        candidates = list(e["int8_candidates"] or [])
-        shutil.rmtree(self.stage, ignore_errors=True)
-        self.stage.mkdir(parents=True)
-        bar = tqdm(total=4 + 2 * len(candidates), desc="zoo segmentation", disable=not progress, leave=False)
-
-        def step(what: str):
-            bar.set_postfix_str(what)
-            bar.update(1)
-
-        rng = np.random.default_rng(int(e["calibration_seed"]))
-        val_images = sample_images(joined(self.val), int(e["compare_images"]), rng)
+        # One generator for the comparison images and then the calibration images (prepare_int8).
+        self._rng = np.random.default_rng(int(e["calibration_seed"]))
+        self._val_images = sample_images(joined(self.val), int(e["compare_images"]), self._rng)
         files = {"fp32": self.stage / f"{seg_stem('fp32')}.onnx", "fp16": self.stage / f"{seg_stem('fp16')}.onnx"}
         export_seg_onnx(self.model, files["fp32"], self.input_hw, int(self.cfg.get("opset", OPSET)))
         to_fp16(files["fp32"], files["fp16"])
-        out_shape = output_shape(files["fp32"])
-        checks = {p: compare_logits(self.model, f, val_images) for p, f in files.items()}
+        self._out_shape = output_shape(files["fp32"])
+        checks = {p: compare_logits(self.model, f, self._val_images) for p, f in files.items()}
         step("exported fp32, fp16")
-        bs, threads, inst = int(e["eval_batch_size"]), int(e["eval_threads"]), int(e["instance_images"])
-        metrics = {p: evaluate_model(OnnxLogits(f, threads), self.ckpt, self.val, bs, inst) for p, f in files.items()}
+        return files, checks
+
+    def _evaluate(self, path: Path) -> dict:
+        e = self.entry
+        return evaluate_model(OnnxLogits(path, int(e["eval_threads"])), self.ckpt, self.val, int(e["eval_batch_size"]),
+                              int(e["instance_images"]))
+
+    def evaluate_float(self, files: dict, step) -> dict:
+        metrics = {p: self._evaluate(f) for p, f in files.items()}
         step(f"evaluated fp32, fp16: mIoU {metrics['fp32']['mIoU']:.4f}")
+        return metrics
 
-        tried = []
+    def prepare_int8(self, files: dict, candidates: list) -> None:
+        self._fp32 = files["fp32"]
         if candidates:
-            calib_sets = split_sets(self.ckpt, "train_split")
-            calib = sample_images(joined(calib_sets), int(e["calibration_images"]), rng)
-        for i, cand in enumerate(candidates):
-            cand = int8_candidate(cand)
-            path = self.stage / f"int8_candidate{i}.onnx"
-            quantize_int8(files["fp32"], path, calib, cand["calibrate"], "per_tensor", int(e["calibration_batch_size"]),
-                          float_ends=cand["float_ends"], float_se=cand["float_se"])
-            qdq = inspect_qdq(path)
-            step(f"quantized {cand['calibrate']}")
-            m = evaluate_model(OnnxLogits(path, threads), self.ckpt, self.val, bs, inst)
-            gate = miou_gate(metrics["fp32"]["mIoU"], m["mIoU"], float(e["int8_max_miou_drop_points"]))
-            ok_zp = qdq["zero_points"]["nonzero"] == 0
-            quant = {**cand, "calibration_images": int(len(calib)),
-                     "calibration_split": [shown(s.ann_file) for s in calib_sets]}
-            tried.append({"file": path, "candidate": quant, "metrics": m, "gate": gate, "qdq": qdq,
-                          "check": compare_logits(self.model, path, val_images), "eligible": gate["passed"] and ok_zp,
-                          "reason": gate["reason"] if ok_zp else "non-zero zero points (not symmetric)"})
-            step(f"evaluated int8 {cand['calibrate']}: mIoU {m['mIoU']:.4f}")
-        eligible = [t for t in tried if t["eligible"]]
-        best = max(eligible, key=lambda t: t["metrics"]["mIoU"]) if eligible else None
-        summary = [{**t["candidate"], "mIoU": t["metrics"]["mIoU"], "gate": t["gate"],
-                    "argmax_agreement": t["check"]["argmax_agreement"]} for t in tried]
-        if best is None:
-            closest = max(tried, key=lambda t: t["metrics"]["mIoU"]) if tried else None
-            int8_status = {"published": False, "candidates": summary,
-                           "reason": closest["reason"] if closest else "no INT8 candidates configured"}
-            _loud(f"segmentation: INT8 REFUSED - {int8_status['reason']}. The zoo gets no INT8 segmentation model.")
-        else:
-            files["int8"] = self.stage / f"{seg_stem('int8')}.onnx"
-            os.replace(best["file"], files["int8"])
-            metrics["int8"], checks["int8"] = best["metrics"], best["check"]
-            int8_status = {"published": True, "reason": best["reason"], "chosen": best["candidate"],
-                           "candidates": summary}
-        for t in tried:
-            t["file"].unlink(missing_ok=True)
+            self._calib_sets = split_sets(self.ckpt, "train_split")
+            self._calib = sample_images(joined(self._calib_sets), int(self.entry["calibration_images"]), self._rng)
 
-        lat_cfg = self.cfg["latency"]
-        machine = machine_description(int(lat_cfg["threads"]))
-        latency = {p: latency_per_image(f, lat_cfg) for p, f in files.items()}
-        step("measured latency")
-        published = [p for p in PRECISIONS if p in files]
-        zoo = {"published": published, "int8": int8_status}
+    def quantize_candidate(self, i: int, cand, path: Path, step) -> tuple[dict, object]:
+        cand = int8_candidate(cand)
+        quantize_int8(self._fp32, path, self._calib, cand["calibrate"], "per_tensor",
+                      int(self.entry["calibration_batch_size"]), float_ends=cand["float_ends"], float_se=cand["float_se"])
+        quant = {**cand, "calibration_images": int(len(self._calib)),
+                 "calibration_split": [shown(s.ann_file) for s in self._calib_sets]}
+        return quant, self.model
+
+    def evaluate_candidate(self, path: Path, quant: dict) -> dict:
+        return self._evaluate(path)
+
+    def gate(self, fp32: dict, int8: dict) -> dict:
+        return miou_gate(fp32["mIoU"], int8["mIoU"], float(self.entry["int8_max_miou_drop_points"]))
+
+    def compare(self, reference, path: Path) -> dict:
+        return compare_logits(reference, path, self._val_images)
+
+    def candidate_summary(self, t: dict) -> dict:
+        return {**t["candidate"], "mIoU": t["metrics"]["mIoU"], "gate": t["gate"],
+                "argmax_agreement": t["check"]["argmax_agreement"]}
+
+    def refusal(self, reason: str) -> str:
+        return f"segmentation: INT8 REFUSED - {reason}. The zoo gets no INT8 segmentation model."
+
+    def latency(self, path: Path) -> dict:
+        return latency_per_image(path, self.cfg["latency"])
+
+    def final_card(self, precision: str, path: Path, *, metrics: dict, check: dict, latency: dict, machine: dict,
+                   quantization: dict | None, extra_export: dict, notes: list, zoo: dict) -> dict:
+        m = metrics
+        card_m = {"mIoU": m["mIoU"], "IoU": m["IoU"], "pixel_accuracy": m["pixel_accuracy"],
+                  "images": len(joined(self.val)), "evaluated_with": EVALUATED_WITH, "vs_pytorch": check}
+        if "instances" in m:
+            card_m["instances"] = m["instances"]
+        return self.card(precision, path, self._out_shape, metrics=card_m, latency=latency, machine=machine,
+                         quantization=quantization, extra_export=extra_export, notes=notes, zoo=zoo)
+
+    def report(self, published: list, metrics: dict, checks: dict, latency: dict, machine: dict,
+               int8_status: dict) -> dict:
         val_count = len(joined(self.val))
-        for p, f in files.items():
-            quant, extra, notes = None, {}, []
-            if p == "fp16":
-                extra = {"fp16": "onnxruntime.transformers.float16.convert_float_to_float16(keep_io_types=True)"}
-                notes = ["input and output stay float32; feed it exactly as the FP32 model"]
-            if p == "int8":
-                quant = {**best["candidate"], "format": "QDQ", "per_channel": True, "activations": "int8 symmetric",
-                         "weights": "int8 symmetric", "preprocess": "onnxruntime.quantization.quant_pre_process",
-                         "graph": best["qdq"], "gate": best["gate"],
-                         "tensorrt": "explicit quantization: trtexec --int8 --fp16, no calibration cache"}
-            m = metrics[p]
-            card_m = {"mIoU": m["mIoU"], "IoU": m["IoU"], "pixel_accuracy": m["pixel_accuracy"],
-                      "images": val_count, "evaluated_with": EVALUATED_WITH, "vs_pytorch": checks[p]}
-            if "instances" in m:
-                card_m["instances"] = m["instances"]
-            card = self.card(p, f, out_shape, metrics=card_m, latency=latency[p], machine=machine,
-                             quantization=quant, extra_export=extra, notes=notes, zoo=zoo)
-            atomic_write_text(f.with_suffix(".json"), json.dumps(card, indent=1) + "\n")
-        step("cards written")
-        self.publish(files)
-        bar.close()
         for p in published:
             c, lat = checks[p], latency[p]["batch_1"]["median_ms"]
             ious = ", ".join(f"{k} {'-' if v is None else f'{v:.3f}'}" for k, v in metrics[p]["IoU"].items())

@@ -37,6 +37,7 @@ from export.onnx_export import export_onnx
 from export.quantize import CALIBRATION_METHODS, dataset_crops, quantize_int8
 from export.zoo import data_paths, evaluate_model
 from edgemap.fileio import atomic_write_text
+from edgemap.model_card import card_path, write_card
 from training.model import checkpoint_card, load_checkpoint_model
 
 
@@ -115,7 +116,7 @@ def analyse(args) -> dict:
 
 def _with_card(path: Path, card: dict) -> Path:
     """path, with the card beside it that the ONNX predictor reads."""
-    path.with_suffix(".json").write_text(json.dumps(card))
+    write_card(card_path(path), card)
     return path
 
 

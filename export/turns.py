@@ -16,7 +16,6 @@ outside the INT8 gate: a turn model is published only where it helps.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import shutil
 import sys
@@ -24,13 +23,11 @@ from pathlib import Path
 
 import numpy as np
 
-from export.card import check_card
 from export.gate import gate_both, int8_gate
 from export.latency import machine_description, measure_latency
 from export.onnx_export import export_onnx
-from edgemap.fileio import atomic_write_text, sha256_file
-
-PRECISIONS = ("fp32", "fp16", "int8")
+from edgemap.fileio import sha256_file
+from edgemap.model_card import PRECISIONS, card_path, check_card, read_card, write_card
 
 
 def export_turn_model(checkpoint: str | Path, out: str | Path, compute: str | None = None) -> dict:
@@ -54,7 +51,7 @@ def export_turn_model(checkpoint: str | Path, out: str | Path, compute: str | No
                                   "args": ckpt.get("args")},
             "training_data": {**ckpt["data"], "compute": compute or "unknown"},
             "training_metrics": ckpt.get("metrics")}
-    atomic_write_text(out.with_suffix(".json"), json.dumps(card, indent=1) + "\n")
+    write_card(card_path(out), card)
     return card
 
 
@@ -98,9 +95,9 @@ def _published(out: Path, cls: str) -> dict[str, tuple[Path, dict]]:
 
     found = {}
     for p in PRECISIONS:
-        card_path = out / f"{model_stem(cls, p)}.json"
-        if card_path.is_file() and (out / f"{model_stem(cls, p)}.onnx").is_file():
-            found[p] = (card_path.with_suffix(".onnx"), json.loads(card_path.read_text()))
+        card_json = out / f"{model_stem(cls, p)}.json"
+        if card_json.is_file() and (out / f"{model_stem(cls, p)}.onnx").is_file():
+            found[p] = (card_json.with_suffix(".onnx"), read_card(card_json))
     if "fp32" not in found:
         raise ZooError(f"{out}: no {model_stem(cls, 'fp32')}.onnx with its card; export the class first "
                        "(python -m export.zoo)")
@@ -179,7 +176,7 @@ def add_turn_model(cfg: dict, out: Path, cls: str, progress: bool = True) -> dic
     turn_card["latency"] = measure_latency(turn_file, lat["batch_sizes"], int(lat["warmup"]), int(lat["runs"]),
                                            int(lat["threads"]))
     turn_card["machine"] = machine
-    atomic_write_text(turn_file.with_suffix(".json"), json.dumps(turn_card, indent=1) + "\n")
+    write_card(card_path(turn_file), turn_card)
     turns_info = {"model": turn_file.name, "turned": int(np.count_nonzero(turns)), "of": int(len(turns))}
     for p, (f, card) in files.items():
         m = measured[p]
@@ -189,9 +186,8 @@ def add_turn_model(cfg: dict, out: Path, cls: str, progress: bool = True) -> dic
         # The keypoint files were measured again here, perhaps on another machine than their export's.
         metrics["measured_on"] = machine["cpu"]
         card = {**card, "metrics": metrics}
-        card_path = f.with_suffix(".json")
-        check_card(card, str(card_path))
-        atomic_write_text(stage / card_path.name, json.dumps(card, indent=1) + "\n")
+        check_card(card, str(card_path(f)))
+        write_card(stage / card_path(f).name, card)
     # Everything is staged: move it in by rename, the turn model first (cards that name it
     # never stand in the zoo without it).
     for src in (turn_file, turn_file.with_suffix(".json"), *(stage / f.with_suffix(".json").name

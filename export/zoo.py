@@ -32,21 +32,20 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
-from export.card import check_card, model_card, sha256_file, training_data
+from export.card import model_card, sha256_file, training_data
 from export.engines import build_engines_script
 from export.gate import gate_both, int8_gate
 from export.latency import machine_description, measure_latency
 from export.onnx_export import OPSET, compare, export_onnx
 from export.provenance import publish_provenance
 from export.quantize import dataset_crops, inspect_qdq, quantize_int8, to_fp16
+from export.sequence import ExportSequence, _loud  # noqa: F401  (export.segmentation and export.turns take _loud from here)
 from edgemap.config import REPO_ROOT, add_config_args, load_config, save_config
 from edgemap.fileio import atomic_write_text
+from edgemap.model_card import SEG_TASK, TURN_TASK, card_path, check_card, read_card, write_card, zoo_cards
 
 EXPORTER_VERSION = "1.0"
-SEG_TASK = "semantic_segmentation"  # the `task` of the segmentation model's cards (export.segmentation)
-TURN_TASK = "upright_turn"  # the `task` of the turn models' cards (export.turns.export_turn_model)
 EVALUATED_WITH = ("training.evaluate: top-down on ground-truth boxes, no flip test, pycocotools OKS AP; "
                   "flip_test: the same with the mirrored crop's heatmaps averaged in (training.evaluate "
                   "--flip-test; the runtime's edge.keypoint_flip_test)")
@@ -135,13 +134,13 @@ def up_to_date(out: Path, cls: str, ckpt_sha: str, digest: str, stem=model_stem)
     fp32_card = out / f"{stem(cls, 'fp32')}.json"
     if not fp32_card.is_file():
         return False
-    published = json.loads(fp32_card.read_text()).get("zoo", {}).get("published", [])
+    published = read_card(fp32_card).get("zoo", {}).get("published", [])
     for precision in published or ["fp32"]:
-        card_path = out / f"{stem(cls, precision)}.json"
-        onnx_path = card_path.with_suffix(".onnx")
-        if not (card_path.is_file() and onnx_path.is_file()):
+        card_json = out / f"{stem(cls, precision)}.json"
+        onnx_path = card_json.with_suffix(".onnx")
+        if not (card_json.is_file() and onnx_path.is_file()):
             return False
-        card = json.loads(card_path.read_text())
+        card = read_card(card_json)
         source = card.get("source_checkpoint", {})
         # An INT8 model from the QAT copy names that copy and, as fine_tuned_from, this checkpoint
         # (the copy's own checksum is in the settings digest).
@@ -203,8 +202,9 @@ def _upright(u: dict) -> dict:
 
 
 # ---------------------------------------------------------------- one class
-class ClassExport:
-    """Exports, gates and measures one keypoint class into a staging folder, then publishes."""
+class ClassExport(ExportSequence):
+    """One keypoint class through the export sequence (export.sequence): exported, gated and
+    measured in a staging folder, then published."""
 
     def __init__(self, cls: str, entry: dict, cfg: dict, out: Path):
         from training.model import checkpoint_card, load_checkpoint_model
@@ -306,7 +306,7 @@ class ClassExport:
 
     def evaluate(self, precision: str, path: Path, **card_kw) -> dict:
         """Write a provisional card beside `path` (training.evaluate reads it), then evaluate."""
-        atomic_write_text(path.with_suffix(".json"), json.dumps(self.card(precision, path, **card_kw), indent=1))
+        write_card(card_path(path), self.card(precision, path, **card_kw))
         ev = self.cfg["evaluation"]
         return evaluate_model(path, self.paths["val_ann"], self.paths["val_images"], int(ev["batch_size"]),
                               int(ev["threads"]), bool(ev.get("flip_test", True)), self.turns)
@@ -328,146 +328,143 @@ class ClassExport:
                 np.random.default_rng(int(self.cfg["calibration"]["seed"])))
         return self._calibration_sets[count]
 
-    def run(self, progress: bool = True) -> dict:
+    # ------------------------------------------------------------ the export sequence's hooks (export.sequence)
+    label = property(lambda self: f"zoo {self.cls}")
+    score_key, score_name = "AP", "AP"
+
+    def int8_candidates(self) -> list:
+        return list(self.cfg["int8"]["candidates"])
+
+    def int8_path(self) -> Path:
+        return self.stage / f"{model_stem(self.cls, 'int8')}.onnx"
+
+    def export_float(self, step) -> tuple[dict, dict]:
         cfg, cls = self.cfg, self.cls
-        candidates = list(cfg["int8"]["candidates"])
-        shutil.rmtree(self.stage, ignore_errors=True)
-        self.stage.mkdir(parents=True)
-        bar = tqdm(total=4 + 2 * len(candidates), desc=f"zoo {cls}", disable=not progress, leave=False)
-
-        def step(what: str, n: int = 1):
-            bar.set_postfix_str(what)
-            bar.update(n)
-
         h, w = self.base["input_height"], self.base["input_width"]
-        rng = np.random.default_rng(int(cfg["calibration"]["seed"]))
-        val_crops = dataset_crops(self.paths["val_ann"], self.paths["val_images"], self.base,
-                                  int(cfg["evaluation"]["compare_crops"]), rng)
+        # One generator for the validation crops and then the calibration crops (prepare_int8).
+        self._rng = np.random.default_rng(int(cfg["calibration"]["seed"]))
+        self._val_crops = dataset_crops(self.paths["val_ann"], self.paths["val_images"], self.base,
+                                        int(cfg["evaluation"]["compare_crops"]), self._rng)
         files = {"fp32": self.stage / f"{model_stem(cls, 'fp32')}.onnx",
                  "fp16": self.stage / f"{model_stem(cls, 'fp16')}.onnx"}
         export_onnx(self.model, files["fp32"], (h, w), int(cfg.get("opset", OPSET)))
-        checks = {"fp32": compare(self.model, files["fp32"], val_crops)}
+        checks = {"fp32": compare(self.model, files["fp32"], self._val_crops)}
         to_fp16(files["fp32"], files["fp16"])
-        checks["fp16"] = compare(self.model, files["fp16"], val_crops)
+        checks["fp16"] = compare(self.model, files["fp16"], self._val_crops)
         step("exported fp32, fp16")
-        turn_file, turn_card, self.turns = self.export_turn_model() if self.turn_ckpt else (None, None, None)
-        turns_info = None if self.turns is None else {
-            "model": turn_file.name, "turned": int(np.count_nonzero(self.turns)), "of": int(len(self.turns))}
+        return files, checks
+
+    def evaluate_float(self, files: dict, step) -> dict:
+        self._turn_file, self._turn_card, self.turns = self.export_turn_model() if self.turn_ckpt else (None, None, None)
+        self._turns_info = None if self.turns is None else {
+            "model": self._turn_file.name, "turned": int(np.count_nonzero(self.turns)), "of": int(len(self.turns))}
         metrics = {p: self.evaluate(p, files[p]) for p in ("fp32", "fp16")}
         step("evaluated fp32, fp16")
+        return metrics
 
-        calib = dataset_crops(self.paths["calib_ann"], self.paths["calib_images"], self.base,
-                              int(cfg["calibration"]["count"]), rng)
+    def prepare_int8(self, files: dict, candidates: list) -> None:
+        cfg = self.cfg
+        self._calib = dataset_crops(self.paths["calib_ann"], self.paths["calib_images"], self.base,
+                                    int(cfg["calibration"]["count"]), self._rng)
         # INT8 candidates quantize the published FP32 model, or (`from: qat`) the FP32 export of
         # the quantization-aware fine-tuned checkpoint; either way the gate compares with the
         # published FP32 model's AP.
-        sources = {"checkpoint": (self.model, files["fp32"])}
+        self._sources = {"checkpoint": (self.model, files["fp32"])}
         if self.qat is not None:
             qat_fp32 = self.stage / "qat_fp32.onnx"
+            h, w = self.base["input_height"], self.base["input_width"]
             export_onnx(self.qat["model"], qat_fp32, (h, w), int(cfg.get("opset", OPSET)))
-            sources["qat"] = (self.qat["model"], qat_fp32)
-        tried = []
-        for i, cand in enumerate(candidates):
-            origin = cand.get("from", "checkpoint")
-            if origin not in ("checkpoint", "qat"):
-                raise ZooError(f"int8.candidates[{i}].from: {origin!r} is not checkpoint or qat")
-            if origin not in sources:
-                print(f"{cls}: int8 candidate {i} needs classes.{cls}.qat_checkpoint; skipped")
-                step(f"skipped int8 candidate {i}", 2)  # its quantize and evaluate steps
-                continue
-            source_model, source_onnx = sources[origin]
-            crops = self._calibration_crops(i, cand, calib)
-            path = self.stage / f"int8_candidate{i}.onnx"
-            quantize_int8(source_onnx, path, crops, cand["calibrate"], cand["deconv"],
-                          int(cfg["calibration"]["batch_size"]), float_ends=bool(cand.get("float_ends", False)),
-                          float_se=bool(cand.get("float_se", False)),
-                          float_conv_outputs=bool(cand.get("float_conv_outputs", False)),
-                          conv_only=bool(cand.get("conv_only", False)),
-                          float_nodes=list(cand.get("float_nodes") or []))
-            qdq = inspect_qdq(path)
-            step(f"quantized {cand['calibrate']}/{cand['deconv']}")
-            quant = {**cand, "from": origin, "calibration_crops": int(len(crops)), "calibration_split": shown(self.paths["calib_ann"])}
-            m = self.evaluate("int8", path, quantization=quant)
-            gate = int8_gate(metrics["fp32"]["AP"], m["AP"], float(cfg["int8"]["max_ap_drop_points"]))
-            if "flip_test" in m:
-                # The runtime may run with the flip test, so INT8 must keep within the limit there too.
-                gate = gate_both(gate, int8_gate(metrics["fp32"]["flip_test"]["AP"], m["flip_test"]["AP"],
-                                                 float(cfg["int8"]["max_ap_drop_points"])))
-            ok_zp = qdq["zero_points"]["nonzero"] == 0
-            tried.append({"file": path, "candidate": quant, "metrics": m, "gate": gate, "qdq": qdq,
-                          "check": compare(source_model, path, val_crops),
-                          "eligible": gate.passed and ok_zp,
-                          "reason": gate.reason if ok_zp else "non-zero zero points (not symmetric)"})
-            step(f"evaluated int8 {cand['calibrate']}/{cand['deconv']}: AP {m['AP']:.4f}")
-        eligible = [t for t in tried if t["eligible"]]
-        best = max(eligible, key=lambda t: t["metrics"]["AP"]) if eligible else None
-        summary = [{**t["candidate"], "oks_ap": t["metrics"]["AP"],
-                    **({"oks_ap_flip_test": t["metrics"]["flip_test"]["AP"]} if "flip_test" in t["metrics"] else {}),
-                    "gate": t["gate"].to_dict(),
-                    "conv_transpose_weights": t["qdq"]["weights"].get("ConvTranspose", {})} for t in tried]
-        if best is None:
-            worst = max(tried, key=lambda t: t["metrics"]["AP"]) if tried else None
-            int8_status = {"published": False, "reason": (worst["reason"] if worst else "no INT8 candidates configured"),
-                           "candidates": summary}
-            _loud(f"{cls}: INT8 REFUSED - {int8_status['reason']}. The zoo gets no INT8 model for {cls}.")
-        else:
-            files["int8"] = self.stage / f"{model_stem(cls, 'int8')}.onnx"
-            os.replace(best["file"], files["int8"])
-            os.replace(best["file"].with_suffix(".json"), files["int8"].with_suffix(".json"))  # its provisional card
-            metrics["int8"], checks["int8"] = best["metrics"], best["check"]
-            int8_status = {"published": True, "reason": best["reason"], "chosen": best["candidate"],
-                           "candidates": summary}
+            self._sources["qat"] = (self.qat["model"], qat_fp32)
 
-        lat_cfg = cfg["latency"]
-        machine = machine_description(int(lat_cfg["threads"]))
-        latency = {p: measure_latency(f, lat_cfg["batch_sizes"], int(lat_cfg["warmup"]), int(lat_cfg["runs"]),
-                                      int(lat_cfg["threads"])) for p, f in files.items()}
-        step("measured latency")
-        published = sorted(files, key=["fp32", "fp16", "int8"].index)
-        if turn_file is not None:
-            # What the turn model adds: the same files on unturned crops.
-            ev = cfg["evaluation"]
-            for p, f in files.items():
-                plain = evaluate_model(f, self.paths["val_ann"], self.paths["val_images"], int(ev["batch_size"]),
-                                       int(ev["threads"]), bool(ev.get("flip_test", True)))
-                metrics[p]["without_turn_model"] = plain
-            turn_card["latency"] = measure_latency(turn_file, lat_cfg["batch_sizes"], int(lat_cfg["warmup"]),
-                                                   int(lat_cfg["runs"]), int(lat_cfg["threads"]))
-            turn_card["machine"] = machine
-            atomic_write_text(turn_file.with_suffix(".json"), json.dumps(turn_card, indent=1) + "\n")
-        zoo = {"published": published, "int8": int8_status}
+    def quantize_candidate(self, i: int, cand: dict, path: Path, step) -> tuple[dict, object] | None:
+        origin = cand.get("from", "checkpoint")
+        if origin not in ("checkpoint", "qat"):
+            raise ZooError(f"int8.candidates[{i}].from: {origin!r} is not checkpoint or qat")
+        if origin not in self._sources:
+            print(f"{self.cls}: int8 candidate {i} needs classes.{self.cls}.qat_checkpoint; skipped")
+            step(f"skipped int8 candidate {i}", 2)  # its quantize and evaluate steps
+            return None
+        source_model, source_onnx = self._sources[origin]
+        crops = self._calibration_crops(i, cand, self._calib)
+        quantize_int8(source_onnx, path, crops, cand["calibrate"], cand["deconv"],
+                      int(self.cfg["calibration"]["batch_size"]), float_ends=bool(cand.get("float_ends", False)),
+                      float_se=bool(cand.get("float_se", False)),
+                      float_conv_outputs=bool(cand.get("float_conv_outputs", False)),
+                      conv_only=bool(cand.get("conv_only", False)),
+                      float_nodes=list(cand.get("float_nodes") or []))
+        quant = {**cand, "from": origin, "calibration_crops": int(len(crops)),
+                 "calibration_split": shown(self.paths["calib_ann"])}
+        return quant, source_model
+
+    def candidate_label(self, quant: dict) -> str:
+        return f"{quant['calibrate']}/{quant['deconv']}"
+
+    def evaluate_candidate(self, path: Path, quant: dict) -> dict:
+        return self.evaluate("int8", path, quantization=quant)
+
+    def gate(self, fp32: dict, int8: dict):
+        limit = float(self.cfg["int8"]["max_ap_drop_points"])
+        gate = int8_gate(fp32["AP"], int8["AP"], limit)
+        if "flip_test" in int8:
+            # The runtime may run with the flip test, so INT8 must keep within the limit there too.
+            gate = gate_both(gate, int8_gate(fp32["flip_test"]["AP"], int8["flip_test"]["AP"], limit))
+        return gate
+
+    def compare(self, reference, path: Path) -> dict:
+        return compare(reference, path, self._val_crops)
+
+    def candidate_summary(self, t: dict) -> dict:
+        return {**t["candidate"], "oks_ap": t["metrics"]["AP"],
+                **({"oks_ap_flip_test": t["metrics"]["flip_test"]["AP"]} if "flip_test" in t["metrics"] else {}),
+                "gate": t["gate"].to_dict(),
+                "conv_transpose_weights": t["qdq"]["weights"].get("ConvTranspose", {})}
+
+    def refusal(self, reason: str) -> str:
+        return f"{self.cls}: INT8 REFUSED - {reason}. The zoo gets no INT8 model for {self.cls}."
+
+    def install_int8(self, best: dict, path: Path) -> None:
+        os.replace(best["file"], path)
+        os.replace(card_path(best["file"]), card_path(path))  # its provisional card
+
+    def latency(self, path: Path) -> dict:
+        lat = self.cfg["latency"]
+        return measure_latency(path, lat["batch_sizes"], int(lat["warmup"]), int(lat["runs"]), int(lat["threads"]))
+
+    def after_latency(self, files: dict, metrics: dict, machine: dict) -> None:
+        if self._turn_file is None:
+            return
+        # What the turn model adds: the same files on unturned crops.
+        ev = self.cfg["evaluation"]
         for p, f in files.items():
-            quant = None
-            extra = {}
-            notes = []
-            if p == "fp16":
-                extra = {"fp16": "onnxruntime.transformers.float16.convert_float_to_float16(keep_io_types=True)"}
-                notes = ["input and output stay float32; feed it exactly as the FP32 model"]
-            if p == "int8":
-                quant = {**best["candidate"], "format": "QDQ", "per_channel": True, "activations": "int8 symmetric",
-                         "weights": "int8 symmetric", "preprocess": "onnxruntime.quantization.quant_pre_process",
-                         "graph": best["qdq"], "gate": best["gate"].to_dict(),
-                         "tensorrt": "explicit quantization: trtexec --int8 --fp16, no calibration cache"}
-            card_m = card_metrics(metrics[p], self.paths, checks[p], turns_info)
-            if "without_turn_model" in metrics[p]:
-                card_m["without_turn_model"] = {**_scores(metrics[p]["without_turn_model"]), **(
-                    {"flip_test": _scores(metrics[p]["without_turn_model"]["flip_test"])}
-                    if "flip_test" in metrics[p]["without_turn_model"] else {})}
-            card = self.card(p, f, metrics=card_m, latency=latency[p],
-                             machine=machine, quantization=quant, extra_export=extra, notes=notes, zoo=zoo)
-            check_card(card, str(f.with_suffix(".json")))
-            atomic_write_text(f.with_suffix(".json"), json.dumps(card, indent=1) + "\n")
-        step("cards written")
-        self.publish(files, turn_file)
-        bar.close()
+            metrics[p]["without_turn_model"] = evaluate_model(f, self.paths["val_ann"], self.paths["val_images"],
+                                                              int(ev["batch_size"]), int(ev["threads"]),
+                                                              bool(ev.get("flip_test", True)))
+        self._turn_card["latency"] = self.latency(self._turn_file)
+        self._turn_card["machine"] = machine
+        write_card(card_path(self._turn_file), self._turn_card)
+
+    def final_card(self, precision: str, path: Path, *, metrics: dict, check: dict, latency: dict, machine: dict,
+                   quantization: dict | None, extra_export: dict, notes: list, zoo: dict) -> dict:
+        card_m = card_metrics(metrics, self.paths, check, self._turns_info)
+        if "without_turn_model" in metrics:
+            plain = metrics["without_turn_model"]
+            card_m["without_turn_model"] = {**_scores(plain), **(
+                {"flip_test": _scores(plain["flip_test"])} if "flip_test" in plain else {})}
+        card = self.card(precision, path, metrics=card_m, latency=latency, machine=machine,
+                         quantization=quantization, extra_export=extra_export, notes=notes, zoo=zoo)
+        return check_card(card, str(card_path(path)))
+
+    def report(self, published: list, metrics: dict, checks: dict, latency: dict, machine: dict,
+               int8_status: dict) -> dict:
         for p in published:
             lat = latency[p]["batch_1"]["median_ms"]
             flip = f" (flip test {metrics[p]['flip_test']['AP']:.4f})" if "flip_test" in metrics[p] else ""
-            print(f"{cls} {p}: OKS AP {metrics[p]['AP']:.4f}{flip}, max |diff| vs PyTorch {checks[p]['max_abs_diff']:.3g}, "
-                  f"{lat:.1f} ms / crop on {machine['cpu']}")
+            print(f"{self.cls} {p}: OKS AP {metrics[p]['AP']:.4f}{flip}, max |diff| vs PyTorch "
+                  f"{checks[p]['max_abs_diff']:.3g}, {lat:.1f} ms / crop on {machine['cpu']}")
         return {"published": published, "metrics": metrics, "int8": int8_status}
 
-    def publish(self, files: dict, turn_file: Path | None = None) -> None:
+    def publish(self, files: dict) -> None:
+        turn_file = getattr(self, "_turn_file", None)
         publish_staged({**files, **({"turn": turn_file} if turn_file else {})}, self.out,
                        model_stem(self.cls, "int8"), self.stage, turn_stem(self.cls))
 
@@ -492,23 +489,7 @@ def _plain(obj):
     return json.loads(json.dumps(obj, default=lambda o: float(o) if hasattr(o, "__float__") else str(o)))
 
 
-def _loud(message: str) -> None:
-    bar = "!" * min(100, len(message) + 4)
-    print(f"\n{bar}\n! {message}\n{bar}\n", file=sys.stderr)
-
-
 # ---------------------------------------------------------------- the zoo folder
-def zoo_cards(out: Path) -> list[dict]:
-    """The cards of the models in the zoo folder, by class, then fp32, fp16, int8."""
-    cards = []
-    for path in sorted(out.glob("*.json")):
-        card = json.loads(path.read_text())
-        if isinstance(card, dict) and "model_file" in card and (out / card["model_file"]).is_file():
-            cards.append(card)
-    order = {"fp32": 0, "fp16": 1, "int8": 2}
-    return sorted(cards, key=lambda c: (c.get("class", ""), order.get(c.get("precision"), 3), c["model_file"]))
-
-
 def readme(cards: list[dict]) -> str:
     lines = ["# Model zoo", "",
              "Generated by `python -m export.zoo` (`make export-jetson`); every model has its card beside it "
@@ -615,16 +596,15 @@ def remeasure_latency(out: Path, cfg: dict) -> list[str]:
     lat = cfg["latency"]
     machine = machine_description(int(lat["threads"]))
     done = []
-    for card_path in sorted(out.glob("*.json")):
-        card = json.loads(card_path.read_text())
+    for card_json in sorted(out.glob("*.json")):
+        card = read_card(card_json)
         model = out / str(card.get("model_file", ""))
         if not isinstance(card.get("latency"), dict) or not model.is_file():
             continue
         sizes = sorted(int(k.split("_", 1)[1]) for k in card["latency"] if k.startswith("batch_"))
         card["latency"] = measure_latency(model, sizes, int(lat["warmup"]), int(lat["runs"]), int(lat["threads"]))
         card["machine"] = machine
-        atomic_write_text(card_path, json.dumps(card, indent=1) + "\n")
-        make_readable(card_path)
+        write_card(card_json, card)
         done.append(model.name)
         print(f"{model.name}: " + ", ".join(f"{k} {v['median_ms']:.1f} ms" for k, v in card["latency"].items()))
     write_index(out, cfg)
@@ -640,10 +620,10 @@ def clean_graphs(out: Path, cfg: dict) -> list[str]:
     from export.graph_passes import clean_file
 
     done = []
-    for card_path in sorted(out.glob("*.json")):
-        card = json.loads(card_path.read_text())
+    for card_json in sorted(out.glob("*.json")):
+        card = read_card(card_json)
         model = out / str(card.get("model_file", ""))
-        if not (isinstance(card, dict) and model.suffix == ".onnx" and model.is_file()):
+        if not (model.suffix == ".onnx" and model.is_file()):
             continue
         changes = clean_file(model)
         if not changes["rewritten"]:
@@ -651,8 +631,7 @@ def clean_graphs(out: Path, cfg: dict) -> list[str]:
         card["sha256"] = sha256_file(model)
         if isinstance(card.get("quantization"), dict) and "graph" in card["quantization"]:
             card["quantization"]["graph"] = inspect_qdq(model)
-        atomic_write_text(card_path, json.dumps(card, indent=1) + "\n")
-        make_readable(card_path)
+        write_card(card_json, card)
         done.append(model.name)
         print(f"{model.name}: rewritten ({changes})")
     write_index(out, cfg)

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from edgemap.config import REPO_ROOT, ConfigError
+from edgemap.model_card import card_path
 
 DEFAULT_ZOO = REPO_ROOT / "assets" / "zoo"
 PRECISIONS = ("int8", "fp16", "fp32")
@@ -51,7 +52,7 @@ def zoo_models(zoo: Path | None, precision: str | None = None) -> tuple[dict[str
     found: dict[str, dict[str, Path]] = {}
     for p in sorted(zoo.glob("keypoints_*_*.onnx")):
         _, cls, prec = p.stem.split("_", 2) if p.stem.count("_") >= 2 else (None, None, None)
-        if cls and p.with_suffix(".json").is_file():
+        if cls and card_path(p).is_file():
             found.setdefault(cls, {})[prec] = p
     kp = {}
     for cls, by_prec in found.items():
@@ -59,7 +60,7 @@ def zoo_models(zoo: Path | None, precision: str | None = None) -> tuple[dict[str
         pick = next((by_prec[q] for q in order if q in by_prec), None)
         if pick is not None:
             kp[cls] = str(pick)
-    segs = sorted(p for p in zoo.glob("seg*.onnx") if p.with_suffix(".json").is_file())
+    segs = sorted(p for p in zoo.glob("seg*.onnx") if card_path(p).is_file())
     order = list(dict.fromkeys(([precision] if precision else []) + list(preferred_precisions())))
     rank = {q: i for i, q in enumerate(order)}
     segs.sort(key=lambda p: rank.get(p.stem.rsplit("_", 1)[-1], len(order)))  # stable: unknown suffixes by name

@@ -27,6 +27,7 @@ from pycocotools.cocoeval import COCOeval
 from tqdm import tqdm
 
 from edgemap.fileio import atomic_write_bytes, atomic_write_text
+from edgemap.model_card import ModelCardError, read_card
 from edgemap.schema import ClassSchema, class_schema
 from training.codec import HeatmapCodec, flip_heatmaps
 from training.data import TopDownDataset
@@ -77,12 +78,12 @@ def torch_predictor(model: torch.nn.Module, card: dict, source: str = "model") -
 
 def load_card(path: Path) -> dict:
     """Read and check an ONNX model's card MODEL.json."""
+    if not path.is_file():
+        raise SystemExit(f"{path}: model card not found (an .onnx model needs MODEL.json beside it)")
     try:
-        card = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise SystemExit(f"{path}: model card not found (an .onnx model needs MODEL.json beside it)") from None
-    except json.JSONDecodeError as e:
-        raise SystemExit(f"{path}: model card is not valid JSON ({e})") from None
+        card = read_card(path)
+    except ModelCardError as e:
+        raise SystemExit(str(e)) from None
     for key in CARD_FIELDS:
         if key not in card:
             raise SystemExit(f"{path}: field '{key}' missing from the model card")

@@ -25,7 +25,6 @@ batches in training mode.
 """
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -241,12 +240,13 @@ def rescue_checkpoint(onnx_path: str | Path, card_path: str | Path, config_path:
     with what the card says of the lost run (class, data roots, model, initialisation, steps)
     written over it; `rescued_from` says where it all came from."""
     from edgemap.fileio import sha256_file
+    from edgemap.model_card import read_card
     from edgemap.config import load_config
     from edgemap.schema import SCHEMA_VERSION
     from training.model import ModelConfig, SimpleBaseline
 
     onnx_path, card_path = Path(onnx_path), Path(card_path)
-    card = json.loads(card_path.read_text())
+    card = read_card(card_path)
     missing = [k for k in ("class", "keypoint_names", "source_checkpoint", "training_data", "output", "crop", "metrics")
                if k not in card]
     if missing:

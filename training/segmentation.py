@@ -36,6 +36,7 @@ from tqdm import tqdm
 
 from edgemap.config import REPO_ROOT, add_config_args, load_config, save_config
 from edgemap.fileio import atomic_write_text
+from edgemap.model_card import card_path, read_card_beside
 from edgemap.schema import SEG_CLASSES
 from training.data import EpochConcat, load_coco
 from training.train import JsonlLog, save_checkpoint
@@ -499,9 +500,8 @@ def load_seg_onnx(path: Path, model_cfg: dict) -> tuple[SegNet, dict]:
     from training import onnx_import
 
     fields = {k: v for k, v in model_cfg.items() if k in SegModelConfig.__dataclass_fields__}
-    card = path.with_suffix(".json")
-    if card.is_file():
-        c = json.loads(card.read_text())
+    if card_path(path).is_file():
+        c = read_card_beside(path)
         fields.update({k: int(c[k]) for k in ("input_width", "input_height") if k in c})
     mc = SegModelConfig(**fields)
     model = SegNet(mc)

@@ -21,13 +21,13 @@ Written here: torch.nn.utils.prune zeroes weights in place but never makes a lay
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
 import torch
 from torch import nn
 
+from edgemap.model_card import card_path, read_card_beside
 from training.model import ModelConfig, SimpleBaseline, load_checkpoint_model
 from training.train import save_checkpoint
 
@@ -101,8 +101,7 @@ def load_any(path: Path) -> tuple[SimpleBaseline, dict]:
         from training import onnx_import
 
         arch = onnx_import.architecture(path)
-        card_path = path.with_suffix(".json")
-        card = json.loads(card_path.read_text()) if card_path.is_file() else {}
+        card = read_card_beside(path) if card_path(path).is_file() else {}
         cfg = ModelConfig(**arch, input_width=int(card.get("input_width", 192)),
                           input_height=int(card.get("input_height", 256)))
         model = SimpleBaseline(cfg)

@@ -17,8 +17,9 @@
 #   --minShapes/--optShapes/--maxShapes=input:Nx3xHxW
 #                        the range of the dynamic batch axis of the input tensor "input"; the
 #                        engine is tuned for the opt batch (one crop per detected object).
-#   --memPoolSize=workspace:MIB
-#                        the builder's scratch memory limit in MiB (lower it on small Jetsons)
+#   --memPoolSize=workspace:MIB  (TensorRT 8.4 and newer)  /  --workspace=MIB  (TensorRT 8.2, JetPack 4)
+#                        the builder's scratch memory limit in MiB (lower it on small Jetsons); the
+#                        script asks trtexec --help which of the two it takes
 set -euo pipefail
 cd "$(dirname "$0")"
 TRTEXEC=${TRTEXEC:-trtexec}
@@ -32,6 +33,18 @@ OPT_BATCH=${OPT_BATCH:-6}
 MAX_BATCH=${MAX_BATCH:-12}
 mkdir -p "$OUT"
 
+# trtexec prints its version as "[TensorRT v8201]" (8.2.1) or "[TensorRT v100300]" (10.3.0).
+TRT_HELP=$("$TRTEXEC" --help 2>&1 || true)
+TRT_VERSION=$(printf '%s
+' "$TRT_HELP" | grep -o 'TensorRT v[0-9]*' | head -n 1 | tr -dc '0-9' || true)
+if printf '%s
+' "$TRT_HELP" | grep -q -- '--memPoolSize'; then
+  WORKSPACE_FLAG="--memPoolSize=workspace:${WORKSPACE_MIB}"   # TensorRT 8.4 and newer
+else
+  WORKSPACE_FLAG="--workspace=${WORKSPACE_MIB}"              # TensorRT 8.2 and older (JetPack 4)
+fi
+echo "trtexec: $TRTEXEC (TensorRT ${TRT_VERSION:-version unknown}), workspace flag $WORKSPACE_FLAG"
+
 build() {  # build ONNX ENGINE H W FLAGS...
   local onnx=$1 engine=$2 h=$3 w=$4
   shift 4
@@ -40,7 +53,7 @@ build() {  # build ONNX ENGINE H W FLAGS...
     --minShapes=input:${MIN_BATCH}x3x${h}x${w} \
     --optShapes=input:${OPT_BATCH}x3x${h}x${w} \
     --maxShapes=input:${MAX_BATCH}x3x${h}x${w} \
-    --memPoolSize=workspace:${WORKSPACE_MIB}
+    "$WORKSPACE_FLAG"
 }
 
 SEG_MAX_BATCH=${SEG_MAX_BATCH:-1}
@@ -52,7 +65,7 @@ build_seg() {  # build_seg ONNX ENGINE H W FLAGS...: the segmentation model, who
     --minShapes=input:1x3x${h}x${w} \
     --optShapes=input:1x3x${h}x${w} \
     --maxShapes=input:${SEG_MAX_BATCH}x3x${h}x${w} \
-    --memPoolSize=workspace:${WORKSPACE_MIB}
+    "$WORKSPACE_FLAG"
 }
 
 build keypoints_chair_fp32.onnx keypoints_chair_fp16.engine 192 128 --fp16

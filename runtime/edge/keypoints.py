@@ -16,118 +16,20 @@ swapped, line up exactly with the original's: the flip test averages the two.
 """
 from __future__ import annotations
 
-import json
-from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from edgemap.fileio import FieldError, json_numbers
+# The card's typed view and its reader are the contract's (edgemap.model_card); load_card and
+# read_card_json keep their names here for the edge node's callers.
+from edgemap.model_card import KeypointCard, ModelCardError  # noqa: F401
+from edgemap.model_card import load_keypoint_card as load_card
+from edgemap.model_card import read_card as read_card_json  # noqa: F401
 from edgemap.schema import pair_permutation
 from edgemap.topdown import box_center_size, crop_affine, dark_decode, heatmap_to_crop
 
 PROVIDER_ORDER = ("TensorrtExecutionProvider", "CUDAExecutionProvider", "CPUExecutionProvider")
-
-
-class ModelCardError(FieldError):
-    """A fault in a model card; names the card and the field."""
-
-
-@dataclass
-class KeypointCard:
-    cls: str
-    keypoint_names: list[str]
-    input_width: int
-    input_height: int
-    color_order: str
-    mean: np.ndarray  # (3,) 0-1 scale
-    std: np.ndarray  # (3,) 0-1 scale
-    padding: float
-    aspect_ratio: float
-    stride: int
-    precision: str
-    blur_kernel: int = 0  # DARK's Gaussian modulation before the Taylor step (0: none)
-    flip_pairs: tuple[tuple[int, int], ...] | None = None  # given: trained on mirrored crops (flip test valid)
-    upright_turns: bool = False  # trained on crops turned upright (crop.upright_turns): wants a turn model
-
-
-def read_card_json(path: Path) -> dict:
-    """A model card's JSON, or a ModelCardError that names the file."""
-    try:
-        card = json.loads(path.read_bytes())
-    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise ModelCardError(path, "-", f"cannot read the model card ({e})") from None
-    if not isinstance(card, dict):
-        raise ModelCardError(path, "-", "top level must be a JSON object")
-    return card
-
-
-def load_card(path: str | Path) -> KeypointCard:
-    path = Path(path)
-    c = read_card_json(path)
-
-    def need(key, kind, node=c, name=None):
-        v = node.get(key) if isinstance(node, dict) else None
-        if not isinstance(v, kind) or isinstance(v, bool):
-            raise ModelCardError(path, name or key, f"missing or not {kind}")
-        return v
-
-    w, h = need("input_width", int), need("input_height", int)
-    if w < 1 or h < 1:
-        raise ModelCardError(path, "input_width/input_height", f"{w}x{h}: must be positive")
-    mean, std = need("mean", list), need("std", list)
-    if not (json_numbers(mean) and json_numbers(std)):
-        raise ModelCardError(path, "mean/std", "must hold only JSON numbers")
-    mean, std = np.asarray(mean, float), np.asarray(std, float)
-    if mean.shape != (3,) or std.shape != (3,) or np.any(std <= 0):
-        raise ModelCardError(path, "mean/std", "need 3 numbers each, std > 0")
-    if mean.max() > 1.0 or std.max() > 1.0:  # given on the 0-255 scale
-        mean, std = mean / 255.0, std / 255.0
-    crop = c.get("crop", {}) or {}
-    output = c.get("output", {}) or {}
-    for name, node in (("crop", crop), ("output", output)):
-        if not isinstance(node, dict):
-            raise ModelCardError(path, name, "must be a JSON object")
-    padding, aspect = crop.get("padding", 1.25), crop.get("aspect_ratio", w / h)
-    stride = output.get("stride", 4)
-    if not (json_numbers([padding, aspect]) and padding > 0 and aspect > 0):
-        raise ModelCardError(path, "crop.padding/crop.aspect_ratio", "must be positive numbers")
-    if not isinstance(stride, int) or isinstance(stride, bool) or stride < 1:
-        raise ModelCardError(path, "output.stride", f"{stride!r} is not a positive integer")
-    if output.get("type", "heatmaps") != "heatmaps":
-        raise ModelCardError(path, "output.type", f"{output.get('type')!r}: only 'heatmaps' is supported")
-    order = c.get("color_order", "RGB")
-    if order not in ("RGB", "BGR"):
-        raise ModelCardError(path, "color_order", f"{order!r} is not RGB or BGR")
-    names = need("keypoint_names", list)
-    return KeypointCard(need("class", str), names, w, h, order, mean, std, float(padding), float(aspect),
-                        stride, str(c.get("precision", "fp32")),
-                        _blur_kernel(path, output.get("blur_kernel", 0)), _flip_pairs(path, output.get("flip_pairs"), len(names)),
-                        _flag(path, crop, "upright_turns", "crop.upright_turns"))
-
-
-def _flag(path: Path, node: dict, key: str, name: str) -> bool:
-    v = node.get(key, False)
-    if not isinstance(v, bool):
-        raise ModelCardError(path, name, f"{v!r} is not true or false")
-    return v
-
-
-def _flip_pairs(path: Path, v, k: int) -> tuple[tuple[int, int], ...] | None:
-    if v is None:
-        return None
-    ok = isinstance(v, list) and all(isinstance(p, list) and len(p) == 2 and all(
-        isinstance(i, int) and not isinstance(i, bool) and 0 <= i < k for i in p) for p in v)
-    if not ok or len({i for p in v for i in p}) != 2 * len(v):
-        raise ModelCardError(path, "output.flip_pairs", f"{v!r} is not a list of disjoint [i, j] keypoint index pairs")
-    return tuple((a, b) for a, b in v)
-
-
-def _blur_kernel(path: Path, v) -> int:
-    if isinstance(v, bool) or not isinstance(v, int) or v < 0 or (v and v % 2 == 0):
-        raise ModelCardError(path, "output.blur_kernel", f"{v!r} is not 0 or an odd kernel size")
-    return v
 
 
 def pick_providers(available: list[str]) -> list[str]:

@@ -12,49 +12,16 @@ color_order, mean, std (0-1 scale), crop.padding. Output: logits (N, 4).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from runtime.edge.keypoints import ModelCardError, pick_providers, read_card_json
+from edgemap.model_card import TurnCard, load_turn_card  # noqa: F401  (the card reader is the contract's)
+from runtime.edge.keypoints import pick_providers
 from edgemap.topdown import crop_affine
 
 NUM_TURNS = 4
-
-
-@dataclass
-class TurnCard:
-    cls: str
-    input_width: int
-    input_height: int
-    color_order: str
-    mean: np.ndarray
-    std: np.ndarray
-    padding: float
-    min_prob: float = 0.5  # the probability a turn other than 0 needs (choose_turns)
-
-
-def load_turn_card(path: str | Path) -> TurnCard:
-    path = Path(path)
-    c = read_card_json(path)
-    if c.get("type") != "turn":
-        raise ModelCardError(path, "type", f"{c.get('type')!r}: a turn model's card says 'turn'")
-    for key in ("class", "input_width", "input_height", "mean", "std"):
-        if key not in c:
-            raise ModelCardError(path, key, "missing")
-    mean, std = np.asarray(c["mean"], float), np.asarray(c["std"], float)
-    if mean.shape != (3,) or std.shape != (3,) or np.any(std <= 0):
-        raise ModelCardError(path, "mean/std", "need 3 numbers each, std > 0")
-    order = c.get("color_order", "RGB")
-    if order not in ("RGB", "BGR"):
-        raise ModelCardError(path, "color_order", f"{order!r} is not RGB or BGR")
-    min_prob = c.get("min_prob", 0.5)
-    if isinstance(min_prob, bool) or not isinstance(min_prob, (int, float)) or not 0.0 <= min_prob <= 1.0:
-        raise ModelCardError(path, "min_prob", f"{min_prob!r} is not a probability")
-    return TurnCard(str(c["class"]), int(c["input_width"]), int(c["input_height"]), order, mean, std,
-                    float((c.get("crop") or {}).get("padding", 1.25)), float(min_prob))
 
 
 def square_crop_affine(box, card: TurnCard) -> np.ndarray:

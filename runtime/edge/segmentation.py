@@ -14,7 +14,6 @@ object instance with its class, COCO box, visible-pixel mask and score. Two dete
 from __future__ import annotations
 
 import inspect
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
@@ -26,7 +25,8 @@ from scipy.spatial import cKDTree
 from runtime.edge import pointcloud
 from edgemap.behave import CATEGORY_OF_OBJECT
 from edgemap.config import ConfigError
-from runtime.edge.keypoints import ModelCardError, pick_providers
+from edgemap.model_card import ModelCardError, card_path, load_segmentation_card
+from runtime.edge.keypoints import pick_providers
 from edgemap.schema import CLASSES, SEG_CLASSES
 from runtime.sources import Frame
 
@@ -109,15 +109,7 @@ class GroundTruthDetector:
 
 
 def _read_card(onnx_path: Path) -> dict:
-    card_path = onnx_path.with_suffix(".json")
-    try:
-        card = json.loads(card_path.read_bytes())
-    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise ModelCardError(card_path, "-", f"cannot read the card ({e})") from None
-    for key in ("input_width", "input_height"):
-        if not isinstance(card.get(key), int):
-            raise ModelCardError(card_path, key, "missing or not an integer")
-    return card
+    return load_segmentation_card(card_path(onnx_path))
 
 
 def _session(path: Path, threads: int = 0):
