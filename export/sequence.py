@@ -27,6 +27,7 @@ from export.quantize import inspect_qdq
 FP16_EXPORT = {"fp16": "onnxruntime.transformers.float16.convert_float_to_float16(keep_io_types=True)"}
 FP16_NOTES = ["input and output stay float32; feed it exactly as the FP32 model"]
 NOT_SYMMETRIC = "non-zero zero points (not symmetric)"
+FLOAT_BIASES = "float32 initializers (quantize_static QuantizeBias False; export.graph_passes.float_biases)"
 
 
 def int8_quantization(best: dict) -> dict:
@@ -36,7 +37,8 @@ def int8_quantization(best: dict) -> dict:
     return {**best["candidate"], "format": "QDQ", "per_channel": True, "activations": "int8 symmetric",
             "weights": "int8 symmetric", "preprocess": "onnxruntime.quantization.quant_pre_process",
             "graph": best["qdq"], "gate": gate,
-            "tensorrt": "explicit quantization: trtexec --int8 --fp16, no calibration cache"}
+            "tensorrt": "explicit quantization: trtexec --int8 --fp16, no calibration cache",
+            "biases": FLOAT_BIASES}
 
 
 def precision_fields(precision: str, best: dict | None) -> tuple[dict | None, dict, list[str]]:

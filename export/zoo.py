@@ -40,7 +40,7 @@ from export.latency import machine_description, measure_latency
 from export.onnx_export import OPSET, compare, export_onnx
 from export.provenance import publish_provenance
 from export.quantize import dataset_crops, inspect_qdq, quantize_int8, to_fp16
-from export.sequence import ExportSequence, _loud  # noqa: F401  (export.segmentation and export.turns take _loud from here)
+from export.sequence import FLOAT_BIASES, ExportSequence, _loud  # noqa: F401  (export.segmentation and export.turns take _loud from here)
 from edgemap.config import REPO_ROOT, add_config_args, load_config, save_config
 from edgemap.fileio import atomic_write_text
 from edgemap.model_card import SEG_TASK, TURN_TASK, card_path, check_card, read_card, write_card, zoo_cards
@@ -631,6 +631,7 @@ def clean_graphs(out: Path, cfg: dict) -> list[str]:
         card["sha256"] = sha256_file(model)
         if isinstance(card.get("quantization"), dict) and "graph" in card["quantization"]:
             card["quantization"]["graph"] = inspect_qdq(model)
+            card["quantization"]["biases"] = FLOAT_BIASES
         write_card(card_json, card)
         done.append(model.name)
         print(f"{model.name}: rewritten ({changes})")
