@@ -48,13 +48,13 @@ def float_biases(model: onnx.ModelProto) -> tuple[onnx.ModelProto, int]:
         if x is None or not x.is_initializer() or x.const_value is None or x.const_value.dtype != ir.DataType.INT32:
             continue
         out = node.outputs[0]
+        if out.is_graph_output():
+            raise ValueError(f"DequantizeLinear {node.name!r}: its output is a graph output; not a bias")
         const = ir.Value(name=out.name, shape=ir.Shape(x.const_value.shape),
                          type=ir.TensorType(ir.DataType.FLOAT),
                          const_value=ir.tensor(_dequantize(node), name=out.name))
         out.name = f"{out.name}__quantized"  # frees the name for the float initializer
         ir.convenience.replace_all_uses_with(out, const)
-        if out.is_graph_output():
-            raise ValueError(f"DequantizeLinear {node.name!r}: its output is a graph output; not a bias")
         m.graph.remove(node, safe=True)
         m.graph.register_initializer(const)
         folded += 1
@@ -65,8 +65,8 @@ def float_biases(model: onnx.ModelProto) -> tuple[onnx.ModelProto, int]:
 
 def _dequantize(node: ir.Node) -> np.ndarray:
     """ONNX DequantizeLinear of a constant: y = (x - zero_point) * scale, with per-axis scales
-    broadcast along `axis` (default 1). Written here because no ONNX tool folds one node's
-    constant subgraph in place."""
+    broadcast along `axis` (default 1). Written here because a general constant folder
+    (onnxscript's optimizer) would fold the weights' DequantizeLinear too, which must stay."""
     x = node.inputs[0].const_value.numpy().astype(np.int64)
     scale = node.inputs[1].const_value.numpy().astype(np.float32)
     zp_value = node.inputs[2] if len(node.inputs) > 2 else None
