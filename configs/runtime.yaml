@@ -40,6 +40,8 @@ edge:
   icp_tolerance: 0.0005       # m, ICP stops once a step moves no corner of the model's box this far
   icp_coarse_stride: 2        # while the ICP radius shrinks (first half), every 2nd point of the subset
   icp_relative_tolerance: 0.01  # at the final radius, ICP stops once its mean distance changes less than this fraction
+  icp_from_model: 0           # > 0: ICP matches this many visible model points to the segment (one tree per segment, never
+                              #   rebuilt); 0: each segment point to the visible model side (a tree per iteration; docs/edge.md)
   icp_min_fitness: 0.3        # drop poses whose ICP fitness (fraction of segment points within icp_max_dist_final) is lower
   segment_yaw_hypotheses: 8   # segment mode: yaw starts around the segment's principal axis
   segment_screen_iterations: 6  # > 0: each yaw start gets this many ICP iterations on segment_screen_points points, the best the full ICP
@@ -88,6 +90,8 @@ backend:
   submap:
     voxel_size: 0.05          # m, object-frame voxels
     tau_occ: 3                # points a voxel needs to count as occupied
+  icp: false                  # true: refine each fused object by ICP against the merged segments of its views
+                              #   (or a mapping of runtime/backend/refine.py's BackendIcpConfig fields; docs/backend.md)
   report_coasting: true       # report confirmed tracks while unseen (views 0, predicted pose)
   idle_exit_s: null           # s without any message before the backend ends (null: run until stopped)
   viz:

@@ -204,7 +204,7 @@ def write_markdown(path: Path, data: dict) -> Path:
             from evaluation.bench_edge import format_table
 
             f = r["figures"]
-            out += ["", f"Milliseconds per frame (median of {f['repeats']}), {f['visible_objects']} of {f['objects']} "
+            out += ["", f"CPU milliseconds per frame (median of {f['repeats']}), {f['visible_objects']} of {f['objects']} "
                     f"objects visible, {f['size'][0]}x{f['size'][1]}, one core; columns: keypoint source.", "",
                     format_table(f)] + ([f"", f"*{f['note']}*"] if f.get("note") else [])
         if r.get("output", "").strip():

@@ -15,6 +15,9 @@ instances; the frame is a pyrender image, not a generator render, so what the ne
 it is shown in the detections row, and the later stages' times follow from that). OMP_NUM_THREADS=1 and
 OpenCV's thread count 1 keep everything on one core.
 
+Times are CPU seconds of the process (time.process_time): on one thread that is the work the
+frame needs, whatever else the machine runs (wall time on a shared machine adds the waits for
+the CPU), and a library that started more threads would show as more time, not less.
 Stages are timed by wrapping the node's own stage methods on the instance, so the pipeline is
 exactly EdgeNode.process: detection and masks, floor plane, segments (back-projection, voxel
 grid, outlier filter, clustering), keypoints (ONNX predict), PnP (the keypoint stage minus
@@ -139,11 +142,11 @@ class StageTimer:
         inner = getattr(obj, attr)
 
         def timed(*a, **k):
-            t0 = time.perf_counter()
+            t0 = time.process_time()
             try:
                 return inner(*a, **k)
             finally:
-                self.t[stage] = self.t.get(stage, 0.0) + time.perf_counter() - t0
+                self.t[stage] = self.t.get(stage, 0.0) + time.process_time() - t0
 
         setattr(obj, attr, timed)
 
@@ -170,10 +173,10 @@ def bench_node(frame: Frame, models, keypoint_models: dict, repeats: int, cfg: d
     per_stage, totals, counts = {s: [] for s in STAGES}, [], []
     for _ in range(repeats):
         timer.reset()
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         dets = node.process(frame)
         node.encode(dets)
-        totals.append(time.perf_counter() - t0)
+        totals.append(time.process_time() - t0)
         counts.append(len(dets))
         for s, v in timer.stages().items():
             per_stage[s].append(v)
@@ -294,7 +297,7 @@ def main(argv=None) -> int:
     res = run(args.objects, args.repeats, args.zoo, args.size, args.seed, args.source, args.camera, args.frame,
               args.config, args.overrides)
     print(f"frame: {res['frame']}")
-    print(f"edge stages, ms per frame (median of {args.repeats}), {res['visible_objects']} of {res['objects']} objects "
+    print(f"edge stages, CPU ms per frame (median of {args.repeats}), {res['visible_objects']} of {res['objects']} objects "
           f"visible, {args.size[0]}x{args.size[1]}, OMP_NUM_THREADS={res['omp_num_threads']}, keypoint flip test "
           f"{'on' if res['keypoint_flip_test'] else 'off'} (configs/runtime.yaml) unless a column says otherwise")
     if "note" in res:

@@ -10,7 +10,9 @@ segmentation model with its keypoint models) it runs one EdgeNode per camera and
 and measures (docs/evaluation.md):
 - pose errors (translation at the mesh centroid in cm, rotation by the geodesic angle in
   degrees, minimum over the symmetry group) of (a) PnP only, (b) PnP + ICP on the sensor,
-  (c) the fused track on the backend;
+  (c) the fused track on the backend, (d) PnP + ICP on the backend: the sensors' upright PnP
+  poses (ICP's start) fused, each fused object refined by ICP against the merged segments
+  of its views (backend.icp; an in-process backend fed the same segments);
 - IoU of the mesh at the fused track pose and of the projected voxel sub-map (dilated 10x10)
   against the ground-truth masks, per camera and in total (pyrender, offscreen);
 - bytes per object message and per segment message as the backend received them;
@@ -54,7 +56,10 @@ POSE_GATE_M = 0.5
 SUBMAP_DILATE_PX = 10
 
 
-STAGES = ("pnp", "icp_sensor", "backend")
+# pnp and icp_sensor: every sensor's poses; backend: the fused tracks of the sensors' ICP poses;
+# icp_backend: the paper's third variant, the sensors' upright PnP poses fused and refined by ICP
+# on the backend against the merged segments of all views (backend.icp, runtime.backend.refine).
+STAGES = ("pnp", "icp_sensor", "backend", "icp_backend")
 
 
 class EvaluationError(RuntimeError):
@@ -272,6 +277,7 @@ def run_sequence(seq_dir: Path, objects: list[ObjectModel], icfg: InputConfig, c
     sources = [BehaveSource(seq_dir, k, objects, max_frames=max_frames) for k in cams]
     nodes = [EdgeNode(cfg.get("edge", {}), objects, dict(icfg.keypoints), _detector(icfg, objects, cfg.get("segmenter"))) for _ in cams]
     packets = []  # (key, payload) in publishing order, as run_edge sends them
+    pnp_packets = []  # the same with the upright PnP poses: the backend-ICP variant's input
     from runtime.transport import FramePacket, SegmentPacket, objects_key, segments_key
 
     last = {}
@@ -286,12 +292,16 @@ def run_sequence(seq_dir: Path, objects: list[ObjectModel], icfg: InputConfig, c
             sid, seqno = int(frame.sensor_id), frame.seq
             segs = [s for _, s in encoded if s is not None]
             if segs:
-                packets.append((segments_key(sid), SegmentPacket(sid, seqno, frame.stamp, segs).encode()))
+                seg_packet = (segments_key(sid), SegmentPacket(sid, seqno, frame.stamp, segs).encode())
+                packets.append(seg_packet)
+                pnp_packets.append(seg_packet)
             packets.append((objects_key(sid), FramePacket(sid, seqno, frame.stamp, [o for o, _ in encoded]).encode()))
+            pnp_packets.append((objects_key(sid), FramePacket(sid, seqno, frame.stamp, pnp_messages(dets)).encode()))
             run.gt_frames.setdefault(frame.name, {})[sid] = _slim(frame)
             last[sid] = (seqno, frame.stamp)
     for sid, (seqno, stamp) in last.items():
         packets.append((objects_key(sid), FramePacket(sid, seqno + 1, stamp, end_of_stream=True).encode()))
+        pnp_packets.append(packets[-1])
     tracks = out_dir / f"tracks_{run.seq}_{run.config}.jsonl"
     if backend_mode == "launch":
         received = _launch(seq_dir, objects, icfg, cfg, tracks, max_frames, rrd)
@@ -303,8 +313,27 @@ def run_sequence(seq_dir: Path, objects: list[ObjectModel], icfg: InputConfig, c
     results = _backend_replay(received, objects, seq, cfg, tracks if inproc else None, rrd if inproc else None)
     for res, submaps in results:
         run.frame_sets.append((res.frame, res.records, submaps))
-    _backend_errors(run, by_name)
+    _backend_errors(run, by_name, "backend", [(r.frame, r.records) for r, _ in results])
+    icp_cfg = {**cfg, "backend": {**cfg.get("backend", {}), "icp": cfg.get("backend", {}).get("icp") or True}}
+    icp_results = _backend_replay(_inprocess_transport(pnp_packets), objects, seq, icp_cfg, None)
+    _backend_errors(run, by_name, "icp_backend", [(r.frame, r.records) for r, _ in icp_results])
     return run
+
+
+def pnp_messages(dets) -> list[bytes]:
+    """The encoded object messages of the detections with a PnP pose, that pose made upright
+    on the floor (ICP's start, Detection3D.debug["upright_pose"]) in place of the ICP pose."""
+    import dataclasses
+
+    from scipy.spatial.transform import Rotation
+
+    out = []
+    for d in dets:
+        T = d.debug.get("upright_pose") if d.debug.get("pnp_pose") is not None else None
+        if T is not None:
+            out.append(dataclasses.replace(d.message, position=T[:3, 3].copy(),
+                                           quaternion=Rotation.from_matrix(T[:3, :3]).as_quat()).encode())
+    return out
 
 
 def _inprocess_transport(packets) -> list[tuple[str, bytes]]:
@@ -371,9 +400,10 @@ def _backend_replay(samples, objects, seq, cfg: dict, tracks: Path | None, rrd: 
     return out
 
 
-def _backend_errors(run: SequenceRun, by_name: dict) -> None:
-    """Stage (c): the fused tracks of every frame-set against the frame's ground truth."""
-    for frame_name, records, _ in run.frame_sets:
+def _backend_errors(run: SequenceRun, by_name: dict, stage: str, frame_sets) -> None:
+    """Stage (c) or (d): the tracks of every frame-set, [(frame name, TRACKS records)], against
+    the frame's ground truth."""
+    for frame_name, records in frame_sets:
         cams = run.gt_frames.get(frame_name, {})
         if not cams:
             continue
@@ -382,13 +412,13 @@ def _backend_errors(run: SequenceRun, by_name: dict) -> None:
         est = [(r["object"], np.array(r["T_world_object"]).reshape(4, 4)) for r in records if r["views"] > 0]
         pairs = match_by_name([(n, T[:3, 3]) for n, T in est], [(g.name, g.T_world_object[:3, 3]) for g in gts],
                               POSE_GATE_M)
-        run.gt_count["backend"] += len(gts)
-        run.missed["backend"] += len(gts) - len(pairs)
-        run.false["backend"] += len(est) - len(pairs)
+        run.gt_count[stage] += len(gts)
+        run.missed[stage] += len(gts) - len(pairs)
+        run.false[stage] += len(est) - len(pairs)
         for i, j in pairs:
             m = by_name[gts[j].name]
             dt, dr = pose_error(m, est[i][1], gts[j].T_world_object)
-            run.errors.append(PoseError(run.seq, run.config, "backend", frame_name, None, m.name, dt, dr))
+            run.errors.append(PoseError(run.seq, run.config, stage, frame_name, None, m.name, dt, dr))
 
 
 # ----------------------------------------------------------------------------- bandwidth

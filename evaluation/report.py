@@ -14,18 +14,19 @@ import numpy as np
 
 from edgemap.fileio import atomic_write_bytes, atomic_write_text
 
-STAGE_ORDER = ("pnp", "icp_sensor", "backend")
-STAGE_TITLES = {"pnp": "PnP only", "icp_sensor": "PnP + ICP on the sensor", "backend": "PnP + ICP fused on the backend"}
+STAGE_ORDER = ("pnp", "icp_sensor", "icp_backend", "backend")
+STAGE_TITLES = {"pnp": "PnP only", "icp_sensor": "PnP + ICP on the sensor", "icp_backend": "PnP + ICP on the backend",
+                "backend": "PnP + ICP fused on the backend"}
 # The paper's figures (Hau, Bultmann, Behnke, IRC 2022, Tables I and II): mean translation (cm)
 # and rotation (deg) errors on five BEHAVE sequences (chairblack hand, chairblack sit, chairwood
 # hand, chairwood sit, tablesquare move), per stage, with the dataset's segments (gt) or online.
 PAPER_TABLES = {
     ("gt", "pnp"): [(5.87, 4.48), (5.23, 5.64), (10.79, 10.09), (13.17, 7.14), (12.56, 17.51)],
     ("gt", "icp_sensor"): [(3.40, 3.33), (5.03, 5.74), (6.37, 8.23), (5.50, 5.44), (7.82, 3.37)],
-    ("gt", "backend"): [(2.88, 3.52), (6.16, 6.24), (6.35, 6.16), (5.30, 5.38), (8.01, 3.93)],
+    ("gt", "icp_backend"): [(2.88, 3.52), (6.16, 6.24), (6.35, 6.16), (5.30, 5.38), (8.01, 3.93)],
     ("online", "pnp"): [(7.48, 7.27), (8.09, 11.34), (9.05, 10.52), (5.42, 8.52), (15.76, 18.34)],
     ("online", "icp_sensor"): [(6.99, 6.50), (7.54, 8.71), (6.47, 10.51), (5.38, 6.96), (8.65, 6.83)],
-    ("online", "backend"): [(7.42, 6.75), (8.18, 10.79), (7.36, 8.32), (5.50, 6.29), (8.95, 7.52)],
+    ("online", "icp_backend"): [(7.42, 6.75), (8.18, 10.79), (7.36, 8.32), (5.50, 6.29), (8.95, 7.52)],
 }
 PAPER_FIGURES_NOTE = ("paper: the mean over the five BEHAVE sequences of Hau, Bultmann, Behnke (IRC 2022), "
                       "Tables I (the dataset's segments, beside our gt-masks rows) and II (online): the same "

@@ -32,8 +32,9 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 BEGIN = "<!-- results:begin -->"
 END = "<!-- results:end -->"
 NOT_MEASURED = "not measured"
-STAGE_TITLES = {"pnp": "PnP only", "icp_sensor": "PnP + ICP on the sensor", "backend": "PnP + ICP fused on the backend"}
-STAGE_ORDER = ("pnp", "icp_sensor", "backend")
+STAGE_TITLES = {"pnp": "PnP only", "icp_sensor": "PnP + ICP on the sensor", "icp_backend": "PnP + ICP on the backend",
+                "backend": "PnP + ICP fused on the backend"}
+STAGE_ORDER = ("pnp", "icp_sensor", "icp_backend", "backend")
 CONFIG_TITLES = {"online": "online (zoo segmentation + zoo keypoints)",
                  "gt-masks+zoo-keypoints": "recording's masks + zoo keypoints",
                  "gt-masks+gt-keypoints": "recording's masks + its 2D keypoints"}
@@ -264,7 +265,7 @@ def bench_section(path: Path, data: dict | None) -> list[str]:
         rows.append(["**whole frame**"] + [num(runs[c].get("total_ms"), 1) for c in cols])
         rows.append(["detections"] + [str(runs[c].get("detections", "-")) for c in cols])
         size = f.get("size") or ["?", "?"]
-        lines += [f"Milliseconds per frame (median of {f.get('repeats', '?')}), {f.get('visible_objects', '?')} of "
+        lines += [f"CPU milliseconds per frame (median of {f.get('repeats', '?')}), {f.get('visible_objects', '?')} of "
                   f"{f.get('objects', '?')} objects visible, {size[0]}x{size[1]}; {f.get('frame', 'frame not recorded')}; "
                   "columns: keypoint source (a precision alone: the frame's masks with that zoo keypoint model; "
                   "`online`: the zoo's segmentation as the detector).", "", table(["stage"] + cols, rows), ""]

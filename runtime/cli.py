@@ -2,8 +2,10 @@
 
     runtime edge --source PATH --camera I --object DIR [--object DIR ...] --connect ENDPOINT [--max-frames N] [MODELS]
     runtime backend --object DIR [...] --cameras CALIB --listen ENDPOINT --out TRACKS.jsonl [--rrd FILE] [--mcap LOG] [--ros2]
+                    [--backend-icp]
     runtime backend --object DIR [...] --cameras CALIB --replay LOG.mcap --out TRACKS.jsonl
-    runtime launch --source PATH --object DIR [...] --out TRACKS.jsonl [--rrd FILE] [--mcap LOG] [--ros2] [--config FILE] [--set K=V] [MODELS]
+    runtime launch --source PATH --object DIR [...] --out TRACKS.jsonl [--rrd FILE] [--mcap LOG] [--ros2] [--backend-icp]
+                   [--config FILE] [--set K=V] [MODELS]
 
 MODELS: the edge runs the published zoo's networks (assets/zoo, or --zoo DIR): segmentation,
 keypoints and turn models. Ground truth from a recording replaces a network only when asked:
@@ -89,6 +91,7 @@ def parser() -> argparse.ArgumentParser:
                    help="state file: written after every frame-set, read at start (backend restarts)")
     b.add_argument("--recording", action="store_true",
                    help="apply backend.recording (sync waits for every sensor, for recordings replayed at full speed)")
+    _backend_icp(b)
     la = sub.add_parser("launch", help="backend + one edge process per camera of a recording")
     _common(la)
     _models(la)
@@ -97,7 +100,14 @@ def parser() -> argparse.ArgumentParser:
     la.add_argument("--rrd", type=Path, default=None)
     la.add_argument("--mcap", type=Path, default=None, metavar="LOG.mcap", help="the backend logs every sample it received")
     la.add_argument("--ros2", action="store_true", help="the backend publishes its tracks as ROS 2 messages (see backend --ros2)")
+    _backend_icp(la)
     return ap
+
+
+def _backend_icp(p) -> None:
+    p.add_argument("--backend-icp", action="store_true",
+                   help="refine each fused object by ICP against the merged segments of all its views "
+                        "(backend.icp=true; docs/backend.md)")
 
 
 def resolve_edge_models(args, objects):
@@ -243,6 +253,8 @@ def main(argv=None) -> int:
     args = parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    if getattr(args, "backend_icp", False):  # an override, so that launch passes it on to the backend process
+        args.overrides = [*args.overrides, "backend.icp=true"]
     try:
         cfg = load_config(args.config, args.overrides)
         return {"edge": cmd_edge, "backend": cmd_backend, "launch": cmd_launch}[args.command](args, cfg)

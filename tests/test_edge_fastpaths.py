@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from runtime.edge import association, icp, pointcloud, pose, segmentation
+from runtime import icp
+from runtime.edge import association, pointcloud, pose, segmentation
 
 
 def blobs(rng, n_blobs=4, per=400, noise=30):

@@ -14,7 +14,8 @@ from scipy.spatial.transform import Rotation
 
 from edge_helpers import make_chair_folder, scene_frame, write_keypoint_onnx
 from edgemap import geometry
-from runtime.edge import association, icp, pointcloud, pose
+from runtime import icp
+from runtime.edge import association, pointcloud, pose
 from edgemap.config import REPO_ROOT
 from runtime.edge.keypoints import KeypointModel, dark_decode, pick_providers
 from edgemap.objects import load_object
@@ -100,8 +101,9 @@ def _one_sided_segment(model, T_world_object):
     return pointcloud.voxel_downsample(pts, 0.01), T_cam_obj, plane
 
 
+@pytest.mark.parametrize("from_model", [0, 300])  # segment -> model, and visible model -> segment
 @pytest.mark.parametrize("constrained", [False, True])
-def test_icp_converges_from_10cm_10deg(chair, ychair, constrained):
+def test_icp_converges_from_10cm_10deg(chair, ychair, constrained, from_model):
     model = ychair
     T_world = geometry.make_T(Rotation.from_euler("z", 30, degrees=True).as_matrix(), [0.1, -0.1, 0]) @ model.T_canonical_mesh
     seg, T_true, plane = _one_sided_segment(model, T_world)
@@ -116,7 +118,7 @@ def test_icp_converges_from_10cm_10deg(chair, ychair, constrained):
         T0 = geometry.make_T(np.eye(3), [0.06, -0.055, 0.06]) @ geometry.rotation_about_axis(axis, np.radians(10), centre) @ T_true
     dt0, dr0 = geometry.symmetric_pose_error(T0, T_true, [np.eye(4)], model.mesh.centroid)
     assert dt0 >= 0.099 and dr0 >= 9.9
-    r = icp.icp(cloud, seg, T0, iterations=40, T_cam_floor=T_cam_floor if constrained else None)
+    r = icp.icp(cloud, seg, T0, iterations=40, T_cam_floor=T_cam_floor if constrained else None, from_model=from_model)
     centre = model.mesh.centroid
     dt, dr = geometry.symmetric_pose_error(r.T_cam_object, T_true, [np.eye(4)], centre)
     assert dt < 0.01 and dr < 1.0, (dt, dr)

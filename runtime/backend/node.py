@@ -17,6 +17,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from runtime.backend import fusion
+from runtime.backend.refine import BackendIcp
 from edgemap.config import ConfigError
 from edgemap.messages import MessageError, ObjectMessage, SegmentMessage, object_id
 from edgemap.schema import CATEGORY_IDS
@@ -36,6 +37,7 @@ DEFAULTS = dict(
     fusion=dict(cluster_distance=0.5, identity_radius=0.0),
     tracking={},
     submap=dict(voxel_size=0.05, tau_occ=3),
+    icp=False,  # runtime.backend.refine: true, false or a mapping of BackendIcpConfig's fields
     report_coasting=True,
     idle_exit_s=None,  # live: run until stopped (Ctrl-C) or every sensor ended its stream
 )
@@ -96,6 +98,7 @@ class Backend:
         self.class_ids = {oid: CATEGORY_IDS[m.cls] for oid, m in self.models.items()}
         self.sync = Synchronizer(sorted(cameras), clock=clock, **self.cfg["sync"])
         self.tracker = Tracker(self.cfg["tracking"], self.symmetries_of)
+        self.icp = BackendIcp.from_config(self.cfg["icp"], self.models, cameras)  # None: off
         self.submaps: dict[int, VoxelSubmap] = {}
         self.counters = Counters()
         self._warned: dict[int, tuple[float, int]] = {}  # sensor (-1: any key) -> (last warning, held back)
@@ -221,6 +224,8 @@ class Backend:
         obs, conflicts = fusion.resolve_identities(obs, float(f["identity_radius"]))
         self.counters.identity_conflicts += conflicts
         fused = fusion.fuse_resolved(obs, self.symmetries_of, f["cluster_distance"])
+        if self.icp is not None:
+            fused = self.icp.refine(fused)
         confirmed = self.tracker.update(fs.stamp, fused)
         result = FrameResult(fs.stamp, fs.name, obs, fused)
         live_ids = {t.track_id for t in self.tracker.tracks}

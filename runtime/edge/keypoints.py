@@ -46,6 +46,7 @@ class KeypointModel:
 
         self.path = Path(onnx_path)
         self.card = load_card(card_path or self.path.with_suffix(".json"))
+        self.threads = threads  # onnxruntime's intra-op threads (0: its default), also its turn model's
         opts = ort.SessionOptions()
         # Tiny heatmap values become denormal floats, which are many times slower on CPUs.
         opts.add_session_config_entry("session.set_denormal_as_zero", "1")

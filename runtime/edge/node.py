@@ -26,7 +26,8 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from edgemap import geometry
-from runtime.edge import association, icp, pointcloud, pose
+from runtime import icp
+from runtime.edge import association, pointcloud, pose
 from edgemap.config import ConfigError
 from runtime.edge.keypoints import KeypointModel
 from edgemap.messages import ObjectMessage, SegmentMessage, object_id
@@ -81,6 +82,7 @@ class EdgeConfig:
     icp_tolerance: float = 0.0005  # m, ICP stops once a step moves the model's box less
     icp_coarse_stride: int = 2  # every n-th subset point while the ICP radius shrinks
     icp_relative_tolerance: float = 0.01  # ICP stops once its mean distance changes less (final radius)
+    icp_from_model: int = 0  # > 0: ICP correspondences from this many visible model points to the segment's one tree (0: segment -> model)
     icp_min_fitness: float = 0.3  # poses whose ICP fitness (segment points within icp_max_dist_final) is lower are dropped
     segment_yaw_hypotheses: int = 8
     segment_screen_iterations: int = 6  # > 0: hypotheses screened by this many ICP iterations, the best refined (0: full ICP each)
@@ -232,8 +234,10 @@ class EdgeNode:
             return {c: (m if isinstance(m, TurnModel) else TurnModel(m)) for c, m in given.items()}
         if not self.cfg.turn_models:
             return {}
-        paths = {cls: Path(m.path).parent / f"turn_{cls}_fp32.onnx" for cls, m in self.keypoint_models.items()}
-        return {cls: TurnModel(p) for cls, p in paths.items() if p.is_file()}
+        # On as many threads as the keypoint model it serves (a one-core edge runs both on one).
+        paths = {cls: (Path(m.path).parent / f"turn_{cls}_fp32.onnx", getattr(m, "threads", 0))
+                 for cls, m in self.keypoint_models.items()}
+        return {cls: TurnModel(p, threads=n) for cls, (p, n) in paths.items() if p.is_file()}
 
     # ------------------------------------------------------------------ main entry
 
@@ -443,7 +447,7 @@ class EdgeNode:
         return icp.icp(self._cloud(model), cand.points, T0, c.icp_iterations, c.icp_max_dist, c.icp_max_dist_final,
                        T_cam_floor, c.icp_visible_only, c.icp_tolerance, c.icp_max_points,
                        c.icp_coarse_stride, c.icp_relative_tolerance, segment_tree=cand.segment_tree(),
-                       figures=figures)
+                       figures=figures, from_model=c.icp_from_model)
 
     def _screen_icp(self, model, points: np.ndarray, T0, T_cam_floor) -> icp.IcpResult:
         """A short ICP (segment_screen_iterations) of a third of the model samples against

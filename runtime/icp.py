@@ -1,9 +1,12 @@
-"""ICP refinement of an object pose against its depth segment.
+"""ICP refinement of an object pose against its depth segment (the edge node) or against the
+merged segments of all views (the backend, backend.icp): shared by both, so it lives outside
+runtime.edge and runtime.backend.
 
 Point-to-point ICP written here on scipy: cKDTree correspondences and the closed-form
-rotation step (scipy's Rotation.align_vectors, i.e. Kabsch), because Open3D does not install
-beside this environment's numpy 1.x without pulling a web stack, and because its ICP has no
-yaw-only mode. Two choices make it work with one-sided depth:
+rotation step (Kabsch, or a 2D Procrustes), because Open3D's registration_icp has no yaw-only
+mode and keeps one correspondence set for all its iterations (here the visible model side and
+the search radius change from one iteration to the next). Two choices make it work with
+one-sided depth:
 - correspondences go from each segment point to the nearest *visible* model point (model
   points whose surface normal faces the camera), so unseen model parts are not pulled in;
 - with a floor plane the update is constrained to a yaw about the floor normal plus a
@@ -15,11 +18,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial import cKDTree
-from scipy.spatial.transform import Rotation
 
 from edgemap import geometry
 from edgemap.objects import ObjectModel
-from runtime.edge.pointcloud import kdtree
 
 
 @dataclass
@@ -42,6 +43,12 @@ class IcpResult:
     cost: float  # segment -> model plus model -> segment truncated means, m (lower is better)
     iterations: int
     cost_segment: float = 0.0  # the segment -> model part alone
+
+
+def kdtree(points: np.ndarray) -> cKDTree:
+    """cKDTree for one-shot use, as runtime.edge.pointcloud.kdtree builds it (an unbalanced
+    tree with larger leaves: about twice as fast to build for these small clouds)."""
+    return cKDTree(points, leafsize=32, balanced_tree=False, compact_nodes=False)
 
 
 def sample_model(model: ObjectModel, count: int, rng: np.random.Generator) -> ModelCloud:
@@ -109,8 +116,11 @@ def _facing(points: np.ndarray, normals: np.ndarray, eye: np.ndarray) -> tuple[n
 def _step_free(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     """(4, 4) rigid transform taking src (N, 3) onto dst (N, 3), least squares (Kabsch)."""
     cs, cd = src.mean(0), dst.mean(0)
-    rot, _ = Rotation.align_vectors(dst - cd, src - cs)
-    R = rot.as_matrix()
+    # The SVD of the 3 x 3 cross-covariance, as scipy's Rotation.align_vectors solves it,
+    # without that function's per-call checks (a large part of a free ICP iteration).
+    U, _, Vt = np.linalg.svd((src - cs).T @ (dst - cd))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T)) or 1.0])
+    R = Vt.T @ D @ U.T
     return geometry.make_T(R, cd - R @ cs)
 
 
@@ -134,7 +144,7 @@ def icp(cloud: ModelCloud, segment: np.ndarray, T_init: np.ndarray, iterations: 
         max_dist: float = 0.15, max_dist_final: float = 0.03, T_cam_floor: np.ndarray | None = None,
         visible_only: bool = True, tolerance: float = 1e-5, max_points: int = 0,
         coarse_stride: int = 1, relative_tolerance: float = 0.0, segment_tree: cKDTree | None = None,
-        figures: bool = True) -> IcpResult:
+        figures: bool = True, from_model: int = 0, eyes: np.ndarray | None = None) -> IcpResult:
     """Refine T_init (4, 4) so the model cloud matches the segment (N, 3), camera frame.
 
     The correspondence distance shrinks linearly from max_dist to max_dist_final, so a start
@@ -159,26 +169,86 @@ def icp(cloud: ModelCloud, segment: np.ndarray, T_init: np.ndarray, iterations: 
     (several ICP runs on one segment). figures=False: fitness, rmse and costs are left NaN (two
     tree searches of the whole segment saved); evaluate(cloud, segment, result.T_cam_object,
     max_dist_final, visible_only, result.iterations) gives them, the same figures, when needed.
+
+    from_model > 0: correspondences the other way, from an even subset of that many visible
+    model points to their nearest segment point, searched in one tree of the whole segment
+    (segment_tree, else built once) that no iteration rebuilds; the segment -> model way
+    rebuilds the tree of the visible model points whenever the visible side changes (most
+    iterations). max_points does not apply then (the tree holds every segment point).
+    eyes: (E, 3) the viewpoints the segment was seen from, in its frame (default: the origin,
+    the camera): the visible model side is what faces any of them (the backend's merged views).
     """
-    full, segment = segment, segment
-    if max_points and len(segment) > max_points:
-        segment = segment[np.linspace(0, len(segment) - 1, max_points).astype(int)]
     F = np.eye(4) if T_cam_floor is None else geometry.invert_T(T_cam_floor)  # camera -> work frame
-    seg = geometry.transform_points(F, segment)
-    T = F @ np.asarray(T_init, float)  # mesh -> work frame
-    corners = cloud.corners
-    eye = np.append(F[:3, 3], 1.0)  # the camera centre in the work frame
+    eyes = np.zeros((1, 3)) if eyes is None else np.asarray(eyes, float).reshape(-1, 3)
+    work = _Work(cloud, F, F @ np.asarray(T_init, float), geometry.transform_points(F, eyes),
+                 _Visibility(cloud) if visible_only else None, T_cam_floor is not None,
+                 iterations, max_dist, max_dist_final, tolerance, coarse_stride, relative_tolerance)
+    if from_model > 0:
+        tree = kdtree(segment) if segment_tree is None else segment_tree
+        T, it = _from_model(work, segment, tree, from_model)
+    else:
+        sub = segment
+        if max_points and len(segment) > max_points:
+            sub = segment[np.linspace(0, len(segment) - 1, max_points).astype(int)]
+        T, it = _from_segment(work, geometry.transform_points(F, sub))
+    T = T if T_cam_floor is None else T_cam_floor @ T
+    if not figures:
+        return IcpResult(T, np.nan, np.nan, np.nan, it, np.nan)
+    return evaluate(cloud, segment, T, max_dist_final, visible_only, it, segment_tree, eyes)
+
+
+@dataclass
+class _Work:
+    """One ICP run's fixed inputs in its work frame (the floor frame with a floor, else the
+    segment's own): the model cloud, camera -> work (4, 4), the pose being refined (mesh ->
+    work), the viewpoints (E, 3) and the schedule."""
+
+    cloud: ModelCloud
+    F: np.ndarray
+    T: np.ndarray
+    eyes: np.ndarray
+    visibility: "_Visibility | None"
+    planar: bool
+    iterations: int
+    max_dist: float
+    max_dist_final: float
+    tolerance: float
+    coarse_stride: int
+    relative_tolerance: float
+
+    def radius(self, it: int) -> float:
+        return self.max_dist + (self.max_dist_final - self.max_dist) * min(1.0, (it - 1) / max(1, self.iterations // 2))
+
+    def visible(self, T: np.ndarray) -> np.ndarray | None:
+        """The model points facing a viewpoint at pose T (mesh -> work), None: all of them."""
+        if self.visibility is None:
+            return None
+        T_inv = geometry.invert_T(T)
+        return self.visibility.mask(np.append(self.eyes[0], 1.0) @ T_inv.T) if len(self.eyes) == 1 else \
+            _visible_union(self.cloud, geometry.transform_points(T_inv, self.eyes))
+
+    def step(self, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+        return _step_planar(src, dst) if self.planar else _step_free(src, dst)
+
+    def settled(self, step: np.ndarray, T: np.ndarray) -> bool:
+        """The step moved no corner of the model's box by tolerance metres or more."""
+        before = geometry.transform_points(T, self.cloud.corners)
+        return bool(np.abs(geometry.transform_points(step, before) - before).max() < self.tolerance)
+
+
+def _from_segment(w: _Work, seg: np.ndarray) -> tuple[np.ndarray, int]:
+    """The iterations with segment -> visible model correspondences; seg (N, 3) work frame."""
+    T, cloud = w.T, w.cloud
     it, cost = 0, np.inf
     sel, tree = False, None  # the visible selection the tree was built on
-    visibility = _Visibility(cloud) if visible_only else None
-    for it in range(1, iterations + 1):
-        radius = max_dist + (max_dist_final - max_dist) * min(1.0, (it - 1) / max(1, iterations // 2))
+    for it in range(1, w.iterations + 1):
+        radius = w.radius(it)
         # While the radius shrinks the pose is only roughed in: every coarse_stride-th point.
-        pts = seg[::coarse_stride] if it <= iterations // 2 else seg
+        pts = seg[::w.coarse_stride] if it <= w.iterations // 2 else seg
         # Correspondences in the mesh frame: the visible model points stay where they are and
         # only the segment subset (fewer points) is moved; distances do not change.
         T_inv = geometry.invert_T(T)
-        visible = visibility.mask(T_inv @ eye) if visible_only else None
+        visible = w.visible(T)
         # Near convergence the visible selection stops changing: the same points give the
         # same tree, so it is kept.
         if tree is None or not _same_selection(visible, sel):
@@ -188,23 +258,61 @@ def icp(cloud: ModelCloud, segment: np.ndarray, T_init: np.ndarray, iterations: 
         ok = np.isfinite(d)
         if np.count_nonzero(ok) < 6:
             break
-        src, dst = geometry.transform_points(T, model[idx[ok]]), pts[ok]
-        step = _step_planar(src, dst) if T_cam_floor is not None else _step_free(src, dst)
-        before = geometry.transform_points(T, corners)
+        step = w.step(geometry.transform_points(T, model[idx[ok]]), pts[ok])
+        settled = w.settled(step, T)
         T = step @ T
         # Converged: the step moved no corner of the model's box by tolerance metres or more,
         # or, at the final radius, the mean truncated distance changed by less than
         # relative_tolerance of itself (PCL's euclidean fitness epsilon, relative).
-        if np.abs(geometry.transform_points(step, before) - before).max() < tolerance:
+        if settled:
             break
-        if it > iterations // 2:
+        if it > w.iterations // 2:
             cost, last = float(np.minimum(d, radius).mean()), cost
-            if abs(cost - last) < relative_tolerance * last:
+            if abs(cost - last) < w.relative_tolerance * last:
                 break
-    T = T if T_cam_floor is None else T_cam_floor @ T
-    if not figures:
-        return IcpResult(T, np.nan, np.nan, np.nan, it, np.nan)
-    return evaluate(cloud, full, T, max_dist_final, visible_only, it, segment_tree)
+    return T, it
+
+
+def _from_model(w: _Work, segment: np.ndarray, tree: cKDTree, count: int) -> tuple[np.ndarray, int]:
+    """The iterations with visible model -> segment correspondences: an even subset of `count`
+    visible model points per iteration, their nearest segment points from `tree` (of segment,
+    its own frame, never rebuilt)."""
+    T, cloud = w.T, w.cloud
+    seg = geometry.transform_points(w.F, segment)  # the matched points, work frame
+    to_segment = geometry.invert_T(w.F)  # work -> the tree's frame
+    it, cost = 0, np.inf
+    for it in range(1, w.iterations + 1):
+        radius = w.radius(it)
+        visible = w.visible(T)
+        idx = np.arange(len(cloud.points)) if visible is None else np.flatnonzero(visible)
+        if len(idx) > count:
+            idx = idx[np.linspace(0, len(idx) - 1, count).astype(int)]
+        if it <= w.iterations // 2:  # roughing in, as in _from_segment
+            idx = idx[::w.coarse_stride]
+        src = geometry.transform_points(T, cloud.points[idx])
+        d, j = tree.query(geometry.transform_points(to_segment, src), distance_upper_bound=radius)
+        ok = np.isfinite(d)
+        if np.count_nonzero(ok) < 6:
+            break
+        step = w.step(src[ok], seg[j[ok]])
+        settled = w.settled(step, T)
+        T = step @ T
+        if settled:
+            break
+        if it > w.iterations // 2:
+            cost, last = float(np.minimum(d, radius).mean()), cost
+            if abs(cost - last) < w.relative_tolerance * last:
+                break
+    return T, it
+
+
+def _visible_union(cloud: ModelCloud, eyes: np.ndarray, min_points: int = 30) -> np.ndarray | None:
+    """(M,) bool: the model points facing any of the viewpoints eyes (E, 3), mesh frame; None
+    for all points when fewer than min_points do."""
+    sel = np.zeros(len(cloud.points), bool)
+    for e in eyes:
+        sel |= _facing(cloud.points, cloud.normals, e)[0]
+    return None if np.count_nonzero(sel) < min_points else sel
 
 
 def _same_selection(a: np.ndarray | None, b: np.ndarray | None) -> bool:
@@ -218,13 +326,20 @@ def _box_corners(points: np.ndarray) -> np.ndarray:
 
 
 def evaluate(cloud: ModelCloud, segment: np.ndarray, T: np.ndarray, max_dist: float,
-             visible_only: bool = True, iterations: int = 0, segment_tree: cKDTree | None = None) -> IcpResult:
+             visible_only: bool = True, iterations: int = 0, segment_tree: cKDTree | None = None,
+             eyes: np.ndarray | None = None) -> IcpResult:
     """Fitness, RMSE and cost of a pose against a segment.
 
     cost = mean truncated distance segment -> model plus visible model -> segment: the second
     term tells apart poses that explain the segment equally but put model parts where the
-    camera sees nothing (wrong yaw hypotheses)."""
-    model_pts = visible_points(cloud, T) if visible_only else geometry.transform_points(T, cloud.points)
+    camera sees nothing (wrong yaw hypotheses). eyes: as in icp (default: the camera)."""
+    if not visible_only:
+        model_pts = geometry.transform_points(T, cloud.points)
+    elif eyes is None or len(eyes) == 1 and not np.any(eyes):
+        model_pts = visible_points(cloud, T)
+    else:
+        sel = _visible_union(cloud, geometry.transform_points(geometry.invert_T(T), np.asarray(eyes, float)))
+        model_pts = geometry.transform_points(T, cloud.points if sel is None else cloud.points[sel])
     # Every distance is used truncated at max_dist: bounded queries (inf beyond) give the same
     # figures and skip the long searches for far points.
     d, _ = kdtree(model_pts).query(segment, distance_upper_bound=max_dist)
