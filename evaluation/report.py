@@ -73,7 +73,9 @@ def _missed_totals(results: dict) -> dict:
         config = key.split("|")[1]
         for stage in STAGE_ORDER:
             a, b, c = out.get((config, stage), (0, 0, 0))
-            out[(config, stage)] = (a + v["missed"][stage], b + v["gt"][stage], c + v.get("false", {}).get(stage, 0))
+            # .get: results written before a stage existed lack its counts
+            out[(config, stage)] = (a + v["missed"].get(stage, 0), b + v["gt"].get(stage, 0),
+                                    c + v.get("false", {}).get(stage, 0))
     return out
 
 
@@ -157,7 +159,11 @@ def write_report(path: Path, results: dict) -> Path:
             "camera frame; backend: every frame-set). A pose counts when it lies within "
             f"{results.get('pose_gate_m', 0.5):.1f} m of its object's ground truth. *missed / GT*: ground-truth objects visible "
             "in a camera (backend: in any camera) that got no such pose; *false*: poses that matched "
-            "no object (detections on people or clutter, or farther off than the gate).", "",
+            "no object (detections on people or clutter, or farther off than the gate). Stages: the "
+            "sensors' PnP poses; their ICP poses; *on the backend*: the sensors' upright PnP poses "
+            "fused and refined by ICP against the merged segments of all views (the paper's third "
+            "variant, `backend.icp`); *fused on the backend*: the tracks of the sensors' ICP poses "
+            "(what `runtime launch` reports by default).", "",
             _table(POSE_HEADER, pose_rows(results)), "", f"*{PAPER_FIGURES_NOTE}*", ""]
     by_seq = results.get("summary_by_sequence", {})
     if len({k.split("|")[0] for k in by_seq}) > 1:

@@ -79,8 +79,9 @@ def test_merged_views_see_more_of_the_model_than_one():
     pts = rng.normal(size=(2000, 3))
     cloud = icp.ModelCloud(pts, pts / np.linalg.norm(pts, axis=1, keepdims=True))  # a sphere's normals
     T = make_T(Rotation.from_euler("z", 10, degrees=True).as_matrix(), [0, 0, 5.0])
-    eyes = np.array([[0.0, 0, 0], [0, 0, 10.0]])  # in front of and behind the sphere
-    one = icp.visible_points(cloud, T)
+    # Six viewpoints 20 m out along the axes: every radial normal faces one of them.
+    eyes = np.array([0, 0, 5.0]) + 20 * np.vstack([np.eye(3), -np.eye(3)])
+    one = icp.visible_points(cloud, T)  # the camera at the origin, 5 m in front
     both = icp.evaluate(cloud, transform_points(T, pts), T, 0.03, eyes=eyes)
     assert len(one) < 0.6 * len(pts)
     assert both.cost_segment == pytest.approx(0.0) and both.cost == pytest.approx(0.0)  # every point seen

@@ -24,13 +24,13 @@ def fixture_report(tmp_path_factory):
 def test_pose_tables_on_the_sample(fixture_report):
     out, res = fixture_report
     s = res["summary"]
-    assert set(s) == {"gt-masks+gt-keypoints|pnp", "gt-masks+gt-keypoints|icp_sensor", "gt-masks+gt-keypoints|backend"}
+    assert set(s) == {f"gt-masks+gt-keypoints|{stage}" for stage in ("pnp", "icp_sensor", "icp_backend", "backend")}
     for v in s.values():
         assert v["n"] > 0 and all(math.isfinite(v[k]) for k in ("t_mean_cm", "t_std_cm", "r_mean_deg", "r_std_deg"))
-    for stage in ("icp_sensor", "backend"):
+    for stage in ("icp_sensor", "icp_backend", "backend"):
         assert s[f"gt-masks+gt-keypoints|{stage}"]["t_mean_cm"] < 5.0
         assert s[f"gt-masks+gt-keypoints|{stage}"]["r_mean_deg"] < 5.0
-    assert s["gt-masks+gt-keypoints|backend"]["n"] == 3  # one chair, three frame-sets
+    assert s["gt-masks+gt-keypoints|backend"]["n"] == s["gt-masks+gt-keypoints|icp_backend"]["n"] == 3  # one chair, three frame-sets
     # Cross-check the backend stage against the sample's own ground_truth.json.
     gt = {f["frame"]: np.array(f["T_world_object"]).reshape(4, 4) for f in json.loads((SAMPLE / "ground_truth.json").read_text())["frames"]}
     from edgemap.geometry import symmetric_pose_error
@@ -62,7 +62,7 @@ def test_iou_bandwidth_tracking_and_report(fixture_report):
     report = (out / "report.md").read_text()
     for heading in ("Pose errors", "IoU", "Bandwidth", "Tracking", "Overlays"):
         assert heading in report
-    assert "PnP + ICP fused on the backend" in report
+    assert "PnP + ICP fused on the backend" in report and "PnP + ICP on the backend" in report
     images = [l.split("(", 1)[1].rstrip(")") for l in report.splitlines() if l.startswith("![")]
     assert any("overlay" in i for i in images) and any("pose_errors" in i for i in images)
     for i in images:
@@ -171,6 +171,7 @@ def test_the_paper_figures_stand_beside_our_rows():
     column: Table I beside the ground-truth-mask rows, Table II beside the online rows."""
     from evaluation.report import paper_figure
 
-    assert paper_figure("online", "backend") == "7.48 cm / 7.93 deg"
+    assert paper_figure("online", "icp_backend") == "7.48 cm / 7.93 deg"  # the paper's "PnP + ICP (backend)"
+    assert paper_figure("online", "backend") == "-"  # the fused sensor poses: no row of the paper
     assert paper_figure("gt-masks+zoo-keypoints", "pnp") == paper_figure("gt-masks+gt-keypoints", "pnp") \
         == "9.52 cm / 8.97 deg"
