@@ -181,7 +181,7 @@ def icp(cloud: ModelCloud, segment: np.ndarray, T_init: np.ndarray, iterations: 
     F = np.eye(4) if T_cam_floor is None else geometry.invert_T(T_cam_floor)  # camera -> work frame
     eyes = np.zeros((1, 3)) if eyes is None else np.asarray(eyes, float).reshape(-1, 3)
     work = _Work(cloud, F, F @ np.asarray(T_init, float), geometry.transform_points(F, eyes),
-                 _Visibility(cloud) if visible_only else None, T_cam_floor is not None,
+                 [_Visibility(cloud) for _ in eyes] if visible_only else None, T_cam_floor is not None,
                  iterations, max_dist, max_dist_final, tolerance, coarse_stride, relative_tolerance)
     if from_model > 0:
         tree = kdtree(segment) if segment_tree is None else segment_tree
@@ -207,7 +207,7 @@ class _Work:
     F: np.ndarray
     T: np.ndarray
     eyes: np.ndarray
-    visibility: "_Visibility | None"
+    visibility: "list[_Visibility] | None"  # one per viewpoint
     planar: bool
     iterations: int
     max_dist: float
@@ -224,8 +224,14 @@ class _Work:
         if self.visibility is None:
             return None
         T_inv = geometry.invert_T(T)
-        return self.visibility.mask(np.append(self.eyes[0], 1.0) @ T_inv.T) if len(self.eyes) == 1 else \
-            _visible_union(self.cloud, geometry.transform_points(T_inv, self.eyes))
+        if len(self.eyes) == 1:
+            return self.visibility[0].mask(np.append(self.eyes[0], 1.0) @ T_inv.T)
+        sel = np.zeros(len(self.cloud.points), bool)
+        for v, e in zip(self.visibility, geometry.transform_points(T_inv, self.eyes)):
+            m = v.mask(np.append(e, 1.0))
+            if m is not None:  # None: that viewpoint faces too few points to count
+                sel |= m
+        return None if np.count_nonzero(sel) < 30 else sel
 
     def step(self, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
         return _step_planar(src, dst) if self.planar else _step_free(src, dst)
@@ -300,8 +306,8 @@ def _from_model(w: _Work, segment: np.ndarray, tree: cKDTree, count: int) -> tup
         if settled:
             break
         if it > w.iterations // 2:
-            cost, last = float(np.minimum(d, radius).mean()), cost
-            if abs(cost - last) < w.relative_tolerance * last:
+            cost, previous = float(np.minimum(d, radius).mean()), cost
+            if abs(cost - previous) < w.relative_tolerance * previous:
                 break
     return T, it
 

@@ -101,9 +101,10 @@ def _one_sided_segment(model, T_world_object):
     return pointcloud.voxel_downsample(pts, 0.01), T_cam_obj, plane
 
 
-@pytest.mark.parametrize("from_model", [0, 300])  # segment -> model, and visible model -> segment
+# Correspondences segment -> model (the default) and visible model -> segment.
+@pytest.mark.parametrize("way", [{}, {"from_model": 300}])
 @pytest.mark.parametrize("constrained", [False, True])
-def test_icp_converges_from_10cm_10deg(chair, ychair, constrained, from_model):
+def test_icp_converges_from_10cm_10deg(chair, ychair, constrained, way):
     model = ychair
     T_world = geometry.make_T(Rotation.from_euler("z", 30, degrees=True).as_matrix(), [0.1, -0.1, 0]) @ model.T_canonical_mesh
     seg, T_true, plane = _one_sided_segment(model, T_world)
@@ -118,7 +119,7 @@ def test_icp_converges_from_10cm_10deg(chair, ychair, constrained, from_model):
         T0 = geometry.make_T(np.eye(3), [0.06, -0.055, 0.06]) @ geometry.rotation_about_axis(axis, np.radians(10), centre) @ T_true
     dt0, dr0 = geometry.symmetric_pose_error(T0, T_true, [np.eye(4)], model.mesh.centroid)
     assert dt0 >= 0.099 and dr0 >= 9.9
-    r = icp.icp(cloud, seg, T0, iterations=40, T_cam_floor=T_cam_floor if constrained else None, from_model=from_model)
+    r = icp.icp(cloud, seg, T0, iterations=40, T_cam_floor=T_cam_floor if constrained else None, **way)
     centre = model.mesh.centroid
     dt, dr = geometry.symmetric_pose_error(r.T_cam_object, T_true, [np.eye(4)], centre)
     assert dt < 0.01 and dr < 1.0, (dt, dr)
