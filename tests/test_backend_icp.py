@@ -55,7 +55,7 @@ def test_backend_icp_pulls_the_fused_pose_onto_the_merged_segments(tmp_path):
     backend, (dt, dr) = _tracked(model, cams, T_true, T_sent, True)
     assert dt_fused > 0.05 and dr_fused > 6.5
     assert dt < 0.01 and dr < 1.0, (dt, dr)
-    assert backend.icp.refined > 0
+    assert backend.icp.refined > 0 and backend.counters.as_dict()["icp_refined"] == backend.icp.refined
 
 
 def test_without_segments_or_with_a_bad_fit_the_fused_pose_stays(tmp_path):

@@ -73,6 +73,8 @@ class Counters:
     frame_sets: int = 0
     messages: int = 0
     inbox_full: int = 0  # samples the transport dropped: its inbox was full (samples or bytes)
+    icp_refined: int = 0  # fused objects backend.icp moved onto their merged segments
+    icp_kept: int = 0  # fused objects it left as fused (too few points, low fitness)
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
@@ -226,6 +228,7 @@ class Backend:
         fused = fusion.fuse_resolved(obs, self.symmetries_of, f["cluster_distance"])
         if self.icp is not None:
             fused = self.icp.refine(fused)
+            self.counters.icp_refined, self.counters.icp_kept = self.icp.refined, self.icp.kept
         confirmed = self.tracker.update(fs.stamp, fused)
         result = FrameResult(fs.stamp, fs.name, obs, fused)
         live_ids = {t.track_id for t in self.tracker.tracks}
