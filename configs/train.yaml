@@ -20,6 +20,10 @@ model:
   input_height: 192
   backbone_weights: null          # local torchvision MobileNetV3 ImageNet state_dict, if you have one
   init_from: null                 # warm start: a checkpoint of an earlier run of this class
+loss:
+  symmetry: rule                  # rule: the labels as the dataset's camera-facing rule made them; best: each
+                                  #   sample's loss is the minimum over its object's symmetry group (tables),
+                                  #   and validation matches with the best labelling too (docs/training.md)
 codec:
   sigma: 1.5                      # heatmap cells (stride 4)
   blur_kernel: 5                  # DARK modulation when decoding network output

@@ -94,6 +94,17 @@ class ClassSchema:
                 perm[start + i] = start + (i - quarter_turns) % 4
         return perm
 
+    def symmetry_permutations(self, symmetry: str, pad_to: int = 4) -> np.ndarray:
+        """(pad_to, K) the labellings a symmetry makes equivalent: row g is the yaw permutation
+        of the group's g-th turn (`keypoints[perm]` is the labelling of the turned pose), rows
+        repeated cyclically up to `pad_to` so that objects of every symmetry stack in one batch
+        (a minimum or maximum over the rows is the one over the group)."""
+        n = symmetry_order(symmetry)
+        if pad_to % n:
+            raise ValueError(f"pad_to {pad_to} is not a multiple of the {symmetry} group's order {n}")
+        group = [self.yaw_permutation(g * 4 // n) for g in range(n)]
+        return np.stack([group[g % n] for g in range(pad_to)])
+
     def coco_category(self) -> dict:
         """The COCO `categories` entry: keypoint names and a 1-based skeleton."""
         return {

@@ -3,6 +3,8 @@
 `tiny_coco` renders the BEHAVE sample chair at random poses onto random backgrounds, projects
 its keypoints and writes a COCO keypoints set in the generator's layout:
 DIR/images/<split>/NNNNNNNN.jpg, DIR/annotations/<split>.json, DIR/masks/<split>/NNNNNNNN.png.
+`tiny_table_coco` does the same with a rectangular (yaw2) table of the catalogue, labelled by
+the spec's symmetry rule as the generator labels it.
 """
 from __future__ import annotations
 
@@ -17,6 +19,7 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 from sample_paths import SAMPLE_CHAIR as SAMPLE_OBJECT  # noqa: E402
+SAMPLE_TABLE = Path(__file__).resolve().parent.parent / "assets" / "objects" / "table_rectangular_0000"
 WIDTH, HEIGHT = 128, 96
 FOCAL = 110.0
 
@@ -42,16 +45,17 @@ def _background(rng: np.random.Generator) -> np.ndarray:
     return np.clip(bg, 0, 255).astype(np.uint8)
 
 
-def render_coco_set(root: Path, split: str, count: int, seed: int) -> Path:
-    """Render `count` images of the sample chair; returns the annotation file path."""
+def render_coco_set(root: Path, split: str, count: int, seed: int, object_folder: Path = SAMPLE_OBJECT) -> Path:
+    """Render `count` images of an object (the sample chair); returns the annotation file path."""
     import pyrender
     from pycocotools import mask as mask_utils
 
-    from edgemap.geometry import invert_T, make_T, project, rotation_about_axis
+    from edgemap.geometry import canonical_label_index, invert_T, make_T, project, rotation_about_axis
     from edgemap.objects import load_object
-    from edgemap.schema import class_schema
+    from edgemap.schema import class_schema, symmetry_order
 
-    obj = load_object(SAMPLE_OBJECT)
+    obj = load_object(object_folder)
+    reach = float(np.ptp(obj.keypoints_canonical[:, :2], axis=0).max())  # distance scales with the object
     schema = class_schema(obj.cls)
     rng = np.random.default_rng(seed)
     K = np.array([[FOCAL, 0, (WIDTH - 1) / 2], [0, FOCAL, (HEIGHT - 1) / 2], [0, 0, 1]])
@@ -65,10 +69,16 @@ def render_coco_set(root: Path, split: str, count: int, seed: int) -> Path:
         for i in range(count):
             yaw = rng.uniform(-np.pi, np.pi)
             T_world_obj = rotation_about_axis([0, 0, 1], yaw) @ make_T(np.eye(3), [*rng.uniform(-0.15, 0.15, 2), 0])
-            az, el, dist = rng.uniform(-np.pi, np.pi), rng.uniform(0.35, 0.8), rng.uniform(1.6, 2.4)
+            az, el, dist = rng.uniform(-np.pi, np.pi), rng.uniform(0.35, 0.8), rng.uniform(1.6, 2.4) * max(1.0, reach / 1.0)
             eye = dist * np.array([np.cos(az) * np.cos(el), np.sin(az) * np.cos(el), np.sin(el)])
             T_cam_world = invert_T(_look_at(eye, np.array([0.0, 0.0, 0.4])))
             T_cam_mesh = T_cam_world @ T_world_obj @ obj.T_canonical_mesh
+            # The spec's symmetry rule: the equivalent labelling whose +x faces the camera most.
+            syms = obj.symmetry_transforms()
+            k = canonical_label_index(T_world_obj @ obj.T_canonical_mesh, syms, obj.forward_mesh(), eye,
+                                      np.array([0.0, 0.0, 1.0]))
+            label_kp = obj.keypoints[schema.yaw_permutation(k * 4 // symmetry_order(obj.symmetry))]
+            T_cam_label = T_cam_mesh @ syms[k]
             scene = pyrender.Scene(ambient_light=[0.35, 0.35, 0.35], bg_color=[0, 0, 0, 0])
             scene.add(mesh, pose=T_cam_mesh)
             scene.add(pyrender.IntrinsicsCamera(FOCAL, FOCAL, K[0, 2], K[1, 2], znear=0.05, zfar=20), pose=cv_to_gl)
@@ -81,7 +91,7 @@ def render_coco_set(root: Path, split: str, count: int, seed: int) -> Path:
             name = f"{i:08d}"
             cv2.imwrite(str(root / "images" / split / f"{name}.jpg"), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
             cv2.imwrite(str(root / "masks" / split / f"{name}.png"), mask.astype(np.uint16))
-            uv, z = project(K, T_cam_mesh, obj.keypoints)
+            uv, z = project(K, T_cam_mesh, label_kp)
             kps = []
             for (u, v), zz in zip(uv, z):
                 ui, vi = int(round(u)), int(round(v))
@@ -99,8 +109,10 @@ def render_coco_set(root: Path, split: str, count: int, seed: int) -> Path:
             anns.append({"id": i + 1, "image_id": i + 1, "category_id": schema.category_id, "bbox": bbox,
                          "keypoints": kps, "num_keypoints": int(sum(v > 0 for v in kps[2::3])),
                          "area": float(mask.sum()), "segmentation": rle, "iscrowd": 0,
-                         "instance_id": 1, "T_cam_object": (T_cam_world @ T_world_obj).reshape(-1).tolist(),
-                         "keypoints_3d": (obj.keypoints @ T_cam_mesh[:3, :3].T + T_cam_mesh[:3, 3]).reshape(-1).tolist()})
+                         "instance_id": 1, "T_cam_object": T_cam_label.reshape(-1).tolist()
+                         if obj.symmetry != "none" else (T_cam_world @ T_world_obj).reshape(-1).tolist(),
+                         "symmetry_index": int(k), "symmetry": obj.symmetry,
+                         "keypoints_3d": (label_kp @ T_cam_mesh[:3, :3].T + T_cam_mesh[:3, 3]).reshape(-1).tolist()})
     finally:
         renderer.delete()
     ann_file = root / "annotations" / f"{split}.json"
@@ -116,4 +128,13 @@ def tiny_coco(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("tiny_coco")
     render_coco_set(root, "train", 16, seed=1)
     render_coco_set(root, "val", 8, seed=2)
+    return root
+
+
+@pytest.fixture(scope="session")
+def tiny_table_coco(tmp_path_factory) -> Path:
+    """A rendered rectangular-table set (yaw2, rule labels): 12 train and 8 val images of 128x96."""
+    root = tmp_path_factory.mktemp("tiny_table_coco")
+    render_coco_set(root, "train", 12, seed=11, object_folder=SAMPLE_TABLE)
+    render_coco_set(root, "val", 8, seed=12, object_folder=SAMPLE_TABLE)
     return root

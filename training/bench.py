@@ -22,7 +22,8 @@ from edgemap.schema import class_schema
 from training.codec import HeatmapCodec
 from training.data import make_loader
 from training.model import ModelConfig, SimpleBaseline
-from training.train import build_datasets, expand_class, heatmap_loss
+from training.loss import heatmap_loss
+from training.train import build_datasets, expand_class
 
 
 def get_args_parser() -> argparse.ArgumentParser:

@@ -68,7 +68,8 @@ def find_category(coco: COCO, schema: ClassSchema, source: str = "annotations") 
 
 
 class TopDownDataset(Dataset):
-    """Crops (3, H, W) float32, heatmaps (K, h, w), target weights (K,) and crop metadata."""
+    """Crops (3, H, W) float32, heatmaps (K, h, w), target weights (K,), crop metadata and the
+    labellings the object's symmetry makes equivalent (`label_perms`, (4, K))."""
 
     def __init__(self, ann_file, images_dir, cls: str, crop: CropConfig, codec: HeatmapCodec,
                  augment: AugmentConfig | None = None, seed: int = 0, min_keypoints: int = 1,
@@ -114,6 +115,11 @@ class TopDownDataset(Dataset):
             if self._symmetry_cache[folder]:
                 return self._symmetry_cache[folder]
         return "yaw2" if self.schema.name == "table" else "none"
+
+    def label_permutations(self, ann: dict) -> np.ndarray:
+        """(4, K) the labellings of the annotation's symmetry group (identity rows for chairs):
+        what a symmetry-aware loss and evaluation take the best of."""
+        return self.schema.symmetry_permutations(self._symmetry(ann))
 
     def image_path(self, image_id: int) -> Path:
         info = self.coco.imgs[image_id]
@@ -169,6 +175,7 @@ class TopDownDataset(Dataset):
             "weights": torch.from_numpy(weights),
             "affine": torch.from_numpy(M.astype(np.float64)),
             "ann_index": i,
+            "label_perms": torch.from_numpy(self.label_permutations(ann)),
         }
 
 

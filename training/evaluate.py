@@ -1,7 +1,7 @@
 """Top-down keypoint evaluation with ground-truth boxes (docs/formats/cli.md).
 
     python -m training.evaluate --model MODEL --ann ANN.json --images DIR --out RESULTS.json
-        [--flip-test] [--overlays DIR] [--metrics-out M.json] [--plot BREAKDOWN.png]
+        [--flip-test] [--symmetry rule|best] [--overlays DIR] [--metrics-out M.json] [--plot BREAKDOWN.png]
 
 MODEL is a training checkpoint (.pt) or an exported .onnx with its model card MODEL.json
 beside it (run with onnxruntime). Writes COCO results and prints OKS AP / AP50 / AP75
@@ -31,6 +31,7 @@ from edgemap.model_card import ModelCardError, read_card
 from edgemap.schema import ClassSchema, class_schema
 from training.codec import HeatmapCodec, flip_heatmaps
 from training.data import TopDownDataset
+from training.loss import SYMMETRY_MODES
 from training.transforms import CropConfig, apply_affine, invert_affine
 
 CARD_FIELDS = ("class", "keypoint_names", "input_width", "input_height", "color_order", "mean", "std",
@@ -135,11 +136,24 @@ def load_predictor(model_path: str | Path, threads: int = 0) -> Predictor:
     return torch_predictor(model, checkpoint_card(ckpt), str(path))
 
 
+def align_labelling(reference: np.ndarray, heatmaps: np.ndarray, label_perms: np.ndarray) -> np.ndarray:
+    """Heatmaps (N, K, h, w) relabelled, per sample, to the labelling of its symmetry group
+    (label_perms (N, G, K)) that overlaps `reference` most: a network trained with the best
+    labelling may label the flipped crop of a table by another labelling of the group, and
+    averaging two labellings would blur both."""
+    rows = np.arange(len(heatmaps))[:, None, None]
+    candidates = heatmaps[rows, label_perms]  # (N, G, K, h, w)
+    overlap = (reference[:, None] * candidates).sum(axis=(2, 3, 4))
+    return candidates[np.arange(len(heatmaps)), overlap.argmax(1)]
+
+
 def predict(predictor: Predictor, dataset: TopDownDataset, batch_size: int = 16, flip_test: bool = False,
-            workers: int = 0, progress: bool = True) -> tuple[list[dict], np.ndarray]:
+            workers: int = 0, progress: bool = True, symmetry: str = "rule") -> tuple[list[dict], np.ndarray]:
     """Top-down prediction on every annotation of `dataset` (its GT boxes, no augmentation).
 
     Returns COCO results (one per annotation) and keypoints (N, K, 3) [x, y, score] in image pixels.
+    symmetry "best": the flip test brings the flipped crop's heatmaps to the labelling of the
+    unflipped crop's (align_labelling) before averaging.
     """
     codec, perm = predictor.codec, predictor.schema.flip_permutation()
     loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=workers)
@@ -148,7 +162,10 @@ def predict(predictor: Predictor, dataset: TopDownDataset, batch_size: int = 16,
         x = batch["image"].numpy()
         hm = predictor.infer(x)
         if flip_test:
-            hm = 0.5 * (hm + flip_heatmaps(predictor.infer(np.ascontiguousarray(x[..., ::-1])), perm))
+            flipped = flip_heatmaps(predictor.infer(np.ascontiguousarray(x[..., ::-1])), perm)
+            if symmetry == "best":
+                flipped = align_labelling(hm, flipped, batch["label_perms"].numpy())
+            hm = 0.5 * (hm + flipped)
         xy, conf = codec.decode(hm)
         for j, M in enumerate(batch["affine"].numpy()):
             img_xy = apply_affine(invert_affine(M), xy[j])
@@ -293,6 +310,24 @@ def object_oks(anns: list[dict], preds: np.ndarray, schema: ClassSchema) -> tupl
     return np.where(vis, np.exp(-e), 0.0).sum(1) / np.maximum(vis.sum(1), 1), counted
 
 
+def best_labelling(dataset: TopDownDataset, preds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Predictions (N, K, 3) relabelled, per annotation, to the labelling of its object's
+    symmetry group (dataset.label_permutations) with the highest OKS against that annotation,
+    and the chosen group index per annotation (N,). Top-down with ground-truth boxes pairs each
+    prediction with its annotation, so choosing the labelling per pair is the best-labelling OKS
+    of the pair; COCO's matching then runs unchanged on the relabelled predictions. The OKS
+    sigmas are equal for every keypoint (edgemap.schema), so relabelling the prediction or the
+    ground truth is the same."""
+    if not len(preds):
+        return preds, np.zeros(0, int)
+    perms = np.stack([dataset.label_permutations(a) for a in dataset.anns])  # (N, G, K)
+    rows = np.arange(len(preds))
+    candidates = preds[rows[:, None, None], perms]  # (N, G, K, 3)
+    oks = np.stack([object_oks(dataset.anns, candidates[:, g], dataset.schema)[0] for g in range(perms.shape[1])], 1)
+    choice = oks.argmax(1)  # ties (chairs: every row the identity) keep the first, the prediction as it is
+    return candidates[rows, choice], choice
+
+
 def breakdown_groups(dataset: TopDownDataset) -> dict[str, dict[str, np.ndarray]]:
     """Boolean masks over dataset.anns: {factor: {group: mask}} for the factors that make
     keypoints hard: pose (upright / lying; needs 3D labels), the image border cutting the
@@ -370,12 +405,25 @@ def plot_breakdown(b: dict, path: Path, title: str) -> Path:
 
 
 def evaluate(predictor: Predictor, dataset: TopDownDataset, flip_test: bool = False, batch_size: int = 16,
-             workers: int = 0, progress: bool = True) -> tuple[dict, list[dict], np.ndarray]:
-    """Metrics, COCO results and (N, K, 3) predictions for a dataset."""
-    results, preds = predict(predictor, dataset, batch_size, flip_test, workers, progress)
+             workers: int = 0, progress: bool = True, symmetry: str = "rule") -> tuple[dict, list[dict], np.ndarray]:
+    """Metrics, COCO results and (N, K, 3) predictions for a dataset.
+
+    symmetry "rule": the predictions are scored against the labels as the dataset has them (its
+    labelling rule); "best": each prediction takes the labelling of its object's symmetry group
+    that fits its annotation best (best_labelling) before every metric, and the results are the
+    relabelled predictions. Chairs score the same either way."""
+    if symmetry not in SYMMETRY_MODES:
+        raise ValueError(f"symmetry: {symmetry!r} is not one of {SYMMETRY_MODES}")
+    results, preds = predict(predictor, dataset, batch_size, flip_test, workers, progress, symmetry)
+    relabelled = 0
+    if symmetry == "best":
+        preds, choice = best_labelling(dataset, preds)
+        results = [result_entry(ann, kp, dataset.category_id) for ann, kp in zip(dataset.anns, preds)]
+        relabelled = int(np.count_nonzero(choice))
     metrics = coco_keypoint_ap(dataset.coco, results, dataset.schema, dataset.category_id)
     metrics.update(pixel_metrics(dataset.anns, preds, dataset.schema))
     metrics["annotations"] = len(results)
+    metrics["symmetry"] = {"matching": symmetry, "relabelled": relabelled}
     upright = upright_metrics(dataset, results, preds)
     if upright is not None:
         metrics["upright"] = upright
@@ -406,6 +454,10 @@ def format_metrics(m: dict) -> str:
              "mean pixel error per keypoint:"]
     for name, e in m["px_error_per_keypoint"].items():
         lines.append(f"  {name:20s} {'-' if e is None else f'{e:.2f}'}")
+    sym = m.get("symmetry") or {}
+    if sym.get("matching") == "best":
+        lines.append(f"best labelling over the symmetry group: {sym['relabelled']} of {m['annotations']} predictions "
+                     f"took another labelling than the file's")
     u = m.get("upright")
     if u and u.get("annotations"):
         lines.append(f"upright objects only (tilt <= {u['max_tilt_deg']:g} deg, {u['annotations']} of {u['of']}): "
@@ -428,6 +480,10 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--images", required=True, help="folder the file_name entries are relative to")
     p.add_argument("--out", required=True, help="COCO results JSON to write")
     p.add_argument("--flip-test", action="store_true", help="average with the horizontally flipped crop")
+    p.add_argument("--symmetry", default="rule", choices=SYMMETRY_MODES,
+                   help="rule: score against the labels as the file has them (the default; figures compare); "
+                        "best: each prediction takes the labelling of its object's symmetry group (tables) that "
+                        "fits its annotation best, for the metrics and the results written")
     p.add_argument("--overlays", default=None, help="folder for overlay pictures (GT green, prediction red)")
     p.add_argument("--num-overlays", type=int, default=16)
     p.add_argument("--batch-size", type=int, default=16)
@@ -452,7 +508,8 @@ def main(args) -> dict:
                              turns="label" if args.turns == "label" else "none")
     if args.turns not in ("none", "label"):
         dataset.turns = predict_turns(args.turns, dataset, args.threads)
-    metrics, results, preds = evaluate(predictor, dataset, args.flip_test, args.batch_size, args.workers)
+    metrics, results, preds = evaluate(predictor, dataset, args.flip_test, args.batch_size, args.workers,
+                                       symmetry=args.symmetry)
     metrics["turns"] = {"source": args.turns, "turned": int(np.count_nonzero(dataset.turns))}
     if card.get("crop", {}).get("upright_turns") and args.turns == "none":
         print("note: this model was trained on crops turned upright (crop.upright_turns); without --turns its "
@@ -466,7 +523,8 @@ def main(args) -> dict:
         plot_breakdown(metrics["breakdown"], Path(args.plot),
                        f"{Path(predictor.source).name} on {args.ann}{' (flip test)' if args.flip_test else ''}")
     print(f"model {predictor.source} on {args.ann}{' (flip test)' if args.flip_test else ''}"
-          f"{'' if args.turns == 'none' else f', crops turned by {args.turns}'}")
+          f"{'' if args.turns == 'none' else f', crops turned by {args.turns}'}"
+          f"{'' if args.symmetry == 'rule' else ', best labelling over the symmetry group'}")
     print(format_metrics(metrics))
     print(f"results: {args.out}")
     return metrics

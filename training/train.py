@@ -31,6 +31,7 @@ from training.codec import HeatmapCodec
 from training.data import EpochConcat, TopDownDataset, make_loader
 from training.evaluate import evaluate, torch_predictor
 from training import onnx_import, qat
+from training.loss import distillation_loss, heatmap_loss, symmetry_mode
 from training.model import ARCHITECTURE_FIELDS, ModelConfig, SimpleBaseline, checkpoint_card
 from training.transforms import IMAGENET_MEAN, IMAGENET_STD, AugmentConfig, CropConfig
 
@@ -100,18 +101,6 @@ def lr_lambda(cfg: dict, total_steps: int):
         raise ValueError(f"schedule.type: {kind!r} is not cosine or step")
 
     return f
-
-
-def heatmap_loss(pred: torch.Tensor, target: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
-    """Mean squared error over heatmap cells, keypoints weighted by visibility (SimpleBaseline's
-    JointsMSELoss, with its 0.5 factor)."""
-    return 0.5 * (((pred - target) ** 2).mean(dim=(2, 3)) * weights).mean()
-
-
-def distillation_loss(pred: torch.Tensor, teacher: torch.Tensor) -> torch.Tensor:
-    """Mean squared error to a teacher network's heatmaps over every keypoint and cell (the
-    teacher's guess for a hidden keypoint is signal too), with heatmap_loss's 0.5 factor."""
-    return 0.5 * ((pred - teacher) ** 2).mean()
 
 
 def qat_settings(cfg: dict) -> dict:
@@ -200,6 +189,7 @@ def train_one_epoch(model, loader, optimizer, scheduler, device, epoch, step, st
     clip = float(cfg["optim"]["grad_clip"])
     q = qat_settings(cfg)
     freeze_at = q["freeze_observers_step"] if q["enabled"] else 0
+    best_labelling = symmetry_mode(cfg) == "best"
     losses = []
     t0 = time.perf_counter()
     for batch in loader:
@@ -209,7 +199,7 @@ def train_one_epoch(model, loader, optimizer, scheduler, device, epoch, step, st
         target = batch["heatmaps"].to(device, non_blocking=True)
         weights = batch["weights"].to(device, non_blocking=True)
         pred = model(x)
-        loss = heatmap_loss(pred, target, weights)
+        loss = heatmap_loss(pred, target, weights, batch["label_perms"] if best_labelling else None)
         if teacher is not None:
             with torch.no_grad():
                 soft = teacher(x)
@@ -286,6 +276,7 @@ def expand_class(cfg: dict) -> dict:
 
 def main(args) -> dict:
     cfg = expand_class(load_config(args.config, args.overrides))
+    symmetry_mode(cfg)  # a bad loss.symmetry stops the run before any work
     rank, world, device = init_distributed()
     # Heatmaps and the head's small initial weights make denormal floats, which are many
     # times slower on CPUs (measured: 30 tiny steps 32 s -> 11 s). Flush them to zero.
@@ -393,7 +384,8 @@ def main(args) -> dict:
             card = checkpoint_card(checkpoint(model, optimizer, scheduler, step, epoch, cfg, model_cfg, codec, {}, {}))
             if q["enabled"]:
                 qat.set_observers(model, False)  # judge the simulated INT8 model; no ranges from val
-            metrics, _, _ = evaluate(torch_predictor(model, card), val_set, progress=False)
+            metrics, _, _ = evaluate(torch_predictor(model, card), val_set, progress=False,
+                                     symmetry=symmetry_mode(cfg))
             if q["enabled"] and not (q["freeze_observers_step"] and step >= q["freeze_observers_step"]):
                 qat.set_observers(model, True)
             log.write(kind="val", step=step, epoch=epoch, train_loss=mean_loss, **metrics)
