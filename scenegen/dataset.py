@@ -1,6 +1,6 @@
 """Keypoint dataset generator CLI: render, merge, validate.
 
-    python -m scenegen.dataset render --class chair --size small --split both --shard 0/1 --out DIR
+    python -m scenegen.dataset render --class chair --size small --split both --shard 0/1 --out DIR [--ray [ADDRESS]]
     python -m scenegen.dataset merge --out DIR
     python -m scenegen.dataset validate --out DIR [--overlays 12]
     python -m scenegen.dataset from-recordings --class chair --recordings DIR --out DIR [--split train]
@@ -10,6 +10,7 @@ renders `frames x cameras` images. Sharded: shard i/N takes scenes i, i+N, ... a
 per-scene labels in DIR/parts/<split>/shard_i_of_N/. Resumable: a scene writes its image
 layers, then its labels JSON, then a done marker, each atomically; a restart skips done scenes
 and rewrites the files of a scene that was cut off, so nothing is lost or duplicated.
+`--ray` renders the same scenes, with the same files, as one Ray task each.
 """
 from __future__ import annotations
 
@@ -168,11 +169,15 @@ def cmd_render(args, cfg: dict) -> int:
     total = sum(math.ceil(plan(cfg, args.size, sp)[0] / n) for sp in splits)
     workers = max(1, int(args.workers))
     rcfg = dict(cfg["render"])
-    if not rcfg.get("threads"):
+    if args.ray is not None:
+        rcfg["threads"] = int(rcfg.get("threads") or 1)  # each Ray task reserves this many cores
+    elif not rcfg.get("threads"):
         rcfg["threads"] = max(1, (os.cpu_count() or 1) // workers)
     bar = tqdm(total=total, initial=total - len(jobs), unit="scene", desc=f"render {args.cls} shard {i}/{n}")
     stats = []
-    if workers == 1:
+    if args.ray is not None:
+        stats = render_on_ray(jobs, rcfg, args.ray, workers, bar)
+    elif workers == 1:
         _init_worker(rcfg)
         for job in jobs:
             stats.append(render_scene(job))
@@ -191,6 +196,46 @@ def cmd_render(args, cfg: dict) -> int:
               f"{sum(s['total'] for s in stats) / imgs:.2f} s per image in the workers "
               f"(Cycles alone {sum(s['render'] for s in stats) / imgs:.2f} s)")
     return 0
+
+
+def _ray_scene(job: dict, render_cfg: dict) -> dict:
+    """One scene as a Ray task: the worker process keeps its renderer between tasks, as a
+    pool worker does."""
+    if "renderer" not in _WORKER:
+        _init_worker(render_cfg)
+    return render_scene(job)
+
+
+def render_on_ray(jobs: list[dict], render_cfg: dict, address: str, workers: int, bar) -> list[dict]:
+    """The scenes as Ray tasks, one per scene, each reserving render.threads cores; returns their
+    stats as they finish. address "" starts a local Ray instance with `workers` CPUs (unless this
+    process has one already); otherwise ray.init(address) joins that cluster ("auto": the one this
+    machine belongs to). Every worker writes into the same dataset folder, so a cluster needs it
+    on a shared file system. A task that dies (a node lost, Blender killed) is retried; a scene
+    finished before an interruption is skipped when the command runs again, as for the local pool."""
+    import ray
+
+    if not ray.is_initialized():
+        if address:
+            ray.init(address=address)
+        else:
+            ray.init(num_cpus=workers, include_dashboard=False)
+    # max_calls: a worker process exits after 4 scenes and Ray starts a fresh one, which keeps
+    # Blender's memory flat (the local pool's maxtasksperchild).
+    task = ray.remote(num_cpus=int(render_cfg["threads"]), max_retries=3, max_calls=4)(_ray_scene)
+    cfg_ref = ray.put(render_cfg)
+    pending = {task.remote(job, cfg_ref): job["index"] for job in jobs}
+    stats = []
+    while pending:
+        done, _ = ray.wait(list(pending), num_returns=1)
+        index = pending.pop(done[0])
+        try:
+            stats.append(ray.get(done[0]))
+        except ray.exceptions.RayError as e:
+            raise SystemExit(f"render on Ray: scene {index} failed after retries ({e}); the finished scenes are "
+                             f"kept, run the same command again to render the rest") from None
+        bar.update()
+    return stats
 
 
 # ---------------------------------------------------------------- merge
@@ -360,6 +405,10 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=1, help="worker processes, each with its own Blender")
     p.add_argument("--overlays", type=int, default=12, help="validate: overlay pictures per split")
     p.add_argument("--merge", action="store_true", help="render: merge all parts when done")
+    p.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
+                   help="render: one Ray task per scene instead of the local pool; without ADDRESS on a local "
+                        "Ray instance with --workers CPUs, with it on that cluster ('auto', 'ray://host:10001'); "
+                        "each task reserves render.threads cores (default 1)")
     p.add_argument("--recordings", default=None,
                    help="from-recordings: a recording, or a folder of them (scenegen.recording_coco)")
     add_config_args(p, "dataset.yaml")

@@ -87,6 +87,25 @@ def test_killed_run_resumes_with_nothing_lost_or_duplicated(tmp_path):
     assert len(list((out / "images" / "train").glob("*.jpg"))) == 8
 
 
+def test_ray_renders_the_same_dataset_and_skips_finished_scenes(tmp_path):
+    ray = pytest.importorskip("ray")
+    ref, out = tmp_path / "ref", tmp_path / "ray"
+    assert run(ref, "--size", "6", "--split", "train", "--merge") == 0
+    assert run(out, "--size", "2", "--split", "train") == 0  # scene 0 finished before, by the local pool
+    done_dir = out / "parts" / "train" / "shard_0_of_1" / "scenes"
+    first = (done_dir / "000000.done").stat().st_mtime_ns
+    ray.init(num_cpus=1, include_dashboard=False)
+    try:
+        assert run(out, "--size", "6", "--split", "train", "--merge", "--ray") == 0
+    finally:
+        ray.shutdown()
+    assert (done_dir / "000000.done").stat().st_mtime_ns == first
+    assert sorted(p.name for p in done_dir.glob("*.done")) == ["000000.done", "000001.done", "000002.done"]
+    assert annotations(out, "train") == annotations(ref, "train")
+    assert sorted(p.name for p in (out / "images" / "train").iterdir()) == \
+        sorted(p.name for p in (ref / "images" / "train").iterdir())
+
+
 def test_merge_takes_the_class_of_the_rendered_scenes(tmp_path):
     """`merge --out DIR` without --class once wrote a table set as chairs (the render default)."""
     from scenegen import dataset
