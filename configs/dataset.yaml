@@ -40,6 +40,7 @@ render:                   # chosen by measurement, see docs/scenegen.md
   max_bounces: 2
   light_threshold: 0.01
   threads: 0              # 0: all cores; the CLI sets 1 per worker process
+  device: CPU             # CPU | CUDA | OPTIX: Cycles on an NVIDIA GPU (python -m pipeline gpu-round)
 labels:
   min_pixels: 400         # at 640x480; scaled with the image area
   min_keypoints: 2        # visible keypoints (v > 0) an annotation needs

@@ -43,3 +43,4 @@ render:                   # measured in docs/recordings.md
   max_bounces: 2
   light_threshold: 0.01
   threads: 0
+  device: CPU             # CPU | CUDA | OPTIX (Cycles on an NVIDIA GPU)

@@ -171,3 +171,28 @@ def publish_provenance(out: Path, cfg: dict) -> list[str]:
         write_card(card_path, done)
         files.append(done["checkpoint_file"])
     return sorted(set(files))
+
+
+def main(argv=None) -> int:
+    """`python -m export.provenance publish-checkpoint SRC DEST [SRC DEST ...]`: each SRC
+    without its optimizer state at its DEST (what a fine-tune starts from); prints one SHA-256
+    per line. The GPU round (pipeline gpu-round) runs it, as the pipeline imports no torch."""
+    import argparse
+
+    p = argparse.ArgumentParser(prog="python -m export.provenance", description=main.__doc__)
+    p.add_argument("command", choices=("publish-checkpoint",))
+    p.add_argument("paths", nargs="+", metavar="SRC DEST")
+    args = p.parse_args(argv)
+    if len(args.paths) % 2:
+        raise SystemExit("publish-checkpoint: give SRC DEST pairs")
+    pairs = [(Path(a), Path(b)) for a, b in zip(args.paths[::2], args.paths[1::2])]
+    for src, _ in pairs:
+        if not src.is_file():
+            raise SystemExit(f"{src}: checkpoint not found")
+    for src, dest in pairs:
+        print(publish_checkpoint(src, dest), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -16,8 +16,10 @@ import hashlib
 import json
 import os
 import platform
+import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -117,8 +119,60 @@ def states(stages: list[Stage], markers: Path) -> dict[str, str]:
     return {st.name: status(st, dig[st.name], markers) for st in stages}
 
 
-def run_stages(stages: list[Stage], markers: Path, on_done=lambda: None) -> int:
-    """Run the stages that are not complete, in order; 0, or the exit code of the one that failed."""
+OUT_OF_TIME = 124  # run_stages' code when the deadline cut a stage (the timeout(1) convention)
+
+
+def run_command(cmd: list[str], deadline: float | None = None, log: Path | None = None) -> int:
+    """Run one stage's command in the repository: its exit code, or OUT_OF_TIME when
+    time.monotonic() passed `deadline` first (the command and its children are then stopped:
+    SIGTERM, SIGKILL after 15 s; a stage stopped so resumes like any cut one). log: also copy
+    its output (stdout and stderr) into this file."""
+    if deadline is None and log is None:
+        return subprocess.run(cmd, cwd=REPO_ROOT).returncode
+    proc = subprocess.Popen(cmd, cwd=REPO_ROOT, start_new_session=deadline is not None,
+                            stdout=subprocess.PIPE if log else None, stderr=subprocess.STDOUT if log else None)
+    copier = None
+    if log is not None:
+        log.parent.mkdir(parents=True, exist_ok=True)
+        copier = threading.Thread(target=_tee, args=(proc.stdout, log), daemon=True)
+        copier.start()
+    try:
+        code = proc.wait(timeout=None if deadline is None else max(0.0, deadline - time.monotonic()))
+    except subprocess.TimeoutExpired:
+        _stop(proc)
+        code = OUT_OF_TIME
+    if copier is not None:
+        copier.join(timeout=30)
+    return code
+
+
+def _tee(stream, log: Path) -> None:
+    """Copy a child's output to this process's stdout and to `log` as it comes (progress bars too)."""
+    with open(log, "ab") as f:
+        for chunk in iter(lambda: stream.read1(65536), b""):
+            sys.stdout.buffer.write(chunk)
+            sys.stdout.buffer.flush()
+            f.write(chunk)
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    for sig, grace in ((signal.SIGTERM, 15), (signal.SIGKILL, 15)):
+        try:
+            os.killpg(proc.pid, sig)
+        except ProcessLookupError:
+            return
+        try:
+            proc.wait(timeout=grace)
+            return
+        except subprocess.TimeoutExpired:
+            continue
+
+
+def run_stages(stages: list[Stage], markers: Path, on_done=lambda: None, deadline: float | None = None,
+               log_dir: Path | None = None) -> int:
+    """Run the stages that are not complete, in order; 0, or the exit code of the one that failed
+    (OUT_OF_TIME: time.monotonic() passed `deadline` during a stage, which stays resumable).
+    log_dir: each stage's output also goes to <log_dir>/<stage>.log."""
     dig = digests(stages)
     state = states(stages, markers)
     print(plan_table(stages, state), flush=True)
@@ -143,8 +197,13 @@ def run_stages(stages: list[Stage], markers: Path, on_done=lambda: None) -> int:
         atomic_write_text(markers / f"{st.name}.started", json.dumps({"digest": dig[st.name]}) + "\n")
         cmd = st.command()
         t0 = time.monotonic()
-        code = subprocess.run(cmd, cwd=REPO_ROOT).returncode
+        code = run_command(cmd, deadline, log_dir / f"{st.name}.log" if log_dir else None)
         wall = (time.monotonic() - t0) / 60
+        if code == OUT_OF_TIME and deadline is not None and time.monotonic() >= deadline:
+            summary.append((st.name, "cut (out of time)", wall))
+            print(summary_table(summary))
+            print(f"stage {st.name} stopped: out of time; the same command resumes it", file=sys.stderr)
+            return code
         if code != 0:
             summary.append((st.name, f"FAILED (exit {code})", wall))
             print(summary_table(summary))
@@ -177,11 +236,18 @@ def get_args_parser() -> argparse.ArgumentParser:
     r.add_argument("--base-zoo", default=None, help="the zoo `init_from: published` starts from (default: assets/zoo)")
     r.add_argument("--dry-run", action="store_true", help="print the stages and their commands, run nothing")
     r.add_argument("--until", default=None, metavar="STAGE", help="stop after this stage")
+    from pipeline import gpu_round
+
+    gpu_round.add_parser(sub)
     return p
 
 
 def main(argv=None) -> int:
     args = get_args_parser().parse_args(argv)
+    if args.command == "gpu-round":
+        from pipeline import gpu_round
+
+        return gpu_round.main(args)
     try:
         recipe = load_recipe(args.recipe)
         zoo = resolve(args.zoo) if args.zoo else resolve(f"cache/zoo/{recipe['name']}")

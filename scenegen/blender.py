@@ -68,6 +68,7 @@ class RenderSettings:
     light_threshold: float = 0.01
     denoise_prefilter: str = "FAST"  # FAST | ACCURATE | NONE
     threads: int = 0  # 0: Blender picks (all cores)
+    device: str = "CPU"  # CPU | CUDA | OPTIX (an NVIDIA GPU through Cycles' CUDA or OptiX backend)
 
     @classmethod
     def from_cfg(cls, cfg: dict) -> "RenderSettings":
@@ -75,12 +76,35 @@ class RenderSettings:
         return cls(**known)
 
 
+GPU_BACKENDS = ("CUDA", "OPTIX")
+
+
+def _compute_device(device: str) -> str:
+    """Cycles' scene device for render.device: CPU, or GPU with every GPU of that backend
+    enabled in the Cycles preferences (read_factory_settings resets them, so after it)."""
+    device = str(device).upper()
+    if device == "CPU":
+        return "CPU"
+    if device not in GPU_BACKENDS:
+        raise ValueError(f"render.device: {device!r} is not CPU, CUDA or OPTIX")
+    prefs = bpy.context.preferences.addons["cycles"].preferences
+    prefs.compute_device_type = device
+    prefs.refresh_devices()
+    gpus = [d for d in prefs.devices if d.type == device]
+    if not gpus:
+        raise RuntimeError(f"render.device: {device}: Cycles finds no {device} device on this machine "
+                           f"(devices: {[(d.name, d.type) for d in prefs.devices]})")
+    for d in prefs.devices:
+        d.use = d.type == device
+    return "GPU"
+
+
 def _reset(settings: RenderSettings, width: int, height: int, tmp: Path) -> "bpy.types.Scene":
     bpy.ops.wm.read_factory_settings(use_empty=True)
     sc = bpy.context.scene
     sc.render.engine = "CYCLES"
     cy = sc.cycles
-    cy.device = "CPU"
+    cy.device = _compute_device(settings.device)
     cy.samples = int(settings.samples)
     cy.use_adaptive_sampling = False
     cy.use_denoising = settings.denoiser == "oidn"

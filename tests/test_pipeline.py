@@ -194,3 +194,69 @@ def test_a_tiny_recipe_makes_a_zoo_that_launch_runs(tmp_path):
     assert r.returncode == 0, r.stdout + r.stderr
     assert f"segmenter {zoo}/segmentation_" in r.stderr and "ground truth used: none" in r.stderr
     assert len(out.read_text().splitlines()) == 3  # one line per frame-set, whatever a tiny zoo finds
+
+
+def test_a_stage_past_the_deadline_is_stopped_and_stays_resumable(tmp_path):
+    import time
+
+    from pipeline.run import OUT_OF_TIME
+
+    out = tmp_path / "slow"
+    code = ("import pathlib, subprocess, sys, time; p = pathlib.Path({!r}); p.mkdir(exist_ok=True); "
+            "child = subprocess.Popen([sys.executable, '-c', 'import time; time.sleep(600)']); "
+            "(p / 'child').write_text(str(child.pid)); print('working', flush=True); time.sleep(600)").format(str(out))
+    stages = [_stage("slow", out, code), _stage("after", tmp_path / "after", "pass", ["slow"])]
+    markers, logs = tmp_path / "stages", tmp_path / "logs"
+    t0 = time.monotonic()
+    assert run_stages(stages, markers, deadline=time.monotonic() + 5, log_dir=logs) == OUT_OF_TIME
+    assert time.monotonic() - t0 < 120
+    assert states(stages, markers) == {"slow": "resume", "after": "new"}
+    assert "working" in (logs / "slow.log").read_text()
+    child = int((out / "child").read_text())
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and Path(f"/proc/{child}").exists() and \
+            "Z" not in Path(f"/proc/{child}/stat").read_text().split()[2]:
+        time.sleep(0.1)
+    stat = Path(f"/proc/{child}/stat")
+    assert not stat.exists() or stat.read_text().split()[2] == "Z"  # the stage's children went with it
+
+
+def test_the_gpu_round_runs_each_class_whole_and_cpu_renders_on_the_cpu(tmp_path):
+    from pipeline.gpu_round import round_recipe, round_stages
+
+    base = Path(__file__).resolve().parent.parent / "assets" / "zoo"
+    stages = round_stages(round_recipe(tiny=False, cpu=False, seed=None, work=str(tmp_path)), base)
+    assert [s.name for s in stages] == ["data-chair-train", "data-chair-val", "train-chair", "qat-chair",
+                                        "data-table-train", "data-table-val", "train-table", "qat-table"]
+    assert "render.device=OPTIX" in stages[0].cmd
+    cpu = round_stages(round_recipe(tiny=True, cpu=True, seed=123, work=str(tmp_path)), base)
+    render = cpu[0].cmd
+    assert "render.device=CPU" in render and "render.device=OPTIX" not in render and "seed=123" in render
+    assert "seed=123" not in cpu[1].cmd  # the validation scenes stay the recipe's
+
+
+@pytest.mark.slow
+def test_the_gpu_round_smoke_path_brings_checkpoints_and_logs(tmp_path):
+    """`gpu-round --cpu --tiny`: every stage real (Blender on the CPU, fine-tunes from the
+    published zoo), the checkpoints without optimizer state, logs.tar.gz and round.json."""
+    import subprocess
+    import tarfile
+
+    pytest.importorskip("bpy")
+    import torch
+
+    out = tmp_path / "out"
+    r = subprocess.run([sys.executable, "-m", "pipeline", "gpu-round", "--cpu", "--tiny", "--out", str(out),
+                        "--work", str(tmp_path / "work"), "--minutes", "60"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    names = {"keypoints_chair.pt", "keypoints_chair_qat.pt", "keypoints_table.pt", "keypoints_table_qat.pt"}
+    assert {p.name for p in out.iterdir()} == names | {"logs.tar.gz", "round.json"}
+    summary = json.loads((out / "round.json").read_text())
+    assert summary["complete"] and summary["device"] == "CPU"
+    assert all(s["state"] == "done" for s in summary["stages"].values())
+    ckpt = torch.load(out / "keypoints_table.pt", map_location="cpu", weights_only=False)
+    assert "optimizer" not in ckpt and ckpt["class"] == "table" and ckpt["step"] == 3
+    assert summary["checkpoints"]["keypoints_table.pt"]["validation"]["step"] == 3
+    with tarfile.open(out / "logs.tar.gz") as tar:
+        members = set(tar.getnames())
+    assert {"logs/train-chair.log", "runs/table_qat/log.jsonl", "stages/qat-table.done"} <= members
