@@ -93,3 +93,17 @@ def test_objects_move_between_frames_and_views_differ(rendered):
     top = label_image(scene, 0, 1, out[0, 1], models, LABELS)[0]
     v = np.asarray(top["keypoints"]).reshape(-1, 3)[:, 2]
     assert (v[:4] == 2).sum() >= 3  # seen from above, most of the top corners are visible
+
+
+def test_a_gpu_device_cycles_cannot_find_is_a_clear_error():
+    import shutil
+
+    if shutil.which("nvidia-smi"):
+        pytest.skip("this machine may have the GPU")
+    from scenegen.blender import _compute_device
+
+    assert _compute_device("cpu") == "CPU"
+    with pytest.raises(RuntimeError, match="render.device: OPTIX: Cycles finds no OPTIX device"):
+        _compute_device("OPTIX")
+    with pytest.raises(ValueError, match="render.device: 'METAL' is not CPU, CUDA or OPTIX"):
+        _compute_device("metal")
