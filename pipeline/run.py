@@ -182,6 +182,11 @@ def run_stages(stages: list[Stage], markers: Path, on_done=lambda: None, deadlin
         if state[st.name] == "done":
             summary.append((st.name, "skipped (complete)", 0.0))
             continue
+        if deadline is not None and time.monotonic() >= deadline:
+            summary.append((st.name, "not started (no time)", 0.0))
+            print(summary_table(summary))
+            print(f"stage {st.name} not started: out of time; the same command runs it", file=sys.stderr)
+            return OUT_OF_TIME
         if state[st.name] == "stale":
             aside = st.output.with_name(f"{st.output.name}.old-{int(time.time())}")
             st.output.rename(aside)

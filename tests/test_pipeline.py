@@ -212,6 +212,8 @@ def test_a_stage_past_the_deadline_is_stopped_and_stays_resumable(tmp_path):
     assert time.monotonic() - t0 < 120
     assert states(stages, markers) == {"slow": "resume", "after": "new"}
     assert "working" in (logs / "slow.log").read_text()
+    assert run_stages(stages, markers, deadline=time.monotonic() - 1) == OUT_OF_TIME  # no time: nothing starts
+    assert states(stages, markers) == {"slow": "resume", "after": "new"}
     child = int((out / "child").read_text())
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline and Path(f"/proc/{child}").exists() and \
