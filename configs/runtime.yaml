@@ -62,6 +62,28 @@ segmenter:
   grow: true                  # grow instances over the depth points of the same object the network missed
   class_weights: {chair: 10, table: 10, person: 6}   # prior shift (docs/edge.md): class probability times this before the per-pixel decision; {}: none
 
+# The sensor links (runtime/security.py; docs/security.md): zenoh's TLS, user/password
+# authentication and access control. Off by default (plain tcp/ on 127.0.0.1); `runtime launch`
+# keeps its own children on plain loopback whatever is set here. Paths are relative to the
+# working directory (in a deployment file's config: to that file). Flags: --tls-ca, --tls-cert, --tls-key.
+transport:
+  tls:
+    enabled: false            # every endpoint tls/HOST:PORT; no plain tcp link is opened or accepted
+    root_ca: null             # CA certificate (PEM) that signed the backend's and the sensors' certificates
+    certificate: null         # this machine's certificate (PEM): the backend's server certificate or a sensor's client one
+    private_key: null         #   and its private key (PEM)
+    mutual: true              # mutual TLS: the backend admits only sensors with a certificate of the CA
+    verify_name: true         # a sensor checks that the backend's certificate names the host it connects to
+  auth:
+    user: null                # sensor: its user name (zenoh usrpwd)
+    password_file: null       # sensor: a file holding its password
+    users_file: null          # backend: one `user:password` line per sensor
+  access_control:
+    enabled: false            # backend: sensor <id> may publish only on edgemap/sensors/<id>/..., nobody else at all
+    common_name: "edgemap-sensor-{id}"   # the certificate common name of sensor <id> (mutual TLS)
+    username: "sensor-{id}"              # the user name of sensor <id> (auth.users_file)
+    interfaces: []            # if given, the sensors must also come in on one of these network interfaces
+
 # The backend (runtime/backend/node.py; docs/backend.md). Override with --set backend.KEY=VALUE.
 backend:
   sync:

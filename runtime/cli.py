@@ -13,7 +13,8 @@ keypoints and turn models. Ground truth from a recording replaces a network only
 keypoint networks); --no-keypoints takes every pose from its segment alone. A model the zoo
 lacks, with no flag that does without it, stops the command with its name.
 
-ENDPOINT is a zenoh locator, e.g. tcp/127.0.0.1:7447. CALIB is a calibration JSON
+ENDPOINT is a zenoh locator, e.g. tcp/127.0.0.1:7447 (tls/HOST:PORT with transport.tls on:
+--tls-ca, --tls-cert, --tls-key or the `transport:` section; docs/security.md). CALIB is a calibration JSON
 (edgemap/calibration.py) or a BEHAVE sequence folder. Every command reads configs/runtime.yaml
 (`edge:` and `backend:` sections) unless --config names another file.
 """
@@ -58,6 +59,27 @@ def _models(p: argparse.ArgumentParser) -> None:
                    help="no keypoint network: every pose from its segment alone (class models, yaw starts, ICP)")
 
 
+def _tls(p: argparse.ArgumentParser) -> None:
+    """Shortcuts for the `transport.tls` keys of configs/runtime.yaml (each machine its own)."""
+    p.add_argument("--tls-ca", metavar="CA.pem", help="turn TLS on: the CA certificate of the deployment")
+    p.add_argument("--tls-cert", metavar="CERT.pem", help="this machine's certificate (with --tls-key)")
+    p.add_argument("--tls-key", metavar="KEY.pem", help="its private key")
+
+
+def link_security(args, cfg: dict, source: str = "runtime config"):
+    """The sensor links' security: the config's `transport:` section with the --tls-* flags over it."""
+    from runtime.security import SECTION, LinkSecurity
+
+    section = {k: dict(v or {}) for k, v in (cfg.get(SECTION) or {}).items()}
+    tls = section.setdefault("tls", {})
+    if getattr(args, "tls_ca", None):
+        tls.update(enabled=True, root_ca=args.tls_ca)
+    for flag, key in (("tls_cert", "certificate"), ("tls_key", "private_key")):
+        if getattr(args, flag, None):
+            tls[key] = getattr(args, flag)
+    return LinkSecurity.from_config(section, source)
+
+
 def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="runtime", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="command", required=True)
@@ -70,6 +92,7 @@ def parser() -> argparse.ArgumentParser:
     e.add_argument("--deployment", type=Path, help="deployment file: objects, endpoints and this sensor's source")
     e.add_argument("--sensor", type=int, help="with --deployment: which sensor entry this node runs")
     e.add_argument("--max-frames", type=int, default=None)
+    _tls(e)
     b = sub.add_parser("backend", help="fuse and track the sensors' objects")
     _common(b)
     b.add_argument("--cameras", help="calibration JSON or BEHAVE sequence folder")
@@ -77,8 +100,9 @@ def parser() -> argparse.ArgumentParser:
                    help="deployment file: fills --object, --cameras, --listen, --out, --state, --rrd, --mcap not given")
     b.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help="zenoh endpoint to listen on")
     b.add_argument("--allow-wildcard-listen", action="store_true",
-                   help="accept a listen endpoint on every interface (0.0.0.0, [::]): anyone who reaches the "
-                        "port can then send as a sensor; the default is to refuse it")
+                   help="accept a listen endpoint on every interface (0.0.0.0, [::]) without sensor authentication "
+                        "and access control: anyone who reaches the port can then send as a sensor; the default "
+                        "is to refuse it")
     b.add_argument("--replay", type=Path, default=None, metavar="LOG.mcap",
                    help="instead of listening, feed a recorded message log (written with --mcap) through")
     b.add_argument("--out", type=Path, help="TRACKS.jsonl")
@@ -92,6 +116,7 @@ def parser() -> argparse.ArgumentParser:
     b.add_argument("--recording", action="store_true",
                    help="apply backend.recording (sync waits for every sensor, for recordings replayed at full speed)")
     _backend_icp(b)
+    _tls(b)
     la = sub.add_parser("launch", help="backend + one edge process per camera of a recording")
     _common(la)
     _models(la)
@@ -186,10 +211,12 @@ def cmd_edge(args, cfg) -> int:
             raise ConfigError("give --source and --camera, or --deployment and --sensor")
         source = BehaveSource(resolve_sequence(args.source), args.camera, objects, max_frames=args.max_frames)
         connect = args.connect
+    security = link_security(args, cfg)
+    security.check_endpoints(_need(connect, "--connect ENDPOINT"), "--connect")
     models = resolve_edge_models(args, objects)
     log.info("edge: %s", models.describe())
     node = EdgeNode(cfg.get("edge", {}), objects, models.keypoints, _detector(models, objects, cfg))
-    with ZenohTransport(connect=_need(connect, "--connect ENDPOINT")) as transport:
+    with ZenohTransport(connect=connect, settings=security.sensor_settings()) as transport:
         n = run_edge(node, source, transport, args.max_frames)
     skipped = getattr(source, "skipped", [])
     log.info("edge: sent %d frames", n)
@@ -216,10 +243,13 @@ def cmd_backend(args, cfg) -> int:
     _need(args.out, "--out (or a deployment's backend.out)")
     if bool(args.listen) == bool(args.replay):
         raise ConfigError("runtime backend: give --listen ENDPOINT or --replay LOG.mcap (one of them)")
+    security = link_security(args, cfg)
+    security.check_endpoints(args.listen, "--listen")
     wildcard = [e for e in args.listen if is_wildcard_endpoint(e)]
-    if wildcard and not args.allow_wildcard_listen:
-        raise ConfigError(f"--listen {wildcard[0]}: listens on every network interface, and the sensor links carry "
-                          "no authentication: name the interface's address (e.g. tcp/192.0.2.10:7447), or pass "
+    if wildcard and not (args.allow_wildcard_listen or security.authenticates_sensors()):
+        raise ConfigError(f"--listen {wildcard[0]}: listens on every network interface, and the sensor links do "
+                          "not authenticate the sensors: name the interface's address (e.g. tcp/192.0.2.10:7447), "
+                          "turn on mutual TLS (or user names) with access control (docs/security.md), or pass "
                           "--allow-wildcard-listen on a network you trust")
     cameras = load_cameras(args.cameras)
     floor = None
@@ -233,7 +263,7 @@ def cmd_backend(args, cfg) -> int:
 
     counters = run_backend(backend_config(cfg, args.recording), args.objects, cameras, args.listen, args.out,
                            args.rrd, args.state, floor, ready, args.mcap, args.replay,
-                           args.ros2 or None)
+                           args.ros2 or None, zenoh_settings=security.backend_settings(sorted(cameras)))
     print(json.dumps({"backend": counters}), flush=True)
     return 0
 

@@ -109,10 +109,11 @@ def run_edge(node, source, transport, max_frames: int | None = None, subscriber_
 
 def run_backend(cfg_backend: dict, object_dirs, cameras, listen: list[str], out: Path, rrd: Path | None = None,
                 state: Path | None = None, floor=None, ready=None, mcap: Path | None = None,
-                replay: Path | None = None, ros2: bool | None = None) -> dict:
+                replay: Path | None = None, ros2: bool | None = None, zenoh_settings: dict | None = None) -> dict:
     """Run the backend on zenoh until the streams end (or on a recorded MCAP message log);
     returns its counters. ros2 (or backend.ros2.enabled) publishes the tracks as ROS 2 messages
-    on the backend's zenoh session (runtime.backend.ros2); an MCAP log holds them in any case."""
+    on the backend's zenoh session (runtime.backend.ros2); an MCAP log holds them in any case.
+    zenoh_settings: the links' security (runtime.security)."""
     from runtime.backend import ros2 as ros2_out
     from runtime.backend.node import Backend
     from edgemap.message_log import McapMessageLog, read_mcap_messages
@@ -140,7 +141,7 @@ def run_backend(cfg_backend: dict, object_dirs, cameras, listen: list[str], out:
         backend = make_backend()
         backend.replay(read_mcap_messages(replay))
     else:
-        with ZenohTransport(listen=listen) as transport:
+        with ZenohTransport(listen=listen, settings=zenoh_settings) as transport:
             backend = make_backend(transport)
             backend.run(transport, ready=ready)
     counters = backend.counters.as_dict()
@@ -158,6 +159,12 @@ def _forward(stream, prefix: str, ready: threading.Event) -> None:
             ready.set()
         sys.stdout.write(f"{prefix}{line}")
         sys.stdout.flush()
+
+
+# launch's backend and edges are its own children on 127.0.0.1: plain loopback links, whatever
+# security the config sets up for sensors on other machines (docs/security.md).
+LOOPBACK_LINKS = ("transport.tls.enabled=false", "transport.auth.user=null", "transport.auth.password_file=null",
+                  "transport.auth.users_file=null", "transport.access_control.enabled=false")
 
 
 def launch(source, object_dirs, out, rrd=None, config_path=None, overrides=(), cfg: dict | None = None,
@@ -184,6 +191,8 @@ def launch(source, object_dirs, out, rrd=None, config_path=None, overrides=(), c
         common += ["--config", str(config_path)]
     for o in overrides:
         common += ["--set", o]
+    if (cfg or {}).get("transport"):
+        common += [a for o in LOOPBACK_LINKS for a in ("--set", o)]
     if log.getEffectiveLevel() <= logging.INFO:
         common.append("--verbose")
     cmd_b = [sys.executable, "-m", "runtime.cli", "backend", *common, "--cameras", str(calib), "--listen", endpoint,
@@ -330,9 +339,25 @@ def load_deployment(path: str | Path) -> dict:
     config = d.get("config") or {}
     if not isinstance(config, dict):
         raise _deployment_error(path, "config", "must be a mapping of runtime.yaml sections to override")
+    _resolve_transport_paths(config, rel)
     return dict(path=str(path), calibration=rel(d["calibration"]), objects=[rel(o) for o in objs],
                 backend={k: (rel(v) if k in ("out", "state", "rrd", "mcap") else v) for k, v in backend.items()},
                 sensors=out_sensors, config=config)
+
+
+TRANSPORT_PATHS = (("tls", "root_ca"), ("tls", "certificate"), ("tls", "private_key"), ("auth", "password_file"),
+                   ("auth", "users_file"))
+
+
+def _resolve_transport_paths(config: dict, rel) -> None:
+    """A deployment's certificate and password files are relative to the deployment file."""
+    transport = config.get("transport")
+    if not isinstance(transport, dict):
+        return
+    for group, key in TRANSPORT_PATHS:
+        g = transport.get(group)
+        if isinstance(g, dict) and isinstance(g.get(key), str):
+            g[key] = rel(g[key])
 
 
 def merge_config(base: dict, extra: dict) -> dict:

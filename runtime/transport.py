@@ -13,6 +13,9 @@ previous 18 bytes (u32), then `count` 84-byte ObjectMessages, each with its own 
 corrupted message costs that message and not the whole frame.
 SegmentPacket: magic 0xB3, version, reserved x2, sensor id (u16), seq (u16), stamp (f64),
 count (u16), CRC-32 (u32), then per segment a u32 length and the SegmentMessage bytes.
+
+The sensor links' TLS, authentication and access control are zenoh's own, configured by
+runtime.security (docs/security.md) and handed to ZenohTransport as extra settings.
 """
 from __future__ import annotations
 
@@ -40,6 +43,16 @@ FLAG_END_OF_STREAM = 0x01
 _HEAD = struct.Struct("<BBBBHHdH")
 _CRC = struct.Struct("<I")
 _LEN = struct.Struct("<I")
+
+
+def sensor_of_key(key: str) -> int | None:
+    """The sensor id a key names (`edgemap/sensors/<id>/...`), None for any other key. With
+    access control on, zenoh lets sensor <id> publish only there, so the key is the id the
+    link was authenticated for and a packet header naming another sensor is a spoof."""
+    parts = str(key).split("/")
+    if len(parts) != 4 or "/".join(parts[:2]) != KEY_ROOT or not parts[2].isdigit() or str(int(parts[2])) != parts[2]:
+        return None
+    return int(parts[2])
 
 
 def objects_key(sensor_id: int) -> str:
@@ -259,7 +272,10 @@ class ZenohTransport(Transport):
     """
 
     def __init__(self, listen: list[str] = (), connect: list[str] = (), mode: str = "peer",
-                 multicast_scouting: bool = False, queue_size: int = 10000, queue_bytes: int = 64 << 20):
+                 multicast_scouting: bool = False, queue_size: int = 10000, queue_bytes: int = 64 << 20,
+                 settings: dict | None = None):
+        """settings: more zenoh configuration, path -> value (e.g. runtime.security's TLS,
+        user/password and access-control entries)."""
         super().__init__(queue_size, queue_bytes)
         import zenoh
 
@@ -269,6 +285,8 @@ class ZenohTransport(Transport):
         conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
         conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
         conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast_scouting)))
+        for path, value in (settings or {}).items():
+            conf.insert_json5(path, json.dumps(value))
         self.session = zenoh.open(conf)
         self._publishers: dict = {}
         self._subscribers: list = []

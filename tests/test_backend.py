@@ -117,6 +117,25 @@ def test_unknown_sensor_and_object_are_dropped(scene, tmp_path):
     assert b.counters.unknown_sensor == 1 and b.counters.unknown_object == 3
 
 
+def test_a_spoofed_sensor_id_on_another_sensors_key_is_refused(scene, tmp_path):
+    """Sensor 0's packets (objects and segments) published on sensor 1's key change nothing in
+    the tracks and are counted: the key is the sensor the link was allowed to publish as."""
+    chair, _, cams = scene
+    runs = {}
+    for name, spoof in (("clean", False), ("spoofed", True)):
+        b = Backend(CFG, [chair], cams, out_path=tmp_path / f"{name}.jsonl")
+        for k in range(3):
+            if spoof:
+                m = message(chair, cams[0], pose(1.5, 1.0), k, float(k))
+                b.receive(objects_key(1), FramePacket.from_messages(0, k, float(k), [m]).encode())
+                b.receive(segments_key(1), SegmentPacket(0, k, float(k), []).encode())
+            send(b, cams, k, [(chair, pose(0.1 * k, 0))])
+        b.flush()
+        b.close()
+        runs[name] = (tmp_path / f"{name}.jsonl").read_text(), b.counters.key_mismatch
+    assert runs["spoofed"] == (runs["clean"][0], 6) and runs["clean"][1] == 0
+
+
 def test_backend_restart_keeps_tracks_consistent(scene, tmp_path):
     chair, table, cams = scene
     out, state = tmp_path / "TRACKS.jsonl", tmp_path / "state.json"

@@ -27,7 +27,7 @@ from runtime.backend.tracking import Tracker
 from edgemap.calibration import Camera
 from edgemap.tracks import TracksWriter, object_record, track_record
 from runtime.backend.state import load_state, save_state
-from runtime.transport import ALL_OBJECTS, ALL_SEGMENTS, FramePacket, SegmentPacket
+from runtime.transport import ALL_OBJECTS, ALL_SEGMENTS, FramePacket, SegmentPacket, sensor_of_key
 
 log = logging.getLogger(__name__)
 
@@ -70,6 +70,7 @@ class Counters:
     unknown_object: int = 0
     identity_conflicts: int = 0  # views dropped because nearby views of the class named another model
     unknown_sensor: int = 0
+    key_mismatch: int = 0  # packets whose header names another sensor than the key they came on
     frame_sets: int = 0
     messages: int = 0
     inbox_full: int = 0  # samples the transport dropped: its inbox was full (samples or bytes)
@@ -119,13 +120,19 @@ class Backend:
         if self.message_log is not None:
             self.message_log.write(key, payload, time.time_ns())
         try:
-            if key.endswith("/segments"):
-                self._receive_segments(SegmentPacket.decode(payload))
-                return []
-            packet = FramePacket.decode(payload)
+            packet = (SegmentPacket if key.endswith("/segments") else FramePacket).decode(payload)
         except MessageError as e:
             self.counters.malformed_packets += 1
             self._warn(-1, "dropped malformed sample on %s: %s", key, e)
+            return []
+        if sensor_of_key(key) != packet.sensor_id:
+            # The key is the sensor the link was allowed to publish as (access control,
+            # docs/security.md); a header naming another sensor is a spoof.
+            self.counters.key_mismatch += 1
+            self._warn(-1, "dropped a packet on %s whose header names sensor %d", key, packet.sensor_id)
+            return []
+        if isinstance(packet, SegmentPacket):
+            self._receive_segments(packet)
             return []
         if packet.sensor_id not in self.cameras:
             self.counters.unknown_sensor += 1
