@@ -88,12 +88,15 @@ transport:
 backend:
   sync:
     tolerance_s: 0.05         # s, frames this close (after offset correction) form one frame-set
-    max_lag_s: 1.0            # s, emit a frame-set once stamps this much newer arrived (null: never)
-    timeout_s: 2.0            # s wall time a frame-set waits for missing sensors (null: forever)
-    alive_s: 5.0              # s, a sensor this far behind the newest stamp counts as stopped
+    max_lag_s: 1.0            # s, emit a frame-set once the sensors' consensus (second-largest latest stamp) is this much newer (null: never)
+    timeout_s: 2.0            # s wall time a frame-set the consensus reached waits for missing sensors (null: forever)
     offsets: {}               # sensor id -> clock offset in s (its stamps minus the common clock)
     estimate_offsets: false   # estimate offsets online from arrival times (live sensors only)
-    max_jump_s: 60.0          # s, a stamp this far from the sensors' latest stamps (their median) is dropped as an outlier (null: off)
+    max_jump_s: 60.0          # s, a stamp this far from the other sensors' latest stamps (their median) is dropped as an outlier (null: off)
+    clock_window_s: 10.0      # s, a live sensor's stamp this far from the backend's wall clock is dropped as an outlier (null: off)
+    live_sensors: null        # ids of the live sensors (stamps on the wall clock, NTP/PTP): null = a deployment's
+                              #   realsense sensors without a recording; recordings replay old stamps
+    alive_s: 5.0              # s of wall time without a frame before a sensor counts as stopped
   fusion:
     cluster_distance: 0.5     # m, views of one object model closer than this are one object
     identity_radius: 0.3      # m, views of one class this close naming different models: the best-supported model keeps them (0: off)
@@ -130,5 +133,6 @@ backend:
     sync:
       max_lag_s: null         # nodes replay as fast as they run: wait for every sensor,
       timeout_s: 120.0        #   or give up on a silent one after this long;
-      alive_s: null           #   a sensor far behind the others is slow, not stopped
+      alive_s: null           #   a sensor that is quiet for a while is slow, not stopped
+      live_sensors: []
     idle_exit_s: 120.0

@@ -228,7 +228,7 @@ def cmd_edge(args, cfg) -> int:
 
 
 def cmd_backend(args, cfg) -> int:
-    from runtime.launch import READY_LINE, backend_config, load_cameras, resolve_sequence, run_backend
+    from runtime.launch import READY_LINE, backend_config, live_sensor_ids, load_cameras, resolve_sequence, run_backend
 
     dep, cfg = _apply_deployment(args, cfg)
     if dep is not None:
@@ -238,6 +238,9 @@ def cmd_backend(args, cfg) -> int:
         for key in ("out", "state", "rrd", "mcap"):
             if getattr(args, key) is None and b.get(key):
                 setattr(args, key, Path(b[key]))
+        sync = cfg.setdefault("backend", {}).setdefault("sync", {})
+        if sync.get("live_sensors") is None:  # the clock window applies to the live cameras
+            sync["live_sensors"] = live_sensor_ids(dep)
     _need(args.objects, "--object (or a deployment's objects)")
     _need(args.cameras, "--cameras (or a deployment's calibration)")
     _need(args.out, "--out (or a deployment's backend.out)")

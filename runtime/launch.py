@@ -368,6 +368,12 @@ def merge_config(base: dict, extra: dict) -> dict:
     return out
 
 
+def live_sensor_ids(deployment: dict) -> list[int]:
+    """The deployment's live sensors: cameras (realsense) not replaying a recording. Their
+    stamps are on the wall clock, so the backend checks them against its own."""
+    return sorted(i for i, s in deployment["sensors"].items() if s["source"] == "realsense" and not s.get("recording"))
+
+
 def sensor_source(entry: dict, objects, max_frames: int | None):
     """The frame source of a deployment's sensor entry."""
     from runtime.sources import BehaveSource, RealSenseSource

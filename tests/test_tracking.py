@@ -111,7 +111,8 @@ def test_sync_missing_late_and_duplicate():
     assert sync.add(frame(1, 0, 0.0)) == [] and sync.stats.duplicate == 1
     out = sync.add(frame(0, 1, 1.0)) + sync.add(frame(1, 1, 1.0))
     assert out == []  # 1.0 s newer: still within max_lag
-    out = sync.add(frame(0, 2, 2.0))  # 2.0 s newer than frame-set 0: the missing sensor lags
+    assert sync.add(frame(0, 2, 2.0)) == []  # one sensor ahead does not move the front
+    out = sync.add(frame(1, 2, 2.0))  # the sensors' consensus is 2.0 s past frame-set 0: the missing sensor lags
     assert [(fs.name, sorted(fs.frames)) for fs in out] == [("t0000.000", [0, 1])]
     assert sync.add(frame(2, 0, 0.0)) == [] and sync.stats.late == 1  # the lagging frame came too late
     clock.t = 10.0  # all streams quiet beyond the timeout
@@ -120,21 +121,56 @@ def test_sync_missing_late_and_duplicate():
 
 
 def test_sync_stopped_sensor_and_restarted_sensor():
-    sync = Synchronizer([0, 1], tolerance_s=0.05, max_lag_s=None, timeout_s=None, alive_s=2.0, clock=Clock())
+    clock = Clock()  # one frame a second of wall time
+    sync = Synchronizer([0, 1], tolerance_s=0.05, max_lag_s=None, timeout_s=None, alive_s=2.0, clock=clock)
     out = []
     for k in range(3):
+        clock.t = float(k)
         out += sync.add(frame(0, k, float(k))) + sync.add(frame(1, k, float(k)))
     assert len(out) == 3
-    # Sensor 1 stops. Once it is stale (no frame for alive_s), sensor 0 is not held back.
+    # Sensor 1 stops. Once it is stale (no frame for alive_s of wall time), sensor 0 is not held back.
     for k in range(3, 7):
+        clock.t = float(k)
         out += sync.add(frame(0, k, float(k)))
     # Frame-sets 3 and 4 wait for it; at 5 it is stale and everything pending goes out.
     assert [fs.name for fs in out][3:] == ["t0003.000", "t0004.000", "t0005.000", "t0006.000"]
     # Sensor 1 restarts: seq starts again at 0, stamps go on; it is accepted, not a duplicate.
+    clock.t = 7.0
     out = sync.add(frame(1, 0, 7.0)) + sync.add(frame(0, 7, 7.0))
     assert sync.stats.duplicate == 0
     assert [fs.name for fs in out] == ["t0007.000"]
     assert sorted(out[-1].frames) == [0, 1]
+
+
+def test_sync_front_is_the_consensus_not_the_largest_stamp():
+    """One frame of one sensor stamped 30 s ahead (within max_jump_s) releases nothing early
+    and makes nothing late, its own sensor's next frames included; it waits for the others."""
+    clock = Clock()
+    sync = Synchronizer([0, 1, 2], tolerance_s=0.05, max_lag_s=1.0, timeout_s=2.0, alive_s=5.0, clock=clock)
+    out = []
+    for k in range(6):
+        clock.t = float(k)
+        if k == 1:
+            out += sync.add(frame(2, 99, 31.0))
+        for s in (2, 0, 1) if k != 1 else (0, 1, 2):
+            out += sync.add(frame(s, k, float(k)))
+    assert [(fs.name, len(fs.frames)) for fs in out] == [(f"t{k:04d}.000", 3) for k in range(6)]
+    assert sync.stats.late == 0 and sync.front() == 5.0
+    assert [fs.stamp for fs in sync.pending] == [31.0]  # until the others reach it, or the end
+
+
+def test_sync_drops_live_stamps_off_the_wall_clock_and_counts_per_sensor():
+    wall = Clock()
+    wall.t = 1000.0
+    sync = Synchronizer([0, 1], tolerance_s=0.05, max_lag_s=None, timeout_s=None, clock_window_s=10.0,
+                        live_sensors=[0], clock=Clock(), wall_clock=wall)
+    out = sync.add(frame(0, 0, 1000.5)) + sync.add(frame(1, 0, 1000.5))
+    assert len(out) == 1
+    assert sync.add(frame(0, 1, 1030.0)) == []  # 30 s ahead of the backend's clock
+    assert sync.add(frame(1, 1, 1030.0)) == []  # sensor 1 is a recording: no clock window, a frame-set starts
+    assert (sync.stats.outlier, sync.stats.clock_outlier, sync.stats.outlier_by_sensor) == (1, 1, {0: 1})
+    assert sync.add(frame(1, 2, 5e6)) == []  # far from sensor 0's stamps
+    assert (sync.stats.outlier, sync.stats.clock_outlier, sync.stats.outlier_by_sensor) == (2, 1, {0: 1, 1: 1})
 
 
 def test_sync_clock_offset_and_end_of_stream():

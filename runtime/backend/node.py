@@ -33,7 +33,7 @@ log = logging.getLogger(__name__)
 
 DEFAULTS = dict(
     sync=dict(tolerance_s=0.05, max_lag_s=1.0, timeout_s=2.0, alive_s=5.0, offsets={}, estimate_offsets=False,
-              max_jump_s=60.0),
+              max_jump_s=60.0, clock_window_s=10.0, live_sensors=None),
     fusion=dict(cluster_distance=0.5, identity_radius=0.0),
     tracking={},
     submap=dict(voxel_size=0.05, tau_occ=3),

@@ -1,19 +1,24 @@
 """Software synchronisation of the sensor streams into frame-sets, by timestamp.
 
 The sensors are not hardware-triggered: each frame carries its own capture stamp. Frames whose
-(offset-corrected) stamps lie within `tolerance_s` of a frame-set's stamp join it. A frame-set
-is emitted, always in time order, when
+(offset-corrected) stamps lie within `tolerance_s` of a frame-set's stamp join it. The
+synchroniser's front is the sensors' consensus: the second-largest of the latest stamps of the
+sensors still running (the largest while only one runs), so one sensor (or one packet) stamped
+ahead cannot move it. A frame-set is emitted, always in time order, when
 - every expected sensor has delivered a frame to it, or
-- every sensor still alive has delivered a later frame (streams are in order per sensor, so
-  nothing more can come), or
-- stamps newer than `max_lag_s` beyond it arrived (a lagging or stopped sensor cannot hold the
-  others back), or
-- it waited `timeout_s` of wall time (all streams went quiet), or `flush()` is called.
+- every missing sensor cannot still deliver: it ended its stream, it delivered nothing for
+  `alive_s` of wall time (stopped), or it already delivered a later frame (streams are in
+  order per sensor), or
+- the front passed it by more than `max_lag_s` (a lagging sensor cannot hold the others back),
+  or
+- it waited `timeout_s` of wall time and the front has reached it, or `flush()` is called.
 Frames for a frame-set already emitted are late: dropped, logged and counted. A stamp more than
-`max_jump_s` from the consensus of the sensors' latest stamps is an outlier: dropped and
-counted, so one bad stamp cannot move the watermark. A repeat of
-the same (sensor, seq, stamp) is a duplicate: dropped and counted. A restarted sensor resets
-its seq but its stamps go on, so it is neither late nor a duplicate.
+`max_jump_s` from the median of the other sensors' latest stamps (its own latest while it is
+alone) is an outlier; so is a live sensor's stamp more than `clock_window_s` from the backend's
+wall clock (recordings replay old stamps, so this applies to the `live_sensors` only). Outliers
+are dropped and counted, in total and per sensor. A repeat of the same (sensor, seq, stamp) is
+a duplicate: dropped and counted. A restarted sensor resets its seq but its stamps go on, so it
+is neither late nor a duplicate.
 """
 from __future__ import annotations
 
@@ -55,6 +60,9 @@ def frame_name(stamp: float) -> str:
     return "t{:08.3f}".format(stamp)
 
 
+_WHY = {"jump": "far from the other sensors' stamps (max_jump_s)", "clock": "off the backend's clock (clock_window_s)"}
+
+
 @dataclass
 class SyncStats:
     late: int = 0
@@ -62,7 +70,9 @@ class SyncStats:
     unknown_sensor: int = 0
     emitted: int = 0
     incomplete: int = 0
-    outlier: int = 0  # stamps that jumped more than max_jump_s away from the sensors' consensus
+    outlier: int = 0  # stamps dropped: more than max_jump_s from the sensors' consensus or off the wall clock
+    clock_outlier: int = 0  # of those: a live sensor's stamp more than clock_window_s from the backend's clock
+    outlier_by_sensor: dict = field(default_factory=dict)  # sensor id -> outliers dropped
 
 
 class Synchronizer:
@@ -71,8 +81,8 @@ class Synchronizer:
 
     def __init__(self, sensors, tolerance_s: float = 0.05, max_lag_s: float = 1.0,
                  timeout_s: float = 2.0, offsets: dict | None = None, estimate_offsets: bool = False,
-                 alive_s: float = 5.0, max_jump_s: float | None = 60.0, dedup_window: int = 256,
-                 clock=time.monotonic):
+                 alive_s: float = 5.0, max_jump_s: float | None = 60.0, clock_window_s: float | None = None,
+                 live_sensors=None, dedup_window: int = 256, clock=time.monotonic, wall_clock=time.time):
         self.sensors = sorted(int(s) for s in sensors)
         # None disables a rule: recordings replayed as fast as the nodes run have no real lag.
         self.tolerance_s = tolerance_s
@@ -82,11 +92,15 @@ class Synchronizer:
         self.estimate_offsets = estimate_offsets
         self.alive_s = np.inf if alive_s is None else float(alive_s)
         self.max_jump_s = np.inf if max_jump_s is None else float(max_jump_s)
-        self.clock = clock
+        self.clock_window_s = np.inf if clock_window_s is None else float(clock_window_s)
+        self.live_sensors = {int(s) for s in (live_sensors or ())}
+        self.clock, self.wall_clock = clock, wall_clock
         self.pending: list[FrameSet] = []
         self.last_emitted: float = -np.inf
-        self.latest_stamp: dict[int, float] = {}
+        self.latest_stamp: dict[int, float] = {}  # the stamp of each sensor's most recent frame
+        self.heard: dict[int, float] = {}  # clock() when each sensor's most recent frame came
         self.stats = SyncStats()
+        self._warned: dict = {}  # (kind, sensor) -> clock() of its last warning
         self.ended: set[int] = set()
         self._seen: dict[int, deque] = {s: deque(maxlen=dedup_window) for s in self.sensors}
         self._arrival: dict[int, deque] = {s: deque(maxlen=50) for s in self.sensors}
@@ -118,28 +132,47 @@ class Synchronizer:
         if self.estimate_offsets:
             self._update_offset_estimate(frame)
         t = self.corrected(frame.sensor_id, frame.stamp)
-        if not self._plausible(frame.sensor_id, t):
+        why = self._implausible(frame.sensor_id, t)
+        if why:
             self.stats.outlier += 1
-            log.warning("sync: sensor %d seq %d stamp %.3f is more than %.0f s from the sensors' stamps; dropped",
-                        frame.sensor_id, frame.seq, t, self.max_jump_s)
+            self.stats.clock_outlier += why == "clock"
+            by = self.stats.outlier_by_sensor
+            by[frame.sensor_id] = by.get(frame.sensor_id, 0) + 1
+            self._warn("outlier", frame.sensor_id, "sync: sensor %d seq %d stamp %.3f is %s; dropped (%d from it so far)",
+                       frame.sensor_id, frame.seq, t, _WHY[why], by[frame.sensor_id])
             return []
         if t <= self.last_emitted + self.tolerance_s:
             self.stats.late += 1
-            log.warning("sync: late frame sensor %d seq %d stamp %.3f (frame-set %.3f already out); dropped",
-                        frame.sensor_id, frame.seq, t, self.last_emitted)
+            self._warn("late", frame.sensor_id, "sync: late frame sensor %d seq %d stamp %.3f (frame-set %.3f already "
+                       "out); dropped (%d late frames in all)", frame.sensor_id, frame.seq, t, self.last_emitted,
+                       self.stats.late)
             return []
-        self.latest_stamp[frame.sensor_id] = max(t, self.latest_stamp.get(frame.sensor_id, -np.inf))
+        self.latest_stamp[frame.sensor_id] = t
+        self.heard[frame.sensor_id] = frame.received
         self._insert(frame, t)
         return self.poll()
 
-    def _plausible(self, sensor: int, t: float) -> bool:
-        """Whether stamp t of `sensor` lies within max_jump_s of the consensus: the median of
-        the other sensors' latest stamps (of its own latest while it is the only one). One
-        packet with a stamp far in the future (or past) must not move the synchroniser's
-        watermark and make every real frame after it late."""
+    def _implausible(self, sensor: int, t: float) -> str | None:
+        """Why stamp t of `sensor` is an outlier ("jump", "clock"), None if it is not.
+        "jump": more than max_jump_s from the consensus, the median of the other sensors'
+        latest stamps (its own latest while it is the only one): one packet stamped far in the
+        future (or past) must not make every real frame after it late. "clock": a live
+        sensor's stamp more than clock_window_s from the backend's wall clock."""
         others = [v for s, v in self.latest_stamp.items() if s != sensor]
         ref = float(np.median(others)) if others else self.latest_stamp.get(sensor)
-        return ref is None or abs(t - ref) <= self.max_jump_s
+        if ref is not None and abs(t - ref) > self.max_jump_s:
+            return "jump"
+        if sensor in self.live_sensors and abs(t - self.wall_clock()) > self.clock_window_s:
+            return "clock"
+        return None
+
+    def _warn(self, kind: str, sensor: int, fmt: str, *args) -> None:
+        """log.warning at most once a second per kind and sensor: a stream of bad stamps must
+        not write a line per frame (the counts are in the lines that are written)."""
+        now = self.clock()
+        if now - self._warned.get((kind, sensor), -np.inf) >= 1.0:
+            self._warned[(kind, sensor)] = now
+            log.warning(fmt, *args)
 
     def _insert(self, frame: SensorFrame, t: float) -> None:
         best = None
@@ -158,31 +191,49 @@ class Synchronizer:
         self.ended.add(int(sensor_id))
         return self.poll()
 
-    def _can_still_come(self, sensor: int, fs: FrameSet) -> bool:
+    def _stopped(self, sensor: int, now: float) -> bool:
+        return sensor in self.ended or now - self.heard.get(sensor, now) > self.alive_s
+
+    def front(self, now: float | None = None) -> float:
+        """The consensus of the running sensors' latest stamps: the second-largest (the
+        largest while one sensor runs; of every sensor once all stopped). One sensor stamped
+        ahead of the others cannot move it, so it cannot release or make late the others'
+        frames."""
+        now = self.clock() if now is None else now
+        running = sorted(v for s, v in self.latest_stamp.items() if not self._stopped(s, now))
+        if not running:
+            return max(self.latest_stamp.values(), default=-np.inf)
+        return running[-2] if len(running) > 1 else running[-1]
+
+    def _can_still_come(self, sensor: int, fs: FrameSet, now: float, front: float) -> bool:
         """Whether a frame of `sensor` for `fs` may still arrive. A sensor that never delivered
-        blocks (it may be starting); one that ended, went stale for `alive_s` (stopped) or
-        already delivered a later frame (streams are in order) does not."""
+        blocks (it may be starting); one that ended, delivered nothing for `alive_s` of wall
+        time (stopped) or already delivered a later frame (streams are in order) does not.
+        A later frame counts up to the front only: one packet stamped ahead must not make the
+        sensor's next real frames late."""
         if sensor in self.ended:
             return False
         if sensor not in self.latest_stamp:
             return True
-        newest = max(self.latest_stamp.values())
-        last = self.latest_stamp[sensor]
-        return not (last < newest - self.alive_s or last > fs.stamp + self.tolerance_s)
+        later = min(self.latest_stamp[sensor], front) > fs.stamp + self.tolerance_s
+        return not (self._stopped(sensor, now) or later)
 
-    def _ready(self, fs: FrameSet, now: float) -> bool:
+    def _ready(self, fs: FrameSet, now: float, front: float) -> bool:
         missing = [s for s in self.sensors if s not in fs.frames]
-        if not any(self._can_still_come(s, fs) for s in missing):
+        if not any(self._can_still_come(s, fs, now, front) for s in missing):
             return True
-        newest = max(self.latest_stamp.values(), default=-np.inf)
-        return newest > fs.stamp + self.max_lag_s or now - fs.created > self.timeout_s
+        if front > fs.stamp + self.max_lag_s:
+            return True
+        # A frame-set ahead of the front (one sensor's stamps ahead of the others) waits for it.
+        return now - fs.created > self.timeout_s and fs.stamp <= front + self.tolerance_s
 
     def poll(self) -> list[FrameSet]:
         """Frame-sets ready now. Emitting one emits every older pending one first."""
         now = self.clock()
+        front = self.front(now)
         ready_upto = -1
         for i, fs in enumerate(self.pending):
-            if self._ready(fs, now):
+            if self._ready(fs, now, front):
                 ready_upto = i
         out = self.pending[:ready_upto + 1]
         self.pending = self.pending[ready_upto + 1:]
