@@ -1,6 +1,6 @@
 """`make bench`: every benchmark of the project, each as a subprocess, recorded with the machine.
 
-    python -m evaluation.bench [--only render training latency edge backend recording] [--full]
+    python -m evaluation.bench [--only render training latency edge backend recording soak] [--full]
         [--zoo assets/zoo] [--timeout 600] [--md docs/benchmarks.md] [--json docs/benchmarks.json]
 
 | name | module | what |
@@ -11,6 +11,7 @@
 | edge | evaluation.bench_edge | per-stage time of the edge node, six objects, one core |
 | backend | evaluation.bench_backend | backend time per frame-set against sensors and objects |
 | recording | evaluation.bench_recording | the online edge (zoo models) per camera frame over the demo recording, per stage, one core |
+| soak | evaluation.bench_soak | the backend over zenoh for two minutes: 16 sensors at 10 Hz, 1 % garbage; memory at start and end, packets per second |
 
 Defaults are small (the whole run within about 15 minutes on a 2-core machine); --full uses
 each module's own, bigger defaults. A benchmark whose module is missing, fails or runs past
@@ -40,13 +41,14 @@ from edgemap.fileio import atomic_write_text
 
 PACKAGES = ("numpy", "scipy", "opencv-python-headless", "onnx", "onnxruntime", "torch", "torchvision", "bpy",
             "trimesh", "pyrender", "eclipse-zenoh", "rerun-sdk", "motmetrics")
-ORDER = ("render", "training", "latency", "edge", "backend", "recording")
+ORDER = ("render", "training", "latency", "edge", "backend", "recording", "soak")
 NOTES_MARKER = "<!-- notes: everything below is written by hand; make bench keeps it as it is -->"
 DEMO_RECORDING = REPO_ROOT / "assets" / "recordings" / "demo"
 TITLES = {"render": "Render speed (scenegen.bench)", "training": "Training throughput (training.bench)",
           "latency": "Inference latency per precision (export.latency)",
           "edge": "Edge node stages (evaluation.bench_edge)", "backend": "Backend scaling (evaluation.bench_backend)",
-          "recording": "Online edge over a recording (evaluation.bench_recording)"}
+          "recording": "Online edge over a recording (evaluation.bench_recording)",
+          "soak": "Backend soak over zenoh (evaluation.bench_soak)"}
 
 
 def cpu_model() -> str:
@@ -118,6 +120,8 @@ def commands(full: bool, zoo: Path, tmp: Path) -> dict[str, tuple[str, list[str]
                     if small else [], None),
         "recording": ("evaluation.bench_recording", [str(DEMO_RECORDING), "--zoo", str(zoo), "--passes", "2" if small else "5",
                                                   "--json", str(tmp / "recording.json")], tmp / "recording.json"),
+        "soak": ("evaluation.bench_soak", ["--seconds", "120" if small else "600", "--json", str(tmp / "soak.json")],
+                 tmp / "soak.json"),
     }
 
 
