@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import subprocess
 import sys
@@ -73,12 +74,21 @@ def sensors_main(endpoint: str, ids: list[int], n_sensors: int, objects: int, ra
     for i, t in links.items():
         if not t.wait_for_subscribers(objects_key(i), 120.0):
             raise SystemExit(f"sensor {i}: the backend's subscription never matched")
-    sent = dict(valid=0, garbage=0, **{k: 0 for k in GARBAGE_KINDS})
-    start = time.time()
-    k = 0
-    while time.time() - start < seconds:
-        stamp = start + k / rate
-        time.sleep(max(0.0, stamp - time.time()))
+    sent = dict(valid=0, garbage=0, skipped=0, **{k: 0 for k in GARBAGE_KINDS})
+    # Frames on the wall clock's grid of 1/rate s, the same in every process (as if the cameras
+    # were triggered together); a process that falls behind skips frames, as a camera drops
+    # them, so stamps stay capture times and never fall behind the backend's clock.
+    end = time.time() + seconds
+    tick, k = math.ceil(time.time() * rate), 0
+    while tick / rate < end:
+        late = time.time() - tick / rate
+        if late < 0:
+            time.sleep(-late)
+        elif late > 1.0 / rate:
+            behind = int(late * rate)
+            sent["skipped"] += behind * len(ids)
+            tick += behind
+        stamp = tick / rate
         for i in ids:
             payload = _packet(cams, models, poses, i, k, stamp, rng)
             if rng.random() < garbage:
@@ -89,9 +99,9 @@ def sensors_main(endpoint: str, ids: list[int], n_sensors: int, objects: int, ra
             else:
                 sent["valid"] += 1
             links[i].publish(objects_key(i), payload)
-        k += 1
+        tick, k = tick + 1, k + 1
     for i, t in links.items():
-        t.publish(objects_key(i), FramePacket(i, k, start + k / rate, end_of_stream=True).encode())
+        t.publish(objects_key(i), FramePacket(i, k & 0xFFFF, tick / rate, end_of_stream=True).encode())
     time.sleep(1.0)  # let the last samples leave
     for t in links.values():
         t.close()
@@ -216,12 +226,13 @@ def summary(f: dict) -> str:
     return "\n".join([
         f"{f['sensors']} sensors at {f['rate_hz']:g} Hz, {f['objects_per_view']} objects each, "
         f"{100 * f['garbage']:g} % garbage, {f['seconds']:g} s",
-        f"sent: {s['valid']} valid packets, {s['garbage']} bad ({bad})",
+        f"sent: {s['valid']} valid packets, {s['garbage']} bad ({bad}); {s['skipped']} frames skipped "
+        "(a sensor process behind its frame clock)",
         f"backend took {b['samples']} samples ({f['packets_per_s']} per s), {b['frame_sets']} frame-sets, "
         f"{b['messages']} object messages",
         f"dropped and counted: malformed packets {b['malformed_packets']}, malformed messages "
-        f"{b['malformed_messages']}, outliers {b['sync_outlier']}, key mismatch {b['key_mismatch']}, "
-        f"late {b['sync_late']}, inbox full {b['inbox_full']}",
+        f"{b['malformed_messages']}, outliers {b['sync_outlier']} (off the clock {b['sync_clock_outlier']}), "
+        f"key mismatch {b['key_mismatch']}, late {b['sync_late']}, inbox full {b['inbox_full']}",
         f"backend memory (RSS): {f['rss_start_mib']} MiB after 10 s, {f['rss_end_mib']} MiB at the end, "
         f"max {f['rss_max_mib']} MiB ({f['rss_growth_mib_per_min']} MiB/min); CPU {f['backend_cpu_fraction']} of a core",
     ])
