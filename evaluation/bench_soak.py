@@ -20,6 +20,7 @@ import argparse
 import json
 import math
 import os
+import struct
 import subprocess
 import sys
 import time
@@ -39,12 +40,17 @@ class CountingTransport(ZenohTransport):
 
     samples = 0
     bytes = 0
+    delays: list = []  # s from a packet's stamp to the backend taking it (packets with a plausible stamp)
 
     def receive(self, timeout: float = 0.1):
         sample = super().receive(timeout)
         if sample is not None:
             self.samples += 1
             self.bytes += len(sample[1])
+            if len(sample[1]) >= 16:
+                delay = time.time() - struct.unpack_from("<d", sample[1], 8)[0]
+                if abs(delay) < 3600:
+                    self.delays.append(delay)
         return sample
 
 
@@ -56,7 +62,10 @@ def backend_main(endpoint: str, sensors: int, objects: int, seconds: float) -> N
     backend = Backend(cfg, make_objects(objects), ring(sensors))
     with CountingTransport(listen=[endpoint]) as transport:
         backend.run(transport, max_seconds=seconds, ready=lambda: print("READY", flush=True))
-        counters = dict(backend.counters.as_dict(), samples=transport.samples, bytes=transport.bytes)
+        d = np.array(transport.delays or [np.nan])
+        counters = dict(backend.counters.as_dict(), samples=transport.samples, bytes=transport.bytes,
+                        delay_median_s=round(float(np.median(d)), 3), delay_p95_s=round(float(np.percentile(d, 95)), 3),
+                        delay_max_s=round(float(d.max()), 3))
     counters.update({f"sync_{k}": v for k, v in backend.sync.stats.__dict__.items()})
     print("COUNTERS " + json.dumps(counters), flush=True)
 
@@ -70,6 +79,7 @@ def sensors_main(endpoint: str, ids: list[int], n_sensors: int, objects: int, ra
     cams, models = ring(n_sensors), make_objects(objects)
     rng = np.random.default_rng(seed + 1000 * ids[0])
     poses = _poses(models, np.random.default_rng(seed))
+    views = {i: _views(cams, models, poses, i) for i in ids}
     links = {i: ZenohTransport(connect=[endpoint]) for i in ids}
     for i, t in links.items():
         if not t.wait_for_subscribers(objects_key(i), 120.0):
@@ -90,7 +100,7 @@ def sensors_main(endpoint: str, ids: list[int], n_sensors: int, objects: int, ra
             tick += behind
         stamp = tick / rate
         for i in ids:
-            payload = _packet(cams, models, poses, i, k, stamp, rng)
+            payload = _packet(views[i], i, k, stamp, rng)
             if rng.random() < garbage:
                 kind = GARBAGE_KINDS[sent["garbage"] % len(GARBAGE_KINDS)]
                 payload = _garbage(kind, payload, i, k, stamp, n_sensors, rng)
@@ -116,19 +126,26 @@ def _poses(models, rng):
                    [rng.uniform(-3, 3), rng.uniform(-3, 3), 0.0]) for _ in models]
 
 
-def _packet(cams, models, poses, sensor: int, k: int, stamp: float, rng) -> bytes:
+def _views(cams, models, poses, sensor: int) -> list[tuple]:
+    """What `sensor` sees, once: (class id, object id, position, quaternion) in its camera frame."""
     from edgemap.geometry import invert_T
-    from edgemap.messages import ObjectMessage, object_id
+    from edgemap.messages import object_id
     from edgemap.schema import CATEGORY_IDS
     from scipy.spatial.transform import Rotation
 
     T_cam_world = invert_T(cams[sensor].T_world_cam)
-    msgs = []
-    for det, (m, T) in enumerate(zip(models, poses)):
+    out = []
+    for m, T in zip(models, poses):
         Tc = T_cam_world @ T
-        q = Rotation.from_matrix(Tc[:3, :3]).as_quat()
-        msgs.append(ObjectMessage(sensor, k & 0xFFFF, stamp, CATEGORY_IDS[m.cls], object_id(m.name),
-                                  Tc[:3, 3] + rng.normal(0, 0.02, 3), q, 0.05, np.eye(3) * 1e-3, 0.8, 100, det))
+        out.append((CATEGORY_IDS[m.cls], object_id(m.name), Tc[:3, 3], Rotation.from_matrix(Tc[:3, :3]).as_quat()))
+    return out
+
+
+def _packet(views, sensor: int, k: int, stamp: float, rng) -> bytes:
+    from edgemap.messages import ObjectMessage
+
+    msgs = [ObjectMessage(sensor, k & 0xFFFF, stamp, cls, oid, p + rng.normal(0, 0.02, 3), q, 0.05,
+                          np.eye(3) * 1e-3, 0.8, 100, det) for det, (cls, oid, p, q) in enumerate(views)]
     return FramePacket.from_messages(sensor, k & 0xFFFF, stamp, msgs).encode()
 
 
@@ -199,11 +216,12 @@ def _figures(sensors, rate, garbage, seconds, objects, sent, counters, samples) 
     # Memory "at start": once the first 10 s of traffic have warmed up the imports and buffers.
     warm = next((s for s in samples if s[0] >= 10.0), samples[0])
     end = samples[-1]
+    half = next(s for s in samples if s[0] >= (warm[0] + end[0]) / 2)
     span = end[0] - warm[0]
     return dict(sensors=sensors, rate_hz=rate, garbage=garbage, seconds=seconds, objects_per_view=objects,
                 sent=sent, backend=counters,
                 rss_start_mib=round(warm[1], 1), rss_end_mib=round(end[1], 1),
-                rss_max_mib=round(max(s[1] for s in samples), 1),
+                rss_max_mib=round(max(s[1] for s in samples), 1), rss_half_mib=round(half[1], 1),
                 rss_growth_mib_per_min=round((end[1] - warm[1]) / span * 60.0, 2) if span > 0 else None,
                 packets_per_s=round(counters["samples"] / seconds, 1),  # over the sending time
                 backend_cpu_fraction=round((end[2] - warm[2]) / span, 3) if span > 0 else None)
@@ -229,11 +247,13 @@ def summary(f: dict) -> str:
         f"sent: {s['valid']} valid packets, {s['garbage']} bad ({bad}); {s['skipped']} frames skipped "
         "(a sensor process behind its frame clock)",
         f"backend took {b['samples']} samples ({f['packets_per_s']} per s), {b['frame_sets']} frame-sets, "
-        f"{b['messages']} object messages",
+        f"{b['messages']} object messages; from stamp to backend: median {b['delay_median_s']} s, "
+        f"95 % {b['delay_p95_s']} s, max {b['delay_max_s']} s",
         f"dropped and counted: malformed packets {b['malformed_packets']}, malformed messages "
         f"{b['malformed_messages']}, outliers {b['sync_outlier']} (off the clock {b['sync_clock_outlier']}), "
         f"key mismatch {b['key_mismatch']}, late {b['sync_late']}, inbox full {b['inbox_full']}",
-        f"backend memory (RSS): {f['rss_start_mib']} MiB after 10 s, {f['rss_end_mib']} MiB at the end, "
+        f"backend memory (RSS): {f['rss_start_mib']} MiB after 10 s, {f['rss_half_mib']} MiB half way, "
+        f"{f['rss_end_mib']} MiB at the end, "
         f"max {f['rss_max_mib']} MiB ({f['rss_growth_mib_per_min']} MiB/min); CPU {f['backend_cpu_fraction']} of a core",
     ])
 
