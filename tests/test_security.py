@@ -12,7 +12,7 @@ import pytest
 from backend_helpers import make_chair, ring_cameras
 from edgemap.config import ConfigError
 from runtime.backend.node import Backend
-from runtime.launch import free_tcp_port, load_deployment
+from runtime.launch import free_tcp_port, live_sensor_ids, load_deployment
 from runtime.security import LinkSecurity
 from runtime.transport import ALL_OBJECTS, FramePacket, ZenohTransport, objects_key, sensor_of_key
 from security_helpers import make_deployment_certs
@@ -180,15 +180,21 @@ def test_backend_command_accepts_a_wildcard_listen_only_with_authenticated_senso
     assert "missing-calibration" in err and "wildcard" not in err  # got past the listen check
 
 
-def test_deployment_transport_paths_are_relative_to_the_file(tmp_path):
+def test_deployment_transport_paths_are_relative_to_the_file_and_live_sensors(tmp_path):
     (tmp_path / "site.yaml").write_text(textwrap.dedent("""
         calibration: calib.json
         objects: [chair]
+        sensors:
+          - {id: 0, source: realsense, calibration: cams/s0.yaml}
+          - {id: 1, source: realsense, calibration: cams/s1.yaml, recording: s1.bag}
+          - {id: 2, source: behave, path: rec, camera: 0}
         config:
           transport:
             tls: {enabled: true, root_ca: certs/ca.pem}
             auth: {users_file: certs/users.txt}
     """))
-    t = load_deployment(tmp_path / "site.yaml")["config"]["transport"]
+    dep = load_deployment(tmp_path / "site.yaml")
+    assert live_sensor_ids(dep) == [0]  # a live camera: its stamps are checked against the backend's clock
+    t = dep["config"]["transport"]
     assert t["tls"]["root_ca"] == str(tmp_path / "certs" / "ca.pem")
     assert t["auth"]["users_file"] == str(tmp_path / "certs" / "users.txt")
