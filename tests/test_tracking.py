@@ -159,6 +159,18 @@ def test_sync_front_is_the_consensus_not_the_largest_stamp():
     assert [fs.stamp for fs in sync.pending] == [31.0]  # until the others reach it, or the end
 
 
+def test_sync_sensor_back_after_a_long_stop_is_no_outlier():
+    clock = Clock()
+    sync = Synchronizer([0, 1], tolerance_s=0.05, max_lag_s=1.0, timeout_s=2.0, alive_s=5.0, clock=clock)
+    sync.add(frame(0, 0, 0.0)) + sync.add(frame(1, 0, 0.0))
+    for k in range(1, 300):  # sensor 0 stops; sensor 1 goes on for five minutes
+        clock.t = float(k)
+        sync.add(frame(1, k, float(k)))
+    clock.t = 300.0
+    out = sync.add(frame(0, 1, 300.0)) + sync.add(frame(1, 300, 300.0))
+    assert sync.stats.outlier == 0 and [sorted(fs.frames) for fs in out][-1] == [0, 1]
+
+
 def test_sync_drops_live_stamps_off_the_wall_clock_and_counts_per_sensor():
     wall = Clock()
     wall.t = 1000.0

@@ -136,7 +136,7 @@ class Backend:
             return []
         if packet.sensor_id not in self.cameras:
             self.counters.unknown_sensor += 1
-            log.warning("backend: sensor %d has no calibration; dropped its frame", packet.sensor_id)
+            self._warn(packet.sensor_id, "sensor %d has no calibration; dropped its frame", packet.sensor_id)
             return []
         if packet.end_of_stream:
             log.info("backend: sensor %d ended its stream", packet.sensor_id)

@@ -13,8 +13,8 @@ ahead cannot move it. A frame-set is emitted, always in time order, when
   or
 - it waited `timeout_s` of wall time and the front has reached it, or `flush()` is called.
 Frames for a frame-set already emitted are late: dropped, logged and counted. A stamp more than
-`max_jump_s` from the median of the other sensors' latest stamps (its own latest while it is
-alone) is an outlier; so is a live sensor's stamp more than `clock_window_s` from the backend's
+`max_jump_s` from the median of the other running sensors' latest stamps (its own latest while
+it is alone) is an outlier; so is a live sensor's stamp more than `clock_window_s` from the backend's
 wall clock (recordings replay old stamps, so this applies to the `live_sensors` only). Outliers
 are dropped and counted, in total and per sensor. A repeat of the same (sensor, seq, stamp) is
 a duplicate: dropped and counted. A restarted sensor resets its seq but its stamps go on, so it
@@ -154,12 +154,14 @@ class Synchronizer:
 
     def _implausible(self, sensor: int, t: float) -> str | None:
         """Why stamp t of `sensor` is an outlier ("jump", "clock"), None if it is not.
-        "jump": more than max_jump_s from the consensus, the median of the other sensors'
-        latest stamps (its own latest while it is the only one): one packet stamped far in the
+        "jump": more than max_jump_s from the consensus, the median of the other running
+        sensors' latest stamps (its own latest while it is the only one): one packet stamped far in the
         future (or past) must not make every real frame after it late. "clock": a live
         sensor's stamp more than clock_window_s from the backend's wall clock."""
-        others = [v for s, v in self.latest_stamp.items() if s != sensor]
-        ref = float(np.median(others)) if others else self.latest_stamp.get(sensor)
+        now = self.clock()  # stopped sensors' old stamps are no reference for one that goes on
+        running = {s: v for s, v in self.latest_stamp.items() if not self._stopped(s, now)}
+        others = [v for s, v in running.items() if s != sensor]
+        ref = float(np.median(others)) if others else running.get(sensor)
         if ref is not None and abs(t - ref) > self.max_jump_s:
             return "jump"
         if sensor in self.live_sensors and abs(t - self.wall_clock()) > self.clock_window_s:
