@@ -95,7 +95,7 @@ backend:
     max_jump_s: 60.0          # s, a stamp this far from the other sensors' latest stamps (their median) is dropped as an outlier (null: off)
     clock_window_s: 10.0      # s, a live sensor's stamp this far from the backend's wall clock is dropped as an outlier (null: off)
     live_sensors: null        # ids of the live sensors (stamps on the wall clock, NTP/PTP): null = a deployment's
-                              #   realsense sensors without a recording; recordings replay old stamps
+                              #   realsense sensors without a recording (none without one); recordings replay old stamps
     alive_s: 5.0              # s of wall time without a frame before a sensor counts as stopped
   fusion:
     cluster_distance: 0.5     # m, views of one object model closer than this are one object
