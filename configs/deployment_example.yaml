@@ -17,6 +17,7 @@ backend:
   state: ../out/deployment_example/backend_state.json
   rrd: ../out/deployment_example/map.rrd
   mcap: null
+  static_map: null            # MAP.ply: the map of the static scene (docs/formats/static_map.md)
 sensors:
   - {id: 0, source: behave, path: ../tests/fixtures/behave_sample, camera: 0, connect: [tcp/127.0.0.1:7447]}
   - {id: 1, source: behave, path: ../tests/fixtures/behave_sample, camera: 1, connect: [tcp/127.0.0.1:7447]}

@@ -51,6 +51,14 @@ edge:
   segment_fallback_max_models: 1  #   only where the class has at most this many models (0: any; docs/edge.md)
   max_segment_points: 2000    # points per SegmentMessage
   send_segments: true
+  send_static: true           # the static scene view (runtime/edge/staticcloud.py; docs/edge.md): a labelled
+                              #   low-resolution depth image, objects and people cleared
+  static_period_s: 1.0        # s of frame stamps between two static views of a sensor
+  static_stride: 4            # px, the static view's depth is every 4th pixel (160 x 120 from 640 x 480)
+  static_mask_margin_px: 4    # px, object and person masks grow by this before they clear the depth
+  static_floor_margin: 0.05   # m, points this close to the floor are labelled floor
+  static_ceiling_min_height: 1.9  # m, downward-facing points this high are labelled ceiling
+  static_wall_min_height: 1.8 # m, a vertical plane reaching this high (and 1 m wide) is a wall
   seed: 0
 
 # The zoo's segmentation as the detector (runtime/edge/segmentation.py OnnxSegmenter; docs/edge.md).
@@ -117,6 +125,17 @@ backend:
     tau_occ: 3                # points a voxel needs to count as occupied
   icp: false                  # true: refine each fused object by ICP against the merged segments of its views
                               #   (or a mapping of runtime/backend/refine.py's BackendIcpConfig fields; docs/backend.md)
+  static_map:                 # the map of the static scene (runtime/backend/staticmap.py; docs/backend.md), with --static-map
+    voxel_size: 0.05          # m
+    block_resolution: 8       # voxels per block edge (Open3D voxel block grid)
+    trunc_voxels: 3.0         # TSDF truncation, in voxels
+    weight_cap: 5.0           # TSDF weights are clipped to this: a surface that has gone is carved within a few views
+    min_weight: 1.0           # a voxel needs this weight to be part of the map
+    depth_max: 8.0            # m, farther depth is not integrated
+    object_margin: 0.05       # m, tracked objects' boxes grow by this; what lies inside (but floor) is left out
+    views_per_frame_set: 1    # static views integrated per frame-set (about 10 ms each), the rest wait, the newest per sensor (0: all)
+    write_period_s: 10.0      # s, live: MAP.ply is rewritten this often (and at the end)
+    state_period_s: 10.0      # s, with --state: the map's grid is saved this often (and at the end)
   report_coasting: true       # report confirmed tracks while unseen (views 0, predicted pose)
   idle_exit_s: null           # s without any message before the backend ends (null: run until stopped)
   viz:
@@ -136,3 +155,5 @@ backend:
       alive_s: null           #   a sensor that is quiet for a while is slow, not stopped
       live_sensors: []
     idle_exit_s: 120.0
+    static_map:
+      views_per_frame_set: 0  # a recording's frame-sets come as fast as the nodes run: integrate every view

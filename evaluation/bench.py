@@ -1,6 +1,6 @@
 """`make bench`: every benchmark of the project, each as a subprocess, recorded with the machine.
 
-    python -m evaluation.bench [--only render training latency edge backend recording soak] [--full]
+    python -m evaluation.bench [--only render training latency edge backend staticmap recording soak] [--full]
         [--zoo assets/zoo] [--timeout 600] [--md docs/benchmarks.md] [--json docs/benchmarks.json]
 
 | name | module | what |
@@ -10,6 +10,7 @@
 | latency | export.latency | ONNX Runtime latency per precision of the zoo's models, 1 thread |
 | edge | evaluation.bench_edge | per-stage time of the edge node, six objects, one core |
 | backend | evaluation.bench_backend | backend time per frame-set against sensors and objects |
+| staticmap | evaluation.bench_staticmap | the static map: edge view time and bytes, backend time per view and frame-set, one core |
 | recording | evaluation.bench_recording | the online edge (zoo models) per camera frame over the demo recording, per stage, one core |
 | soak | evaluation.bench_soak | the backend over zenoh for two minutes: 16 sensors at 10 Hz, 1 % garbage; memory at start and end, packets per second |
 
@@ -41,12 +42,13 @@ from edgemap.fileio import atomic_write_text
 
 PACKAGES = ("numpy", "scipy", "opencv-python-headless", "onnx", "onnxruntime", "torch", "torchvision", "bpy",
             "trimesh", "pyrender", "eclipse-zenoh", "rerun-sdk", "motmetrics")
-ORDER = ("render", "training", "latency", "edge", "backend", "recording", "soak")
+ORDER = ("render", "training", "latency", "edge", "backend", "staticmap", "recording", "soak")
 NOTES_MARKER = "<!-- notes: everything below is written by hand; make bench keeps it as it is -->"
 DEMO_RECORDING = REPO_ROOT / "assets" / "recordings" / "demo"
 TITLES = {"render": "Render speed (scenegen.bench)", "training": "Training throughput (training.bench)",
           "latency": "Inference latency per precision (export.latency)",
           "edge": "Edge node stages (evaluation.bench_edge)", "backend": "Backend scaling (evaluation.bench_backend)",
+          "staticmap": "Static map (evaluation.bench_staticmap)",
           "recording": "Online edge over a recording (evaluation.bench_recording)",
           "soak": "Backend soak over zenoh (evaluation.bench_soak)"}
 
@@ -118,6 +120,8 @@ def commands(full: bool, zoo: Path, tmp: Path) -> dict[str, tuple[str, list[str]
                  + ["--zoo", str(zoo), "--json", str(tmp / "edge.json")], tmp / "edge.json"),
         "backend": ("evaluation.bench_backend", ["--sensors", "4", "16", "--objects", "10", "100", "--frames", "5", "--ros2"]
                     if small else [], None),
+        "staticmap": ("evaluation.bench_staticmap", [str(DEMO_RECORDING), "--passes", "2" if small else "5",
+                                                  "--json", str(tmp / "staticmap.json")], tmp / "staticmap.json"),
         "recording": ("evaluation.bench_recording", [str(DEMO_RECORDING), "--zoo", str(zoo), "--passes", "2" if small else "5",
                                                   "--json", str(tmp / "recording.json")], tmp / "recording.json"),
         "soak": ("evaluation.bench_soak", ["--seconds", "120" if small else "600", "--json", str(tmp / "soak.json")],
@@ -156,7 +160,7 @@ def run_one(name: str, module: str, args: list[str], json_path: Path | None, tim
         rec["error"] = "no ONNX models in the zoo to time (build it with make export-jetson)"
         return rec
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    if name in ("edge", "recording"):
+    if name in ("edge", "recording", "staticmap"):
         env["OMP_NUM_THREADS"] = "1"
     t0 = time.monotonic()
     try:

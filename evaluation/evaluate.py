@@ -184,6 +184,7 @@ class SequenceRun:
     gt_frames: dict = field(default_factory=dict)  # frame name -> {camera: Frame}
     bytes: dict = field(default_factory=dict)
     tracks_path: str | None = None
+    static_map: dict = field(default_factory=dict)  # evaluation.staticmap figures of the run's MAP.ply
     centres: dict = field(default_factory=dict)  # object name -> (3,) mesh-frame centroid
     scenario: str | None = None  # the generator's scenario (recording root's config.yaml)
     edge_seconds: float = 0.0
@@ -278,7 +279,7 @@ def run_sequence(seq_dir: Path, objects: list[ObjectModel], icfg: InputConfig, c
     nodes = [EdgeNode(cfg.get("edge", {}), objects, dict(icfg.keypoints), _detector(icfg, objects, cfg.get("segmenter"))) for _ in cams]
     packets = []  # (key, payload) in publishing order, as run_edge sends them
     pnp_packets = []  # the same with the upright PnP poses: the backend-ICP variant's input
-    from runtime.transport import FramePacket, SegmentPacket, objects_key, segments_key
+    from runtime.transport import FramePacket, SegmentPacket, objects_key, segments_key, static_key
 
     last = {}
     for frames in zip(*sources):
@@ -286,11 +287,14 @@ def run_sequence(seq_dir: Path, objects: list[ObjectModel], icfg: InputConfig, c
             t0 = time.perf_counter()
             dets = node.process(frame)
             encoded = node.encode(dets)
+            static = node.static_packet()
             run.edge_seconds += time.perf_counter() - t0
             run.edge_frames += 1
             _edge_errors(run, by_name, frame, dets)
             sid, seqno = int(frame.sensor_id), frame.seq
             segs = [s for _, s in encoded if s is not None]
+            if static is not None:
+                packets.append((static_key(sid), static.encode()))
             if segs:
                 seg_packet = (segments_key(sid), SegmentPacket(sid, seqno, frame.stamp, segs).encode())
                 packets.append(seg_packet)
@@ -310,7 +314,12 @@ def run_sequence(seq_dir: Path, objects: list[ObjectModel], icfg: InputConfig, c
     run.bytes = bandwidth(received)
     run.tracks_path = str(tracks)
     inproc = backend_mode != "launch"
-    results = _backend_replay(received, objects, seq, cfg, tracks if inproc else None, rrd if inproc else None)
+    static_map = out_dir / f"map_{run.seq}_{run.config}.ply"
+    results = _backend_replay(received, objects, seq, cfg, tracks if inproc else None, rrd if inproc else None,
+                              static_map)
+    from evaluation.staticmap import evaluate as evaluate_map
+
+    run.static_map = evaluate_map(static_map, seq_dir, objects)
     for res, submaps in results:
         run.frame_sets.append((res.frame, res.records, submaps))
     _backend_errors(run, by_name, "backend", [(r.frame, r.records) for r, _ in results])
@@ -338,12 +347,13 @@ def pnp_messages(dets) -> list[bytes]:
 
 def _inprocess_transport(packets) -> list[tuple[str, bytes]]:
     """The packets through an in-process transport: what a subscribed backend receives."""
-    from runtime.transport import ALL_OBJECTS, ALL_SEGMENTS, InProcessBus, InProcessTransport
+    from runtime.transport import ALL_OBJECTS, ALL_SEGMENTS, ALL_STATIC, InProcessBus, InProcessTransport
 
     bus = InProcessBus()
     edge, backend = InProcessTransport(bus), InProcessTransport(bus, queue_size=len(packets) + 1)
     backend.subscribe(ALL_OBJECTS)
     backend.subscribe(ALL_SEGMENTS)
+    backend.subscribe(ALL_STATIC)
     for key, payload in packets:
         edge.publish(key, payload)
     out = []
@@ -371,9 +381,11 @@ def _launch(seq_dir, objects, icfg: InputConfig, cfg, tracks: Path, max_frames, 
     return [(k, p) for k, p, *_ in read_mcap_messages(mcap)]
 
 
-def _backend_replay(samples, objects, seq, cfg: dict, tracks: Path | None, rrd: Path | None = None):
+def _backend_replay(samples, objects, seq, cfg: dict, tracks: Path | None, rrd: Path | None = None,
+                    static_map: Path | None = None):
     """Feed received samples through a Backend; [(FrameResult, {track_id: (M, 3) world voxel
-    centres of its sub-map at that frame-set})]. seq: the behave.Sequence."""
+    centres of its sub-map at that frame-set})]. seq: the behave.Sequence; static_map: the
+    MAP.ply it writes at the end."""
     from runtime.backend.node import Backend
     from runtime.launch import backend_config, cameras_from_sequence
 
@@ -384,7 +396,7 @@ def _backend_replay(samples, objects, seq, cfg: dict, tracks: Path | None, rrd: 
         from runtime.backend.viz import RerunRecorder
 
         viz = RerunRecorder(rrd, cameras, floor=seq.floor_world, **bcfg.get("viz", {}))
-    backend = Backend(bcfg, objects, cameras, out_path=tracks, viz=viz)
+    backend = Backend(bcfg, objects, cameras, out_path=tracks, viz=viz, static_map_path=static_map)
     out = []
 
     def keep(results):
@@ -431,9 +443,12 @@ def bandwidth(samples: list[tuple[str, bytes]]) -> dict:
 
     b = dict(frame_packets=0, frame_packet_bytes=0, object_messages=0, object_message_bytes=0,
              segment_packets=0, segment_packet_bytes=0, segment_messages=0, segment_message_bytes=0,
-             segment_points=0)
+             segment_points=0, static_packets=0, static_packet_bytes=0)
     for key, payload in samples:
-        if key.endswith("/segments"):
+        if key.endswith("/static"):
+            b["static_packets"] += 1
+            b["static_packet_bytes"] += len(payload)
+        elif key.endswith("/segments"):
             p = SegmentPacket.decode(payload)
             b["segment_packets"] += 1
             b["segment_packet_bytes"] += len(payload)
@@ -640,6 +655,7 @@ def evaluate(sources: list[str], object_dirs: list[str], out_dir: Path, keypoint
         scenarios={f"{r.seq}|{r.config}": r.scenario for r in runs},
         edge_ms_per_frame={f"{r.seq}|{r.config}": 1000 * r.edge_seconds / max(1, r.edge_frames) for r in runs},
         tracks={f"{r.seq}|{r.config}": r.tracks_path for r in runs}, rrd=rrds,
+        static_map={f"{r.seq}|{r.config}": r.static_map for r in runs if r.static_map},
     )
     results["plots"] = report.error_plots(results, out_dir / "images")
     results["overlays"] = [str(Path(p).relative_to(out_dir)) for p in overlay_files]

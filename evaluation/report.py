@@ -126,7 +126,21 @@ def bandwidth_rows(results: dict) -> list[list[str]]:
         rows.append([seq, config, f"{b['object_messages']}", f"{per_obj:.0f}", f"{per_fp:.1f}",
                      f"{b['segment_messages']}", f"{per_seg:.0f}",
                      f"{b['segment_points'] / b['segment_messages']:.0f}" if b["segment_messages"] else "n/a", f"{per_sp:.0f}",
-                     f"{(b['frame_packet_bytes'] + b['segment_packet_bytes']) / max(1, b['frame_packets']):.0f}"])
+                     f"{(b['frame_packet_bytes'] + b['segment_packet_bytes']) / max(1, b['frame_packets']):.0f}",
+                     f"{b['static_packet_bytes'] / b['static_packets']:.0f}" if b.get("static_packets") else "n/a"])
+    return rows
+
+
+def static_map_rows(results: dict) -> list[list[str]]:
+    def f(v, fmt="{:.3f}"):
+        return "n/a" if v is None else fmt.format(v)
+
+    rows = []
+    for key, m in results.get("static_map", {}).items():
+        seq, config = key.split("|")
+        rows.append([seq, config, f"{m['voxels']}", f(m.get("precision")), f(m.get("recall")), f(m.get("floor_recall")),
+                     f(m.get("floor_precision")), f(m.get("wall_recall")), f(m.get("wall_precision")), f"{m['ghosts']}", ", ".join(m.get("moved_objects", [])) or "none",
+                     f"{m['object_voxels']}"])
     return rows
 
 
@@ -190,7 +204,19 @@ def write_report(path: Path, results: dict) -> Path:
             "22-byte header; segment messages carry the segment points, their packets add a 22-byte "
             "header and 4 bytes per segment.", "",
             _table(["sequence", "input", "object msgs", "B/object msg", "B/frame packet", "segment msgs",
-                    "B/segment msg", "points/segment", "B/segment packet", "B/camera frame (all)"], bandwidth_rows(results)), ""]
+                    "B/segment msg", "points/segment", "B/segment packet", "B/camera frame (all)", "B/static view"],
+                   bandwidth_rows(results)), ""]
+    if results.get("static_map"):
+        out += ["## Static map (evaluation.staticmap)", "",
+                "The backend's MAP.ply at the end of the recording against what the cameras see of the static "
+                "scene (the recording's depth with the ground-truth object and person masks removed): precision, "
+                "the share of map voxels within 10 cm of it; recall, the share of it within 10 cm of a map voxel; "
+                "floor: the share of voxels on the floor labelled floor, and of those labelled floor the share on "
+                "it; walls likewise (with the generator's scene.json); ghosts: voxels above the floor inside the first-frame box of an object that moved; object "
+                "voxels: above the floor inside an object's last-frame box.", "",
+                _table(["sequence", "input", "voxels", "precision", "recall", "floor labelled floor",
+                        "floor labels on the floor", "walls labelled wall", "wall labels on walls", "ghosts", "moved",
+                        "object voxels"], static_map_rows(results)), ""]
     out += ["## Tracking (motmetrics, 0.3 m gate on mesh centroids)", "",
             _table(["sequence", "input", "scenario (occlusion)", "frames", "MOTA", "ID switches", "fragmentations",
                     "misses", "false positives", "GT objects"], tracking_rows(results)), ""]

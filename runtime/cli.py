@@ -2,10 +2,10 @@
 
     runtime edge --source PATH --camera I --object DIR [--object DIR ...] --connect ENDPOINT [--max-frames N] [MODELS]
     runtime backend --object DIR [...] --cameras CALIB --listen ENDPOINT --out TRACKS.jsonl [--rrd FILE] [--mcap LOG] [--ros2]
-                    [--backend-icp]
+                    [--backend-icp] [--static-map MAP.ply]
     runtime backend --object DIR [...] --cameras CALIB --replay LOG.mcap --out TRACKS.jsonl
-    runtime launch --source PATH --object DIR [...] --out TRACKS.jsonl [--rrd FILE] [--mcap LOG] [--ros2] [--backend-icp]
-                   [--config FILE] [--set K=V] [MODELS]
+    runtime launch --source PATH --object DIR [...] --out TRACKS.jsonl [--static-map MAP.ply] [--rrd FILE] [--mcap LOG] [--ros2]
+                   [--backend-icp] [--config FILE] [--set K=V] [MODELS]
 
 MODELS: the edge runs the published zoo's networks (assets/zoo, or --zoo DIR): segmentation,
 keypoints and turn models. Ground truth from a recording replaces a network only when asked:
@@ -29,6 +29,11 @@ from pathlib import Path
 from edgemap.config import ConfigError, add_config_args, apply_overrides, load_config
 
 log = logging.getLogger("runtime")
+
+
+STATIC_MAP_HELP = ("the voxel map of the static scene (objects and people left out) to write, with MAP.json "
+                   "beside it (docs/formats/static_map.md): at the end, and every backend.static_map.write_period_s "
+                   "while live")
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -113,6 +118,7 @@ def parser() -> argparse.ArgumentParser:
                         "for zenoh-bridge-ros2dds or rmw_zenoh (docs/backend.md, 'ROS 2')")
     b.add_argument("--state", type=Path, default=None,
                    help="state file: written after every frame-set, read at start (backend restarts)")
+    b.add_argument("--static-map", type=Path, default=None, metavar="MAP.ply", help=STATIC_MAP_HELP)
     b.add_argument("--recording", action="store_true",
                    help="apply backend.recording (sync waits for every sensor, for recordings replayed at full speed)")
     _backend_icp(b)
@@ -126,6 +132,7 @@ def parser() -> argparse.ArgumentParser:
     la.add_argument("--mcap", type=Path, default=None, metavar="LOG.mcap", help="the backend logs every sample it received")
     la.add_argument("--ros2", action="store_true", help="the backend publishes its tracks as ROS 2 messages (see backend --ros2)")
     _backend_icp(la)
+    la.add_argument("--static-map", type=Path, default=None, metavar="MAP.ply", help=STATIC_MAP_HELP)
     return ap
 
 
@@ -235,7 +242,7 @@ def cmd_backend(args, cfg) -> int:
         b = dep["backend"]
         args.cameras = args.cameras or dep["calibration"]
         args.listen = args.listen or ([] if args.replay else list(b.get("listen") or []))
-        for key in ("out", "state", "rrd", "mcap"):
+        for key in ("out", "state", "rrd", "mcap", "static_map"):
             if getattr(args, key) is None and b.get(key):
                 setattr(args, key, Path(b[key]))
         sync = cfg.setdefault("backend", {}).setdefault("sync", {})
@@ -266,7 +273,8 @@ def cmd_backend(args, cfg) -> int:
 
     counters = run_backend(backend_config(cfg, args.recording), args.objects, cameras, args.listen, args.out,
                            args.rrd, args.state, floor, ready, args.mcap, args.replay,
-                           args.ros2 or None, zenoh_settings=security.backend_settings(sorted(cameras)))
+                           args.ros2 or None, zenoh_settings=security.backend_settings(sorted(cameras)),
+                           static_map=args.static_map)
     print(json.dumps({"backend": counters}), flush=True)
     return 0
 
@@ -279,7 +287,7 @@ def cmd_launch(args, cfg) -> int:
     # Said whatever the log level: a user must see whether ground truth is in the loop.
     print(f"runtime launch: {models.describe()}", file=sys.stderr, flush=True)
     return launch(args.source, args.objects, args.out, args.rrd, args.config, args.overrides, cfg=cfg,
-                  extra_args=models.edge_args(), mcap=args.mcap, ros2=args.ros2)
+                  extra_args=models.edge_args(), mcap=args.mcap, ros2=args.ros2, static_map=args.static_map)
 
 
 def main(argv=None) -> int:

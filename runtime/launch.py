@@ -1,8 +1,9 @@
 """The runtime's nodes as functions, and `launch`, which runs them as separate processes.
 
 - run_edge: one sensor node. Reads frames from a source, runs the EdgeNode, publishes one
-  FramePacket per frame (and a SegmentPacket when the node sends segment points) on the
-  sensor's keys, then an end-of-stream packet.
+  FramePacket per frame (and a SegmentPacket when the node sends segment points, a
+  StaticPacket when its static scene view is due) on the sensor's keys, then an end-of-stream
+  packet.
 - run_backend: subscribes to every sensor, runs the Backend until every sensor ended its
   stream (or nothing came for `idle_exit_s`), writes TRACKS.jsonl and optionally an .rrd.
 - launch: for a recording, writes the calibration beside the output, starts the backend and
@@ -11,6 +12,7 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 import logging
 import signal
 import socket
@@ -22,7 +24,7 @@ from pathlib import Path
 
 from edgemap.config import ConfigError, save_config
 from edgemap.objects import load_objects
-from runtime.transport import FramePacket, SegmentPacket, ZenohTransport, objects_key, segments_key
+from runtime.transport import FramePacket, SegmentPacket, ZenohTransport, objects_key, segments_key, static_key
 
 log = logging.getLogger(__name__)
 READY_LINE = "EDGEMAP BACKEND READY"
@@ -91,12 +93,15 @@ def run_edge(node, source, transport, max_frames: int | None = None, subscriber_
             break
         if sensor_id is None:
             sensor_id = int(frame.sensor_id)
-            keys = (objects_key(sensor_id), segments_key(sensor_id))
+            keys = (objects_key(sensor_id), segments_key(sensor_id), static_key(sensor_id))
             if not all(transport.wait_for_subscribers(k, subscriber_timeout) for k in keys):
                 log.warning("edge %d: no backend subscribed after %.0f s; publishing anyway", sensor_id, subscriber_timeout)
         seq, stamp = sent, float(frame.stamp)
         encoded = node.encode(node.process(frame))
         segs = [s for _, s in encoded if s is not None]
+        static = node.static_packet() if hasattr(node, "static_packet") else None
+        if static is not None:  # before the frame, so the backend has it when the frame-set closes
+            transport.publish(static_key(sensor_id), dataclasses.replace(static, seq=seq).encode())
         if segs:  # segments first, so they usually wait for their frame at the backend
             transport.publish(segments_key(sensor_id), SegmentPacket(sensor_id, seq, stamp, segs).encode())
         transport.publish(objects_key(sensor_id), FramePacket(sensor_id, seq, stamp, [o for o, _ in encoded]).encode())
@@ -109,7 +114,8 @@ def run_edge(node, source, transport, max_frames: int | None = None, subscriber_
 
 def run_backend(cfg_backend: dict, object_dirs, cameras, listen: list[str], out: Path, rrd: Path | None = None,
                 state: Path | None = None, floor=None, ready=None, mcap: Path | None = None,
-                replay: Path | None = None, ros2: bool | None = None, zenoh_settings: dict | None = None) -> dict:
+                replay: Path | None = None, ros2: bool | None = None, zenoh_settings: dict | None = None,
+                static_map: Path | None = None) -> dict:
     """Run the backend on zenoh until the streams end (or on a recorded MCAP message log);
     returns its counters. ros2 (or backend.ros2.enabled) publishes the tracks as ROS 2 messages
     on the backend's zenoh session (runtime.backend.ros2); an MCAP log holds them in any case.
@@ -135,7 +141,7 @@ def run_backend(cfg_backend: dict, object_dirs, cameras, listen: list[str], out:
             publisher = ros2_out.ZenohRos2Publisher(transport.session, ros["keys"], ros["domain_id"], ros["node_name"])
         outputs = [ros2_out.Ros2Outputs(publisher, message_log, ros["mesh_period_s"])] if publisher or message_log else []
         return Backend(cfg_backend, objects, cameras, out_path=out, state_path=state, viz=viz,
-                       message_log=message_log, outputs=outputs)
+                       message_log=message_log, outputs=outputs, static_map_path=static_map)
 
     if replay is not None:
         backend = make_backend()
@@ -169,7 +175,7 @@ LOOPBACK_LINKS = ("transport.tls.enabled=false", "transport.auth.user=null", "tr
 
 def launch(source, object_dirs, out, rrd=None, config_path=None, overrides=(), cfg: dict | None = None,
            extra_args=(), mcap=None, ros2: bool = False, startup_timeout: float = 120.0, run_timeout: float | None = None,
-           backend_grace_s: float = 180.0) -> int:
+           backend_grace_s: float = 180.0, static_map=None) -> int:
     """Backend + one edge process per camera of a recording, over zenoh on 127.0.0.1.
     extra_args: the edges' model flags (runtime.zoo.EdgeModels.edge_args)."""
     from edgemap import behave
@@ -198,6 +204,7 @@ def launch(source, object_dirs, out, rrd=None, config_path=None, overrides=(), c
     cmd_b = [sys.executable, "-m", "runtime.cli", "backend", *common, "--cameras", str(calib), "--listen", endpoint,
              "--out", str(out), "--recording"] + (["--rrd", str(rrd)] if rrd else []) + (["--mcap", str(mcap)] if mcap else [])
     cmd_b += ["--ros2"] if ros2 else []
+    cmd_b += ["--static-map", str(static_map)] if static_map else []
     backend = subprocess.Popen(cmd_b, stdout=subprocess.PIPE, text=True, bufsize=1)
     ready = threading.Event()
     fwd = threading.Thread(target=_forward, args=(backend.stdout, "[backend] ", ready), daemon=True)
@@ -341,7 +348,7 @@ def load_deployment(path: str | Path) -> dict:
         raise _deployment_error(path, "config", "must be a mapping of runtime.yaml sections to override")
     _resolve_transport_paths(config, rel)
     return dict(path=str(path), calibration=rel(d["calibration"]), objects=[rel(o) for o in objs],
-                backend={k: (rel(v) if k in ("out", "state", "rrd", "mcap") else v) for k, v in backend.items()},
+                backend={k: (rel(v) if k in ("out", "state", "rrd", "mcap", "static_map") else v) for k, v in backend.items()},
                 sensors=out_sensors, config=config)
 
 

@@ -6,6 +6,7 @@ Keys (one zenoh sample per camera frame, so the backend also learns of frames wi
 |---|---|
 | `edgemap/sensors/<id>/objects` | FramePacket: header + every ObjectMessage of the frame |
 | `edgemap/sensors/<id>/segments` | SegmentPacket: header + the frame's SegmentMessages |
+| `edgemap/sensors/<id>/static` | StaticPacket: a low-resolution labelled depth image of the static scene |
 
 FramePacket layout, little-endian: magic 0xB2 (u8), version (u8), flags (u8; bit 0 = end of
 stream), reserved (u8), sensor id (u16), seq (u16), stamp (f64), count (u16), CRC-32 of the
@@ -16,6 +17,11 @@ count (u16), CRC-32 (u32), then per segment a u32 length and the SegmentMessage 
 
 The sensor links' TLS, authentication and access control are zenoh's own, configured by
 runtime.security (docs/security.md) and handed to ZenohTransport as extra settings.
+StaticPacket (docs/formats/static_packet.md): magic 0xB4, version, reserved x2, sensor id
+(u16), seq (u16), stamp (f64), width, height (u16), fx, fy, cx, cy (f32), body length (u32),
+CRC-32 of header and body (u32), then the zlib-compressed body: width x height uint16 depth in
+millimetres (0: no measurement, or a pixel of an object or a person), then width x height uint8
+labels (STATIC_LABELS).
 """
 from __future__ import annotations
 
@@ -30,6 +36,8 @@ import time
 import zlib
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from edgemap.messages import OBJECT_MESSAGE_SIZE, MessageError, ObjectMessage, SegmentMessage
 
 log = logging.getLogger(__name__)
@@ -37,6 +45,10 @@ log = logging.getLogger(__name__)
 KEY_ROOT = "edgemap/sensors"
 FRAME_MAGIC = 0xB2
 SEGMENT_PACKET_MAGIC = 0xB3
+STATIC_PACKET_MAGIC = 0xB4
+# The static scene's classes, by index: the label byte of a StaticPacket and of MAP.ply.
+STATIC_LABELS = ("other", "floor", "wall", "ceiling")
+STATIC_MAX_SIDE = 2048  # pixels: a larger static image is refused (a hostile size would allocate gigabytes)
 PACKET_VERSION = 1
 FLAG_END_OF_STREAM = 0x01
 
@@ -63,8 +75,13 @@ def segments_key(sensor_id: int) -> str:
     return f"{KEY_ROOT}/{int(sensor_id)}/segments"
 
 
+def static_key(sensor_id: int) -> str:
+    return f"{KEY_ROOT}/{int(sensor_id)}/static"
+
+
 ALL_OBJECTS = f"{KEY_ROOT}/*/objects"
 ALL_SEGMENTS = f"{KEY_ROOT}/*/segments"
+ALL_STATIC = f"{KEY_ROOT}/*/static"
 
 
 @dataclass
@@ -167,6 +184,73 @@ class SegmentPacket:
     @classmethod
     def from_messages(cls, sensor_id: int, seq: int, stamp: float, segments: list[SegmentMessage]) -> "SegmentPacket":
         return cls(sensor_id, seq, stamp, [s.encode() for s in segments])
+
+
+_STATIC_HEAD = struct.Struct("<BBBBHHdHHffffI")
+
+
+@dataclass
+class StaticPacket:
+    """One camera's view of the static scene: a low-resolution depth image (metres, 0 where
+    nothing static was measured) with a class label per pixel, and its pinhole intrinsics."""
+
+    sensor_id: int
+    seq: int
+    stamp: float
+    depth_m: np.ndarray  # (H, W) float, 0 = unknown
+    labels: np.ndarray  # (H, W) uint8 indices into STATIC_LABELS
+    K: np.ndarray  # (3, 3) of this image
+
+    def encode(self) -> bytes:
+        h, w = self.depth_m.shape
+        mm = np.clip(np.round(np.nan_to_num(self.depth_m, nan=0.0) * 1000.0), 0, 65535).astype("<u2")
+        body = zlib.compress(mm.tobytes() + np.asarray(self.labels, np.uint8).tobytes(), 6)
+        K = self.K
+        head = _STATIC_HEAD.pack(STATIC_PACKET_MAGIC, PACKET_VERSION, 0, 0, self.sensor_id & 0xFFFF, self.seq & 0xFFFF,
+                                 float(self.stamp), w, h, K[0, 0], K[1, 1], K[0, 2], K[1, 2], len(body))
+        return head + _CRC.pack(zlib.crc32(body, zlib.crc32(head))) + body
+
+    @classmethod
+    def decode(cls, data: bytes) -> "StaticPacket":
+        n_head = _STATIC_HEAD.size + _CRC.size
+        if len(data) < n_head:
+            raise MessageError(f"static packet: length {len(data)} bytes is shorter than its {n_head}-byte header")
+        head = data[:_STATIC_HEAD.size]
+        magic, version, _, _, sensor, seq, stamp, w, h, fx, fy, cx, cy, n_body = _STATIC_HEAD.unpack(head)
+        if magic != STATIC_PACKET_MAGIC:
+            raise MessageError(f"static packet: field 'magic' is {magic:#x}, expected {STATIC_PACKET_MAGIC:#x}")
+        if version != PACKET_VERSION:
+            raise MessageError(f"static packet: field 'version' is {version}, this backend reads {PACKET_VERSION}")
+        if len(data) != n_head + n_body:
+            raise MessageError(f"static packet: field 'length' says {n_body} body bytes but {len(data) - n_head} follow")
+        body = data[n_head:]
+        if _CRC.unpack(data[_STATIC_HEAD.size:n_head])[0] != zlib.crc32(body, zlib.crc32(head)):
+            raise MessageError("static packet: field 'crc' does not match (corrupted bytes)")
+        _check_stamp("static packet", stamp)
+        if not (0 < w <= STATIC_MAX_SIDE and 0 < h <= STATIC_MAX_SIDE):
+            raise MessageError(f"static packet: field 'width'/'height' is {w}x{h}, expected 1-{STATIC_MAX_SIDE} each")
+        if not all(math.isfinite(v) for v in (fx, fy, cx, cy)) or fx <= 0 or fy <= 0:
+            raise MessageError(f"static packet: field 'fx'/'fy'/'cx'/'cy' ({fx}, {fy}, {cx}, {cy}) is not a pinhole camera")
+        raw = _inflate(body, 3 * w * h)
+        depth = np.frombuffer(raw, "<u2", w * h).reshape(h, w).astype(np.float32) / 1000.0
+        labels = np.frombuffer(raw, np.uint8, w * h, 2 * w * h).reshape(h, w).copy()
+        if labels.size and labels.max() >= len(STATIC_LABELS):
+            raise MessageError(f"static packet: field 'labels' holds {labels.max()}, expected < {len(STATIC_LABELS)}")
+        K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], float)
+        return cls(sensor, seq, stamp, depth, labels, K)
+
+
+def _inflate(body: bytes, size: int) -> bytes:
+    """zlib body of exactly `size` bytes, inflated no further than that (a small packet
+    that would inflate to gigabytes is refused, not unpacked)."""
+    d = zlib.decompressobj()
+    try:
+        raw = d.decompress(body, size)
+    except zlib.error as e:
+        raise MessageError(f"static packet: field 'body' is not zlib data ({e})") from None
+    if len(raw) != size or d.unconsumed_tail or not d.eof:
+        raise MessageError(f"static packet: field 'body' does not inflate to the {size} bytes its size says")
+    return raw
 
 
 class Transport(abc.ABC):

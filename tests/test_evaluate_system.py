@@ -10,7 +10,7 @@ import pytest
 
 from evaluation.evaluate import bandwidth, evaluate, match_by_name, submap_mask
 from edgemap.messages import ObjectMessage, SegmentMessage
-from runtime.transport import FramePacket, SegmentPacket, objects_key, segments_key
+from runtime.transport import FramePacket, SegmentPacket, StaticPacket, objects_key, segments_key, static_key
 from sample_paths import BEHAVE_SAMPLE as SAMPLE, SAMPLE_CHAIR as OBJ
 
 
@@ -57,10 +57,13 @@ def test_iou_bandwidth_tracking_and_report(fixture_report):
     assert b["object_messages"] > 0 and b["object_message_bytes"] == 84 * b["object_messages"]
     assert b["frame_packets"] == 12 and b["frame_packet_bytes"] == 22 * 12 + b["object_message_bytes"]
     assert b["segment_messages"] == b["object_messages"] and b["segment_message_bytes"] > 0
+    assert b["static_packets"] == 12 and b["static_packet_bytes"] > 12 * 1000  # one static view per camera frame
+    m = next(iter(res["static_map"].values()))
+    assert m["voxels"] > 1000 and m["precision"] > 0.8 and m["ghosts"] == 0 and m["object_voxels"] == 0
     t = next(iter(res["tracking"].values()))
     assert t["num_frames"] == 3 and t["num_switches"] == 0 and t["mota"] == pytest.approx(1.0)
     report = (out / "report.md").read_text()
-    for heading in ("Pose errors", "IoU", "Bandwidth", "Tracking", "Overlays"):
+    for heading in ("Pose errors", "IoU", "Bandwidth", "Static map", "Tracking", "Overlays"):
         assert heading in report
     assert "PnP + ICP fused on the backend" in report and "PnP + ICP on the backend" in report
     images = [l.split("(", 1)[1].rstrip(")") for l in report.splitlines() if l.startswith("![")]
@@ -98,7 +101,9 @@ def test_bandwidth_counts_payload_and_headers():
     fp = FramePacket(2, 5, 1.0, [msg.encode(), msg.encode()]).encode()
     sp = SegmentPacket(2, 5, 1.0, [seg.encode()]).encode()
     eos = FramePacket(2, 6, 1.0, end_of_stream=True).encode()
-    b = bandwidth([(segments_key(2), sp), (objects_key(2), fp), (objects_key(2), eos)])
+    st = StaticPacket(2, 5, 1.0, np.ones((6, 8), np.float32), np.zeros((6, 8), np.uint8), np.eye(3)).encode()
+    b = bandwidth([(segments_key(2), sp), (static_key(2), st), (objects_key(2), fp), (objects_key(2), eos)])
+    assert b["static_packets"] == 1 and b["static_packet_bytes"] == len(st)
     assert b["frame_packets"] == 1 and b["object_messages"] == 2 and b["object_message_bytes"] == 168
     assert b["frame_packet_bytes"] == len(fp) == 168 + 22
     assert b["segment_points"] == 50

@@ -10,6 +10,7 @@ import math
 import os
 import pickle
 import struct
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +23,7 @@ from edgemap.messages import OBJECT_MESSAGE_SIZE, MessageError, ObjectMessage, S
 from edgemap.objects import ObjectModelError, load_object
 from runtime.edge.keypoints import ModelCardError, load_card
 from runtime.edge.orientation import load_turn_card
-from runtime.transport import FramePacket, SegmentPacket
+from runtime.transport import STATIC_LABELS, FramePacket, SegmentPacket, StaticPacket
 from sample_paths import BEHAVE_SEQ, SAMPLE_CHAIR
 
 # CI runs a fixed draw (derandomize): a red run must come from a change, not from chance.
@@ -83,6 +84,37 @@ def test_frame_packets(data):
 @given(_mutations(_valid_segment_packet()))
 def test_segment_packets_and_messages(data):
     _decode_packet(SegmentPacket, SegmentMessage, data)
+
+
+def _valid_static_packet() -> bytes:
+    K = np.array([[60.0, 0, 39.5], [0, 60.0, 29.5], [0, 0, 1]])
+    return StaticPacket(2, 5, 1.5, np.full((6, 8), 2.5, np.float32), np.ones((6, 8), np.uint8), K).encode()
+
+
+def _resealed(fields) -> bytes:
+    """A StaticPacket with any header fields and body, but a CRC that matches: what gets past
+    the CRC to the checks behind it."""
+    (w, h, fx, fy, cx, cy, stamp, body) = fields
+    head = struct.pack("<BBBBHHdHHffffI", 0xB4, 1, 0, 0, 2, 5, stamp, w, h, fx, fy, cx, cy, len(body))
+    return head + struct.pack("<I", zlib.crc32(body, zlib.crc32(head))) + body
+
+
+_BODIES = st.one_of(st.binary(max_size=300), st.binary(max_size=300).map(zlib.compress),
+                    st.integers(0, 5000).map(lambda n: zlib.compress(bytes(n))))
+_SMALL = st.floats(-1e6, 1e6, allow_subnormal=False) | st.sampled_from([float("nan"), float("inf"), 0.0])
+
+
+@FUZZ
+@given(_mutations(_valid_static_packet()) | st.tuples(st.integers(0, 40), st.integers(0, 40), _SMALL, _SMALL, _SMALL,
+                                                      _SMALL, _SMALL, _BODIES).map(_resealed))
+def test_static_packets(data):
+    """A static packet decodes to a consistent view or raises MessageError."""
+    try:
+        p = StaticPacket.decode(data)
+    except MessageError:
+        return
+    assert math.isfinite(p.stamp) and p.depth_m.shape == p.labels.shape and p.depth_m.size > 0
+    assert np.all(np.isfinite(p.depth_m)) and p.labels.max() < len(STATIC_LABELS) and p.K[0, 0] > 0
 
 
 @FUZZ

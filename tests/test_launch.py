@@ -68,9 +68,16 @@ def test_launch_runs_the_zoo_networks_by_default(tmp_path):
 
 def test_launch_with_the_recordings_ground_truth(tmp_path):
     """--gt-masks --gt-keypoints: the recording's masks and keypoints, said in the log; every
-    frame-set holds the chair."""
-    lines, said = _launch(tmp_path, "--gt-masks", "--gt-keypoints")
+    frame-set holds the chair; --static-map writes the static scene's map (MAP.ply, MAP.json)."""
+    lines, said = _launch(tmp_path, "--gt-masks", "--gt-keypoints", "--static-map", str(tmp_path / "MAP.ply"))
     assert said.endswith("ground truth used: --gt-masks, --gt-keypoints")
+    import trimesh
+
+    cloud = trimesh.load(tmp_path / "MAP.ply", process=False)
+    labels = cloud.metadata["_ply_raw"]["vertex"]["data"]["label"]
+    meta = json.loads((tmp_path / "MAP.json").read_text())
+    assert len(cloud.vertices) > 1000 and meta["voxel_size"] == 0.05 and "floor" in meta["labels"]
+    assert labels.max() < len(meta["labels"]) and (labels == meta["labels"].index("floor")).sum() > 100
     errors = _chair_errors(lines)
     assert None not in errors and all(cm < 5.0 and deg < 5.0 for _, cm, deg in errors), errors
     assert len({i for i, _, _ in errors}) == 1

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import time
+from pathlib import Path
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -27,7 +28,8 @@ from runtime.backend.tracking import Tracker
 from edgemap.calibration import Camera
 from edgemap.tracks import TracksWriter, object_record, track_record
 from runtime.backend.state import load_state, save_state
-from runtime.transport import ALL_OBJECTS, ALL_SEGMENTS, FramePacket, SegmentPacket, sensor_of_key
+from runtime.backend.staticmap import DEFAULTS as STATIC_DEFAULTS
+from runtime.transport import ALL_OBJECTS, ALL_SEGMENTS, ALL_STATIC, FramePacket, SegmentPacket, StaticPacket, sensor_of_key
 
 log = logging.getLogger(__name__)
 
@@ -38,10 +40,12 @@ DEFAULTS = dict(
     tracking={},
     submap=dict(voxel_size=0.05, tau_occ=3),
     icp=False,  # runtime.backend.refine: true, false or a mapping of BackendIcpConfig's fields
+    static_map=dict(STATIC_DEFAULTS),
     report_coasting=True,
     idle_exit_s=None,  # live: run until stopped (Ctrl-C) or every sensor ended its stream
 )
 STATE_VERSION = 1
+_PACKETS = {"segments": SegmentPacket, "static": StaticPacket, "objects": FramePacket}  # by the key's last chunk
 _MAX_PENDING_SEGMENTS = 512
 
 
@@ -59,6 +63,12 @@ def merged_config(config: dict | None) -> dict:
                               f"known: {sorted(DEFAULTS['fusion'])}")
         if isinstance(v, bool) or not isinstance(v, (int, float)) or v < 0:
             raise ConfigError(f"runtime config: field 'backend.fusion.{key}' must be a number >= 0 (m), got {v!r}")
+    for key, v in cfg["static_map"].items():
+        if key not in STATIC_DEFAULTS:
+            raise ConfigError(f"runtime config: section 'backend.static_map' has unknown key {key!r}; "
+                              f"known: {sorted(STATIC_DEFAULTS)}")
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or v < 0:
+            raise ConfigError(f"runtime config: field 'backend.static_map.{key}' must be a number >= 0, got {v!r}")
     return cfg
 
 
@@ -76,6 +86,9 @@ class Counters:
     inbox_full: int = 0  # samples the transport dropped: its inbox was full (samples or bytes)
     icp_refined: int = 0  # fused objects backend.icp moved onto their merged segments
     icp_kept: int = 0  # fused objects it left as fused (too few points, low fitness)
+    static_packets: int = 0  # static scene views received (integrated when the backend keeps a static map)
+    static_superseded: int = 0  # static views replaced by a newer one of the sensor before they were integrated
+    malformed_static: int = 0  # static packets dropped: unreadable
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
@@ -91,14 +104,21 @@ class FrameResult:
     tracks: list = field(default_factory=list)  # (Track, T_world_object reported)
 
 
+def static_state_path(state_path) -> Path:
+    """Where the static map's grid is kept beside the state file (STATE.static.npz)."""
+    p = Path(state_path)
+    return p.with_name(p.stem + ".static.npz")
+
+
 class Backend:
     def __init__(self, config: dict | None, objects: list, cameras: dict[int, Camera], out_path=None,
-                 state_path=None, viz=None, message_log=None, clock=time.monotonic, outputs=()):
+                 state_path=None, viz=None, message_log=None, clock=time.monotonic, outputs=(), static_map_path=None):
         self.cfg = merged_config(config)
         self.cameras = cameras
         self.models = {object_id(m.name): m for m in objects}
         self.symmetries_of = {oid: m.symmetry_transforms() for oid, m in self.models.items()}
         self.class_ids = {oid: CATEGORY_IDS[m.cls] for oid, m in self.models.items()}
+        self.clock = clock
         self.sync = Synchronizer(sorted(cameras), clock=clock, **self.cfg["sync"])
         self.tracker = Tracker(self.cfg["tracking"], self.symmetries_of)
         self.icp = BackendIcp.from_config(self.cfg["icp"], self.models, cameras)  # None: off
@@ -111,7 +131,16 @@ class Backend:
         self.state_path = state_path
         self._pending_segments: dict = {}
         self._closed = False
+        self.static_map_path = None if static_map_path is None else Path(static_map_path)
+        self.static_map = None
+        self._static_pending: list[StaticPacket] = []  # views not yet integrated, oldest first
+        self._static_written = self._static_saved = clock()
+        self._last_boxes: list = []
         resumed = self._restore()
+        if self.static_map_path is not None and self.static_map is None:
+            from runtime.backend.staticmap import StaticMap
+
+            self.static_map = StaticMap(**self.cfg["static_map"])
         self.writer = TracksWriter(out_path, append=resumed) if out_path else None
 
     # ----- input -----
@@ -120,9 +149,12 @@ class Backend:
         if self.message_log is not None:
             self.message_log.write(key, payload, time.time_ns())
         try:
-            packet = (SegmentPacket if key.endswith("/segments") else FramePacket).decode(payload)
+            packet = _PACKETS.get(key.rsplit("/", 1)[-1], FramePacket).decode(payload)
         except MessageError as e:
-            self.counters.malformed_packets += 1
+            if key.endswith("/static"):
+                self.counters.malformed_static += 1
+            else:
+                self.counters.malformed_packets += 1
             self._warn(-1, "dropped malformed sample on %s: %s", key, e)
             return []
         if sensor_of_key(key) != packet.sensor_id:
@@ -133,6 +165,9 @@ class Backend:
             return []
         if isinstance(packet, SegmentPacket):
             self._receive_segments(packet)
+            return []
+        if isinstance(packet, StaticPacket):
+            self._receive_static(packet)
             return []
         if packet.sensor_id not in self.cameras:
             self.counters.unknown_sensor += 1
@@ -197,6 +232,56 @@ class Backend:
             self._pending_segments.pop(next(iter(self._pending_segments)))
         self._pending_segments[key] = segs
 
+    def _receive_static(self, packet: StaticPacket) -> None:
+        """A static scene view: kept until the next frame-set, which integrates it with the
+        tracked objects' boxes of that moment."""
+        if packet.sensor_id not in self.cameras:
+            self.counters.unknown_sensor += 1
+            self._warn(packet.sensor_id, "sensor %d has no calibration; dropped its static packet", packet.sensor_id)
+            return
+        self.counters.static_packets += 1
+        if self.static_map is not None:
+            if int(self.cfg["static_map"]["views_per_frame_set"]) > 0:  # live: a sensor's newest view only
+                before = len(self._static_pending)
+                self._static_pending = [p for p in self._static_pending if p.sensor_id != packet.sensor_id]
+                self.counters.static_superseded += before - len(self._static_pending)
+            self._static_pending.append(packet)
+
+    def _update_static(self, final: bool = False) -> None:
+        """Integrate waiting static views, at most views_per_frame_set of them (0: all; all
+        when `final`): a view costs about 10 ms, and views come at about 1 Hz per sensor, so
+        a live backend spreads them over its frame-sets. Then write the map and its state
+        when due (and always when `final`)."""
+        if self.static_map is None:
+            return
+        c = self.cfg["static_map"]
+        budget = int(c["views_per_frame_set"])
+        n = len(self._static_pending) if final or budget <= 0 else budget
+        todo, self._static_pending = self._static_pending[:n], self._static_pending[n:]
+        for p in todo:
+            self.static_map.integrate(p.depth_m, p.labels, p.K, self.cameras[p.sensor_id].T_world_cam, self._last_boxes)
+        now = self.clock()
+        if final or now - self._static_written >= float(c["write_period_s"]):
+            self.write_static_map()
+            self._static_written = now
+        if self.state_path and (final or now - self._static_saved >= float(c["state_period_s"])):
+            self.static_map.save(static_state_path(self.state_path))
+            self._static_saved = now
+
+    def write_static_map(self) -> None:
+        path, n = self.static_map.write(self.static_map_path, self._last_boxes)
+        log.info("backend: static map %s: %d voxels from %d views", path, n, self.static_map.packets)
+        if self.viz is not None and hasattr(self.viz, "log_static_map"):
+            self.viz.log_static_map(*self.static_map.occupied(self._last_boxes), self.static_map.voxel_size)
+
+    def _boxes(self, tracks) -> list:
+        """(T_world_object, lo, hi) of the reported tracks: the mesh's box in its frame."""
+        out = []
+        for t, T in tracks:
+            lo, hi = self.models[t.object_id].mesh.bounds
+            out.append((T, lo, hi))
+        return out
+
     def poll(self) -> list[FrameResult]:
         """Frame-sets released by time alone (timeouts)."""
         return self._process_all(self.sync.poll())
@@ -252,6 +337,8 @@ class Backend:
             result.records.append(object_record(t.track_id, m.cls, m.name, T, t.views))
             result.tracks.append((t, T))
         self.counters.frame_sets += 1
+        self._last_boxes = self._boxes(result.tracks)
+        self._update_static()
         if self.writer:
             self.writer.write(track_record(fs.stamp, fs.name, result.records))
         if self.state_path:
@@ -277,6 +364,12 @@ class Backend:
         self.tracker.restore(state["tracker"])
         self.sync.last_emitted = float(state["last_emitted"])
         self.submaps = {int(k): VoxelSubmap.from_dict(v) for k, v in state.get("submaps", {}).items()}
+        static = static_state_path(self.state_path)
+        if self.static_map_path is not None and static.is_file():
+            from runtime.backend.staticmap import StaticMap
+
+            self.static_map = StaticMap.load(static, **self.cfg["static_map"])
+            log.info("backend: restored the static map from %s", static)
         log.info("backend: restored %d tracks from %s (last frame-set %.3f)", len(self.tracker.tracks),
                  self.state_path, self.sync.last_emitted)
         return True
@@ -288,6 +381,7 @@ class Backend:
         once the subscriptions stand."""
         transport.subscribe(ALL_OBJECTS)
         transport.subscribe(ALL_SEGMENTS)
+        transport.subscribe(ALL_STATIC)
         if ready is not None:
             ready()
         start = last = time.monotonic()
@@ -309,12 +403,24 @@ class Backend:
                     last = now
                     self.receive(*sample)
                 if self.sync.ended >= set(self.cameras) and not self.sync.pending:
+                    self._drain(transport)
                     break
         except KeyboardInterrupt:
             log.info("backend: interrupted; flushing")
         self.counters.inbox_full = int(getattr(transport, "dropped_full", 0))
         self.flush()
         self.close()
+
+    def _drain(self, transport, quiet_s: float = 0.3, max_s: float = 2.0) -> None:
+        """Receive what is still in flight once every sensor ended its stream: zenoh keeps the
+        order of one key's samples, not across keys, so a sensor's last static view (a larger
+        sample) can arrive after its end of stream. Ends after quiet_s without a sample."""
+        start = last = time.monotonic()
+        while (now := time.monotonic()) - last < quiet_s and now - start < max_s:
+            sample = transport.receive(timeout=0.05)
+            if sample is not None:
+                last = time.monotonic()
+                self.receive(*sample)
 
     def replay(self, samples) -> None:
         """Feed recorded (key, payload, ...) samples (read_mcap_messages) through, then flush."""
@@ -327,6 +433,7 @@ class Backend:
         if self._closed:
             return
         self._closed = True
+        self._update_static(final=True)
         for out in self.outputs:
             out.close()
         if self.message_log is not None:

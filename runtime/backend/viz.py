@@ -5,7 +5,9 @@ Entities: `world/floor`, `world/cameras/<id>` (Transform3D + Pinhole frustum),
 `world/tracks/<track id>/` with `object` (the track's Transform3D) holding `mesh` (Mesh3D in
 the mesh frame) and `submap` (Boxes3D voxels, object frame), and, in world coordinates,
 `skeleton` (LineStrips3D), `ellipsoid` (Ellipsoids3D) and `trajectory` (LineStrips3D of the
-past positions). A track that ends is cleared. Timeline: `stamp`,
+past positions). `world/static_map` (Points3D, one per occupied voxel of the static map,
+coloured by class, logged each time the map is written) lies under the tracks. A track that
+ends is cleared. Timeline: `stamp`,
 the frame-set stamp in seconds.
 """
 from __future__ import annotations
@@ -20,6 +22,7 @@ from scipy.spatial.transform import Rotation
 from runtime.backend.submap import ellipsoid, skeleton_world
 
 TIMELINE = "stamp"
+STATIC_COLOURS = {"floor": (120, 110, 100), "wall": (170, 190, 210), "ceiling": (230, 230, 200), "other": (110, 160, 110)}
 
 
 def track_colour(track_id: int) -> list[int]:
@@ -111,6 +114,13 @@ class RerunRecorder:
         traj = self._trajectories.setdefault(t.track_id, [])
         traj.append(T[:3, 3].copy())
         self.rec.log(f"{base}/trajectory", rr.LineStrips3D([np.array(traj)], colors=colour, radii=0.005))
+
+    def log_static_map(self, centres: np.ndarray, labels: np.ndarray, voxel_size: float) -> None:
+        """The static map's voxels, coloured by class (STATIC_COLOURS)."""
+        from runtime.transport import STATIC_LABELS
+
+        palette = np.array([STATIC_COLOURS.get(n, (150, 150, 150)) for n in STATIC_LABELS], np.uint8)
+        self.rec.log("world/static_map", rr.Points3D(centres, colors=palette[labels], radii=voxel_size / 2))
 
     def close(self) -> None:
         self.rec.flush(blocking=True)

@@ -33,9 +33,11 @@ from runtime.edge.keypoints import KeypointModel
 from edgemap.messages import ObjectMessage, SegmentMessage, object_id
 from edgemap.objects import ObjectModel
 from runtime.edge.orientation import TurnModel
+from runtime.edge.staticcloud import StaticCloud, StaticCloudConfig
 from edgemap.schema import CATEGORY_IDS
 from runtime.edge.segmentation import Detection2D, Detector, detector_person_mask, mask_box
 from runtime.sources import Frame
+from runtime.transport import StaticPacket
 
 SEGMENT_MODE_MAX_CONFIDENCE = 0.5
 
@@ -92,6 +94,15 @@ class EdgeConfig:
     segment_fallback_max_models: int = 1  # ... where the class has at most this many models (0: any)
     max_segment_points: int = 2000  # points sent in a SegmentMessage
     send_segments: bool = True
+    # The static scene (runtime/edge/staticcloud.py): a labelled low-resolution depth image,
+    # objects and people cleared, every static_period_s of stamps.
+    send_static: bool = True
+    static_period_s: float = 1.0
+    static_stride: int = 4
+    static_mask_margin_px: int = 4
+    static_floor_margin: float = 0.05
+    static_ceiling_min_height: float = 1.9
+    static_wall_min_height: float = 1.8
     seed: int = 0
 
     @classmethod
@@ -118,7 +129,7 @@ class EdgeConfig:
 
 # Lower bounds of the counts that would otherwise fail deep inside a frame (0 keeps its
 # documented meaning where it has one: segment_screen_iterations, segment_fallback_max_models).
-_AT_LEAST = {"model_candidates": 1, "segment_yaw_hypotheses": 1, "segment_screen_iterations": 0,
+_AT_LEAST = {"static_stride": 1, "static_period_s": 0, "static_mask_margin_px": 0, "model_candidates": 1, "segment_yaw_hypotheses": 1, "segment_screen_iterations": 0,
              "segment_screen_points": 10, "segment_fallback_max_models": 0}
 
 
@@ -227,6 +238,12 @@ class EdgeNode:
         self._clouds: dict[str, icp.ModelCloud] = {}
         self._floor: np.ndarray | None = None  # camera frame, cached (static cameras)
         self._floor_age = 0
+        c = self.cfg
+        self.static_cloud = StaticCloud(StaticCloudConfig(
+            period_s=c.static_period_s, stride=c.static_stride, mask_margin_px=c.static_mask_margin_px,
+            floor_margin=c.static_floor_margin, ceiling_min_height=c.static_ceiling_min_height,
+            wall_min_height=c.static_wall_min_height), c.seed) if c.send_static else None
+        self._static_view = None  # (frame, detections) of the last process(), for static_packet
 
     def _turn_models(self, given) -> dict[str, TurnModel]:
         """The given turn models, else (edge.turn_models) each keypoint model's zoo neighbour."""
@@ -243,19 +260,26 @@ class EdgeNode:
 
     def process(self, frame: Frame) -> list[Detection3D]:
         """All objects of one frame; an empty list for a frame without depth or objects."""
+        self._static_view = None
         depth = np.where((frame.depth_m >= self.cfg.min_depth_m) & (frame.depth_m <= self.cfg.max_depth_m),
                          frame.depth_m, 0).astype(np.float32, copy=False)
         if not np.any(depth > 0):
             return []
         frame = dataclasses.replace(frame, depth_m=depth)
-        dets = [d for d in self.detector.detect(frame) if d.cls in self.by_class]
+        found = self.detector.detect(frame)
+        dets = [d for d in found if d.cls in self.by_class]
+        # People's pixels leave segments, the floor fit and the static scene out: the
+        # detector's (the network's person class online, the recording's mask with
+        # ground-truth masks), never a recording's mask behind an online detector's back.
+        wants_static = self.static_cloud is not None and self.static_cloud.due(frame.stamp)
+        if not dets and not wants_static:
+            return []
+        frame = dataclasses.replace(frame, person_mask=detector_person_mask(self.detector, frame))
+        self._static_view = (frame, found, None)
         if not dets:
             return []
-        # People's pixels leave segments and the floor fit out: the detector's (the network's
-        # person class online, the recording's mask with ground-truth masks), never a
-        # recording's mask behind an online detector's back.
-        frame = dataclasses.replace(frame, person_mask=detector_person_mask(self.detector, frame))
         plane = self.floor_plane(frame, dets)
+        self._static_view = (frame, found, plane)
         cands = [c for c in (self._segment(i, d, frame, plane) for i, d in enumerate(dets)) if c is not None]
         self._keypoints(cands, frame, plane)
         out = []
@@ -276,6 +300,22 @@ class EdgeNode:
                 seg = SegmentMessage(m.sensor_id, m.seq, m.stamp, m.detection, d.points[::step]).encode()
             out.append((d.message.encode(), seg))
         return out
+
+    def static_packet(self) -> StaticPacket | None:
+        """The static scene of the frame the last process() saw (runtime/edge/staticcloud.py),
+        when one is due (edge.static_period_s); None otherwise or with send_static off."""
+        if self.static_cloud is None or self._static_view is None:
+            return None
+        frame, dets, plane = self._static_view
+        self._static_view = None
+        exclude = np.zeros(frame.depth_m.shape, bool)
+        for d in dets:  # every detection, of a loaded class or not: chairs and tables are no static scene
+            exclude |= self._fill(d.mask)
+        if frame.person_mask is not None:
+            exclude |= frame.person_mask
+        if plane is None:
+            plane = self.floor_plane(frame, dets)
+        return self.static_cloud.make(frame, exclude, plane)
 
     # ------------------------------------------------------------------ stages
 
