@@ -100,3 +100,15 @@ def canonical_label_index(T_world_mesh: np.ndarray, symmetries: list[np.ndarray]
     to_cam = flat(np.asarray(cam_position_world, float) - T_world_mesh[:3, 3])
     scores = [flat((T_world_mesh @ S)[:3, :3] @ forward_mesh) @ to_cam for S in symmetries]
     return int(np.argmax(scores))
+
+
+def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(N, 4) Hamilton products a * b of x, y, z, w quaternions (the rotation a after b, as
+    scipy's Rotation(a) * Rotation(b)). Written out because scipy's composition costs about
+    1 us per rotation, which a backend fusing thousands of views per frame-set cannot pay."""
+    ax, ay, az, aw = np.moveaxis(np.asarray(a, float), -1, 0)
+    bx, by, bz, bw = np.moveaxis(np.asarray(b, float), -1, 0)
+    return np.stack([aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw,
+                     aw * bw - ax * bx - ay * by - az * bz], axis=-1)

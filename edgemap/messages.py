@@ -20,14 +20,19 @@ ObjectMessage is exactly 84 bytes (the paper's budget), little-endian:
 | 78-79 | number of segment points | u16 |
 | 80-83 | CRC-32 of bytes 0-79 | u32 |
 
+`decode_object_messages` decodes a run of them at once into a numpy structured array
+(`OBJECT_DTYPE`, the same 84-byte layout) with the same checks as `ObjectMessage.decode`.
+
 SegmentMessage carries an object's segment points on their own key: centroid as 3 x f32,
 then each point as 3 x i16 millimetre offsets from it (6 bytes a point, +-32 m range).
 """
 from __future__ import annotations
 
+import math
 import struct
 import zlib
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -41,6 +46,14 @@ OBJECT_MESSAGE_SIZE = _OBJECT.size + _CRC.size
 assert OBJECT_MESSAGE_SIZE == 84, OBJECT_MESSAGE_SIZE
 
 _SEGMENT_HEAD = struct.Struct("<BBBBHHdI3f")
+
+# The table above as a numpy structured dtype (packed, little-endian): a received run of
+# messages is read in place, without one Python object per message.
+OBJECT_DTYPE = np.dtype([("magic", "u1"), ("version", "u1"), ("class_id", "u1"), ("detection", "u1"),
+                         ("sensor_id", "<u2"), ("seq", "<u2"), ("object_id", "<u4"), ("stamp", "<f8"),
+                         ("position", "<f4", (3,)), ("quaternion", "<f4", (4,)), ("assoc_distance", "<f4"),
+                         ("covariance", "<f4", (6,)), ("confidence", "<f2"), ("num_points", "<u2"), ("crc", "<u4")])
+assert OBJECT_DTYPE.itemsize == OBJECT_MESSAGE_SIZE
 
 
 class MessageError(ValueError):
@@ -100,6 +113,101 @@ class ObjectMessage:
         cov = np.array([[cxx, cxy, cxz], [cxy, cyy, cyz], [cxz, cyz, czz]])
         return cls(sensor, seq, stamp, class_id, oid, np.array([px, py, pz]), q, dist, cov,
                    float(conf), npts, det)
+
+
+@lru_cache(maxsize=1024)
+def _crc_of_valid_run(n: int) -> int:
+    """CRC-32 of n concatenated valid messages. The CRC-32 of a message followed by its own
+    CRC is a constant (the residue), and the CRC of a concatenation depends only on the
+    parts' CRCs and lengths (zlib's crc32_combine), so this depends on n alone."""
+    body = bytes(OBJECT_MESSAGE_SIZE - 4)
+    return zlib.crc32((body + _CRC.pack(zlib.crc32(body))) * n)
+
+
+def _crc_ok(data, crc: np.ndarray) -> np.ndarray | bool:
+    """Whether each message's CRC (`crc`, (n,)) matches its bytes 0-79: True when all do. One
+    zlib pass over the whole run settles the usual case (every message intact); only a run
+    that fails it is checked message by message."""
+    n = len(crc)
+    if zlib.crc32(data) == _crc_of_valid_run(n):
+        return True
+    mv, step = memoryview(data), OBJECT_MESSAGE_SIZE
+    return np.fromiter((zlib.crc32(mv[i:i + step - 4]) for i in range(0, n * step, step)), np.uint32, n) == crc
+
+
+# Columns of a message's 4-byte words 5-18 (float32: position, quaternion, distance,
+# covariance) that ObjectMessage.decode requires finite: all but the covariance's off-diagonal.
+_FINITE_COLUMNS = [0, 1, 2, 3, 4, 5, 6, 7, 8, 11, 13]
+
+
+_NORM2_INSIDE = ((1 - 1e-3) ** 2 + 1e-9, (1 + 1e-3) ** 2 - 1e-9)  # |q|^2 here: |q| within 1e-3 of 1, surely
+
+
+def _all_valid(data: bytes, words: np.ndarray, sensor_id: int | None) -> bool:
+    """The usual run, told with a few whole-run reductions: every check passes for every
+    message. False also where it cannot tell at once (a huge but finite value, a norm at the
+    tolerance): the caller then checks message by message."""
+    n = len(words)
+    step = OBJECT_MESSAGE_SIZE
+    if n == 0:
+        return True
+    if data[0::step] != bytes([MAGIC]) * n or data[1::step] != bytes([VERSION]) * n:
+        return False
+    if sensor_id is not None and (data[4::step] != bytes([sensor_id & 0xFF]) * n
+                                  or data[5::step] != bytes([(sensor_id >> 8) & 0xFF]) * n):
+        return False
+    if zlib.crc32(data) != _crc_of_valid_run(n):
+        return False
+    floats = words[:, 5:19].view("<f4")
+    # A sum in float64 of float32 values cannot overflow: it is finite iff every value is.
+    if not (math.isfinite(floats.sum(dtype=np.float64)) and math.isfinite(words[:, 3:5].view("<f8").sum())):
+        return False
+    q = floats[:, 3:7].astype(np.float64)
+    n2 = np.einsum("ij,ij->i", q, q)
+    return bool(_NORM2_INSIDE[0] <= n2.min() and n2.max() <= _NORM2_INSIDE[1])
+
+
+def decode_object_messages(data, sensor_id: int | None = None) -> tuple[np.ndarray, int, MessageError | None]:
+    """A run of n 84-byte object messages (bytes) -> (the valid ones as OBJECT_DTYPE records, in
+    order; how many were invalid; the error of the first invalid one or None). The checks are
+    ObjectMessage.decode's (magic, version, CRC, finite pose, distance and covariance diagonal,
+    unit quaternion), and with `sensor_id` each message must name that sensor. The checks run
+    on the 4-byte words of all messages at once."""
+    if len(data) % OBJECT_MESSAGE_SIZE:
+        raise MessageError(f"object messages: length {len(data)} bytes is not a multiple of {OBJECT_MESSAGE_SIZE}")
+    words = np.frombuffer(data, "<u4").reshape(-1, OBJECT_MESSAGE_SIZE // 4)
+    if _all_valid(data, words, sensor_id):
+        return np.frombuffer(data, OBJECT_DTYPE), 0, None
+    ok = (words[:, 0] & 0xFFFF) == (MAGIC | VERSION << 8)
+    if sensor_id is not None:
+        ok &= (words[:, 1] & 0xFFFF) == sensor_id
+    ok &= _crc_ok(data, words[:, 20])
+    floats = words[:, 5:19].view("<f4")
+    stamp = words[:, 3:5].view("<f8")[:, 0]
+    if not (np.isfinite(floats).all() and np.isfinite(stamp).all()):
+        ok &= np.isfinite(floats[:, _FINITE_COLUMNS]).all(axis=1) & np.isfinite(stamp)
+    q = floats[:, 3:7].astype(np.float64)
+    with np.errstate(invalid="ignore", over="ignore"):
+        ok &= np.abs(np.sqrt(np.einsum("ij,ij->i", q, q)) - 1.0) <= 1e-3
+    rec = np.frombuffer(data, OBJECT_DTYPE)
+    if ok.all():
+        return rec, 0, None
+    bad = np.flatnonzero(~ok)
+    i = int(bad[0]) * OBJECT_MESSAGE_SIZE
+    try:
+        msg = ObjectMessage.decode(bytes(data[i:i + OBJECT_MESSAGE_SIZE]))
+        first = MessageError(f"a message of sensor {msg.sensor_id} inside a frame of sensor {sensor_id}")
+    except MessageError as e:
+        first = e
+    return rec[ok], len(bad), first
+
+
+def object_records(messages) -> np.ndarray:
+    """OBJECT_DTYPE records of `messages`: already records (returned as they are), or
+    ObjectMessage objects (encoded)."""
+    if isinstance(messages, np.ndarray):
+        return messages
+    return np.frombuffer(b"".join(m.encode() for m in messages), OBJECT_DTYPE)
 
 
 @dataclass

@@ -38,7 +38,7 @@ def track_record(stamp: float, frame: str, objects: list[dict]) -> dict:
 
 def object_record(track_id: int, cls: str, name: str, T_world_object: np.ndarray, views: int) -> dict:
     return {"track_id": int(track_id), "class": cls, "object": name,
-            "T_world_object": [float(v) for v in np.asarray(T_world_object).reshape(16)], "views": int(views)}
+            "T_world_object": np.asarray(T_world_object, float).reshape(16).tolist(), "views": int(views)}
 
 
 def read_tracks(path: str | Path) -> list[dict]:

@@ -219,12 +219,13 @@ def zoo_section(zoo: Path, cards: dict[str, list[dict]]) -> list[str]:
 # ----------------------------------------------------------------------------- benchmarks.json
 
 def parse_backend_output(text: str) -> list[list[str]]:
-    """evaluation.bench_backend's printed table: sensors, objects, messages, ms/frame-set."""
+    """evaluation.bench_backend's printed table: sensors, objects, messages, ms/frame-set (the
+    first four columns; --ros2 adds three)."""
     rows = []
     for line in (text or "").splitlines():
         parts = line.split()
-        if len(parts) == 4 and all(re.fullmatch(r"[0-9.]+", p) for p in parts):
-            rows.append(parts)
+        if len(parts) in (4, 7) and all(re.fullmatch(r"[0-9.]+", p) for p in parts):
+            rows.append(parts[:4])
     return rows
 
 

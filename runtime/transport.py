@@ -87,13 +87,16 @@ ALL_STATIC = f"{KEY_ROOT}/*/static"
 @dataclass
 class FramePacket:
     """One camera frame's object messages. `messages` holds raw 84-byte messages; `decode`
-    splits them without decoding, so the backend can count each malformed one."""
+    splits them without decoding, so the backend can count each malformed one. With
+    `decode(data, split=False)`, `messages` stays empty and `body` holds the messages' bytes
+    as they came, for edgemap.messages.decode_object_messages (no object per message)."""
 
     sensor_id: int
     seq: int
     stamp: float
     messages: list[bytes] = field(default_factory=list)
     end_of_stream: bool = False
+    body: bytes = b""  # decode(split=False): the count x 84 bytes of messages
 
     def encode(self) -> bytes:
         flags = FLAG_END_OF_STREAM if self.end_of_stream else 0
@@ -105,7 +108,7 @@ class FramePacket:
         return head + _CRC.pack(zlib.crc32(head)) + b"".join(self.messages)
 
     @classmethod
-    def decode(cls, data: bytes) -> "FramePacket":
+    def decode(cls, data: bytes, split: bool = True) -> "FramePacket":
         n_head = _HEAD.size + _CRC.size
         if len(data) < n_head:
             raise MessageError(f"frame packet: length {len(data)} bytes is shorter than its {n_head}-byte header")
@@ -121,6 +124,8 @@ class FramePacket:
             raise MessageError(f"frame packet: field 'count' says {count} messages but {len(data) - n_head} bytes follow the header")
         _check_stamp("frame packet", stamp)
         body = data[n_head:]
+        if not split:
+            return cls(sensor, seq, stamp, [], bool(flags & FLAG_END_OF_STREAM), bytes(body))
         msgs = [body[i * OBJECT_MESSAGE_SIZE:(i + 1) * OBJECT_MESSAGE_SIZE] for i in range(count)]
         return cls(sensor, seq, stamp, msgs, bool(flags & FLAG_END_OF_STREAM))
 

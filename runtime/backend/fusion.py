@@ -14,16 +14,23 @@ world-frame estimate per physical object.
 4. Weighted interpolation with weights w_i = 1 / d_i (d_i the association distance of the
    view): weighted mean of positions, weighted quaternion mean (Markley, scipy's
    Rotation.mean(weights)) of orientations, weighted mean of the world-frame covariances.
+
+Everything runs on arrays over all views of a frame-set at once (`Observations`): a backend
+with 64 sensors and 100 objects fuses 6,400 views per frame-set, and per-view Python objects
+and per-group scipy calls would cost far more than the arithmetic.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 from scipy.cluster.hierarchy import fcluster, linkage
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 from scipy.spatial.transform import Rotation
 
-from edgemap.geometry import make_T, rotation_angle_deg, transform_points
+from edgemap.geometry import make_T, quat_multiply, rotation_angle_deg, transform_points
 
 MIN_DISTANCE_M = 1e-3  # floor on association distances so one perfect view cannot take all weight
 
@@ -81,63 +88,254 @@ def to_world(msg, T_world_cam: np.ndarray, points_cam: np.ndarray | None = None,
                        msg.detection, float(msg.confidence), pts)
 
 
+@dataclass
+class Observations:
+    """A frame-set's views as arrays, one row per view (the batch form of Observation).
+    Indexing or iterating gives Observation objects."""
+
+    sensor_id: np.ndarray  # (N,) int
+    class_id: np.ndarray  # (N,) int
+    object_id: np.ndarray  # (N,) int
+    T_world_object: np.ndarray  # (N, 4, 4)
+    assoc_distance: np.ndarray  # (N,)
+    covariance: np.ndarray  # (N, 3, 3) world frame, m^2
+    detection: np.ndarray  # (N,) int
+    confidence: np.ndarray  # (N,)
+    points: list | None  # N entries, (M, 3) world-frame segment points or None; None: no view has points
+    quaternion: np.ndarray | None = None  # (N, 4) x, y, z, w of T_world_object's rotation, if known
+
+    def __len__(self) -> int:
+        return len(self.sensor_id)
+
+    def __getitem__(self, i: int) -> Observation:
+        return Observation(int(self.sensor_id[i]), int(self.class_id[i]), int(self.object_id[i]),
+                           self.T_world_object[i], float(self.assoc_distance[i]), self.covariance[i],
+                           int(self.detection[i]), float(self.confidence[i]), self.points_of(i))
+
+    def __iter__(self):
+        return (self[i] for i in range(len(self)))
+
+    @property
+    def positions(self) -> np.ndarray:
+        return self.T_world_object[:, :3, 3]
+
+    def points_of(self, i: int) -> np.ndarray | None:
+        return None if self.points is None else self.points[i]
+
+    def take(self, idx: np.ndarray) -> "Observations":
+        """The rows `idx` (indices or a boolean mask), in that order."""
+        idx = np.flatnonzero(idx) if np.asarray(idx).dtype == bool else np.asarray(idx, np.int64)
+        return Observations(self.sensor_id[idx], self.class_id[idx], self.object_id[idx], self.T_world_object[idx],
+                            self.assoc_distance[idx], self.covariance[idx], self.detection[idx],
+                            self.confidence[idx], None if self.points is None else [self.points[i] for i in idx],
+                            None if self.quaternion is None else self.quaternion[idx])
+
+    @classmethod
+    def from_list(cls, obs: list[Observation]) -> "Observations":
+        if not obs:
+            return cls.empty()
+        col = lambda name, dtype: np.array([getattr(o, name) for o in obs], dtype)  # noqa: E731
+        return cls(col("sensor_id", np.int64), col("class_id", np.int64), col("object_id", np.int64),
+                   np.array([o.T_world_object for o in obs], float), col("assoc_distance", float),
+                   np.array([o.covariance for o in obs], float), col("detection", np.int64),
+                   col("confidence", float), [o.points for o in obs])
+
+    @classmethod
+    def empty(cls) -> "Observations":
+        i = np.zeros(0, np.int64)
+        return cls(i, i, i, np.zeros((0, 4, 4)), np.zeros(0), np.zeros((0, 3, 3)), i, np.zeros(0), None)
+
+
+def world_observations(msgs: np.ndarray, T_world_cam: np.ndarray, camera: np.ndarray | None = None,
+                       points_cam: list | None = None) -> Observations:
+    """Decoded object messages (edgemap.messages.OBJECT_DTYPE rows, camera frames) -> world-frame
+    Observations. `T_world_cam`: (C, 4, 4) camera poses, `camera`: (N,) each message's index
+    into them (None: one camera, C = 1); `points_cam`: N entries, each (M, 3) camera-frame
+    segment points or None."""
+    n = len(msgs)
+    T_world_cam = np.asarray(T_world_cam, float).reshape(-1, 4, 4)
+    camera = np.zeros(n, np.int64) if camera is None else np.asarray(camera, np.int64)
+    R_cam_object = Rotation.from_quat(msgs["quaternion"].astype(float)) if n else None
+    T_cam = np.zeros((n, 4, 4))
+    T_cam[:, :3, :3] = R_cam_object.as_matrix() if n else np.zeros((0, 3, 3))
+    T_cam[:, :3, 3] = msgs["position"]
+    T_cam[:, 3, 3] = 1.0
+    T_wc = T_world_cam[camera]
+    R = T_wc[:, :3, :3]
+    c = msgs["covariance"].astype(float)  # xx xy xz yy yz zz
+    C = c[:, [0, 1, 2, 1, 3, 4, 2, 4, 5]].reshape(n, 3, 3)
+    pts = None
+    if points_cam is not None:
+        pts = [None if p is None else transform_points(T_wc[i], p) for i, p in enumerate(points_cam)]
+    # The world orientations as quaternions too (composed, not read back from the matrices:
+    # scipy's from_matrix costs more than the rest of this function).
+    q = quat_multiply(_quaternions(T_world_cam[:, :3, :3].tobytes())[camera], R_cam_object.as_quat()) \
+        if n else np.zeros((0, 4))
+    return Observations(msgs["sensor_id"].astype(np.int64), msgs["class_id"].astype(np.int64),
+                        msgs["object_id"].astype(np.int64), T_wc @ T_cam, msgs["assoc_distance"].astype(float),
+                        R @ C @ np.swapaxes(R, 1, 2), msgs["detection"].astype(np.int64),
+                        msgs["confidence"].astype(float), pts, q)
+
+
+def known_objects(object_id: np.ndarray, class_id: np.ndarray, class_ids: dict[int, int]) -> np.ndarray:
+    """(N,) bool: the view names a loaded object model (`class_ids`: object id -> class id)
+    with that model's class."""
+    ids = np.array(sorted(class_ids), np.int64)
+    if not len(ids):
+        return np.zeros(len(object_id), bool)
+    j = np.minimum(np.searchsorted(ids, object_id), len(ids) - 1)
+    cls = np.array([class_ids[i] for i in ids.tolist()], np.int64)
+    return (ids[j] == object_id) & (cls[j] == class_id)
+
+
 def weights(obs: list[Observation]) -> np.ndarray:
     """(N,) unnormalised fusion weights 1 / association distance (floored)."""
     return 1.0 / np.array([max(o.assoc_distance, MIN_DISTANCE_M) for o in obs])
 
 
-def resolve_identities(obs: list[Observation], identity_radius: float) -> tuple[list[Observation], int]:
+def _as_batch(obs) -> Observations:
+    return obs if isinstance(obs, Observations) else Observations.from_list(list(obs))
+
+
+_CELL_BITS = 18  # bits per axis of a cell key; cells beyond +-2^17 merge at the edge (coarser parts, still right)
+# Key offsets of the 13 neighbour cells (dx, dy, dz) > (0, 0, 0): half of them, the graph is undirected.
+_HALF_NEIGHBOURHOOD = np.array([(dx << (2 * _CELL_BITS)) + (dy << _CELL_BITS) + dz for dx in (-1, 0, 1)
+                                for dy in (-1, 0, 1) for dz in (-1, 0, 1) if (dx, dy, dz) > (0, 0, 0)], np.int64)
+
+
+def neighbourhood_parts(pos: np.ndarray, class_id: np.ndarray, radius: float) -> np.ndarray:
+    """(N,) part labels such that any two views of one class within `radius` share a part:
+    connected components of the occupied cells (edge just over `radius`, per class) under
+    26-neighbourhood. The parts may be coarser than that (views up to 2 cells apart share
+    one), never finer, so exact clustering within each part equals clustering the whole set.
+    A hand-written grid because a KD-tree's pair query lists every close pair (two thousand
+    per object seen by 64 cameras), where the cells are a few per object."""
+    cell = np.floor(pos / (radius * (1 + 1e-9)))  # margin: a pair at exactly `radius` stays in adjacent cells
+    b = _CELL_BITS
+    cell = np.clip(np.nan_to_num(cell), -(1 << (b - 1)) + 1, (1 << (b - 1)) - 2).astype(np.int64) + (1 << (b - 1))
+    key = (class_id.astype(np.int64) << (3 * b)) | (cell[:, 0] << (2 * b)) | (cell[:, 1] << b) | cell[:, 2]
+    cells, inverse = np.unique(key, return_inverse=True)
+    nb = cells[:, None] + _HALF_NEIGHBOURHOOD  # (cells, 13)
+    j = np.minimum(np.searchsorted(cells, nb), len(cells) - 1)
+    hit = cells[j] == nb
+    r, c = np.nonzero(hit)[0], j[hit]
+    graph = coo_matrix((np.ones(len(r), bool), (r, c)), shape=(len(cells), len(cells)))
+    _, labels = connected_components(graph, directed=False)
+    return labels[inverse.ravel()]
+
+
+def _models_apart(obs: Observations, radius: float, max_models: int = 2000) -> bool:
+    """Whether no two models of one class have views within `radius` of each other, told by
+    the models' bounding boxes grown by `radius` (the usual frame-set: every object's views
+    tight around it, objects apart): then the identity vote changes nothing. False when it
+    cannot tell cheaply (more than max_models models)."""
+    key = obs.class_id.astype(np.int64) << 32 | obs.object_id
+    order = np.argsort(key, kind="stable")
+    k = key[order]
+    starts = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
+    if len(starts) > max_models:
+        return False
+    pos = obs.positions[order]
+    margin = radius * (1 + 1e-9) + 1e-12  # a pair at exactly `radius` counts as near whatever the rounding
+    lo, hi = np.minimum.reduceat(pos, starts) - margin, np.maximum.reduceat(pos, starts)
+    cls = obs.class_id[order][starts]
+    near = (lo[:, None, :] <= hi[None, :, :]).all(2) & (lo[None, :, :] <= hi[:, None, :]).all(2)
+    near &= cls[:, None] == cls[None, :]
+    np.fill_diagonal(near, False)
+    return not near.any()
+
+
+def identity_keep(obs: Observations, identity_radius: float) -> np.ndarray:
+    """(N,) bool, the views resolve_identities keeps. Only parts of neighbourhood_parts that
+    hold two models or more need the complete-linkage clustering."""
+    keep = np.ones(len(obs), bool)
+    if identity_radius <= 0 or len(obs) < 2 or _models_apart(obs, identity_radius):
+        return keep
+    pos = obs.positions
+    parts = neighbourhood_parts(pos, obs.class_id, identity_radius)
+    order = np.argsort(parts, kind="stable")
+    starts = np.flatnonzero(np.r_[True, np.diff(parts[order]) != 0])
+    oid = obs.object_id[order]
+    mixed = np.minimum.reduceat(oid, starts) != np.maximum.reduceat(oid, starts)
+    ends = np.r_[starts[1:], len(order)]
+    conf = obs.confidence
+    for s, e in zip(starts[mixed], ends[mixed]):
+        idx = order[s:e]  # ascending view order (stable sort), as the clustering of the whole class had them
+        labels = fcluster(linkage(pos[idx], method="complete"), t=identity_radius, criterion="distance")
+        for lab in np.unique(labels):
+            members = idx[labels == lab]
+            score: dict[int, float] = {}
+            for i in members:
+                score[int(obs.object_id[i])] = score.get(int(obs.object_id[i]), 0.0) + float(conf[i])
+            if len(score) > 1:
+                winner = min(score, key=lambda k: (-score[k], k))
+                keep[members] = obs.object_id[members] == winner
+    return keep
+
+
+def resolve_identities(obs, identity_radius: float):
     """(kept observations, how many were dropped): within each class, views closer together
     than identity_radius (complete linkage, so every pair of a cluster is) are one physical
     object. Each model named there scores the summed confidence of its views; where more than
     one model scores, only the views of the best one are kept (ties: the lower object id), so
     a view that names another model than the other cameras makes no second object.
-    identity_radius <= 0: unchanged.
+    identity_radius <= 0: unchanged. `obs`: Observations, or a list of Observation (a list
+    comes back).
 
     Confidence, not fusion's 1 / association distance, is the vote: segment-mode poses have
     the small eq. 1 distance of an ICP-fitted pose whatever model they name, keypoint poses
     the larger one of their PnP start. On the seed-1001 tuning recordings, online, the
     distance vote gave 34 fused object-frames of 48 with 2 false, the confidence vote 38 with
     none."""
-    if identity_radius <= 0 or not obs:
-        return list(obs), 0
-    keep = np.ones(len(obs), bool)
-    by_class: dict[int, list[int]] = {}
-    for i, o in enumerate(obs):
-        by_class.setdefault(o.class_id, []).append(i)
-    for idx in by_class.values():
-        if len({obs[i].object_id for i in idx}) < 2:
+    if identity_radius <= 0 or not len(obs):
+        return (obs if isinstance(obs, Observations) else list(obs)), 0
+    keep = identity_keep(_as_batch(obs), identity_radius)
+    kept = obs.take(keep) if isinstance(obs, Observations) else [o for o, k in zip(obs, keep) if k]
+    return kept, int((~keep).sum())
+
+
+def grouped_order(obs: Observations, cluster_distance: float) -> tuple[np.ndarray, np.ndarray]:
+    """The groups of views of one physical object as (order, sizes): `order` lists the views
+    group after group, `sizes` how many each group has. A group is one class and model with
+    every pair of views within `cluster_distance` metres (complete-linkage clustering of the
+    positions); groups in (class, model) order, views in their order. A model whose views all
+    lie within cluster_distance / 2 of their centroid is one group without clustering (its
+    complete-linkage tree's root, the largest pairwise distance, is within the cut)."""
+    if not len(obs):
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    order = np.lexsort((obs.object_id, obs.class_id))  # stable: views keep their order within a model
+    key = obs.class_id[order] << 32 | obs.object_id[order]
+    starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
+    sizes = np.diff(np.r_[starts, len(order)])
+    pos = obs.positions[order]
+    centroid = np.add.reduceat(pos, starts) / sizes[:, None]
+    radius = np.linalg.norm(pos - np.repeat(centroid, sizes, axis=0), axis=1)
+    compact = (np.maximum.reduceat(radius, starts) <= cluster_distance / 2 * (1 - 1e-9)) | (sizes == 1)
+    if compact.all():
+        return order, sizes
+    pieces, out_sizes = [], []
+    for s, n, one in zip(starts.tolist(), sizes.tolist(), compact.tolist()):
+        members = order[s:s + n]
+        if one:
+            pieces.append(members)
+            out_sizes.append(n)
             continue
-        pos = np.array([obs[i].T_world_object[:3, 3] for i in idx])
-        labels = fcluster(linkage(pos, method="complete"), t=identity_radius, criterion="distance")
+        labels = fcluster(linkage(pos[s:s + n], method="complete"), t=cluster_distance, criterion="distance")
         for lab in np.unique(labels):
-            members = [i for i, l in zip(idx, labels) if l == lab]
-            score: dict[int, float] = {}
-            for i in members:
-                score[obs[i].object_id] = score.get(obs[i].object_id, 0.0) + float(obs[i].confidence)
-            if len(score) > 1:
-                winner = min(score, key=lambda k: (-score[k], k))
-                for i in members:
-                    keep[i] = obs[i].object_id == winner
-    return [o for o, k in zip(obs, keep) if k], int((~keep).sum())
+            pieces.append(members[labels == lab])
+            out_sizes.append(len(pieces[-1]))
+    return np.concatenate(pieces), np.array(out_sizes, np.int64)
+
+
+def group_indices(obs: Observations, cluster_distance: float) -> list[np.ndarray]:
+    """grouped_order as one index array per group."""
+    order, sizes = grouped_order(obs, cluster_distance)
+    return np.split(order, np.cumsum(sizes)[:-1]) if len(sizes) else []
 
 
 def group_observations(obs: list[Observation], cluster_distance: float) -> list[list[Observation]]:
-    """Groups of observations of one physical object: same class and model, and every pair
-    within `cluster_distance` metres (complete-linkage clustering of the positions)."""
-    groups, by_key = [], {}
-    for o in obs:
-        by_key.setdefault((o.class_id, o.object_id), []).append(o)
-    for key in sorted(by_key):
-        members = by_key[key]
-        if len(members) == 1:
-            groups.append(members)
-            continue
-        pos = np.array([o.T_world_object[:3, 3] for o in members])
-        labels = fcluster(linkage(pos, method="complete"), t=cluster_distance, criterion="distance")
-        for lab in np.unique(labels):
-            groups.append([m for m, l in zip(members, labels) if l == lab])
-    return groups
+    """group_indices for a list of Observation: lists of them."""
+    return [[obs[i] for i in g] for g in group_indices(_as_batch(obs), cluster_distance)]
 
 
 def align_symmetric(T: np.ndarray, T_ref: np.ndarray, symmetries: list[np.ndarray]) -> np.ndarray:
@@ -149,36 +347,123 @@ def align_symmetric(T: np.ndarray, T_ref: np.ndarray, symmetries: list[np.ndarra
     return candidates[int(np.argmin(angles))]
 
 
+@lru_cache(maxsize=64)
+def _quaternions(rotations: bytes) -> np.ndarray:
+    """(N, 4) quaternions of (N, 3, 3) float64 rotation matrices given as bytes: the cameras'
+    and the models' symmetries, the same frame-set after frame-set, so scipy's from_matrix
+    runs once for them."""
+    return Rotation.from_matrix(np.frombuffer(rotations, float).reshape(-1, 3, 3)).as_quat()
+
+
+def align_symmetric_batch(T: np.ndarray, T_ref: np.ndarray, object_id: np.ndarray, symmetries_of: dict,
+                          quaternion: np.ndarray | None = None):
+    """align_symmetric for (N, 4, 4) poses against (N, 4, 4) references; row i uses the
+    symmetries of object_id[i] (symmetries_of: object id -> list of (4, 4), identity first).
+    With `quaternion` ((N, 4), T's rotations), returns (aligned poses, their quaternions)."""
+    out = np.array(T, float, copy=True)
+    q_out = None if quaternion is None else np.array(quaternion, float, copy=True)
+    by_order: dict[int, list[int]] = {}
+    for oid in np.unique(object_id).tolist():
+        k = len(symmetries_of.get(oid) or ())
+        if k > 1:
+            by_order.setdefault(k, []).append(oid)
+    for k, oids in by_order.items():
+        rows = np.flatnonzero(np.isin(object_id, oids))
+        table = np.array([symmetries_of[o] for o in oids], float)  # (M, K, 4, 4), oids ascending
+        model = np.searchsorted(oids, object_id[rows])
+        # The angle between R S and R_ref from trace((R S)^T R_ref) = sum_ij S_ij (R^T R_ref)_ij:
+        # one 3x3 product per view instead of one per view and symmetry.
+        rel = np.swapaxes(T[rows, :3, :3], 1, 2) @ T_ref[rows, :3, :3]
+        tr = (table[model, :, :3, :3].reshape(len(rows), k, 9) @ rel.reshape(len(rows), 9, 1))[..., 0]
+        best = np.argmin(np.degrees(np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0))), axis=1)
+        turned = best > 0  # S_0 is the identity: the other rows keep their pose
+        r = rows[turned]
+        out[r] = T[r] @ table[model[turned], best[turned]]
+        if q_out is not None:
+            q_sym = _quaternions(table[..., :3, :3].tobytes()).reshape(len(oids), k, 4)
+            q_out[r] = quat_multiply(q_out[r], q_sym[model[turned], best[turned]])
+    return out if q_out is None else (out, q_out)
+
+
+def fuse_groups(obs: Observations, groups: list[np.ndarray], symmetries_of: dict) -> list[FusedObject]:
+    """One FusedObject per group (index arrays into obs), in group order (fuse_ordered)."""
+    if not groups:
+        return []
+    return fuse_ordered(obs, np.concatenate(groups), np.array([len(g) for g in groups]), symmetries_of)
+
+
+def fuse_ordered(obs: Observations, order: np.ndarray, sizes: np.ndarray, symmetries_of: dict) -> list[FusedObject]:
+    """One FusedObject per group of grouped_order's (order, sizes), in group order: symmetric
+    views aligned with the group's reference view (the smallest association distance),
+    weights 1 / distance, weighted mean position and covariance, weighted quaternion mean
+    (Markley: the principal eigenvector of the mean of w q q^T, as scipy's Rotation.mean); all
+    groups at once. A group of one view is that view."""
+    if not len(sizes):
+        return []
+    starts = np.r_[0, np.cumsum(sizes)[:-1]]
+    first = order[starts]
+    cls, oid = obs.class_id[first].tolist(), obs.object_id[first].tolist()
+    sid, sizes_l = obs.sensor_id[order].tolist(), sizes.tolist()
+    out: list = [None] * len(sizes)
+    multi = np.flatnonzero(sizes > 1)
+    for j in np.flatnonzero(sizes == 1).tolist():
+        i = int(first[j])
+        out[j] = FusedObject(cls[j], oid[j], obs.T_world_object[i].copy(), obs.covariance[i].copy(),
+                             float(obs.assoc_distance[i]), [sid[starts[j]]], obs.points_of(i))
+    if not len(multi):
+        return out
+    in_multi = np.repeat(sizes > 1, sizes)
+    idx = order[in_multi]
+    m_sizes = sizes[multi]
+    m_starts = np.r_[0, np.cumsum(m_sizes)[:-1]]
+    gid = np.repeat(np.arange(len(multi)), m_sizes)
+    d = np.maximum(obs.assoc_distance[idx], MIN_DISTANCE_M)
+    w = 1.0 / d
+    w /= np.add.reduceat(w, m_starts)[gid]
+    ref = idx[np.minimum.reduceat(np.where(d == np.minimum.reduceat(d, m_starts)[gid], np.arange(len(d)), len(d)),
+                                  m_starts)]
+    T = obs.T_world_object
+    position = T[idx, :3, 3]
+    q = Rotation.from_matrix(T[idx, :3, :3]).as_quat() if obs.quaternion is None else obs.quaternion[idx]
+    symmetric = np.array([len(symmetries_of.get(oid[j]) or ()) > 1 for j in multi.tolist()])[gid]
+    if symmetric.any():  # only these views can change: the others keep their pose
+        r = np.flatnonzero(symmetric)
+        T_r, q[r] = align_symmetric_batch(T[idx[r]], T[ref[gid[r]]], obs.object_id[idx[r]], symmetries_of, q[r])
+        position[r] = T_r[:, :3, 3]
+    wq = w[:, None] * q
+    K = np.add.reduceat(wq[:, :, None] * q[:, None, :], m_starts) / m_sizes[:, None, None]
+    T_fused = np.zeros((len(multi), 4, 4))
+    T_fused[:, :3, :3] = Rotation.from_quat(np.linalg.eigh(K)[1][..., -1]).as_matrix()
+    T_fused[:, :3, 3] = np.add.reduceat(w[:, None] * position, m_starts)
+    T_fused[:, 3, 3] = 1.0
+    cov = np.add.reduceat(w[:, None, None] * obs.covariance[idx], m_starts)
+    assoc = np.add.reduceat(w * d, m_starts).tolist()
+    for k, j in enumerate(multi.tolist()):
+        a = int(starts[j])
+        pts = None
+        if obs.points is not None:
+            pts = [p for p in (obs.points[i] for i in order[a:a + sizes_l[j]]) if p is not None and len(p)]
+        out[j] = FusedObject(cls[j], oid[j], T_fused[k], cov[k], assoc[k], sid[a:a + sizes_l[j]],
+                             np.concatenate(pts) if pts else None)
+    return out
+
+
 def fuse_group(group: list[Observation], symmetries: list[np.ndarray] | None = None) -> FusedObject:
     """Weighted fusion of one object's views (weights 1 / association distance)."""
-    if len(group) == 1:
-        o = group[0]
-        return FusedObject(o.class_id, o.object_id, o.T_world_object, o.covariance, o.assoc_distance,
-                           [o.sensor_id], o.points)
-    d = np.array([max(o.assoc_distance, MIN_DISTANCE_M) for o in group])
-    w = weights(group)
-    w /= w.sum()
-    ref = group[int(np.argmin(d))].T_world_object
-    sym = symmetries or [np.eye(4)]
-    poses = [align_symmetric(o.T_world_object, ref, sym) for o in group]
-    position = np.einsum("i,ij->j", w, np.array([T[:3, 3] for T in poses]))
-    rot = Rotation.from_matrix(np.array([T[:3, :3] for T in poses])).mean(weights=w)
-    cov = np.einsum("i,ijk->jk", w, np.array([o.covariance for o in group]))
-    pts = [o.points for o in group if o.points is not None and len(o.points)]
-    o0 = group[0]
-    return FusedObject(o0.class_id, o0.object_id, make_T(rot.as_matrix(), position), cov, float(w @ d),
-                       [o.sensor_id for o in group], np.concatenate(pts) if pts else None)
+    obs = _as_batch(group)
+    sym = {int(obs.object_id[0]): symmetries} if symmetries else {}
+    return fuse_groups(obs, [np.arange(len(obs))], sym)[0]
 
 
-def fuse(obs: list[Observation], symmetries_of: dict[int, list[np.ndarray]], cluster_distance: float = 0.5,
+def fuse(obs, symmetries_of: dict[int, list[np.ndarray]], cluster_distance: float = 0.5,
          identity_radius: float = 0.0) -> list[FusedObject]:
     """Fuse a frame-set's observations (after resolve_identities with identity_radius).
     `symmetries_of`: object id -> mesh-frame symmetry transforms (ObjectModel.symmetry_transforms())."""
-    obs, _ = resolve_identities(obs, identity_radius)
+    obs, _ = resolve_identities(_as_batch(obs), identity_radius)
     return fuse_resolved(obs, symmetries_of, cluster_distance)
 
 
-def fuse_resolved(obs: list[Observation], symmetries_of: dict[int, list[np.ndarray]],
-                  cluster_distance: float = 0.5) -> list[FusedObject]:
-    """fuse without the identity step."""
-    return [fuse_group(g, symmetries_of.get(g[0].object_id)) for g in group_observations(obs, cluster_distance)]
+def fuse_resolved(obs, symmetries_of: dict[int, list[np.ndarray]], cluster_distance: float = 0.5) -> list[FusedObject]:
+    """fuse without the identity step. `obs`: Observations or a list of Observation."""
+    obs = _as_batch(obs)
+    return fuse_ordered(obs, *grouped_order(obs, cluster_distance), symmetries_of)

@@ -15,12 +15,12 @@ from pathlib import Path
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from runtime.backend import fusion
 from runtime.backend.refine import BackendIcp
 from edgemap.config import ConfigError
-from edgemap.messages import MessageError, ObjectMessage, SegmentMessage, object_id
+from edgemap.messages import (OBJECT_DTYPE, MessageError, SegmentMessage, decode_object_messages, object_id,
+                              object_records)
 from edgemap.schema import CATEGORY_IDS
 from runtime.backend.submap import VoxelSubmap
 from runtime.backend.sync import FrameSet, SensorFrame, Synchronizer
@@ -149,7 +149,9 @@ class Backend:
         if self.message_log is not None:
             self.message_log.write(key, payload, time.time_ns())
         try:
-            packet = _PACKETS.get(key.rsplit("/", 1)[-1], FramePacket).decode(payload)
+            kind = _PACKETS.get(key.rsplit("/", 1)[-1], FramePacket)
+            # Object packets keep their messages as one run of bytes (decode_object_messages).
+            packet = kind.decode(payload, split=False) if kind is FramePacket else kind.decode(payload)
         except MessageError as e:
             if key.endswith("/static"):
                 self.counters.malformed_static += 1
@@ -181,23 +183,14 @@ class Backend:
         self.sync.ended.discard(packet.sensor_id)  # a sensor that comes back is expected again
         return self._process_all(self.sync.add(frame))
 
-    def _decode_messages(self, packet: FramePacket) -> list[ObjectMessage]:
-        out, bad, first = [], 0, None
-        for raw in packet.messages:
-            try:
-                msg = ObjectMessage.decode(raw)
-                if msg.sensor_id != packet.sensor_id:
-                    raise MessageError(f"a message of sensor {msg.sensor_id} inside a frame of sensor {packet.sensor_id}")
-            except MessageError as e:
-                bad, first = bad + 1, first or e
-                continue
-            out.append(msg)
+    def _decode_messages(self, packet: FramePacket) -> np.ndarray:
+        out, bad, first = decode_object_messages(packet.body, packet.sensor_id)
         if bad:
             # One line per packet, however many of its messages are bad: a hostile packet of a
             # megabyte must not write a million lines.
             self.counters.malformed_messages += bad
             self._warn(packet.sensor_id, "sensor %d seq %d: dropped %d of %d object messages (first: %s)",
-                       packet.sensor_id, packet.seq, bad, len(packet.messages), first)
+                       packet.sensor_id, packet.seq, bad, bad + len(out), first)
         self.counters.messages += len(out)
         return out
 
@@ -293,24 +286,25 @@ class Backend:
     def _process_all(self, framesets: list[FrameSet]) -> list[FrameResult]:
         return [self.process(fs) for fs in framesets]
 
-    def observations(self, fs: FrameSet) -> list[fusion.Observation]:
-        obs = []
-        for sid, frame in fs.frames.items():
-            T_world_cam = self.cameras[sid].T_world_cam
-            known = []
-            for msg in frame.messages:
-                if msg.object_id not in self.models or self.class_ids[msg.object_id] != msg.class_id:
-                    self.counters.unknown_object += 1
-                    log.warning("backend: sensor %d reports object id %#x class %d, not among the loaded objects",
-                                sid, msg.object_id, msg.class_id)
-                    continue
-                known.append(msg)
-            if not known:
-                continue
-            # One scipy call for the frame's rotations: per-message calls dominate otherwise.
-            R = Rotation.from_quat(np.array([m.quaternion for m in known])).as_matrix()
-            obs += [fusion.to_world(m, T_world_cam, frame.segments.get(m.detection), Ri) for m, Ri in zip(known, R)]
-        return obs
+    def observations(self, fs: FrameSet) -> fusion.Observations:
+        """The frame-set's views of loaded objects in the world, all sensors in one batch."""
+        frames = [(sid, f, object_records(f.messages)) for sid, f in fs.frames.items() if len(f.messages)]
+        if not frames:
+            return fusion.Observations.empty()
+        msgs = np.frombuffer(b"".join(m.data for _, _, m in frames), OBJECT_DTYPE)  # one copy, no per-field work
+        camera = np.repeat(np.arange(len(frames)), [len(m) for _, _, m in frames])
+        known = fusion.known_objects(msgs["object_id"], msgs["class_id"], self.class_ids)
+        for i in np.flatnonzero(~known):
+            self.counters.unknown_object += 1
+            log.warning("backend: sensor %d reports object id %#x class %d, not among the loaded objects",
+                        msgs["sensor_id"][i], msgs["object_id"][i], msgs["class_id"][i])
+        points = None
+        if any(f.segments for _, f, _ in frames):
+            points = [f.segments.get(int(d)) for _, f, m in frames for d in m["detection"]]
+            points = [p for p, k in zip(points, known) if k]
+        if not known.all():
+            msgs, camera = msgs[known], camera[known]
+        return fusion.world_observations(msgs, [self.cameras[sid].T_world_cam for sid, _, _ in frames], camera, points)
 
     def process(self, fs: FrameSet) -> FrameResult:
         obs = self.observations(fs)

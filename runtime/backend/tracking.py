@@ -25,8 +25,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial.transform import Rotation
 
-from runtime.backend.fusion import FusedObject, align_symmetric
-from edgemap.geometry import make_T
+from runtime.backend.fusion import FusedObject, align_symmetric_batch
 
 DEFAULTS = dict(tau_track=0.75, velocity_window=4, t_lost=10.0, n_min=2, n_window=3, confirm_views=2,
                 position_gain=1.0, rotation_gain=0.8, rotation_snap_deg=20.0, max_speed=2.0,
@@ -92,12 +91,36 @@ class Tracker:
         self.next_id = 1
         self.last_matches: dict[int, int] = {}
 
-    def cost_matrix(self, objects: list[FusedObject], stamp: float) -> np.ndarray:
-        """(T, O) distances prediction -> observation; _BIG where gated out."""
+    def predictions(self, stamp: float) -> np.ndarray:
+        """(T, 3) every track's predicted position at `stamp` (Track.predict, all tracks at once)."""
+        p = self.p
+        if not self.tracks:
+            return np.zeros((0, 3))
+        window = p["velocity_window"]
+        first, last, pos, seen = [], [], [], []
+        for t in self.tracks:
+            h = t.history[-window:] if t.history else [(0.0, 0.0, 0.0, 0.0)]
+            first.append(h[0])
+            last.append(h[-1])
+            pos.append(t.position)
+            seen.append(t.last_seen)
+        first, last = np.array(first, float), np.array(last, float)
+        dt = last[:, 0] - first[:, 0]
+        moving = dt > 0  # one position, or no time between the first and last: no velocity
+        v = np.where(moving[:, None], (last[:, 1:] - first[:, 1:]) / np.where(moving, dt, 1.0)[:, None], 0.0)
+        speed = np.linalg.norm(v, axis=1)
+        # A bad fusion in the window must not fling the track across the room.
+        fast = speed > p["max_speed"]
+        v[fast] *= (p["max_speed"] / speed[fast])[:, None]
+        return np.array(pos) + v * np.maximum(0.0, stamp - np.array(seen))[:, None]
+
+    def cost_matrix(self, objects: list[FusedObject], stamp: float, pred: np.ndarray | None = None) -> np.ndarray:
+        """(T, O) distances prediction -> observation; _BIG where gated out. `pred`: the
+        predictions at `stamp`, when the caller has them."""
         p = self.p
         if not self.tracks or not objects:
             return np.full((len(self.tracks), len(objects)), _BIG)
-        pred = np.array([t.predict(stamp, p["velocity_window"], p["max_speed"]) for t in self.tracks])
+        pred = self.predictions(stamp) if pred is None else pred
         pos = np.array([o.position for o in objects])
         D = np.linalg.norm(pred[:, None, :] - pos[None, :, :], axis=2)
         same = (np.array([t.object_id for t in self.tracks])[:, None] == np.array([o.object_id for o in objects])[None]) & \
@@ -108,13 +131,14 @@ class Tracker:
     def update(self, stamp: float, objects: list[FusedObject]) -> list[Track]:
         """Advance to a frame-set: associate, update, start and clean up tracks. Returns the
         confirmed tracks."""
-        C = self.cost_matrix(objects, stamp)
+        pred = self.predictions(stamp)
+        C = self.cost_matrix(objects, stamp, pred)
         matched_t, matched_o = set(), set()
         self.last_matches = {}  # track id -> index of the fused object it took this frame-set
         pairs = []
         if C.size:
             pairs = [(int(i), int(j)) for i, j in zip(*linear_sum_assignment(C)) if C[i, j] < _BIG]
-        self._correct([self.tracks[i] for i, _ in pairs], [objects[j] for _, j in pairs], stamp)
+        self._correct([self.tracks[i] for i, _ in pairs], [objects[j] for _, j in pairs], stamp, pred[[i for i, _ in pairs]])
         for i, j in pairs:
             self.last_matches[self.tracks[i].track_id] = j
             matched_t.add(i)
@@ -138,25 +162,29 @@ class Tracker:
         T[:3, 3] = t.predict(stamp, self.p["velocity_window"], self.p["max_speed"])
         return T
 
-    def _correct(self, tracks: list[Track], objs: list[FusedObject], stamp: float) -> None:
-        """Update the matched tracks with their observations (rotations in one batch: scipy's
-        per-call overhead dominates otherwise)."""
+    def _correct(self, tracks: list[Track], objs: list[FusedObject], stamp: float, pred: np.ndarray) -> None:
+        """Update the matched tracks with their observations (`pred`: their predicted positions),
+        all in one batch: scipy's and numpy's per-call overhead dominates otherwise."""
         if not tracks:
             return
         p = self.p
-        T_obs = [align_symmetric(o.T_world_object, t.T_world_object, self.symmetries_of.get(o.object_id) or [np.eye(4)])
-                 for t, o in zip(tracks, objs)]
-        R_track = Rotation.from_matrix(np.array([t.T_world_object[:3, :3] for t in tracks]))
-        delta = (R_track.inv() * Rotation.from_matrix(np.array([T[:3, :3] for T in T_obs]))).as_rotvec()
+        T_track = np.array([t.T_world_object for t in tracks])
+        T_obs = align_symmetric_batch(np.array([o.T_world_object for o in objs]), T_track,
+                                      np.array([o.object_id for o in objs], np.int64), self.symmetries_of)
+        R_track = Rotation.from_matrix(T_track[:, :3, :3])
+        delta = (R_track.inv() * Rotation.from_matrix(T_obs[:, :3, :3])).as_rotvec()
         turn = np.degrees(np.linalg.norm(delta, axis=1))
         gain = np.where(turn <= p["rotation_snap_deg"], p["rotation_gain"], 1.0)
         # Slerp from the track's orientation towards the observation by `gain`.
-        R_new = (R_track * Rotation.from_rotvec(delta * gain[:, None])).as_matrix()
-        for t, o, T, R in zip(tracks, objs, T_obs, R_new):
-            pred = t.predict(stamp, p["velocity_window"], p["max_speed"])
-            t.T_world_object = make_T(R, pred + p["position_gain"] * (T[:3, 3] - pred))
+        T_new = np.zeros((len(tracks), 4, 4))
+        T_new[:, :3, :3] = (R_track * Rotation.from_rotvec(delta * gain[:, None])).as_matrix()
+        T_new[:, :3, 3] = pred + p["position_gain"] * (T_obs[:, :3, 3] - pred)
+        T_new[:, 3, 3] = 1.0
+        keep = max(p["velocity_window"], 2)
+        for t, o, T, Tn in zip(tracks, objs, T_obs, T_new):
+            t.T_world_object = Tn
             t.covariance = o.covariance
-            t.history = (t.history + [(stamp, *T[:3, 3])])[-max(p["velocity_window"], 2):]
+            t.history = (t.history + [(stamp, *T[:3, 3])])[-keep:]
             t.last_seen = stamp
             t.hits += 1
             t.age += 1

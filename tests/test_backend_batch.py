@@ -1,0 +1,194 @@
+"""The backend's batch paths give what the per-message, per-group definitions give: decoding
+a run of object messages, the identity vote on grid parts, grouping, fusion, the tracker's
+predictions and the synchroniser's median. Each reference below is the definition written
+out directly with the same libraries (scipy's complete linkage and Rotation.mean)."""
+import numpy as np
+import pytest
+from scipy.cluster.hierarchy import fcluster, linkage
+from scipy.spatial.transform import Rotation
+
+from edgemap.geometry import make_T
+from edgemap.messages import MessageError, ObjectMessage, decode_object_messages
+from runtime.backend import fusion
+from runtime.backend.sync import Synchronizer
+from runtime.backend.tracking import Track, Tracker
+
+
+def _messages(rng, n, sensor=3):
+    q = Rotation.random(n, random_state=int(rng.integers(1 << 30))).as_quat()
+    return [ObjectMessage(sensor, 7, 12.5, 1 + i % 2, int(rng.integers(1 << 32)), rng.normal(0, 2, 3), q[i],
+                          float(rng.uniform(0.01, 0.1)), np.diag(rng.uniform(0.001, 0.01, 3)), 0.75, 40, i % 256)
+            for i in range(n)]
+
+
+def _corrupt(raw: bytes, kind: int, rng) -> bytes:
+    b = bytearray(raw)
+    if kind == 0:  # one flipped byte anywhere: the CRC catches it
+        b[int(rng.integers(84))] ^= 1 + int(rng.integers(255))
+        return bytes(b)
+    msg = ObjectMessage.decode(raw)
+    if kind == 1:
+        msg.position = np.array([np.nan, 0, 0])
+    elif kind == 2:
+        msg.quaternion = np.array([0.0, 0.0, 0.0, 1.01])
+    elif kind == 3:
+        msg.sensor_id = 4  # valid on its own, but inside a frame of sensor 3
+    elif kind == 4:
+        msg.covariance = np.full((3, 3), np.inf)
+    else:
+        msg.assoc_distance = np.inf
+    return msg.encode()
+
+
+def test_a_run_of_messages_decodes_as_message_by_message():
+    """Valid and corrupted messages mixed: the same valid ones in order with the same fields,
+    the same count of bad ones, and the first bad one's own error."""
+    rng = np.random.default_rng(0)
+    for trial in range(30):
+        raws = [m.encode() for m in _messages(rng, int(rng.integers(1, 40)))]
+        for i in rng.choice(len(raws), min(len(raws), int(rng.integers(0, 4))), replace=False) if trial else []:
+            raws[i] = _corrupt(raws[i], int(rng.integers(6)), rng)
+        expect, errors = [], []
+        for r in raws:
+            try:
+                m = ObjectMessage.decode(r)
+                if m.sensor_id != 3:
+                    raise MessageError(f"a message of sensor {m.sensor_id} inside a frame of sensor 3")
+                expect.append(m)
+            except MessageError as e:
+                errors.append(str(e))
+        rec, bad, first = decode_object_messages(b"".join(raws), 3)
+        assert bad == len(errors) and len(rec) == len(expect)
+        assert (str(first) if first else None) == (errors[0] if errors else None)
+        for r, m in zip(rec, expect):
+            assert (int(r["object_id"]), int(r["class_id"]), int(r["detection"])) == (m.object_id, m.class_id, m.detection)
+            assert np.array_equal(r["position"].astype(float), m.position)
+            assert np.array_equal(r["quaternion"].astype(float), m.quaternion)
+    rec, bad, first = decode_object_messages(b"", 3)
+    assert len(rec) == 0 and bad == 0 and first is None
+    with pytest.raises(MessageError, match="multiple of 84"):
+        decode_object_messages(b"\0" * 85)
+
+
+def _vote_on_whole_class(obs, radius):
+    """resolve_identities' definition: complete linkage over every view of a class."""
+    keep = np.ones(len(obs), bool)
+    for c in np.unique(obs.class_id):
+        idx = np.flatnonzero(obs.class_id == c)
+        if len(set(obs.object_id[idx].tolist())) < 2:
+            continue
+        labels = fcluster(linkage(obs.positions[idx], method="complete"), t=radius, criterion="distance")
+        for lab in np.unique(labels):
+            members = idx[labels == lab]
+            score = {}
+            for i in members:
+                score[int(obs.object_id[i])] = score.get(int(obs.object_id[i]), 0.0) + float(obs.confidence[i])
+            if len(score) > 1:
+                winner = min(score, key=lambda k: (-score[k], k))
+                keep[members] = obs.object_id[members] == winner
+    return keep
+
+
+def _views(rng, n_objects=12, views=6, spread=0.05, models=4):
+    """Views of objects of two classes placed 0.2-1 m apart, naming one of a few models each."""
+    centres = np.cumsum(rng.uniform(0.2, 1.0, (n_objects, 3)) * [1, 0.3, 0], axis=0)
+    rows = []
+    for k, c in enumerate(centres):
+        for _ in range(views):
+            rows.append((k % 2 + 1, int(rng.integers(models)) + 10 * (k % 2), c + rng.normal(0, spread, 3)))
+    n = len(rows)
+    T = np.tile(np.eye(4), (n, 1, 1))
+    T[:, :3, :3] = Rotation.random(n, random_state=int(rng.integers(1 << 30))).as_matrix()
+    T[:, :3, 3] = [r[2] for r in rows]
+    ids = lambda j: np.array([r[j] for r in rows], np.int64)  # noqa: E731
+    return fusion.Observations(rng.integers(0, 8, n), ids(0), ids(1), T, rng.uniform(0, 0.1, n),
+                               np.tile(np.eye(3) * 0.01, (n, 1, 1)), np.zeros(n, np.int64),
+                               np.round(rng.uniform(0.2, 1.0, n), 1), None)
+
+
+def test_the_identity_vote_on_grid_parts_equals_the_vote_over_each_whole_class():
+    rng = np.random.default_rng(1)
+    for trial in range(40):
+        obs = _views(rng, spread=[0.02, 0.1, 0.3][trial % 3])
+        for radius in (0.1, 0.3, 0.6):
+            assert np.array_equal(fusion.identity_keep(obs, radius), _vote_on_whole_class(obs, radius))
+
+
+def test_a_view_exactly_at_the_radius_is_in_the_neighbouring_part():
+    pos = np.array([[0.0, 0, 0], [0.3, 0, 0], [0.6, 0, 0], [5.0, 5, 5]])  # 0.3 m steps: one chain
+    parts = fusion.neighbourhood_parts(pos, np.ones(4, np.int64), 0.3)
+    assert parts[0] == parts[1] == parts[2] != parts[3]
+    assert len(set(fusion.neighbourhood_parts(pos, np.array([1, 2, 1, 1]), 0.3)[:2])) == 2  # classes apart
+
+
+def test_groups_are_complete_linkage_clusters_per_model_in_model_order():
+    rng = np.random.default_rng(2)
+    for trial in range(30):
+        obs = _views(rng, n_objects=8, spread=[0.02, 0.2][trial % 2], models=2)
+        expect = []
+        for key in sorted(set(zip(obs.class_id.tolist(), obs.object_id.tolist()))):
+            idx = np.flatnonzero((obs.class_id == key[0]) & (obs.object_id == key[1]))
+            if len(idx) == 1:
+                expect.append(idx)
+                continue
+            labels = fcluster(linkage(obs.positions[idx], method="complete"), t=0.5, criterion="distance")
+            expect += [idx[labels == lab] for lab in np.unique(labels)]
+        got = fusion.group_indices(obs, 0.5)
+        assert len(got) == len(expect) and all(np.array_equal(a, b) for a, b in zip(got, expect))
+
+
+def _fuse_one(obs, g, symmetries):
+    """fuse_group's definition for one group: align, weights 1/d, weighted means."""
+    d = np.maximum(obs.assoc_distance[g], fusion.MIN_DISTANCE_M)
+    w = (1 / d) / (1 / d).sum()
+    ref = obs.T_world_object[g[int(np.argmin(d))]]
+    poses = [fusion.align_symmetric(obs.T_world_object[i], ref, symmetries) for i in g]
+    rot = Rotation.from_matrix(np.array([T[:3, :3] for T in poses])).mean(weights=w)
+    pos = np.einsum("i,ij->j", w, np.array([T[:3, 3] for T in poses]))
+    return make_T(rot.as_matrix(), pos), np.einsum("i,ijk->jk", w, obs.covariance[g]), float(w @ d)
+
+
+def test_batched_fusion_equals_fusing_each_group_on_its_own():
+    rng = np.random.default_rng(3)
+    yaw2 = [np.eye(4), make_T(Rotation.from_euler("z", 180, degrees=True).as_matrix(), [0.1, 0.0, 0.0])]
+    for trial in range(10):
+        obs = _views(rng, spread=0.05, models=3)
+        obs.T_world_object[:, :3, :3] = (Rotation.from_euler("z", rng.uniform(0, 360, (len(obs), 1)), degrees=True)
+                                         * Rotation.from_rotvec(rng.normal(0, 0.05, (len(obs), 3)))).as_matrix()
+        obs.assoc_distance[::5] = 0.0005  # floored at 1 mm: ties for the reference view
+        sym = {oid: yaw2 for oid in np.unique(obs.object_id).tolist() if oid % 2}
+        groups = fusion.group_indices(obs, 0.5)
+        if trial % 2:  # the quaternions world_observations passes along, or none
+            obs.quaternion = Rotation.from_matrix(obs.T_world_object[:, :3, :3]).as_quat()
+        for g, f in zip(groups, fusion.fuse_groups(obs, groups, sym)):
+            assert f.sensors == obs.sensor_id[g].tolist() and f.object_id == obs.object_id[g[0]]
+            if len(g) == 1:
+                assert np.array_equal(f.T_world_object, obs.T_world_object[g[0]])
+                continue
+            T, cov, dist = _fuse_one(obs, g, sym.get(f.object_id, [np.eye(4)]))
+            assert np.abs(f.T_world_object - T).max() < 1e-12 and np.abs(f.covariance - cov).max() < 1e-15
+            assert abs(f.assoc_distance - dist) < 1e-15
+
+
+def test_the_trackers_batch_predictions_are_each_tracks_own():
+    rng = np.random.default_rng(4)
+    tracker = Tracker(dict(velocity_window=3, max_speed=1.0))
+    for k in range(30):
+        h = [(float(t), *rng.normal(0, 2, 3)) for t in np.sort(rng.uniform(0, 5, int(rng.integers(1, 6))))]
+        if k % 7 == 0:
+            h = [h[0], h[0]]  # no time between the first and last position
+        tracker.tracks.append(Track(k, 1, 1, make_T(np.eye(3), rng.normal(0, 1, 3)), np.eye(3), h[-1][0], 0.0, h))
+    pred = tracker.predictions(6.0)
+    assert np.allclose(pred, [t.predict(6.0, 3, 1.0) for t in tracker.tracks], rtol=0, atol=1e-12)
+
+
+def test_the_synchronisers_median_of_the_other_sensors_is_numpys():
+    rng = np.random.default_rng(5)
+    sync = Synchronizer(range(9))
+    for _ in range(200):
+        s = int(rng.integers(9))
+        sync._set_latest(s, float(np.round(rng.uniform(0, 10), 1)))  # repeats: equal stamps
+        for q in range(9):
+            others = [v for k, v in sync.latest_stamp.items() if k != q]
+            expect = float(np.median(others)) if others else sync.latest_stamp.get(q)
+            assert sync._median_of_others(q) == expect
