@@ -9,7 +9,7 @@
 | training | training.bench | training throughput, crops/s (real loader and in-memory batches; on make dataset's chair set, or a tiny one rendered for it) |
 | latency | export.latency | ONNX Runtime latency per precision of the zoo's models, 1 thread |
 | edge | evaluation.bench_edge | per-stage time of the edge node, six objects, one core |
-| backend | evaluation.bench_backend | backend CPU time per frame-set against sensors and objects, one core (plot: docs/images/backend_scaling.png) |
+| backend | evaluation.bench_backend | backend CPU time per frame-set against sensors and objects, one core (plot: images/backend_scaling.png beside --md) |
 | staticmap | evaluation.bench_staticmap | the static map: edge view time and bytes, backend time per view and frame-set, one core |
 | recording | evaluation.bench_recording | the online edge (zoo models) per camera frame over the demo recording, per stage, one core |
 | soak | evaluation.bench_soak | the backend over zenoh for two minutes: 16 sensors at 10 Hz, 1 % garbage; memory at start and end, packets per second |
@@ -45,7 +45,7 @@ PACKAGES = ("numpy", "scipy", "opencv-python-headless", "onnx", "onnxruntime", "
 ORDER = ("render", "training", "latency", "edge", "backend", "staticmap", "recording", "soak")
 NOTES_MARKER = "<!-- notes: everything below is written by hand; make bench keeps it as it is -->"
 DEMO_RECORDING = REPO_ROOT / "assets" / "recordings" / "demo"
-BACKEND_PLOT = REPO_ROOT / "docs" / "images" / "backend_scaling.png"  # written by the backend benchmark
+BACKEND_PLOT = Path("images") / "backend_scaling.png"  # the backend benchmark's plot, beside the --md file
 TITLES = {"render": "Render speed (scenegen.bench)", "training": "Training throughput (training.bench)",
           "latency": "Inference latency per precision (export.latency)",
           "edge": "Edge node stages (evaluation.bench_edge)", "backend": "Backend scaling (evaluation.bench_backend)",
@@ -105,8 +105,9 @@ def zoo_onnx(zoo: Path) -> list[str]:
     return sorted(str(p) for p in Path(zoo).glob("*.onnx")) if Path(zoo).is_dir() else []
 
 
-def commands(full: bool, zoo: Path, tmp: Path) -> dict[str, tuple[str, list[str], Path | None]]:
-    """name -> (module, arguments, JSON file the module writes or None)."""
+def commands(full: bool, zoo: Path, tmp: Path, md: Path | None = None) -> dict[str, tuple[str, list[str], Path | None]]:
+    """name -> (module, arguments, JSON file the module writes or None). `md`: the markdown
+    file, beside which figures go (images/)."""
     small = not full
     lat = zoo_onnx(zoo)
     return {
@@ -119,10 +120,10 @@ def commands(full: bool, zoo: Path, tmp: Path) -> dict[str, tuple[str, list[str]
                     tmp / "latency.json"),
         "edge": ("evaluation.bench_edge", (["--repeats", "8"] if small else ["--repeats", "30"])
                  + ["--zoo", str(zoo), "--json", str(tmp / "edge.json")], tmp / "edge.json"),
-        "backend": ("evaluation.bench_backend", (["--sensors", "4", "8", "16", "32", "64", "--objects", "100", "--frames", "5",
-                                                  "--ros2"]
+        "backend": ("evaluation.bench_backend", (["--sensors", "4", "16", "64", "--objects", "100", "--frames", "4", "--ros2"]
                     if small else ["--sensors", "4", "8", "16", "32", "64", "128", "256", "--objects", "10", "100"])
-                    + ["--json", str(tmp / "backend.json"), "--plot", str(BACKEND_PLOT)], tmp / "backend.json"),
+                    + ["--json", str(tmp / "backend.json")]
+                    + (["--plot", str(Path(md).parent / BACKEND_PLOT)] if md else []), tmp / "backend.json"),
         "staticmap": ("evaluation.bench_staticmap", [str(DEMO_RECORDING), "--passes", "2" if small else "5",
                                                   "--json", str(tmp / "staticmap.json")], tmp / "staticmap.json"),
         "recording": ("evaluation.bench_recording", [str(DEMO_RECORDING), "--zoo", str(zoo), "--passes", "2" if small else "5",
@@ -220,9 +221,8 @@ def write_markdown(path: Path, data: dict) -> Path:
                     format_table(f)] + ([f"", f"*{f['note']}*"] if f.get("note") else [])
         if r.get("output", "").strip():
             out += ["", "```text", r["output"].rstrip(), "```"]
-        if name == "backend" and r["status"] == "ok" and r.get("figures") and BACKEND_PLOT.is_file():
-            out += ["", f"CPU ms per frame-set (median), one core: ![backend cost against sensors]"
-                    f"({BACKEND_PLOT.relative_to(path.parent) if BACKEND_PLOT.is_relative_to(path.parent) else BACKEND_PLOT})"]
+        if name == "backend" and r["status"] == "ok" and (Path(path).parent / BACKEND_PLOT).is_file():
+            out += ["", f"CPU ms per frame-set (median), one core: ![backend cost against sensors]({BACKEND_PLOT.as_posix()})"]
         out.append("")
     notes = _notes(path)
     if notes:
@@ -258,7 +258,7 @@ def main(argv=None) -> int:
             print(f"bench: {args.json} is not valid JSON; starting it afresh", file=sys.stderr)
     failed = []
     with tempfile.TemporaryDirectory(prefix="edgemap_bench_") as tmp:
-        cmds = commands(args.full, args.zoo, Path(tmp))
+        cmds = commands(args.full, args.zoo, Path(tmp), args.md)
         for name in [n for n in ORDER if n in args.only]:
             module, a, js = cmds[name]
             print(f"bench: {name} ({module}) ...", flush=True)

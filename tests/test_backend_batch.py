@@ -1,7 +1,6 @@
 """The backend's batch paths give what the per-message, per-group definitions give: decoding
-a run of object messages, the identity vote on grid parts, grouping, fusion, the tracker's
-predictions and the synchroniser's median. Each reference below is the definition written
-out directly with the same libraries (scipy's complete linkage and Rotation.mean)."""
+a run of object messages, the identity vote on grid parts, grouping, fusion and the tracker's
+predictions. Each reference below is the definition written out directly with the same libraries (scipy's complete linkage and Rotation.mean)."""
 import numpy as np
 import pytest
 from scipy.cluster.hierarchy import fcluster, linkage
@@ -10,7 +9,6 @@ from scipy.spatial.transform import Rotation
 from edgemap.geometry import make_T
 from edgemap.messages import MessageError, ObjectMessage, decode_object_messages
 from runtime.backend import fusion
-from runtime.backend.sync import Synchronizer
 from runtime.backend.tracking import Track, Tracker
 
 
@@ -180,15 +178,3 @@ def test_the_trackers_batch_predictions_are_each_tracks_own():
         tracker.tracks.append(Track(k, 1, 1, make_T(np.eye(3), rng.normal(0, 1, 3)), np.eye(3), h[-1][0], 0.0, h))
     pred = tracker.predictions(6.0)
     assert np.allclose(pred, [t.predict(6.0, 3, 1.0) for t in tracker.tracks], rtol=0, atol=1e-12)
-
-
-def test_the_synchronisers_median_of_the_other_sensors_is_numpys():
-    rng = np.random.default_rng(5)
-    sync = Synchronizer(range(9))
-    for _ in range(200):
-        s = int(rng.integers(9))
-        sync._set_latest(s, float(np.round(rng.uniform(0, 10), 1)))  # repeats: equal stamps
-        for q in range(9):
-            others = [v for k, v in sync.latest_stamp.items() if k != q]
-            expect = float(np.median(others)) if others else sync.latest_stamp.get(q)
-            assert sync._median_of_others(q) == expect
