@@ -91,6 +91,7 @@ transport:
     common_name: "edgemap-sensor-{id}"   # the certificate common name of sensor <id> (mutual TLS)
     username: "sensor-{id}"              # the user name of sensor <id> (auth.users_file)
     interfaces: []            # if given, the sensors must also come in on one of these network interfaces
+    ros2_consumers: []        # certificate common names / user names of ROS 2 consumers (e.g. [ros2-consumer]): may receive the ROS 2 output only
 
 # The backend (runtime/backend/node.py; docs/backend.md). Override with --set backend.KEY=VALUE.
 backend:

@@ -1,6 +1,6 @@
 """ROS 2 message types for the backend's outputs and the message log, without a ROS installation.
 
-The standard types (std_msgs, geometry_msgs, tf2_msgs, visualization_msgs) come from rosbags'
+The standard types (std_msgs, geometry_msgs, sensor_msgs, tf2_msgs, visualization_msgs) come from rosbags'
 ROS 2 Jazzy type store (their definitions are the same in Humble, Jazzy and Kilted). Two packages
 are registered here from definitions written for this project:
 
@@ -68,6 +68,7 @@ SENSOR_PACKET = "edgemap_msgs/msg/SensorPacket"
 DETECTIONS = "vision_msgs/msg/Detection3DArray"
 TF = "tf2_msgs/msg/TFMessage"
 MARKERS = "visualization_msgs/msg/MarkerArray"
+POINTCLOUD = "sensor_msgs/msg/PointCloud2"
 
 
 @lru_cache(maxsize=1)

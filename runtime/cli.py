@@ -235,6 +235,7 @@ def cmd_edge(args, cfg) -> int:
 
 
 def cmd_backend(args, cfg) -> int:
+    from runtime.backend.ros2 import settings as ros2_settings
     from runtime.launch import READY_LINE, backend_config, live_sensor_ids, load_cameras, resolve_sequence, run_backend
 
     dep, cfg = _apply_deployment(args, cfg)
@@ -271,9 +272,11 @@ def cmd_backend(args, cfg) -> int:
     def ready():
         print(READY_LINE, flush=True)
 
+    ros2_domain = ros2_settings(cfg.get("backend") or {})["domain_id"]  # the ROS 2 consumers' keys in the ACL
+
     counters = run_backend(backend_config(cfg, args.recording), args.objects, cameras, args.listen, args.out,
                            args.rrd, args.state, floor, ready, args.mcap, args.replay,
-                           args.ros2 or None, zenoh_settings=security.backend_settings(sorted(cameras)),
+                           args.ros2 or None, zenoh_settings=security.backend_settings(sorted(cameras), ros2_domain),
                            static_map=args.static_map)
     print(json.dumps({"backend": counters}), flush=True)
     return 0

@@ -138,7 +138,8 @@ def run_backend(cfg_backend: dict, object_dirs, cameras, listen: list[str], out:
     def make_backend(transport=None):
         publisher = None
         if ros["enabled"]:
-            publisher = ros2_out.ZenohRos2Publisher(transport.session, ros["keys"], ros["domain_id"], ros["node_name"])
+            publisher = ros2_out.ZenohRos2Publisher(transport.session, ros["keys"], ros["domain_id"], ros["node_name"],
+                                                    static_map=static_map is not None)
         outputs = [ros2_out.Ros2Outputs(publisher, message_log, ros["mesh_period_s"])] if publisher or message_log else []
         return Backend(cfg_backend, objects, cameras, out_path=out, state_path=state, viz=viz,
                        message_log=message_log, outputs=outputs, static_map_path=static_map)

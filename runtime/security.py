@@ -7,7 +7,9 @@ configuration for the two roles (docs/security.md):
 - backend: listens with its server certificate, asks every sensor for a certificate signed by
   the deployment's CA (mutual TLS) and/or a user name and password from its users file, and,
   with access control on, lets sensor <id> (its certificate's common name or its user name)
-  publish on `edgemap/sensors/<id>/...` only; nobody else may publish anything.
+  publish on `edgemap/sensors/<id>/...` only; nobody else may publish anything. The ROS 2
+  consumers it names (`ros2_consumers`) may subscribe to the backend's ROS 2 output and
+  receive it, and nothing else.
 - sensor: connects with its client certificate and/or its user name and password.
 """
 from __future__ import annotations
@@ -19,6 +21,9 @@ from edgemap.config import ConfigError
 from runtime.transport import KEY_ROOT
 
 SECTION = "transport"
+# The backend's ROS 2 topics (runtime.backend.ros2: TOPICS and STATIC_TOPIC), without the
+# leading slash: the zenoh-bridge-ros2dds keys; rmw_zenoh's are `<domain id>/<topic>/...`.
+ROS2_TOPICS = ("edgemap/tracks", "tf", "edgemap/markers", "edgemap/static_map")
 
 
 @dataclass(frozen=True)
@@ -36,6 +41,7 @@ class LinkSecurity:
     common_name: str = "edgemap-sensor-{id}"
     username: str = "sensor-{id}"
     interfaces: tuple = field(default_factory=tuple)
+    ros2_consumers: tuple = field(default_factory=tuple)
 
     @classmethod
     def from_config(cls, section: dict | None, source: str = "runtime config") -> "LinkSecurity":
@@ -51,7 +57,8 @@ class LinkSecurity:
                   access_control=_flag(acl, "access_control", "enabled", False, source),
                   common_name=_template(acl, "common_name", cls.common_name, source),
                   username=_template(acl, "username", cls.username, source),
-                  interfaces=tuple(_names(acl, "interfaces", source)))
+                  interfaces=tuple(_names(acl, "interfaces", source)),
+                  ros2_consumers=tuple(_names(acl, "ros2_consumers", source, "certificate common names or user names")))
         if sec.tls and not sec.root_ca:
             raise ConfigError(f"{source}: field '{SECTION}.tls.root_ca' is needed with tls.enabled: the CA "
                               "certificate (PEM) that signed the backend's and the sensors' certificates")
@@ -81,8 +88,9 @@ class LinkSecurity:
         return self.access_control and ((self.tls and self.mutual) or bool(self.users_file))
 
     # ----- zenoh settings -----
-    def backend_settings(self, sensors) -> dict:
-        """zenoh configuration (path -> value) of the backend that listens for these sensors."""
+    def backend_settings(self, sensors, ros2_domain_id: int = 0) -> dict:
+        """zenoh configuration (path -> value) of the backend that listens for these sensors
+        (and whose ROS 2 output, if any, uses this ROS_DOMAIN_ID)."""
         out = {}
         if self.tls:
             if not self.certificate:
@@ -95,7 +103,7 @@ class LinkSecurity:
         if self.users_file:
             out["transport/auth/usrpwd/dictionary_file"] = self.users_file
         if self.access_control:
-            out["access_control"] = self.access_control_config(sensors)
+            out["access_control"] = self.access_control_config(sensors, ros2_domain_id)
         return out
 
     def sensor_settings(self) -> dict:
@@ -121,9 +129,10 @@ class LinkSecurity:
         # Only TLS links: a plain tcp link would bypass the certificates.
         return {"transport/link/protocols": ["tls"], "transport/link/tls/root_ca_certificate": self.root_ca}
 
-    def access_control_config(self, sensors) -> dict:
+    def access_control_config(self, sensors, ros2_domain_id: int = 0) -> dict:
         """zenoh's `access_control`: deny by default; sensor <id> may put on its own keys and
-        is told of the backend's subscriptions; nothing else passes."""
+        is told of the backend's subscriptions; the ROS 2 consumers may subscribe to the ROS 2
+        keys and get their samples and the backend's liveliness tokens; nothing else passes."""
         if not ((self.tls and self.mutual) or self.users_file):
             raise ConfigError(f"{SECTION}.access_control.enabled needs a way to tell the sensors apart: mutual TLS "
                               f"({SECTION}.tls.enabled with mutual) or user names ({SECTION}.auth.users_file)")
@@ -143,7 +152,33 @@ class LinkSecurity:
             subjects.append(subject)
             policies.append(dict(id=f"sensor {sid}", rules=[f"sensor {sid} publishes", "backend subscriptions"],
                                  subjects=[f"sensor {sid}"]))
+        if self.ros2_consumers:
+            r, subject = self._ros2_consumer_rules(int(ros2_domain_id))
+            rules += r
+            subjects.append(subject)
+            policies.append(dict(id="ros2 consumers", rules=[x["id"] for x in r], subjects=[subject["id"]]))
         return dict(enabled=True, default_permission="deny", rules=rules, subjects=subjects, policies=policies)
+
+    def _ros2_consumer_rules(self, domain: int) -> tuple[list, dict]:
+        """What a zenoh-bridge-ros2dds or an rmw_zenoh router needs to get the ROS 2 output: to
+        declare its subscriptions (ingress) and be sent the samples (egress) on both key
+        conventions, and (rmw_zenoh's graph) to ask for and be told of the backend's liveliness
+        tokens. No put, no query, no token of its own: it cannot publish to the backend."""
+        keys = [*ROS2_TOPICS, *(f"{domain}/{t}/**" for t in ROS2_TOPICS)]
+        graph = [f"@ros2_lv/{domain}/**"]
+        rules = [dict(id="ros2 consumers subscribe", permission="allow", flows=["ingress"],
+                      messages=["declare_subscriber"], key_exprs=keys),
+                 dict(id="ros2 output", permission="allow", flows=["egress"], messages=["put"], key_exprs=keys),
+                 dict(id="ros2 graph asked", permission="allow", flows=["ingress"],
+                      messages=["declare_liveliness_subscriber", "liveliness_query"], key_exprs=graph),
+                 dict(id="ros2 graph told", permission="allow", flows=["egress"],
+                      messages=["liveliness_token"], key_exprs=graph)]
+        subject = dict(id="ros2 consumers")
+        if self.tls and self.mutual:
+            subject["cert_common_names"] = list(self.ros2_consumers)
+        if self.users_file:
+            subject["usernames"] = list(self.ros2_consumers)
+        return rules, subject
 
 
 def _group(section: dict, name: str, source: str) -> dict:
@@ -182,10 +217,10 @@ def _template(g: dict, key: str, default: str, source: str) -> str:
     return v
 
 
-def _names(g: dict, key: str, source: str) -> list:
+def _names(g: dict, key: str, source: str, what: str = "interface names") -> list:
     v = g.get(key) or []
     if not isinstance(v, list) or not all(isinstance(x, str) and x for x in v):
-        raise ConfigError(f"{source}: field '{SECTION}.access_control.{key}' must be a list of interface names")
+        raise ConfigError(f"{source}: field '{SECTION}.access_control.{key}' must be a list of {what}")
     return v
 
 

@@ -198,3 +198,106 @@ def test_deployment_transport_paths_are_relative_to_the_file_and_live_sensors(tm
     t = dep["config"]["transport"]
     assert t["tls"]["root_ca"] == str(tmp_path / "certs" / "ca.pem")
     assert t["auth"]["users_file"] == str(tmp_path / "certs" / "users.txt")
+
+
+# A ROS 2 consumer process (what a zenoh-bridge-ros2dds or an rmw_zenoh router does on the
+# backend's session): subscribes to /edgemap/tracks under both key conventions, prints
+# "subscribed", tries to publish as sensor 0, then counts the samples until it has argv[3] of
+# each (or, with 0, until a line on stdin), and prints what it got and the tokens it sees.
+CONSUMER = textwrap.dedent("""
+    import json, sys, threading, time
+    from runtime.backend.ros2 import rmw_zenoh_key
+    from edgemap import ros2_types as rt
+    from runtime.security import LinkSecurity
+    from runtime.transport import FramePacket, ZenohTransport, objects_key
+    endpoint, section, want = sys.argv[1], json.loads(sys.argv[2]), int(sys.argv[3])
+    counts, lock, stop = {"ros2dds": 0, "rmw_zenoh": 0}, threading.Lock(), threading.Event()
+    def on(sample):
+        with lock:
+            counts["rmw_zenoh" if str(sample.key_expr).startswith("0/") else "ros2dds"] += 1
+    with ZenohTransport(connect=[endpoint], settings=LinkSecurity.from_config(section).sensor_settings()) as t:
+        subs = [t.session.declare_subscriber(k, on)
+                for k in ("edgemap/tracks", rmw_zenoh_key("/edgemap/tracks", rt.DETECTIONS))]
+        print("subscribed", flush=True)
+        put_matched = t.wait_for_subscribers(objects_key(0), 5.0)
+        t.publish(objects_key(0), FramePacket(0, 77, 77.0).encode())
+        if want == 0:
+            threading.Thread(target=lambda: (sys.stdin.readline(), stop.set()), daemon=True).start()
+        deadline = time.monotonic() + 180
+        while time.monotonic() < deadline and not stop.is_set():
+            with lock:
+                if want and min(counts.values()) >= want:
+                    break
+            time.sleep(0.05)
+        tokens = [str(r.ok.key_expr) for r in t.session.liveliness().get("@ros2_lv/0/**") if r.ok]
+    print(json.dumps(dict(counts, put_matched=put_matched, tokens=len(tokens))), flush=True)
+""")
+
+
+def test_a_ros2_consumer_gets_the_tracks_and_a_sensor_does_not(certs, tmp_path):
+    """Access control with `ros2_consumers: [ros2-consumer]`: the consumer's certificate
+    receives /edgemap/tracks on both key conventions and the backend's liveliness tokens, and
+    cannot publish as a sensor; sensor 0's certificate, subscribing the same way, gets nothing."""
+    from pathlib import Path
+
+    from backend_helpers import pose
+    from runtime.backend import ros2
+    from security_helpers import make_cert
+    from test_backend import CFG, send
+
+    consumer_cert = make_cert(Path(certs["ca"]).parent, "ros2-consumer", "ros2-consumer")
+    endpoint = f"tls/127.0.0.1:{free_tcp_port()}"
+    backend_sec = LinkSecurity.from_config({**tls_section(certs["ca"], certs["backend"]),
+                                            "access_control": dict(enabled=True, ros2_consumers=["ros2-consumer"])})
+    chair, cams = make_chair(tmp_path / "chair"), ring_cameras(2)
+
+    def consumer(cert, want):
+        return subprocess.Popen([sys.executable, "-c", CONSUMER, endpoint, json.dumps(tls_section(certs["ca"], cert)),
+                                 str(want)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+
+    with ZenohTransport(listen=[endpoint], settings=backend_sec.backend_settings([0, 1])) as rx:
+        rx.subscribe(ALL_OBJECTS)
+        pub = ros2.ZenohRos2Publisher(rx.session)
+        b = Backend(CFG, [chair], cams, outputs=[ros2.Ros2Outputs(pub)])
+        procs = {"consumer": consumer(consumer_cert, 3), "sensor 0": consumer(certs[0], 0)}
+        assert [p.stdout.readline().strip() for p in procs.values()] == ["subscribed"] * 2
+        k, deadline = 0, time.monotonic() + 180
+        while procs["consumer"].poll() is None and time.monotonic() < deadline:
+            send(b, cams, k, [(chair, pose(0.5, 0, 0))])  # a frame-set: its tracks go out
+            k += 1
+            time.sleep(0.1)
+        procs["sensor 0"].stdin.write("stop\n")
+        procs["sensor 0"].stdin.flush()
+        outs = {name: json.loads(p.communicate(timeout=180)[0].strip().splitlines()[-1]) for name, p in procs.items()}
+        b.close()
+        received = []
+        while (sample := rx.receive(0.5)) is not None:
+            received.append(sample)
+    assert outs["consumer"]["ros2dds"] >= 3 and outs["consumer"]["rmw_zenoh"] >= 3
+    assert outs["consumer"]["tokens"] == 1 + len(ros2.TOPICS)  # the node and its publishers
+    assert outs["sensor 0"] == dict(ros2dds=0, rmw_zenoh=0, put_matched=True, tokens=0)
+    assert not outs["consumer"]["put_matched"]
+    # Only sensor 0's own key took a sample: its test put; the consumer's was dropped.
+    assert [(key, FramePacket.decode(p).seq) for key, p in received] == [(objects_key(0), 77)]
+
+
+def test_ros2_consumer_rules_name_the_ros2_keys_only(certs):
+    from runtime.backend import ros2
+    from runtime.security import ROS2_TOPICS
+
+    assert set(ROS2_TOPICS) == {ros2.ros2dds_key(t) for t in (*ros2.TOPICS, ros2.STATIC_TOPIC)}
+    sec = LinkSecurity.from_config({**tls_section(certs["ca"], certs["backend"]),
+                                    "access_control": dict(enabled=True, ros2_consumers=["ros2-consumer"])})
+    acl = sec.backend_settings([0], ros2_domain_id=7)["access_control"]
+    subject = next(s for s in acl["subjects"] if s["id"] == "ros2 consumers")
+    assert subject == dict(id="ros2 consumers", cert_common_names=["ros2-consumer"])
+    policy = next(p for p in acl["policies"] if p["id"] == "ros2 consumers")
+    rules = {r["id"]: r for r in acl["rules"] if r["id"] in policy["rules"]}
+    assert "put" not in {m for r in rules.values() if r["flows"] == ["ingress"] for m in r["messages"]}
+    assert rules["ros2 output"]["key_exprs"] == [*ROS2_TOPICS, *(f"7/{t}/**" for t in ROS2_TOPICS)]
+    assert rules["ros2 graph told"]["key_exprs"] == ["@ros2_lv/7/**"]
+    with pytest.raises(ConfigError, match=r"transport\.access_control\.ros2_consumers"):
+        LinkSecurity.from_config({"access_control": dict(ros2_consumers="ros2-consumer")})
+    assert not any(s["id"] == "ros2 consumers" for s in LinkSecurity.from_config(
+        {**tls_section(certs["ca"], certs["backend"]), "access_control": dict(enabled=True)})
+        .backend_settings([0])["access_control"]["subjects"])

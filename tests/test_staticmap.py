@@ -240,3 +240,81 @@ def test_the_map_survives_a_backend_restart(tmp_path):
     _run(again, cams, meshes, [3.0])
     after, _ = again.static_map.occupied()
     assert len(after) >= 0.9 * len(before)
+
+
+def test_the_map_goes_out_as_a_ros2_point_cloud_at_its_write_period(tmp_path):
+    """--static-map with the ROS 2 outputs: /edgemap/static_map (sensor_msgs/msg/PointCloud2) on
+    both key conventions, once per write, decoded by rosbags into MAP.ply's points; and the same
+    channel in the MCAP log, decoded by mcap_ros2."""
+    import threading
+    import time
+
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    from edgemap import ros2_types as rt
+    from edgemap.message_log import McapMessageLog
+    from runtime.backend import ros2
+    from runtime.backend.staticmap import read_map
+    from runtime.launch import free_tcp_port
+    from runtime.transport import ZenohTransport
+
+    cams, chair = cameras(2), make_chair(tmp_path / "chair")
+    meshes = [_floor(), _box(*CABINET)]
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    got, lock = [], threading.Lock()
+    now = [0.0]
+
+    def keep(sample):
+        with lock:
+            got.append((str(sample.key_expr), sample.payload.to_bytes()))
+
+    def wait(cond, what):
+        deadline = time.monotonic() + 60
+        while not cond():
+            assert time.monotonic() < deadline, f"gave up waiting for {what}"
+            time.sleep(0.02)
+
+    def count(prefix):
+        with lock:
+            return len([k for k, _ in got if k.startswith(prefix)])
+
+    cfg = {"sync": {"max_lag_s": None, "timeout_s": None}, "static_map": {"write_period_s": 5.0}}
+    mlog = McapMessageLog(tmp_path / "log.mcap", describe=ros2.describe_sample)
+    with ZenohTransport(listen=[endpoint]) as backend_side, ZenohTransport(connect=[endpoint]) as ros_side:
+        subs = [ros_side.session.declare_subscriber(k, keep) for k in ("edgemap/static_map", "0/edgemap/static_map/*/*")]
+        pub = ros2.ZenohRos2Publisher(backend_side.session, static_map=True)
+        clock = lambda: now[0]  # noqa: E731 - the backend's monotonic clock, stepped 3 s a frame-set
+        b = Backend(cfg, [chair], cams, clock=clock, message_log=mlog, static_map_path=tmp_path / "MAP.ply",
+                    outputs=[ros2.Ros2Outputs(pub, mlog)])
+        wait(lambda: all(p.matching_status.matching for p in pub.publishers(ros2.STATIC_TOPIC)), "the subscribers")
+        tokens = [str(r.ok.key_expr) for r in ros_side.session.liveliness().get("@ros2_lv/**") if r.ok]
+        for s in (1.0, 2.0, 3.0, 4.0):
+            now[0] += 3.0  # writes at 6 s and 12 s (5 s period), not at 3 s and 9 s
+            for sid, cam in cams.items():
+                b.receive(static_key(sid), view(cam, meshes, stamp=s, seq=int(s)).encode())
+                b.receive(objects_key(sid), FramePacket(sid, int(s), s).encode())
+        b.flush()
+        b.close()  # and the last write
+        assert b.counters.frame_sets == 4
+        wait(lambda: count("edgemap/static_map") == 3 and count("0/") == 3, "three writes on both keys")
+        for s in subs:
+            s.undeclare()
+    assert any(t.endswith(f"/%edgemap%static_map/sensor_msgs::msg::dds_::PointCloud2_/{rt.type_hash(rt.POINTCLOUD)}"
+                          "/::,10:,:,:,,") for t in tokens)
+    centres, labels, _ = read_map(tmp_path / "MAP.ply")
+    assert len(centres) > 300
+    clouds = {k.split("/")[0]: rt.deserialize(p, rt.POINTCLOUD) for k, p in got}  # the last of each convention
+    for cloud in clouds.values():
+        assert cloud.header.frame_id == "world" and cloud.height == 1 and cloud.width == len(centres)
+        assert [(f.name, f.offset, f.datatype) for f in cloud.fields] == [
+            ("x", 0, 7), ("y", 4, 7), ("z", 8, 7), ("label", 12, 2)]
+        pts = np.frombuffer(cloud.data.tobytes(), ros2.STATIC_POINT)
+        assert np.array_equal(np.stack([pts["x"], pts["y"], pts["z"]], 1), centres.astype(np.float32))
+        assert np.array_equal(pts["label"], labels)
+    with open(tmp_path / "log.mcap", "rb") as f:
+        logged = [(s.name, m) for s, c, _, m in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages()
+                  if c.topic == ros2.STATIC_TOPIC]
+    assert len(logged) == 3 and logged[-1][0] == rt.POINTCLOUD
+    last = logged[-1][1]
+    assert last.width == len(centres) and bytes(last.data) == clouds["edgemap"].data.tobytes()

@@ -264,8 +264,11 @@ class Backend:
     def write_static_map(self) -> None:
         path, n = self.static_map.write(self.static_map_path, self._last_boxes)
         log.info("backend: static map %s: %d voxels from %d views", path, n, self.static_map.packets)
-        if self.viz is not None and hasattr(self.viz, "log_static_map"):
-            self.viz.log_static_map(*self.static_map.occupied(self._last_boxes), self.static_map.voxel_size)
+        takers = [o for o in (self.viz, *self.outputs) if hasattr(o, "log_static_map")]  # rerun, ROS 2
+        if takers:
+            centres, labels = self.static_map.occupied(self._last_boxes)
+            for o in takers:
+                o.log_static_map(centres, labels, self.static_map.voxel_size)
 
     def _boxes(self, tracks) -> list:
         """(T_world_object, lo, hi) of the reported tracks: the mesh's box in its frame."""

@@ -10,6 +10,11 @@ Per processed frame-set, stamped with the frame-set stamp:
 | `/tf` | tf2_msgs/msg/TFMessage | `world` -> `edgemap/<class>_<track id>` per reported track |
 | `/edgemap/markers` | visualization_msgs/msg/MarkerArray | per track, in its tf frame: box, label, voxel sub-map, mesh |
 
+With a static map (`--static-map`), each time the backend writes MAP.ply (its write period,
+not per frame-set), stamped with the publish time:
+
+| `/edgemap/static_map` | sensor_msgs/msg/PointCloud2 | the occupied voxels: x, y, z float32, label uint8, frame `world` |
+
 Zenoh keys of a topic (both are declared; zenoh sends only where a subscriber matches):
 - zenoh-bridge-ros2dds: the topic without its leading slash (`edgemap/tracks`);
 - rmw_zenoh: `<domain id>/<topic without slash>/<DDS type name>/<RIHS01 type hash>`, with the
@@ -34,7 +39,8 @@ from runtime.transport import FramePacket, SegmentPacket
 
 log = logging.getLogger(__name__)
 
-TOPICS = {"/edgemap/tracks": rt.DETECTIONS, "/tf": rt.TF, "/edgemap/markers": rt.MARKERS}
+TOPICS = {"/edgemap/tracks": rt.DETECTIONS, "/tf": rt.TF, "/edgemap/markers": rt.MARKERS}  # per frame-set
+STATIC_TOPIC = "/edgemap/static_map"  # per static map write, when the backend keeps one
 WORLD_FRAME = "world"
 DEFAULTS = dict(enabled=False, domain_id=0, node_name="edgemap_backend", keys=["ros2dds", "rmw_zenoh"],
                 mesh_period_s=2.0)
@@ -45,6 +51,10 @@ _RMW_ZENOH_QOS = "::,10:,:,:,,"
 # visualization_msgs/msg/Marker constants
 CUBE, POINTS, TEXT_VIEW_FACING, TRIANGLE_LIST = 1, 8, 9, 11
 ADD, DELETE = 0, 2
+# sensor_msgs/msg/PointField datatypes
+UINT8, FLOAT32 = 2, 7
+# A static map point as PointCloud2 data: the MAP.ply vertex layout (docs/formats/static_map.md), packed.
+STATIC_POINT = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("label", "u1")])
 
 
 def settings(cfg_backend: dict, enabled: bool | None = None) -> dict:
@@ -111,6 +121,17 @@ def _colour(rgb, a: float = 1.0):
     return rt.msg("std_msgs/msg/ColorRGBA", r=float(rgb[0]), g=float(rgb[1]), b=float(rgb[2]), a=float(a))
 
 
+def static_cloud(seconds: float, centres: np.ndarray, labels: np.ndarray):
+    """sensor_msgs/msg/PointCloud2 of the static map: one unordered row, 13 bytes a point."""
+    rows = np.zeros(len(centres), STATIC_POINT)
+    rows["x"], rows["y"], rows["z"], rows["label"] = centres[:, 0], centres[:, 1], centres[:, 2], labels
+    fields = [rt.msg("sensor_msgs/msg/PointField", name=name, offset=STATIC_POINT.fields[name][1],
+                     datatype=UINT8 if name == "label" else FLOAT32, count=1) for name in STATIC_POINT.names]
+    return rt.msg(rt.POINTCLOUD, header=rt.header(seconds, WORLD_FRAME), height=1, width=len(rows), fields=fields,
+                  is_bigendian=False, point_step=STATIC_POINT.itemsize, row_step=STATIC_POINT.itemsize * len(rows),
+                  data=np.frombuffer(rows.tobytes(), np.uint8), is_dense=True)
+
+
 def _marker(hdr, ns: str, mid: int, mtype: int, action: int = ADD, pose=None, scale=(1.0, 1.0, 1.0),
             colour=None, points=(), text: str = ""):
     c = _constants()
@@ -139,10 +160,18 @@ class Ros2Outputs:
     def log_frame(self, backend, result) -> None:
         t_ns = self.clock()
         for topic, typename, message in self.messages(backend, result):
-            if self.publisher is not None:
-                self._publish(topic, typename, message, t_ns)
-            if self.message_log is not None:
-                self.message_log.write_message(topic, typename, message, t_ns)
+            self._send(topic, typename, message, t_ns)
+
+    def log_static_map(self, centres, labels, voxel_size) -> None:
+        """The static map as the backend has just written it (MAP.ply's points and labels)."""
+        t_ns = self.clock()
+        self._send(STATIC_TOPIC, rt.POINTCLOUD, static_cloud(t_ns / 1e9, centres, labels), t_ns)
+
+    def _send(self, topic, typename, message, t_ns) -> None:
+        if self.publisher is not None:
+            self._publish(topic, typename, message, t_ns)
+        if self.message_log is not None:
+            self.message_log.write_message(topic, typename, message, t_ns)
 
     def _publish(self, topic, typename, message, t_ns) -> None:
         """A failed put (a closing session, a network fault) costs that message, counted in
@@ -246,9 +275,11 @@ def rmw_zenoh_attachment(seq: int, t_ns: int, gid: bytes) -> bytes:
 
 
 class ZenohRos2Publisher:
-    """Publishes ROS 2 messages (CDR) on a zenoh session under the configured key conventions."""
+    """Publishes ROS 2 messages (CDR) on a zenoh session under the configured key conventions:
+    the TOPICS, and STATIC_TOPIC when static_map (the backend keeps a static map)."""
 
-    def __init__(self, session, keys=KEY_CONVENTIONS, domain_id: int = 0, node_name: str = "edgemap_backend"):
+    def __init__(self, session, keys=KEY_CONVENTIONS, domain_id: int = 0, node_name: str = "edgemap_backend",
+                 static_map: bool = False):
         import zenoh
 
         self.session, self.domain_id = session, int(domain_id)
@@ -259,7 +290,8 @@ class ZenohRos2Publisher:
         if "rmw_zenoh" in keys:
             self._tokens.append(session.liveliness().declare_token(
                 f"@ros2_lv/{self.domain_id}/{zid}/0/0/NN/%/%/{node_name}"))
-        for eid, (topic, typename) in enumerate(TOPICS.items(), start=1):
+        topics = {**TOPICS, **({STATIC_TOPIC: rt.POINTCLOUD} if static_map else {})}
+        for eid, (topic, typename) in enumerate(topics.items(), start=1):
             pubs = []
             opts = dict(congestion_control=zenoh.CongestionControl.DROP, reliability=zenoh.Reliability.RELIABLE)
             if "ros2dds" in keys:
