@@ -152,6 +152,10 @@ class LinkSecurity:
             subjects.append(subject)
             policies.append(dict(id=f"sensor {sid}", rules=[f"sensor {sid} publishes", "backend subscriptions"],
                                  subjects=[f"sensor {sid}"]))
+        sensor_names = {n for s in subjects for n in s.get("cert_common_names", []) + s.get("usernames", [])}
+        if sensor_names & set(self.ros2_consumers):
+            raise ConfigError(f"{SECTION}.access_control.ros2_consumers: {sorted(sensor_names & set(self.ros2_consumers))} "
+                              "also name a sensor; a consumer needs a certificate or user name of its own")
         if self.ros2_consumers:
             r, subject = self._ros2_consumer_rules(int(ros2_domain_id))
             rules += r

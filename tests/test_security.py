@@ -298,6 +298,9 @@ def test_ros2_consumer_rules_name_the_ros2_keys_only(certs):
     assert rules["ros2 graph told"]["key_exprs"] == ["@ros2_lv/7/**"]
     with pytest.raises(ConfigError, match=r"transport\.access_control\.ros2_consumers"):
         LinkSecurity.from_config({"access_control": dict(ros2_consumers="ros2-consumer")})
+    with pytest.raises(ConfigError, match="also name a sensor"):
+        LinkSecurity.from_config({**tls_section(certs["ca"], certs["backend"]), "access_control": dict(
+            enabled=True, ros2_consumers=["edgemap-sensor-0"])}).backend_settings([0])
     assert not any(s["id"] == "ros2 consumers" for s in LinkSecurity.from_config(
         {**tls_section(certs["ca"], certs["backend"]), "access_control": dict(enabled=True)})
         .backend_settings([0])["access_control"]["subjects"])
