@@ -227,6 +227,9 @@ def cmd_edge(args, cfg) -> int:
         n = run_edge(node, source, transport, args.max_frames)
     skipped = getattr(source, "skipped", [])
     log.info("edge: sent %d frames", n)
+    # Per-stage counts (runtime.edge.node.EdgeStats): where the node loses its objects.
+    print(json.dumps({"edge": {"sensor": args.camera if args.camera is not None else args.sensor,
+                               **node.stats.as_dict()}}), flush=True)
     if skipped:
         # Said whatever the log level: a user must learn which files of the recording are bad.
         print(f"runtime edge: camera {args.camera if args.camera is not None else args.sensor}: "

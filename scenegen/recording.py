@@ -167,10 +167,23 @@ def _place_person(rng, floor, scene_cfg, spec, targets, meta, pool, F, j: int) -
     for it in items:  # sample_people numbers from 0 on every call
         it.name = f"person{j}_" + it.name.split("_", 1)[1]
         it.instance_id = S.PERSON_ID0 + j
+    if items and spec.dressed_like_target:
+        dress_like(items, targets[spec.target])
     if items:
         _, c, r = floor.taken[-1]
         floor.taken[-1] = (f"person{j}", c, r)
     return items
+
+
+def dress_like(person: list[S.Item], target: S.Item) -> None:
+    """The person's clothes (every part not of skin) in the target's colours, their fabric kept:
+    person and chair of one colour, so colour does not tell the occluder from the object.
+    Changed after drawing, so the scene's other draws are those of the undressed scenario."""
+    for it in person:
+        if it.name.rsplit("_", 1)[-1].startswith(("head", "forearm")):
+            continue  # skin: head and forearms (hands)
+        it.material = {**it.material, "color": list(target.material["color"]),
+                       "color2": list(target.material["color2"])}
 
 
 def sample_recording_scene(rng: np.random.Generator, cfg: dict, scenario: Scenario,

@@ -35,10 +35,12 @@ class ObjectSpec:
 class PersonSpec:
     """What one person does: push (walks behind a moving object, hands on it), sit (on an
     unmoved chair for the whole recording), walk (crosses the room), stand. `target` is the
-    index into Scenario.objects for push and sit."""
+    index into Scenario.objects for push and sit. `dressed_like_target`: the clothes take the
+    target's colours (a seated person the camera can hardly tell from the chair by colour)."""
 
     action: str
     target: int | None = None
+    dressed_like_target: bool = False
 
 
 @dataclass(frozen=True)
@@ -60,6 +62,9 @@ SCENARIOS: dict[str, Scenario] = {s.name: s for s in (
     Scenario("chair_sit", "sit", "a person sitting on a chair that stays put", 2,
              (ObjectSpec("chair", None, (0.0, 0.0)),),
              (PersonSpec("sit", 0),)),
+    Scenario("chair_sit_alike", "sitalike", "a person dressed in the chair's colours sitting on it", 6,
+             (ObjectSpec("chair", None, (0.0, 0.0)),),
+             (PersonSpec("sit", 0, dressed_like_target=True),)),
     Scenario("two_chairs", "two", "two different chair models, one pushed, a person walking by", 3,
              (ObjectSpec("chair", None, (0.6, 1.0), 40.0), ObjectSpec("chair", None, (0.0, 0.0))),
              (PersonSpec("push", 0), PersonSpec("walk")), 1.2),
@@ -92,5 +97,7 @@ def check_scenario(s: Scenario) -> None:
             o = s.objects[p.target]
             if p.action == "push" and o.move_m[1] <= 0.2:
                 raise ValueError(f"scenario {s.name}: people[{i}] pushes objects[{p.target}], which does not move")
+            if p.dressed_like_target and p.target is None:
+                raise ValueError(f"scenario {s.name}: people[{i}].dressed_like_target needs a target")
             if p.action == "sit" and (o.cls != "chair" or o.move_m[1] > 0):
                 raise ValueError(f"scenario {s.name}: people[{i}] sits on objects[{p.target}], not an unmoved chair")

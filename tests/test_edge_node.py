@@ -345,3 +345,60 @@ def test_segment_fallback_only_where_the_class_has_few_models(cfg, chair, tmp_pa
     assert run(1) == []
     dets = run(0)
     assert len(dets) == 2 and all(d.debug["mode"] == "segment" for d in dets)
+
+
+def _seated_scene(chair, onnx_path: Path):
+    """The box chair with a seated person's thighs and torso (boxes) over its seat, seen from
+    above the front: the seat's four keypoints are hidden, only the backrest's two are painted
+    (as blobs for the tiny keypoint network), so PnP has too few keypoints; the person's
+    pixels are the frame's person mask, as a recording's person mask gives them."""
+    import trimesh
+
+    from edge_helpers import SEAT_H, intrinsics, look_at, posed, render
+
+    colours = write_keypoint_onnx(onnx_path, w=128, h=128)
+    T = geometry.make_T(Rotation.from_euler("z", 25, degrees=True).as_matrix(), [0.0, -0.2, 0])
+    person = trimesh.util.concatenate([
+        trimesh.creation.box([0.50, 0.50, 0.16], geometry.make_T(np.eye(3), [0.05, 0, SEAT_H + 0.08])),  # thighs
+        trimesh.creation.box([0.22, 0.40, 0.55], geometry.make_T(np.eye(3), [-0.10, 0, SEAT_H + 0.43]))])  # torso
+    person.apply_transform(T)
+    w, h = 240, 180
+    K, T_wc = intrinsics(w, h), look_at((2.0, 0.2, 1.4), (0, 0, 0.4))
+    depth, ids = render([posed(chair, T), person], K, T_wc, w, h)
+    uv = gt_keypoints_2d(chair, geometry.invert_T(T_wc) @ T, K, np.zeros(5), (w, h))[:, :2]
+    px = np.clip(np.round(uv).astype(int), 0, [w - 1, h - 1])
+    seen = ids[px[:, 1], px[:, 0]] == 0  # the keypoint's pixel shows the chair, not the person
+    color = draw_keypoint_blobs(np.zeros((h, w, 3), np.uint8), uv[seen], colours[seen])
+    from runtime.sources import Frame, GtObject
+
+    frame = Frame(0, 1.0, color, depth, K, np.zeros(5), T_wc, 0, "t0001.000",
+                  instance_mask=(ids == 0).astype(np.uint16), person_mask=ids == 1,
+                  floor_world=np.array([0, 0, 1.0, 0.0]), gt_objects=[GtObject(chair.name, "chair", T, 1, None)])
+    return frame, T, int(seen.sum())
+
+
+def test_a_chair_under_a_seated_person_is_posed_from_its_segment(cfg, chair, tmp_path):
+    """A seated person hides the seat's keypoints: fewer than four reach pnp_min_confidence, so
+    the keypoint path has no PnP pose and (the paper, or segment_fallback_unassociated off)
+    drops the chair. With the fallback on, the segment (legs and backrest around the person)
+    is posed alone, as accurately as segment mode does; the node's stage counts show where."""
+    frame, T_gt, seen = _seated_scene(chair, tmp_path / "chair.onnx")
+    assert seen < 4
+
+    def node(on):
+        c = {**cfg, "edge": {**cfg["edge"], "segment_fallback_unassociated": on}}
+        return EdgeNode(c, [chair], {"chair": tmp_path / "chair.onnx"}, GroundTruthDetector({chair.name: chair.cls}))
+
+    off = node(False)
+    assert off.process(frame) == []
+    assert off.stats.segmented == 1 and off.stats.keypoints == 1 and off.stats.pnp == 0 and off.stats.sent == 0
+    on = node(True)
+    dets = on.process(frame)
+    assert len(dets) == 1 and dets[0].debug["mode"] == "segment"
+    assert dets[0].message.confidence <= SEGMENT_MODE_MAX_CONFIDENCE
+    dt, dr = geometry.symmetric_pose_error(frame.T_world_cam @ dets[0].T_cam_object, T_gt, [np.eye(4)],
+                                           chair.mesh.centroid)
+    print(f"seated: {dt * 100:.1f} cm {dr:.1f} deg, {len(dets[0].points)} segment points")
+    assert dt < 0.03 and dr < 3.0
+    s = on.stats.as_dict()
+    assert (s["keypoints_confident"], s["pnp"], s["segment_mode"], s["sent"]) == (0, 0, 1, 1)
