@@ -229,6 +229,9 @@ class _Candidate:
     alternatives: list = dataclasses.field(default_factory=list)
     # Segment mode: the models to try (None: every model of the detection's class).
     segment_models: list | None = None
+    # Segment mode: extra starts (model, T_cam_object), the upright PnP poses eq. 2 refused.
+    segment_seeds: list = dataclasses.field(default_factory=list)
+    segment_inliers: np.ndarray | None = None  # (K,) bool: keypoints segment mode also scores by (PnP's inliers)
     tree: cKDTree | None = None  # of `points`, built once for association and every ICP run
     turn: int = 0  # the quarter turn the turn model cropped it with (0: standing)
 
@@ -500,10 +503,16 @@ class EdgeNode:
             for i, k in enumerate(with_pose):
                 if i in matched or (limit > 0 and len(self._models_for(k.det)) > limit):
                     continue
-                # The models PnP ranked for its keypoints (model_candidates of them).
-                models = [k.pnp.model] + [r.model for r, _ in k.alternatives]
+                # The models PnP ranked for its keypoints (model_candidates of them), and their
+                # upright PnP poses as starts beside the segment's own: under occlusion the
+                # skeleton can sit farther than tau_dist from what is left of the segment while
+                # the pose is right (a seated person's thighs take the points around the seat
+                # keypoints), and the view cost decides between it and the segment's hypotheses.
+                ranked = [(k.pnp, k.T_init)] + list(k.alternatives)
                 out.append((dataclasses.replace(k, mode="segment", pnp=None, T_init=None, alternatives=[],
-                                                segment_models=models), np.nan))
+                                                segment_models=[r.model for r, _ in ranked],
+                                                segment_seeds=[(r.model, T) for r, T in ranked],
+                                                segment_inliers=k.pnp.inliers), np.nan))
         for k in cands:
             if k.keypoints is None or (k.pnp is None and self._unposed_fallback(k)):
                 k.mode = "segment"
@@ -575,6 +584,7 @@ class EdgeNode:
             start = centre + away * 0.25 * float(np.min(ext))
             starts += [(model, pose.pose_on_floor(model, T_cam_floor, yaw, start))
                        for yaw in major + 2 * np.pi * np.arange(n) / n]
+        starts += cand.segment_seeds
         best = self._best_hypothesis(starts, cand, T_cam_floor, frame)
         # ICP with a yaw right can still stop a leg's width off: try the winner shifted along
         # the floor by a third of the object's footprint in four directions.
@@ -597,20 +607,40 @@ class EdgeNode:
         if c.segment_screen_iterations <= 0:
             best = None
             for model, T0 in starts:
-                best = self._better(best, model, self._icp(model, cand, T0, T_cam_floor), frame)
+                best = self._better(best, model, self._icp(model, cand, T0, T_cam_floor), frame, cand)
             return best
         pts = cand.points
         if len(pts) > c.segment_screen_points:  # the same even subset ICP's max_points takes
             pts = pts[np.linspace(0, len(pts) - 1, c.segment_screen_points).astype(int)]
         screened = None
         for model, T0 in starts:
-            screened = self._better(screened, model, self._screen_icp(model, pts, T0, T_cam_floor), frame)
+            screened = self._better(screened, model, self._screen_icp(model, pts, T0, T_cam_floor), frame, cand)
         model, r = screened
-        return self._better(None, model, self._icp(model, cand, r.T_cam_object, T_cam_floor), frame)
+        return self._better(None, model, self._icp(model, cand, r.T_cam_object, T_cam_floor), frame, cand)
 
-    def _better(self, best, model, r: icp.IcpResult, frame: Frame):
-        r.cost = self._view_cost(model, r, frame)
+    def _better(self, best, model, r: icp.IcpResult, frame: Frame, cand: _Candidate | None = None):
+        r.cost = self._view_cost(model, r, frame) + (0.0 if cand is None else self._keypoint_cost(model, r, cand, frame))
         return (model, r) if best is None or r.cost < best[1].cost else best
+
+    def _keypoint_cost(self, model: ObjectModel, r: icp.IcpResult, cand: _Candidate, frame: Frame) -> float:
+        """Segment mode's term for the keypoints of a PnP pose eq. 2 refused: the mean distance
+        (m, at the keypoint's depth, truncated at icp_max_dist) between the pose's projected
+        model keypoints and the PnP inliers, the lowest over the model's symmetric labellings;
+        0 without such keypoints. PnP's inliers agree with one another; a small segment under
+        an occluder fits several yaws about equally (on a held-out sitting recording segment
+        mode took a chair 28 deg round where PnP's inliers lay within 2 px)."""
+        if cand.segment_inliers is None or not cand.segment_inliers.any():
+            return 0.0
+        c, inl = self.cfg, cand.segment_inliers
+        uv = cand.keypoints[inl]
+        best = np.inf
+        for pts in pose.labellings(model):
+            P = geometry.transform_points(r.T_cam_object, pts[inl])
+            z = np.maximum(P[:, 2], 1e-3)
+            proj = P[:, :2] / z[:, None] * [frame.K[0, 0], frame.K[1, 1]] + [frame.K[0, 2], frame.K[1, 2]]
+            d = np.linalg.norm(proj - uv, axis=1) * z / frame.K[0, 0]
+            best = min(best, float(np.minimum(d, c.icp_max_dist).mean()))
+        return best
 
     def _view_cost(self, model: ObjectModel, r: icp.IcpResult, frame: Frame) -> float:
         """Hypothesis score (lower is better): mean truncated segment-to-model distance plus
