@@ -49,6 +49,8 @@ edge:
   segment_fallback: false     # segment mode also where a keypoint model gave no pose
   segment_fallback_unassociated: true   # segment mode also for segments eq. 2 leaves without a skeleton (beyond the paper; docs/edge.md)
   segment_fallback_max_models: 1  #   only where the class has at most this many models (0: any; docs/edge.md)
+  segment_fallback_person_ratio: 0.2  #   and, for segments whose keypoints gave no PnP pose, where person pixels beside the mask
+                              #   are at least this fraction of its pixels (a person hides the keypoints; 0: any; docs/edge.md)
   max_segment_points: 2000    # points per SegmentMessage
   send_segments: true
   send_static: true           # the static scene view (runtime/edge/staticcloud.py; docs/edge.md): a labelled

@@ -381,7 +381,8 @@ def test_a_chair_under_a_seated_person_is_posed_from_its_segment(cfg, chair, tmp
     """A seated person hides the seat's keypoints: fewer than four reach pnp_min_confidence, so
     the keypoint path has no PnP pose and (the paper, or segment_fallback_unassociated off)
     drops the chair. With the fallback on, the segment (legs and backrest around the person)
-    is posed alone, as accurately as segment mode does; the node's stage counts show where."""
+    is posed alone, as accurately as segment mode does; the node's stage counts show where.
+    The fallback needs the person beside the mask: without a person mask nothing is posed."""
     frame, T_gt, seen = _seated_scene(chair, tmp_path / "chair.onnx")
     assert seen < 4
 
@@ -402,3 +403,6 @@ def test_a_chair_under_a_seated_person_is_posed_from_its_segment(cfg, chair, tmp
     assert dt < 0.03 and dr < 3.0
     s = on.stats.as_dict()
     assert (s["keypoints_confident"], s["pnp"], s["segment_mode"], s["sent"]) == (0, 0, 1, 1)
+    # Without the person beside it (no person mask), the same keypoint-less segment is what
+    # clutter the segmenter calls a chair looks like: no fallback (segment_fallback_person_ratio).
+    assert node(True).process(dataclasses.replace(frame, person_mask=None)) == []

@@ -64,6 +64,12 @@ def test_scenarios_sample_their_actions_in_view():
                 step = it.pose(3)[:2, 3] - it.pose(1)[:2, 3]
                 fwd = (it.pose(2)[:3, :3] @ models[p.target].forward_mesh())[:2]
                 assert step @ fwd / np.linalg.norm(step) / np.linalg.norm(fwd) > np.cos(np.radians(25)), s.name
+        for p in s.people:  # a sitter dressed like the chair: clothes in its colours, skin kept
+            if p.dressed_like_target:
+                target = scene.targets()[p.target].material
+                parts = {it.name.rsplit("_", 1)[-1]: it.material for it in scene.items if it.role == "person"}
+                assert parts["torso"]["color"] == target["color"] and parts["thigh0"]["color"] == target["color"]
+                assert parts["head"]["color"] != target["color"], s.name
         for cam in scene.cameras:
             pos = cam.T_np[:3, 3]
             assert 2.0 <= pos[2] <= 2.8 and cam.T_np[2, 2] < -0.2  # mounted high, looking down

@@ -92,6 +92,9 @@ class EdgeConfig:
     segment_fallback: bool = False  # segment mode also when a keypoint model found no pose
     segment_fallback_unassociated: bool = True  # segment mode also for segments eq. 2 gives no skeleton
     segment_fallback_max_models: int = 1  # ... where the class has at most this many models (0: any)
+    # ... and, for segments whose keypoints gave no PnP pose, where person pixels beside the
+    # mask are at least this fraction of its pixels (a person hides the keypoints; 0: any segment)
+    segment_fallback_person_ratio: float = 0.2
     max_segment_points: int = 2000  # points sent in a SegmentMessage
     send_segments: bool = True
     # The static scene (runtime/edge/staticcloud.py): a labelled low-resolution depth image,
@@ -131,6 +134,22 @@ class EdgeConfig:
 # documented meaning where it has one: segment_screen_iterations, segment_fallback_max_models).
 _AT_LEAST = {"static_stride": 1, "static_period_s": 0, "static_mask_margin_px": 0, "model_candidates": 1, "segment_yaw_hypotheses": 1, "segment_screen_iterations": 0,
              "segment_screen_points": 10, "segment_fallback_max_models": 0}
+
+
+def person_beside(mask: np.ndarray, person: np.ndarray | None) -> float:
+    """Person pixels within a ring around `mask` (1 % of the image width, at least 2 px, and
+    under it) as a fraction of the mask's pixels; 0 without a person mask. Masks exclude the
+    person pixels that cover them, so a chair under a sitter has the person beside it."""
+    if person is None or not mask.any():
+        return 0.0
+    box = mask_box(mask)
+    h, w = mask.shape
+    r = max(2, int(round(0.01 * w)))
+    x0, y0 = max(0, int(box[0]) - r), max(0, int(box[1]) - r)
+    x1, y1 = min(w, int(box[0] + box[2]) + r), min(h, int(box[1] + box[3]) + r)
+    m = mask[y0:y1, x0:x1].astype(np.uint8)
+    ring = cv2.dilate(m, np.ones((2 * r + 1, 2 * r + 1), np.uint8)) > 0
+    return float(np.count_nonzero(ring & person[y0:y1, x0:x1])) / float(np.count_nonzero(m))
 
 
 @dataclass
@@ -312,7 +331,7 @@ class EdgeNode:
         self._keypoints(cands, frame, plane)
         self._count_keypoints(cands)
         out = []
-        for cand, dist in self._associate(cands):
+        for cand, dist in self._associate(cands, frame):
             self.stats.associated += cand.mode != "segment"
             self.stats.segment_mode += cand.mode == "segment"
             det3 = self._refine(cand, dist, frame, plane)
@@ -475,7 +494,7 @@ class EdgeNode:
             T, _ = pose.slide_to_segment(r.model, T, plane, k.segment_tree(), c.pnp_slide_m)
         return T
 
-    def _associate(self, cands: list[_Candidate]) -> list[tuple[_Candidate, float]]:
+    def _associate(self, cands: list[_Candidate], frame: Frame) -> list[tuple[_Candidate, float]]:
         """Eq. 2 for candidates with a keypoint pose; segment-mode candidates pass through."""
         with_pose = [k for k in cands if k.T_init is not None]
         skeletons = [geometry.transform_points(k.T_init, k.pnp.model.keypoints) for k in with_pose]
@@ -514,23 +533,27 @@ class EdgeNode:
                                                 segment_seeds=[(r.model, T) for r, T in ranked],
                                                 segment_inliers=k.pnp.inliers), np.nan))
         for k in cands:
-            if k.keypoints is None or (k.pnp is None and self._unposed_fallback(k)):
+            if k.keypoints is None or (k.pnp is None and self._unposed_fallback(k, frame)):
                 k.mode = "segment"
                 out.append((k, np.nan))
         return sorted(out, key=lambda x: x[0].index)
 
-    def _unposed_fallback(self, k: _Candidate) -> bool:
+    def _unposed_fallback(self, k: _Candidate, frame: Frame) -> bool:
         """Whether a segment whose keypoints gave no PnP pose gets a segment-mode pose: always
         with segment_fallback; with segment_fallback_unassociated where its class has few
-        models, as for a segment eq. 2 leaves without a skeleton. A person sitting on a chair
-        hides the seat and its front keypoints, so fewer than four of them reach
-        pnp_min_confidence, while the legs and back still give a segment the depth fits (on a
-        held-out sitting recording: 0 of 10 views posed without this, 10 of 10 with it)."""
+        models, as for a segment eq. 2 leaves without a skeleton, and where a person borders
+        its mask (segment_fallback_person_ratio). A person sitting on a chair hides the seat
+        and its front keypoints, so fewer than four of them reach pnp_min_confidence, while the
+        legs and back still give a segment the depth fits. Online, most instances without a
+        PnP pose are clutter the segmenter called a chair, with nobody beside them: posed
+        from their segments they were false objects (docs/edge.md)."""
         c = self.cfg
         if c.segment_fallback:
             return True
         limit = c.segment_fallback_max_models
-        return c.segment_fallback_unassociated and (limit <= 0 or len(self._models_for(k.det)) <= limit)
+        if not c.segment_fallback_unassociated or (limit > 0 and len(self._models_for(k.det)) > limit):
+            return False
+        return c.segment_fallback_person_ratio <= 0 or person_beside(k.det.mask, frame.person_mask) >= c.segment_fallback_person_ratio
 
     def _cloud(self, model: ObjectModel) -> icp.ModelCloud:
         if model.name not in self._clouds:
