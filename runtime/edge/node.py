@@ -649,9 +649,8 @@ class EdgeNode:
         """Segment mode's term for the keypoints of a PnP pose eq. 2 refused: the mean distance
         (m, at the keypoint's depth, truncated at icp_max_dist) between the pose's projected
         model keypoints and the PnP inliers, the lowest over the model's symmetric labellings;
-        0 without such keypoints. PnP's inliers agree with one another; a small segment under
-        an occluder fits several yaws about equally (on a held-out sitting recording segment
-        mode took a chair 28 deg round where PnP's inliers lay within 2 px)."""
+        0 without such keypoints. PnP's inliers agree with one another, while a small segment
+        under an occluder fits several yaws and places about equally."""
         if cand.segment_inliers is None or not cand.segment_inliers.any():
             return 0.0
         c, inl = self.cfg, cand.segment_inliers
