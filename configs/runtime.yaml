@@ -51,6 +51,8 @@ edge:
   segment_fallback_max_models: 1  #   only where the class has at most this many models (0: any; docs/edge.md)
   segment_fallback_person_ratio: 0.2  #   and, for segments whose keypoints gave no PnP pose, where person pixels beside the mask
                               #   are at least this fraction of its pixels (a person hides the keypoints; 0: any; docs/edge.md)
+  segment_fallback_unposed_min_score: 0.8  #   and where the detector's score is at least this (online, parts of people called chair
+                              #   scored 0.59-0.70; the recording's masks score 1; docs/edge.md)
   max_segment_points: 2000    # points per SegmentMessage
   send_segments: true
   send_static: true           # the static scene view (runtime/edge/staticcloud.py; docs/edge.md): a labelled

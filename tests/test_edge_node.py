@@ -382,7 +382,8 @@ def test_a_chair_under_a_seated_person_is_posed_from_its_segment(cfg, chair, tmp
     the keypoint path has no PnP pose and (the paper, or segment_fallback_unassociated off)
     drops the chair. With the fallback on, the segment (legs and backrest around the person)
     is posed alone, as accurately as segment mode does; the node's stage counts show where.
-    The fallback needs the person beside the mask: without a person mask nothing is posed."""
+    The fallback needs the person beside the mask and a detector sure of the class: without a
+    person mask, or with a score under segment_fallback_unposed_min_score, nothing is posed."""
     frame, T_gt, seen = _seated_scene(chair, tmp_path / "chair.onnx")
     assert seen < 4
 
@@ -406,3 +407,12 @@ def test_a_chair_under_a_seated_person_is_posed_from_its_segment(cfg, chair, tmp
     # Without the person beside it (no person mask), the same keypoint-less segment is what
     # clutter the segmenter calls a chair looks like: no fallback (segment_fallback_person_ratio).
     assert node(True).process(dataclasses.replace(frame, person_mask=None)) == []
+
+    class Unsure(GroundTruthDetector):
+        """A detector unsure of the class (online, parts of people called chair score 0.6-0.7)."""
+
+        def detect(self, f):
+            return [dataclasses.replace(d, score=0.6) for d in super().detect(f)]
+
+    unsure = EdgeNode(cfg, [chair], {"chair": tmp_path / "chair.onnx"}, Unsure({chair.name: chair.cls}))
+    assert unsure.process(frame) == []  # segment_fallback_unposed_min_score

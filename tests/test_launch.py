@@ -31,6 +31,10 @@ def _launch(tmp_path, *flags):
     assert rrd.is_file() and rrd.stat().st_size > 10000
     counters = json.loads(next(l for l in r.stdout.splitlines() if '"backend"' in l).split("] ", 1)[1])["backend"]
     assert counters["malformed_packets"] == 0 and counters["sync_late"] == 0 and counters["frame_sets"] == 3
+    # Every edge prints its stage counts at the end of its stream (runtime.edge.node.EdgeStats).
+    stages = [json.loads(l)["edge"] for l in r.stdout.splitlines() if l.startswith('{"edge"')]
+    assert sorted(st["sensor"] for st in stages) == [0, 1, 2, 3] and all(st["frames"] == 3 for st in stages)
+    assert sum(st["sent"] for st in stages) == counters["messages"]
     said = next(l for l in r.stderr.splitlines() if l.startswith("runtime launch: detections"))
     return read_tracks(out), said
 

@@ -95,6 +95,7 @@ class EdgeConfig:
     # ... and, for segments whose keypoints gave no PnP pose, where person pixels beside the
     # mask are at least this fraction of its pixels (a person hides the keypoints; 0: any segment)
     segment_fallback_person_ratio: float = 0.2
+    segment_fallback_unposed_min_score: float = 0.8  # ... and where the detector's score is at least this
     max_segment_points: int = 2000  # points sent in a SegmentMessage
     send_segments: bool = True
     # The static scene (runtime/edge/staticcloud.py): a labelled low-resolution depth image,
@@ -545,14 +546,17 @@ class EdgeNode:
         its mask (segment_fallback_person_ratio). A person sitting on a chair hides the seat
         and its front keypoints, so fewer than four of them reach pnp_min_confidence, while the
         legs and back still give a segment the depth fits. Online, most instances without a
-        PnP pose are clutter the segmenter called a chair, with nobody beside them: posed
-        from their segments they were false objects (docs/edge.md)."""
+        PnP pose are clutter the segmenter called a chair, with nobody beside them, or parts of
+        a person it called a chair, with a low score (segment_fallback_unposed_min_score):
+        posed from their segments both were false objects (docs/edge.md)."""
         c = self.cfg
         if c.segment_fallback:
             return True
         limit = c.segment_fallback_max_models
         if not c.segment_fallback_unassociated or (limit > 0 and len(self._models_for(k.det)) > limit):
             return False
+        if k.det.score < c.segment_fallback_unposed_min_score:
+            return False  # online, people's parts called chair (mean class probability 0.59-0.70)
         return c.segment_fallback_person_ratio <= 0 or person_beside(k.det.mask, frame.person_mask) >= c.segment_fallback_person_ratio
 
     def _cloud(self, model: ObjectModel) -> icp.ModelCloud:
