@@ -334,7 +334,8 @@ class Backend:
             result.records.append(object_record(t.track_id, m.cls, m.name, T, t.views))
             result.tracks.append((t, T))
         self.counters.frame_sets += 1
-        self._last_boxes = self._boxes(result.tracks)
+        if self.static_map is not None:  # the boxes need the meshes: only the map uses them
+            self._last_boxes = self._boxes(result.tracks)
         self._update_static()
         if self.writer:
             self.writer.write(track_record(fs.stamp, fs.name, result.records))

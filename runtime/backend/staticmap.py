@@ -210,7 +210,7 @@ class StaticMap:
         if "attr_name_color" not in names:
             raise StaticMapError(f"{path}: field 'color' (the class shares) is missing: not a static map state file")
         want = float(cfg.get("voxel_size", DEFAULTS["voxel_size"]))
-        have = float(np.load(path)["voxel_size"])
+        have = float(np.asarray(np.load(path)["voxel_size"]).reshape(-1)[0])
         if abs(have - want) > 1e-9:
             raise StaticMapError(f"{path}: field 'voxel_size' is {have}, the config asks for {want}; "
                                  "delete the file or use its voxel size")
