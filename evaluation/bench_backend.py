@@ -111,6 +111,8 @@ def bench(n_sensors: int, n_objects: int, frames: int, seed: int, config: dict |
             backend.receive(key, data)
         times.append(time.process_time() - t0)
     assert backend.counters.frame_sets == frames and len(backend.tracker.confirmed()) == n_objects
+    if sink is not None:  # the backend's own cost: the ROS 2 outputs are reported apart
+        times = [t - c for t, c in zip(times, sink.cpu)]
     t = times[1:] if frames > 1 else times
     out = dict(sensors=n_sensors, objects=n_objects, messages=n_sensors * n_objects, frames=len(t),
                ms_median=round(1000 * float(np.median(t)), 3), ms_min=round(1000 * float(np.min(t)), 3))
