@@ -28,6 +28,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from edgemap import geometry
+from edgemap.calibration import Camera  # the one camera type; re-exported as behave.Camera
 from edgemap.fileio import FieldError, atomic_write_bytes, atomic_write_text, json_numbers
 
 FRAME_FORMAT = "t{:08.3f}"
@@ -54,19 +55,6 @@ class BehaveError(FieldError):
 
 
 # ----------------------------------------------------------------------------- data
-
-@dataclass
-class Camera:
-    """One Kinect: colour intrinsics, distortion, size, extrinsics (colour camera -> world)."""
-
-    camera_id: int
-    K: np.ndarray  # (3, 3)
-    dist: np.ndarray  # (D,) OpenCV distortion coefficients
-    width: int
-    height: int
-    T_world_cam: np.ndarray  # (4, 4)
-    pointcloud_table: np.ndarray | None = None  # (H, W, 2) per-pixel rays, z = 1
-
 
 @dataclass
 class FramePaths:
@@ -280,13 +268,13 @@ def save_calibration(root: str | Path, date: str, cameras: list[Camera]) -> None
                  "width": int(cam.width), "height": int(cam.height),
                  "opencv": [float(K[0, 2]), float(K[1, 2]), float(K[0, 0]), float(K[1, 1]), *map(float, dist)]}
         ident = {"rotation": [1, 0, 0, 0, 1, 0, 0, 0, 1], "translation": [0, 0, 0]}
-        intr = root / "calibs" / "intrinsics" / str(cam.camera_id)
+        intr = root / "calibs" / "intrinsics" / str(cam.sensor_id)
         _write_json(intr / "calibration.json", {"color": block, "depth": block,
                                                  "color_to_depth": ident, "depth_to_color": ident})
         if cam.pointcloud_table is not None:
             save_pointcloud_table(intr / "pointcloud_table.npy", cam.pointcloud_table)
         R, t = cam.T_world_cam[:3, :3], cam.T_world_cam[:3, 3]
-        _write_json(root / "calibs" / date / "config" / str(cam.camera_id) / "config.json",
+        _write_json(root / "calibs" / date / "config" / str(cam.sensor_id) / "config.json",
                     {"rotation": [float(v) for v in R.reshape(-1)], "translation": [float(v) for v in t]})
 
 
@@ -419,7 +407,7 @@ def load_sequence(seq_dir: str | Path) -> Sequence:
             table = np.load(table_path, allow_pickle=False)
             if table.shape != (h, w, 2):
                 raise BehaveError(table_path, "-", f"shape {table.shape}, expected {(h, w, 2)}")
-        cameras[k] = Camera(k, K, dist, w, h, load_extrinsics(cfg_dir / str(k) / "config.json"), table)
+        cameras[k] = Camera(k, K, load_extrinsics(cfg_dir / str(k) / "config.json"), w, h, dist, table)
     floor_path = cfg_dir.parent / "floor.json"
     floor = load_floor(floor_path) if floor_path.is_file() else None
     objects_path = seq_dir / "objects.json"

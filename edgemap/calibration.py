@@ -21,12 +21,17 @@ class CalibrationError(ValueError):
 
 @dataclass
 class Camera:
+    """One camera of the network, as calibration files, BEHAVE recordings and the runtime all
+    hold it: intrinsics, extrinsics (camera -> world), image size, OpenCV distortion, and the
+    per-pixel ray table where a BEHAVE recording carries one."""
+
     sensor_id: int
     K: np.ndarray  # (3, 3)
     T_world_cam: np.ndarray  # (4, 4) camera -> world
     width: int = 0
     height: int = 0
-    dist: np.ndarray | None = None
+    dist: np.ndarray | None = None  # (D,) OpenCV distortion coefficients
+    pointcloud_table: np.ndarray | None = None  # (H, W, 2) per-pixel rays at z = 1 (BEHAVE's ray table)
 
     def to_json(self) -> dict:
         d = dict(id=self.sensor_id, K=np.asarray(self.K).tolist(), width=self.width, height=self.height,

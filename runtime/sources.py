@@ -114,12 +114,12 @@ class BehaveSource:
                 frame = self.read(i, fp)
             except behave.BehaveError as e:
                 self.skipped.append(str(e))
-                log.warning("camera %d, frame %s skipped: %s", self.camera.camera_id, fp.name, e)
+                log.warning("camera %d, frame %s skipped: %s", self.camera.sensor_id, fp.name, e)
                 continue
             yield frame
 
     def read(self, index: int, fp: behave.FramePaths) -> Frame:
-        cam, k = self.camera, self.camera.camera_id
+        cam, k = self.camera, self.camera.sensor_id
         for path in (fp.color[k], fp.depth[k]):
             if not path.is_file():
                 raise behave.BehaveError(path, "-", "image missing")

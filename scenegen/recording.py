@@ -351,7 +351,7 @@ def write_static(root: Path, seq_dir: Path, cfg: dict, scene: S.Scene, scenario:
     Returns {object folder: its BEHAVE template (trimesh)} for the pose fits."""
     # BEHAVE's per-pixel ray table (2.4 MB a camera at 640x480): its loader's KinectTransform
     # needs it; this project's reader falls back to K, the same for these undistorted cameras.
-    cams = [behave.Camera(k, c.K_np, np.zeros(0), c.width, c.height, c.T_np,
+    cams = [behave.Camera(k, c.K_np, c.T_np, c.width, c.height, np.zeros(0),
                           behave.pointcloud_table_from_K(c.K_np, c.width, c.height) if cfg["pointcloud_table"] else None)
             for k, c in enumerate(scene.cameras)]
     behave.save_calibration(root, cfg["date"], cams)

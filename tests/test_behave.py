@@ -79,9 +79,8 @@ def test_data_only_fit_pickles_load_with_every_protocol(tmp_path, protocol):
 
 def _write_recording(root: Path, rng: np.random.Generator):
     K = np.array([[300.0, 0, 79.5], [0, 300.0, 59.5], [0, 0, 1]])
-    cams = [behave.Camera(k, K, np.zeros(8), 160, 120,
-                          geometry.make_T(geometry.rotation_about_axis([0, 1, 0], 0.3 * k)[:3, :3], [k, 0, 0]),
-                          behave.pointcloud_table_from_K(K, 160, 120)) for k in range(2)]
+    cams = [behave.Camera(k, K, geometry.make_T(geometry.rotation_about_axis([0, 1, 0], 0.3 * k)[:3, :3], [k, 0, 0]),
+                          160, 120, np.zeros(8), behave.pointcloud_table_from_K(K, 160, 120)) for k in range(2)]
     behave.save_calibration(root, "Date09", cams)
     behave.save_floor(root, "Date09", np.array([0, -2.0, 0, 2.0]))
     seq = root / "sequences" / "Date09_Sub01_boxchair"
@@ -117,7 +116,7 @@ def test_writer_round_trip(tmp_path):
     assert [o["name"] for o in seq.objects] == ["boxchair", "boxtable"]
     assert np.allclose(seq.floor_world, [0, -1, 0, 1])
     for cam in cams:
-        got = seq.cameras[cam.camera_id]
+        got = seq.cameras[cam.sensor_id]
         assert np.allclose(got.K, cam.K) and np.allclose(got.T_world_cam, cam.T_world_cam)
         assert np.allclose(got.pointcloud_table, cam.pointcloud_table)
     for k in range(2):
