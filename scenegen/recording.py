@@ -237,7 +237,7 @@ def _draw_scene(rng, cfg, scenario, models, seed) -> tuple[S.Scene, list[str]]:
     return S.Scene(int(seed), models[0].cls, F, room, items, S.sample_lights(rng, room, sc), cams, world), actions
 
 
-def place_cameras(rng: np.random.Generator, room: dict, cfg: dict, targets: list[S.Item]) -> list[S.Camera]:
+def place_cameras(rng: np.random.Generator, room: dict, cfg: dict, targets: list[S.Item]) -> list[S.CameraSpec]:
     """Static sensors high on the walls towards the room corners, pitched down at the centre of
     the objects' paths. Two cameras take opposite corners; other counts spread evenly."""
     cc = cfg["cameras"]
@@ -268,7 +268,7 @@ def place_cameras(rng: np.random.Generator, room: dict, cfg: dict, targets: list
         dist = np.linalg.norm(aim[:2] - pos[:2])
         pitch = np.clip(np.arctan2(z - aim[2], dist), lo, hi)
         aim[2] = z - np.tan(pitch) * dist
-        cams.append(S.Camera(f"k{k}", cc["sensor"], K.tolist(), w, h, S._lst(S.look_at(pos, aim))))
+        cams.append(S.CameraSpec(f"k{k}", cc["sensor"], K.tolist(), w, h, S._lst(S.look_at(pos, aim))))
     return cams
 
 

@@ -51,7 +51,10 @@ class Item:
 
 
 @dataclass
-class Camera:
+class CameraSpec:
+    """A camera of a scene description (JSON-ready lists): what the renderer places. The
+    recordings' writer turns each into the project's one camera type, edgemap.calibration.Camera."""
+
     name: str
     sensor: str
     K: list  # (3,3) OpenCV pinhole
@@ -89,7 +92,7 @@ class Scene:
     def from_dict(cls, d: dict) -> "Scene":
         d = dict(d)
         d["items"] = [Item(**it) for it in d.get("items", [])]
-        d["cameras"] = [Camera(**c) for c in d.get("cameras", [])]
+        d["cameras"] = [CameraSpec(**c) for c in d.get("cameras", [])]
         return cls(**d)
 
 
@@ -507,7 +510,7 @@ def intrinsics(hfov_deg: float, width: int, height: int) -> np.ndarray:
     return np.array([[f, 0, width / 2 - 0.5], [0, f, height / 2 - 0.5], [0, 0, 1.0]])
 
 
-def sample_cameras(rng, room: dict, cfg: dict, targets: list[Item], floor: Floor | None = None) -> list[Camera]:
+def sample_cameras(rng, room: dict, cfg: dict, targets: list[Item], floor: Floor | None = None) -> list[CameraSpec]:
     """Mounted and free cameras aimed at the targets. `floor`, if given, holds the footprints
     of everything on the floor: a camera stands at least 0.4 m clear of them at every frame,
     so that no person or shelf fills its view from right in front of the lens."""
@@ -550,7 +553,7 @@ def sample_cameras(rng, room: dict, cfg: dict, targets: list[Item], floor: Floor
             pitch = np.clip(np.arctan2(h - aim[2], dist), lo, hi)
             aim = np.array([aim[0], aim[1], h - np.tan(pitch) * dist])
         K = intrinsics(hfov, W_img, H_img)
-        cams.append(Camera(f"cam{k}", sensor, K.tolist(), W_img, H_img, _lst(look_at(pos, aim))))
+        cams.append(CameraSpec(f"cam{k}", sensor, K.tolist(), W_img, H_img, _lst(look_at(pos, aim))))
     return cams
 
 

@@ -12,7 +12,7 @@ from scenegen.blender import BlenderRenderer, RenderSettings  # noqa: E402
 from scenegen.dataset import check_annotation  # noqa: E402
 from scenegen.labels import label_image  # noqa: E402
 from scenegen.materials import sample_material  # noqa: E402
-from scenegen.scene import Camera, Item, Scene, intrinsics, look_at  # noqa: E402
+from scenegen.scene import CameraSpec, Item, Scene, intrinsics, look_at  # noqa: E402
 from test_scene import make_box_table  # noqa: E402
 
 pytestmark = pytest.mark.slow
@@ -29,7 +29,7 @@ def box_scene(folder, cam_positions, target_xy=((0.0, 0.0),)) -> Scene:
     table = Item("target0_box", "target", {"kind": "object", "folder": str(folder)}, sample_material(rng, "wood"), 1,
                  poses)
     K = intrinsics(60.0, W, H)
-    cams = [Camera(f"cam{i}", "narrow", K.tolist(), W, H, look_at(np.array(p, float), np.array([0, 0, 0.35])).tolist())
+    cams = [CameraSpec(f"cam{i}", "narrow", K.tolist(), W, H, look_at(np.array(p, float), np.array([0, 0, 0.35])).tolist())
             for i, p in enumerate(cam_positions)]
     light = {"kind": "area", "position": [-1.0, 0, 3.0], "size": 1.0, "color": [1, 1, 1], "power": 500.0}
     room = {"width": 20, "depth": 20, "height": 3, "block": None}
