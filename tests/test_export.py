@@ -91,7 +91,7 @@ def test_every_precision_matches_pytorch_on_real_crops(exported):
     for mode in ("per_tensor", "per_channel", "exclude"):
         r = res[f"int8_{mode}"]
         # A random-weight network spreads rounding widely: on this model single cells move by up
-        # to 0.54 of the range (AMD EPYC, AVX2; under 0.5 on the Intel machine of sessions 1-15),
+        # to 0.54 of the range (AMD EPYC, AVX2; under 0.5 on an Intel Xeon),
         # the 99th percentile by 0.25, the median by 0.02. A wrong scale or zero point moves
         # whole maps by about the range.
         assert r["max_abs_diff"] < 0.75 * scale, mode

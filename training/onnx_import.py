@@ -211,8 +211,8 @@ def warm_start(model: nn.Module, path: str | Path, input_hw: tuple[int, int], ba
 
 def architecture(path: str | Path) -> dict:
     """The SimpleBaseline settings (training.model.ARCHITECTURE_FIELDS) an exported keypoint
-    model was built with, read from its graph; the cards say it too (`architecture`), those
-    written before session 6 do not."""
+    model was built with, read from its graph; the cards say it too (`architecture`), older
+    cards do not."""
     layers, init = _onnx_layers(Path(path))
     convs = [n for n in layers if n.op_type != "BatchNormalization"]
     up = [n for n in convs if n.op_type == "ConvTranspose"]

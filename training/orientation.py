@@ -5,7 +5,7 @@
     python -m training.orientation evaluate --model RUN/last.pt|MODEL.onnx --val DIR
     python -m export.turns --checkpoint RUN/last.pt --out MODEL.onnx   (the ONNX file and its card)
 
-Why: a lying object is the keypoint networks' largest single loss (docs/training.md item 21),
+Why: a lying object is the keypoint networks' largest single loss (docs/training.md, the turn model),
 and turned upright by the right multiple of 90 degrees it becomes a view they know. The label
 of a crop is `training.transforms.upright_turn` (from the 3D labels). Training turns every crop
 by a random quarter turn q (and mirrors half of them), so all four classes are seen equally

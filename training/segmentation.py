@@ -398,8 +398,8 @@ def class_weights(cfg: dict, num_classes: int) -> torch.Tensor | None:
     """`loss.class_weights` as the cross-entropy's per-class weights (None: unweighted).
 
     Chairs in the corner cameras' views are a few hundred pixels of a 170k-pixel frame; an
-    unweighted loss is met best by calling most of them background (docs/evaluation.md, session 9:
-    tried as seg_h, not better than the runtime's prior shift `segmenter.class_weights`)."""
+    unweighted loss is met best by calling most of them background (a class-weighted
+    loss measured no better than the runtime's prior shift `segmenter.class_weights`)."""
     w = (cfg.get("loss") or {}).get("class_weights")
     if w is None:
         return None

@@ -48,7 +48,7 @@ class AugmentConfig:
     occlusion_prob: float = 0.3
     # Resolution loss: the crop shrunk by a factor in downscale_range and enlarged back. Far
     # objects (corner cameras, 2-6 m) arrive at a fraction of the rendered close-ups' pixels
-    # and are upsampled to the network's input (docs/training.md item 16). 0: off.
+    # and are upsampled to the network's input (docs/training.md, augmentation). 0: off.
     downscale_prob: float = 0.0
     downscale_range: tuple[float, float] = (0.2, 0.5)
 
