@@ -293,7 +293,10 @@ class ZenohRos2Publisher:
         topics = {**TOPICS, **({STATIC_TOPIC: rt.POINTCLOUD} if static_map else {})}
         for eid, (topic, typename) in enumerate(topics.items(), start=1):
             pubs = []
-            opts = dict(congestion_control=zenoh.CongestionControl.DROP, reliability=zenoh.Reliability.RELIABLE)
+            # Tracks go out every frame-set: a late one is stale, so drop under congestion. The map
+            # goes out once per write period and is large: block rather than lose it.
+            cc = zenoh.CongestionControl.BLOCK if topic == STATIC_TOPIC else zenoh.CongestionControl.DROP
+            opts = dict(congestion_control=cc, reliability=zenoh.Reliability.RELIABLE)
             if "ros2dds" in keys:
                 pubs.append((session.declare_publisher(ros2dds_key(topic), **opts), None))
             if "rmw_zenoh" in keys:
