@@ -153,6 +153,12 @@ backend:
     domain_id: 0              # ROS_DOMAIN_ID of the rmw_zenoh keys
     node_name: edgemap_backend  # the node rmw_zenoh's graph shows
     mesh_period_s: 2.0        # s between re-sends of a track's mesh marker (sent when the track appears)
+  foxglove:                   # a live Foxglove WebSocket server (runtime/backend/foxglove.py, docs/backend.md "Foxglove")
+    enabled: false            # or `--foxglove [HOST:PORT]`
+    host: 127.0.0.1           # another address needs transport.tls (wss://) or allow_plain_remote
+    port: 8765
+    mesh_period_s: 2.0        # s between re-sends of a track's mesh (sent when the track appears)
+    allow_plain_remote: false # serve ws:// (no TLS, no access control) on a non-loopback address
   recording:                  # applied by `runtime launch` / `runtime backend --recording`
     sync:
       max_lag_s: null         # nodes replay as fast as they run: wait for every sensor,

@@ -1,10 +1,10 @@
 """`runtime` command line: edge, backend, launch.
 
     runtime edge --source PATH --camera I --object DIR [--object DIR ...] --connect ENDPOINT [--max-frames N] [MODELS]
-    runtime backend --object DIR [...] --cameras CALIB --listen ENDPOINT --out TRACKS.jsonl [--rrd FILE] [--mcap LOG] [--ros2]
+    runtime backend --object DIR [...] --cameras CALIB --listen ENDPOINT --out TRACKS.jsonl [--rrd FILE] [--mcap LOG] [--ros2] [--foxglove [HOST:PORT]]
                     [--backend-icp] [--static-map MAP.ply]
     runtime backend --object DIR [...] --cameras CALIB --replay LOG.mcap --out TRACKS.jsonl
-    runtime launch --source PATH --object DIR [...] --out TRACKS.jsonl [--static-map MAP.ply] [--rrd FILE] [--mcap LOG] [--ros2]
+    runtime launch --source PATH --object DIR [...] --out TRACKS.jsonl [--static-map MAP.ply] [--rrd FILE] [--mcap LOG] [--ros2] [--foxglove [HOST:PORT]]
                    [--backend-icp] [--config FILE] [--set K=V] [MODELS]
 
 MODELS: the edge runs the published zoo's networks (assets/zoo, or --zoo DIR): segmentation,
@@ -116,6 +116,7 @@ def parser() -> argparse.ArgumentParser:
     b.add_argument("--ros2", action="store_true",
                    help="publish the tracks as ROS 2 messages (vision_msgs, tf, markers) on the zenoh session, "
                         "for zenoh-bridge-ros2dds or rmw_zenoh (docs/backend.md, 'ROS 2')")
+    _foxglove(b)
     b.add_argument("--state", type=Path, default=None,
                    help="state file: written after every frame-set, read at start (backend restarts)")
     b.add_argument("--static-map", type=Path, default=None, metavar="MAP.ply", help=STATIC_MAP_HELP)
@@ -131,9 +132,16 @@ def parser() -> argparse.ArgumentParser:
     la.add_argument("--rrd", type=Path, default=None)
     la.add_argument("--mcap", type=Path, default=None, metavar="LOG.mcap", help="the backend logs every sample it received")
     la.add_argument("--ros2", action="store_true", help="the backend publishes its tracks as ROS 2 messages (see backend --ros2)")
+    _foxglove(la)
     _backend_icp(la)
     la.add_argument("--static-map", type=Path, default=None, metavar="MAP.ply", help=STATIC_MAP_HELP)
     return ap
+
+
+def _foxglove(p) -> None:
+    p.add_argument("--foxglove", nargs="?", const="127.0.0.1:8765", default=None, metavar="HOST:PORT",
+                   help="serve the map live to Foxglove over WebSocket (default 127.0.0.1:8765; in Foxglove: Open "
+                        "connection, Foxglove WebSocket, ws://HOST:PORT); docs/backend.md, 'Foxglove'")
 
 
 def _backend_icp(p) -> None:
@@ -280,7 +288,8 @@ def cmd_backend(args, cfg) -> int:
     counters = run_backend(backend_config(cfg, args.recording), args.objects, cameras, args.listen, args.out,
                            args.rrd, args.state, floor, ready, args.mcap, args.replay,
                            args.ros2 or None, zenoh_settings=security.backend_settings(sorted(cameras), ros2_domain),
-                           static_map=args.static_map)
+                           static_map=args.static_map, foxglove=args.foxglove,
+                           tls=(security.certificate, security.private_key) if security.tls and security.certificate else None)
     print(json.dumps({"backend": counters}), flush=True)
     return 0
 
@@ -293,7 +302,8 @@ def cmd_launch(args, cfg) -> int:
     # Said whatever the log level: a user must see whether ground truth is in the loop.
     print(f"runtime launch: {models.describe()}", file=sys.stderr, flush=True)
     return launch(args.source, args.objects, args.out, args.rrd, args.config, args.overrides, cfg=cfg,
-                  extra_args=models.edge_args(), mcap=args.mcap, ros2=args.ros2, static_map=args.static_map)
+                  extra_args=models.edge_args(), mcap=args.mcap, ros2=args.ros2, static_map=args.static_map,
+                  foxglove=args.foxglove)
 
 
 def main(argv=None) -> int:

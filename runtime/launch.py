@@ -115,17 +115,22 @@ def run_edge(node, source, transport, max_frames: int | None = None, subscriber_
 def run_backend(cfg_backend: dict, object_dirs, cameras, listen: list[str], out: Path, rrd: Path | None = None,
                 state: Path | None = None, floor=None, ready=None, mcap: Path | None = None,
                 replay: Path | None = None, ros2: bool | None = None, zenoh_settings: dict | None = None,
-                static_map: Path | None = None) -> dict:
+                static_map: Path | None = None, foxglove: str | None = None, tls: tuple | None = None) -> dict:
     """Run the backend on zenoh until the streams end (or on a recorded MCAP message log);
     returns its counters. ros2 (or backend.ros2.enabled) publishes the tracks as ROS 2 messages
     on the backend's zenoh session (runtime.backend.ros2); an MCAP log holds them in any case.
-    zenoh_settings: the links' security (runtime.security)."""
+    zenoh_settings: the links' security (runtime.security). foxglove (HOST:PORT, or
+    backend.foxglove.enabled) serves the map to Foxglove (runtime.backend.foxglove); tls: the
+    backend's (certificate, private key) files, which a Foxglove server off loopback presents."""
+    from runtime.backend import foxglove as fox
     from runtime.backend import ros2 as ros2_out
     from runtime.backend.node import Backend
     from edgemap.message_log import McapMessageLog, read_mcap_messages
 
     objects = load_objects(object_dirs)
     ros = ros2_out.settings(cfg_backend, ros2)
+    fg = fox.settings(cfg_backend, foxglove)
+    fg_tls = fox.tls_pair(fg, tls) if fg["enabled"] else None
     if ros["enabled"] and replay is not None:
         raise ConfigError("--ros2 publishes on the backend's zenoh session: it needs --listen, not --replay")
     viz = None
@@ -141,6 +146,8 @@ def run_backend(cfg_backend: dict, object_dirs, cameras, listen: list[str], out:
             publisher = ros2_out.ZenohRos2Publisher(transport.session, ros["keys"], ros["domain_id"], ros["node_name"],
                                                     static_map=static_map is not None)
         outputs = [ros2_out.Ros2Outputs(publisher, message_log, ros["mesh_period_s"])] if publisher or message_log else []
+        if fg["enabled"]:
+            outputs.append(fox.FoxgloveOutputs(fg["host"], fg["port"], fg["mesh_period_s"], tls=fg_tls))
         return Backend(cfg_backend, objects, cameras, out_path=out, state_path=state, viz=viz,
                        message_log=message_log, outputs=outputs, static_map_path=static_map)
 
@@ -154,7 +161,9 @@ def run_backend(cfg_backend: dict, object_dirs, cameras, listen: list[str], out:
     counters = backend.counters.as_dict()
     counters.update({f"sync_{k}": v for k, v in backend.sync.stats.__dict__.items()})
     if ros["enabled"]:
-        counters["ros2_dropped"] = sum(o.dropped for o in backend.outputs)
+        counters["ros2_dropped"] = sum(o.dropped for o in backend.outputs if isinstance(o, ros2_out.Ros2Outputs))
+    if fg["enabled"]:
+        counters["foxglove_dropped"] = sum(o.dropped for o in backend.outputs if isinstance(o, fox.FoxgloveOutputs))
     return counters
 
 
@@ -176,7 +185,7 @@ LOOPBACK_LINKS = ("transport.tls.enabled=false", "transport.auth.user=null", "tr
 
 def launch(source, object_dirs, out, rrd=None, config_path=None, overrides=(), cfg: dict | None = None,
            extra_args=(), mcap=None, ros2: bool = False, startup_timeout: float = 120.0, run_timeout: float | None = None,
-           backend_grace_s: float = 180.0, static_map=None) -> int:
+           backend_grace_s: float = 180.0, static_map=None, foxglove: str | None = None) -> int:
     """Backend + one edge process per camera of a recording, over zenoh on 127.0.0.1.
     extra_args: the edges' model flags (runtime.zoo.EdgeModels.edge_args)."""
     from edgemap import behave
@@ -205,6 +214,7 @@ def launch(source, object_dirs, out, rrd=None, config_path=None, overrides=(), c
     cmd_b = [sys.executable, "-m", "runtime.cli", "backend", *common, "--cameras", str(calib), "--listen", endpoint,
              "--out", str(out), "--recording"] + (["--rrd", str(rrd)] if rrd else []) + (["--mcap", str(mcap)] if mcap else [])
     cmd_b += ["--ros2"] if ros2 else []
+    cmd_b += ["--foxglove", foxglove] if foxglove else []
     cmd_b += ["--static-map", str(static_map)] if static_map else []
     backend = subprocess.Popen(cmd_b, stdout=subprocess.PIPE, text=True, bufsize=1)
     ready = threading.Event()
