@@ -4,12 +4,17 @@
     quantized, evaluated and gated against FP32 -> the best one that passes -> latency ->
     cards -> published by rename
 
-`ExportSequence.run` is that sequence. A kind of network subclasses it and says only what is its
-own: how it exports and evaluates its float files (`export_float`, `evaluate_float`), how a
+`ExportSequence.run` is that sequence. A kind of network subclasses it, declares which files it
+produces (`precisions`, e.g. ("fp32",)) and what its gate judges (`gated`), and says only what is
+its own: how it exports and evaluates its float files (`export_float`, `evaluate_float`), how a
 candidate is calibrated and quantized (`prepare_int8`, `quantize_candidate`), evaluated and
 gated (`evaluate_candidate`, `gate`), compared with its PyTorch model (`compare`), timed
-(`latency`), described (`final_card`), published (`publish`) and reported (`report`).
-export.zoo.ClassExport is the keypoint kind, export.segmentation.SegExport the segmentation kind.
+(`latency`), described (`final_card`), published (`publish`) and reported (`report`). A kind
+without INT8 skips the candidates; a kind gated as a whole (GATE_EXPORT) is judged after its
+evaluation and publishes nothing when refused.
+
+export.zoo.ClassExport is the keypoint kind, export.segmentation.SegExport the segmentation kind,
+export.turns.TurnExport the turn kind (FP32 only, gated on the keypoint AP its turns give).
 """
 from __future__ import annotations
 
@@ -28,6 +33,10 @@ FP16_EXPORT = {"fp16": "onnxruntime.transformers.float16.convert_float_to_float1
 FP16_NOTES = ["input and output stay float32; feed it exactly as the FP32 model"]
 NOT_SYMMETRIC = "non-zero zero points (not symmetric)"
 FLOAT_BIASES = "float32 initializers (quantize_static QuantizeBias False; export.graph_passes.float_biases)"
+
+# What a kind's gate judges (ExportSequence.gated):
+GATE_INT8 = "int8"      # each INT8 candidate against the FP32 file; refused: the float files go out without INT8
+GATE_EXPORT = "export"  # the export as a whole, by what it does to the models it serves; refused: nothing goes out
 
 
 def int8_quantization(best: dict) -> dict:
@@ -64,14 +73,26 @@ def gate_verdict(gate) -> tuple[bool, str]:
 
 class ExportSequence:
     """The sequence (module docstring). Subclasses set `stage`, `cfg`, `label`, `score_key`
-    (the evaluation metric the best INT8 candidate is chosen by), `score_name` and `int8_stem`,
-    and implement the hooks."""
+    (the evaluation metric the best INT8 candidate is chosen by) and `score_name`, declare
+    `precisions` and `gated` where they differ from the defaults, and implement the hooks."""
 
     stage: Path
     cfg: dict
     label: str
     score_key: str
     score_name: str
+    precisions: tuple[str, ...] = PRECISIONS  # the files the kind produces; "int8" runs the candidates
+    gated: str | None = GATE_INT8  # what `gate` judges (GATE_INT8, GATE_EXPORT), or None: no gate
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        if "fp32" not in cls.precisions or set(cls.precisions) - set(PRECISIONS):
+            raise TypeError(f"{cls.__name__}.precisions: {cls.precisions!r} must hold fp32 and only {PRECISIONS}")
+        if cls.gated not in (GATE_INT8, GATE_EXPORT, None):
+            raise TypeError(f"{cls.__name__}.gated: {cls.gated!r} is not {GATE_INT8!r}, {GATE_EXPORT!r} or None")
+        # INT8 goes out only through its gate, and that gate has nothing to judge without INT8.
+        if ("int8" in cls.precisions) != (cls.gated == GATE_INT8):
+            raise TypeError(f"{cls.__name__}: a kind produces int8 exactly when it is gated {GATE_INT8!r}")
 
     # ------------------------------------------------------------ hooks
     def int8_candidates(self) -> list:
@@ -82,7 +103,8 @@ class ExportSequence:
         raise NotImplementedError
 
     def export_float(self, step) -> tuple[dict, dict]:
-        """FP32 and FP16 files in the staging folder and their comparison with PyTorch."""
+        """The kind's float files (fp32, and fp16 where `precisions` has it) in the staging folder,
+        and their comparison with PyTorch, both by precision."""
         raise NotImplementedError
 
     def evaluate_float(self, files: dict, step) -> dict:
@@ -102,7 +124,14 @@ class ExportSequence:
     def evaluate_candidate(self, path: Path, quant: dict) -> dict:
         raise NotImplementedError
 
-    def gate(self, fp32: dict, int8: dict):
+    def gate(self, reference: dict, candidate: dict):
+        """GATE_INT8: an INT8 candidate's metrics against FP32's. GATE_EXPORT: the served models'
+        metrics with this export against without it (`gate_inputs`). export.gate.GateResult or a
+        dict with `passed` and `reason`."""
+        raise NotImplementedError
+
+    def gate_inputs(self, metrics: dict) -> tuple[dict, dict]:
+        """GATE_EXPORT: (reference, candidate) for `gate`, from what `evaluate_float` measured."""
         raise NotImplementedError
 
     def compare(self, reference, path: Path) -> dict:
@@ -112,6 +141,7 @@ class ExportSequence:
         raise NotImplementedError
 
     def refusal(self, reason: str) -> str:
+        """The line announced loudly when the gate refuses."""
         raise NotImplementedError
 
     def install_int8(self, best: dict, path: Path) -> None:
@@ -123,6 +153,12 @@ class ExportSequence:
     def after_latency(self, files: dict, metrics: dict, machine: dict) -> None:
         """Anything measured once the models are chosen (the keypoint kind: its turn model)."""
 
+    def other_cards(self, machine: dict) -> dict[Path, dict]:
+        """Cards of models this kind does not export but whose metrics it changes, by their path
+        in the staging folder, written with its own (the turn kind added to a zoo: the keypoint
+        cards measured with its turns); `publish` moves them."""
+        return {}
+
     def final_card(self, precision: str, path: Path, *, metrics: dict, check: dict, latency: dict, machine: dict,
                    quantization: dict | None, extra_export: dict, notes: list, zoo: dict) -> dict:
         raise NotImplementedError
@@ -131,12 +167,15 @@ class ExportSequence:
         raise NotImplementedError
 
     def report(self, published: list, metrics: dict, checks: dict, latency: dict, machine: dict,
-               int8_status: dict) -> dict:
+               status: dict | None) -> dict:
+        """What `run` returns. `status` is the gate's verdict: the cards' `zoo.int8` (GATE_INT8),
+        {"published", "reason"} (GATE_EXPORT; refused: `published`, `latency` and `machine` are
+        empty, nothing was published), None without a gate."""
         raise NotImplementedError
 
     # ------------------------------------------------------------ the sequence
     def run(self, progress: bool = True) -> dict:
-        candidates = list(self.int8_candidates())
+        candidates = list(self.int8_candidates()) if "int8" in self.precisions else []
         shutil.rmtree(self.stage, ignore_errors=True)
         self.stage.mkdir(parents=True)
         bar = tqdm(total=4 + 2 * len(candidates), desc=self.label, disable=not progress, leave=False)
@@ -147,31 +186,49 @@ class ExportSequence:
 
         files, checks = self.export_float(step)
         metrics = self.evaluate_float(files, step)
-        self.prepare_int8(files, candidates)
-        tried = self.try_candidates(candidates, metrics, step)
-        best, int8_status = self.choose_int8(tried)
-        if best is not None:
-            files["int8"] = self.int8_path()
-            self.install_int8(best, files["int8"])
-            metrics["int8"], checks["int8"] = best["metrics"], best["check"]
-        for t in tried:
-            t["file"].unlink(missing_ok=True)
+        best, status = None, None
+        if self.gated == GATE_INT8:
+            best, status = self.int8_step(files, metrics, checks, candidates, step)
+        elif self.gated == GATE_EXPORT:
+            passed, reason = gate_verdict(self.gate(*self.gate_inputs(metrics)))
+            status = {"published": passed, "reason": reason}
+            if not passed:
+                bar.close()
+                shutil.rmtree(self.stage, ignore_errors=True)
+                _loud(self.refusal(reason))
+                return self.report([], metrics, checks, {}, {}, status)
 
         machine = machine_description(int(self.cfg["latency"]["threads"]))
         latency = {p: self.latency(f) for p, f in files.items()}
         step("measured latency")
         published = [p for p in PRECISIONS if p in files]
         self.after_latency(files, metrics, machine)
-        zoo = {"published": published, "int8": int8_status}
+        zoo = {"published": published, **({"int8": status} if self.gated == GATE_INT8 else {})}
         for p, f in files.items():
             quant, extra, notes = precision_fields(p, best)
             card = self.final_card(p, f, metrics=metrics[p], check=checks[p], latency=latency[p], machine=machine,
                                    quantization=quant, extra_export=extra, notes=notes, zoo=zoo)
             write_card(card_path(f), card)
+        for path, card in self.other_cards(machine).items():
+            write_card(path, card)
         step("cards written")
         self.publish(files)
         bar.close()
-        return self.report(published, metrics, checks, latency, machine, int8_status)
+        return self.report(published, metrics, checks, latency, machine, status)
+
+    def int8_step(self, files: dict, metrics: dict, checks: dict, candidates: list, step) -> tuple[dict | None, dict]:
+        """The INT8 candidates tried and the best eligible one installed into `files` (with its
+        metrics and check); (best or None, the cards' `zoo.int8`)."""
+        self.prepare_int8(files, candidates)
+        tried = self.try_candidates(candidates, metrics, step)
+        best, status = self.choose_int8(tried)
+        if best is not None:
+            files["int8"] = self.int8_path()
+            self.install_int8(best, files["int8"])
+            metrics["int8"], checks["int8"] = best["metrics"], best["check"]
+        for t in tried:
+            t["file"].unlink(missing_ok=True)
+        return best, status
 
     def try_candidates(self, candidates: list, metrics: dict, step) -> list[dict]:
         """Every INT8 candidate quantized, evaluated, gated against FP32 and compared with its

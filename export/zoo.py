@@ -40,7 +40,7 @@ from export.latency import machine_description, measure_latency
 from export.onnx_export import OPSET, compare, export_onnx
 from export.provenance import publish_provenance
 from export.quantize import dataset_crops, inspect_qdq, quantize_int8, to_fp16
-from export.sequence import FLOAT_BIASES, ExportSequence, _loud  # noqa: F401  (export.segmentation and export.turns take _loud from here)
+from export.sequence import FLOAT_BIASES, ExportSequence
 from edgemap.config import REPO_ROOT, add_config_args, load_config, save_config
 from edgemap.fileio import atomic_write_text
 from edgemap.model_card import SEG_TASK, TURN_TASK, card_path, check_card, read_card, write_card, zoo_cards
@@ -219,12 +219,15 @@ class ClassExport(ExportSequence):
         self.ckpt_sha = sha256_file(self.ckpt_path)
         self.qat = self._load_qat(entry.get("qat_checkpoint"))
         qat_sha = self.qat["sha256"] if self.qat else None
-        self.turn_ckpt = self._turn_checkpoint(entry.get("turn_checkpoint"))
+        from export.turns import checked_turn_checkpoint
+
+        self.turn_ckpt = checked_turn_checkpoint(cls, entry)
         turn_sha = sha256_file(self.turn_ckpt) if self.turn_ckpt else None
         self.digest = settings_digest(cls, {**entry, "qat_checkpoint_sha256": qat_sha, "turn_checkpoint_sha256": turn_sha},
                                       cfg, self.paths)
         self.stage = out / f".staging-{cls}"
-        self.turns: np.ndarray | None = None  # the turn model's turns for the validation annotations
+        self.turn = None  # the class's turn model (export.turns.TurnExport), exported in evaluate_float
+        self.turns: np.ndarray | None = None  # its turns for the validation annotations
         self._calibration_sets: dict[int, np.ndarray] = {}  # calibration_count -> crops (_calibration_crops)
         self.train_data = training_data(self.ckpt, train_annotations(self.ckpt))
         # What the checkpoint cannot know about itself: the machine and time that trained it.
@@ -252,29 +255,14 @@ class ClassExport(ExportSequence):
         return {"model": model, "ckpt": ckpt, "path": str(path), "sha256": sha256_file(ckpt_path),
                 "compute": self.entry.get("qat_compute") or "unknown"}
 
-    def _turn_checkpoint(self, path) -> Path | None:
-        """The turn model's checkpoint (training.orientation) for this class, or None."""
-        if not path:
-            return None
-        ckpt_path = resolve(path)
-        if not ckpt_path.is_file():
-            raise ZooError(f"classes.{self.cls}.turn_checkpoint: {ckpt_path} not found")
-        from training.orientation import load_net
+    def export_turn_model(self, step) -> None:
+        """The class's turn model into the staging folder by the turn kind's own export step
+        (export.turns.TurnExport), its turns kept for evaluating this class's files."""
+        from export.turns import TurnExport
 
-        _, ckpt = load_net(ckpt_path)
-        if ckpt.get("class") != self.cls:
-            raise ZooError(f"{ckpt_path}: field 'class' is {ckpt.get('class')!r}, config entry is {self.cls!r}")
-        return ckpt_path
-
-    def export_turn_model(self) -> tuple[Path, dict, np.ndarray]:
-        """The turn model into the staging folder with its card, and its turns for the
-        validation annotations (export.turns.export_turn)."""
-        from export.turns import export_turn
-
-        path = self.stage / f"{turn_stem(self.cls)}.onnx"
-        card, turns = export_turn(self.turn_ckpt, path, self.cls, self.entry, self.paths,
-                                  int(self.cfg["evaluation"]["threads"]))
-        return path, card, turns
+        self.turn = TurnExport(self.cls, self.entry, self.cfg, self.out, self.turn_ckpt, self.paths, self.stage)
+        self.turn.export_float(lambda what, n=1: step(f"turn model: {what}", 0))
+        self.turns = self.turn.turns
 
     def source(self, which: str = "checkpoint") -> dict:
         if which == "qat":
@@ -355,9 +343,8 @@ class ClassExport(ExportSequence):
         return files, checks
 
     def evaluate_float(self, files: dict, step) -> dict:
-        self._turn_file, self._turn_card, self.turns = self.export_turn_model() if self.turn_ckpt else (None, None, None)
-        self._turns_info = None if self.turns is None else {
-            "model": self._turn_file.name, "turned": int(np.count_nonzero(self.turns)), "of": int(len(self.turns))}
+        if self.turn_ckpt:
+            self.export_turn_model(step)
         metrics = {p: self.evaluate(p, files[p]) for p in ("fp32", "fp16")}
         step("evaluated fp32, fp16")
         return metrics
@@ -431,7 +418,7 @@ class ClassExport(ExportSequence):
         return measure_latency(path, lat["batch_sizes"], int(lat["warmup"]), int(lat["runs"]), int(lat["threads"]))
 
     def after_latency(self, files: dict, metrics: dict, machine: dict) -> None:
-        if self._turn_file is None:
+        if self.turn is None:
             return
         # What the turn model adds: the same files on unturned crops.
         ev = self.cfg["evaluation"]
@@ -439,13 +426,11 @@ class ClassExport(ExportSequence):
             metrics[p]["without_turn_model"] = evaluate_model(f, self.paths["val_ann"], self.paths["val_images"],
                                                               int(ev["batch_size"]), int(ev["threads"]),
                                                               bool(ev.get("flip_test", True)))
-        self._turn_card["latency"] = self.latency(self._turn_file)
-        self._turn_card["machine"] = machine
-        write_card(card_path(self._turn_file), self._turn_card)
+        self.turn.finish_card(machine)
 
     def final_card(self, precision: str, path: Path, *, metrics: dict, check: dict, latency: dict, machine: dict,
                    quantization: dict | None, extra_export: dict, notes: list, zoo: dict) -> dict:
-        card_m = card_metrics(metrics, self.paths, check, self._turns_info)
+        card_m = card_metrics(metrics, self.paths, check, self.turn.turns_info() if self.turn else None)
         if "without_turn_model" in metrics:
             plain = metrics["without_turn_model"]
             card_m["without_turn_model"] = {**_scores(plain), **(
@@ -464,7 +449,7 @@ class ClassExport(ExportSequence):
         return {"published": published, "metrics": metrics, "int8": int8_status}
 
     def publish(self, files: dict) -> None:
-        turn_file = getattr(self, "_turn_file", None)
+        turn_file = self.turn.file if self.turn else None
         publish_staged({**files, **({"turn": turn_file} if turn_file else {})}, self.out,
                        model_stem(self.cls, "int8"), self.stage, turn_stem(self.cls))
 
