@@ -21,7 +21,7 @@ docs/benchmarks.json (machine-readable, merged with the benchmarks not run this 
 docs/benchmarks.md (rewritten atomically from it, one section per benchmark), each with the
 machine's description: CPU model, cores, memory, Python, package versions, date, git commit.
 Everything in the old docs/benchmarks.md from the line NOTES_MARKER on (notes written by hand:
-measurements of earlier sessions, back-to-back comparisons) is kept, after the new sections.
+measurements of earlier runs, back-to-back comparisons) is kept, after the new sections.
 """
 from __future__ import annotations
 
