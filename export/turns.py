@@ -121,10 +121,10 @@ class TurnExport(ExportSequence):
     the OKS AP of the class's keypoint models with its turns against without them.
 
     `checkpoint` is checked_turn_checkpoint's; `paths` holds the validation split (val_ann,
-    val_images) its turns are measured on;
-    `keypoints`, precision -> (file, card), the published keypoint models it is gated with and
-    whose cards it rewrites (add_turn_model). A full export (export.zoo.ClassExport) builds it
-    with no `keypoints` and runs `export_float` and `finish_card` in its own staging folder."""
+    val_images) its turns are measured on; `keypoints`, precision -> (file, card), the published
+    keypoint models it is gated with and whose cards it rewrites (add_turn_model). A full export
+    (export.zoo.ClassExport) builds it with no `keypoints` and runs `export_float` and
+    `finish_card` in its own staging folder."""
 
     precisions = ("fp32",)
     gated = GATE_EXPORT
