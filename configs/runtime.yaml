@@ -39,6 +39,7 @@ edge:
   icp_max_points: 600         # segment points the ICP iterations use, an even subset (0: all)
   icp_tolerance: 0.0005       # m, ICP stops once a step moves no corner of the model's box this far
   icp_coarse_stride: 2        # while the ICP radius shrinks (first half), every 2nd point of the subset
+  icp_coarse_model_stride: 1  #   and every n-th model sample (1: all; docs/edge.md)
   icp_relative_tolerance: 0.01  # at the final radius, ICP stops once its mean distance changes less than this fraction
   icp_from_model: 0           # > 0: ICP matches this many visible model points to the segment (one tree per segment, never
                               #   rebuilt); 0: each segment point to the visible model side (a tree per iteration; docs/edge.md)

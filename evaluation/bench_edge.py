@@ -1,7 +1,7 @@
 """Per-stage time of the edge node on one core, on a frame with six objects.
 
     python -m evaluation.bench_edge [--objects N] [--repeats 15] [--zoo assets/zoo] [--size 640 480]
-        [--json FILE]
+        [--json FILE] [--columns TEXT ...] [--profile N]
 
 The frame: N object models of assets/objects/ (chairs, the test split first) standing on a
 floor in two rows, seen by one camera, rendered with pyrender (OSMesa, offscreen): colour,
@@ -22,6 +22,11 @@ Stages are timed by wrapping the node's own stage methods on the instance, so th
 exactly EdgeNode.process: detection and masks, floor plane, segments (back-projection, voxel
 grid, outlier filter, clustering), keypoints (ONNX predict), PnP (the keypoint stage minus
 the network), association (eq. 2), ICP refinement with the message built, message encoding.
+
+--columns runs only the columns whose name holds one of the given texts (e.g. `online fp32`);
+--profile N runs each column's frame `repeats` more times under cProfile, after the timed runs
+(the profiler's overhead stays out of the table), and prints the N functions with the most
+own time (ms per frame).
 """
 from __future__ import annotations
 
@@ -32,7 +37,10 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
 
 import argparse  # noqa: E402
+import cProfile  # noqa: E402
+import io  # noqa: E402
 import json  # noqa: E402
+import pstats  # noqa: E402
 import platform  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
@@ -160,9 +168,11 @@ class StageTimer:
         return {s: t[s] for s in STAGES}
 
 
-def bench_node(frame: Frame, models, keypoint_models: dict, repeats: int, cfg: dict, detector=None) -> dict:
+def bench_node(frame: Frame, models, keypoint_models: dict, repeats: int, cfg: dict, detector=None,
+               profile: int = 0) -> dict:
     """Median ms per stage and for the whole frame (process + encode), after one warm-up.
-    detector: default the ground-truth masks (no network time)."""
+    detector: default the ground-truth masks (no network time). profile > 0: then `repeats`
+    more runs under cProfile, its `profile` functions of most own time in "profile"."""
     from runtime.edge.node import EdgeNode
     from runtime.edge.segmentation import GroundTruthDetector
 
@@ -180,8 +190,29 @@ def bench_node(frame: Frame, models, keypoint_models: dict, repeats: int, cfg: d
         counts.append(len(dets))
         for s, v in timer.stages().items():
             per_stage[s].append(v)
-    return {"stages_ms": {s: 1000 * float(np.median(v)) for s, v in per_stage.items()},
-            "total_ms": 1000 * float(np.median(totals)), "detections": int(np.median(counts))}
+    out = {"stages_ms": {s: 1000 * float(np.median(v)) for s, v in per_stage.items()},
+           "total_ms": 1000 * float(np.median(totals)), "detections": int(np.median(counts))}
+    if profile > 0:
+        out["profile"] = profile_node(node, frame, repeats, profile)
+    return out
+
+
+def profile_node(node, frame: Frame, repeats: int, top: int) -> str:
+    """cProfile's table of the `top` functions with the most own time over `repeats` frames, in
+    ms per frame. Compiled extension methods (cKDTree queries, numpy's C loops called from
+    Python code of the same module) count as their caller's own time."""
+    prof = cProfile.Profile()
+    for _ in range(repeats):
+        prof.enable()
+        node.encode(node.process(frame))
+        prof.disable()
+    stats = pstats.Stats(prof)
+    rows = sorted(stats.stats.items(), key=lambda kv: -kv[1][2])[:top]  # (file, line, name): (cc, nc, tt, ct, callers)
+    lines = [f"{'own ms':>8} {'with callees':>12} {'calls':>7}  function (per frame, {repeats} frames, under cProfile)"]
+    for (path, line, name), (_, calls, own, cum, _) in rows:
+        where = f"{Path(path).name}:{line}({name})" if line else name
+        lines.append(f"{1000 * own / repeats:8.1f} {1000 * cum / repeats:12.1f} {calls / repeats:7.1f}  {where}")
+    return "\n".join(lines)
 
 
 def zoo_keypoint_models(zoo: Path) -> dict[str, dict[str, Path]]:
@@ -223,7 +254,9 @@ def visible_objects(frame: Frame) -> int:
 
 def run(objects: int, repeats: int, zoo: Path, size, seed: int = 0, source: Path | None = None,
         camera: int | None = None, frame_index: int = 0, config: str | Path | None = None,
-        overrides: list[str] = ()) -> dict:
+        overrides: list[str] = (), columns: list[str] | None = None, profile: int = 0) -> dict:
+    """The bench's figures; columns: only the runs whose name holds one of these texts (None:
+    every run); profile: see profile_node."""
     from runtime.edge.keypoints import KeypointModel
 
     cv2.setNumThreads(1)
@@ -241,13 +274,22 @@ def run(objects: int, repeats: int, zoo: Path, size, seed: int = 0, source: Path
               "omp_num_threads": os.environ.get("OMP_NUM_THREADS"), "python": platform.python_version(),
               "frame": what, "runs": {}}
     zoo_models = zoo_keypoint_models(zoo)
+
+    def wanted(name: str) -> bool:
+        return columns is None or any(c in name for c in columns)
+
+    def bench(name: str, kms: dict, run_cfg: dict, detector=None) -> None:
+        if wanted(name):
+            result["runs"][name] = bench_node(frame, models, kms, repeats, run_cfg, detector, profile)
+
     if not zoo_models:
         result["note"] = f"no keypoint models in {zoo}: keypoints are the frame's ground truth (no network time)"
-        result["runs"]["gt_keypoints"] = bench_node(frame, models, {}, repeats, cfg)
+        bench("gt_keypoints", {}, cfg)
     for prec, by_cls in sorted(zoo_models.items()):
-        kms = {c: KeypointModel(p, threads=1) for c, p in by_cls.items() if c in {m.cls for m in models}}
-        if kms:
-            result["runs"][prec] = bench_node(frame, models, kms, repeats, cfg)
+        if wanted(prec):
+            kms = {c: KeypointModel(p, threads=1) for c, p in by_cls.items() if c in {m.cls for m in models}}
+            if kms:
+                bench(prec, kms, cfg)
     segs = sorted(Path(zoo).glob("segmentation_*.onnx")) if Path(zoo).is_dir() else []
     fp32 = zoo_models.get("fp32")
     for seg in segs:
@@ -259,12 +301,14 @@ def run(objects: int, repeats: int, zoo: Path, size, seed: int = 0, source: Path
         # plus the depth clustering that splits its classes into instances).
         kms = {c: KeypointModel(p, threads=1) for c, p in fp32.items() if c in {m.cls for m in models}}
         name = f"online {seg.stem.split('_', 1)[1]} seg + fp32"
+        if not (wanted(name) or wanted(name + ", no flip test")):
+            continue
         segmenter = OnnxSegmenter.from_config(seg, cfg.get("segmenter"), threads=1)
-        result["runs"][name] = bench_node(frame, models, kms, repeats, cfg, segmenter)
+        bench(name, kms, cfg, segmenter)
         if seg.stem.endswith("fp32") and cfg.get("edge", {}).get("keypoint_flip_test"):
             # The flip test doubles the keypoint network's time: the same run without it.
             plain = {**cfg, "edge": {**cfg["edge"], "keypoint_flip_test": False}}
-            result["runs"][name + ", no flip test"] = bench_node(frame, models, kms, repeats, plain, segmenter)
+            bench(name + ", no flip test", kms, plain, segmenter)
     result["keypoint_flip_test"] = bool(cfg.get("edge", {}).get("keypoint_flip_test"))
     return result
 
@@ -292,10 +336,14 @@ def main(argv=None) -> int:
                    help="a BEHAVE-layout sequence folder: bench on its frame instead of the pyrender frame")
     p.add_argument("--camera", type=int, default=None, help="--source camera (default: the one seeing the most objects)")
     p.add_argument("--frame", type=int, default=0, help="--source frame index")
+    p.add_argument("--columns", nargs="+", default=None, metavar="TEXT",
+                   help="only the columns whose name holds one of these texts (e.g. 'online fp32')")
+    p.add_argument("--profile", type=int, default=0, metavar="N",
+                   help="after the timed runs, the N functions of most own time per column (cProfile)")
     add_config_args(p, "runtime.yaml")
     args = p.parse_args(argv)
     res = run(args.objects, args.repeats, args.zoo, args.size, args.seed, args.source, args.camera, args.frame,
-              args.config, args.overrides)
+              args.config, args.overrides, args.columns, args.profile)
     print(f"frame: {res['frame']}")
     print(f"edge stages, CPU ms per frame (median of {args.repeats}), {res['visible_objects']} of {res['objects']} objects "
           f"visible, {args.size[0]}x{args.size[1]}, OMP_NUM_THREADS={res['omp_num_threads']}, keypoint flip test "
@@ -303,6 +351,9 @@ def main(argv=None) -> int:
     if "note" in res:
         print(f"note: {res['note']}")
     print(format_table(res))
+    for name, r in res["runs"].items():
+        if "profile" in r:
+            print(f"\n{name}:\n{r['profile']}")
     if args.json:
         atomic_write_text(args.json, json.dumps(res, indent=1) + "\n")
     return 0

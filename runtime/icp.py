@@ -14,6 +14,7 @@ one-sided depth:
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -33,6 +34,15 @@ class ModelCloud:
 
     def __post_init__(self):
         self.corners = _box_corners(self.points)
+
+    def every(self, stride: int) -> "ModelCloud":
+        """Every stride-th sample (kept: a model's cloud serves many ICP runs)."""
+        if stride <= 1:
+            return self
+        kept = self.__dict__.setdefault("_every", {})  # not a field: no part of equality or repr
+        if stride not in kept:
+            kept[stride] = ModelCloud(self.points[::stride], self.normals[::stride])
+        return kept[stride]
 
 
 @dataclass
@@ -144,7 +154,8 @@ def icp(cloud: ModelCloud, segment: np.ndarray, T_init: np.ndarray, iterations: 
         max_dist: float = 0.15, max_dist_final: float = 0.03, T_cam_floor: np.ndarray | None = None,
         visible_only: bool = True, tolerance: float = 1e-5, max_points: int = 0,
         coarse_stride: int = 1, relative_tolerance: float = 0.0, segment_tree: cKDTree | None = None,
-        figures: bool = True, from_model: int = 0, eyes: np.ndarray | None = None) -> IcpResult:
+        figures: bool = True, from_model: int = 0, eyes: np.ndarray | None = None,
+        coarse_model_stride: int = 1) -> IcpResult:
     """Refine T_init (4, 4) so the model cloud matches the segment (N, 3), camera frame.
 
     The correspondence distance shrinks linearly from max_dist to max_dist_final, so a start
@@ -159,6 +170,11 @@ def icp(cloud: ModelCloud, segment: np.ndarray, T_init: np.ndarray, iterations: 
     -> 5.5 ms per run, mean errors against the ground truth no worse; docs/benchmarks.md):
     - coarse_stride: while the radius shrinks (the first half), every coarse_stride-th point of
       the subset: those iterations only rough the pose in, the last ones fit it;
+    - coarse_model_stride: in those iterations also only every coarse_model_stride-th model
+      sample (segment -> model correspondences): a smaller tree of the visible side to build
+      each iteration, samples still closer together than the radius being searched (3000
+      samples on a chair: about 2 cm apart; a third of them about 3.5 cm, against a radius
+      of 15 cm shrinking to 3), while the final iterations fit against every sample;
     - tolerance: stop once a step moves no corner of the model's bounding box by `tolerance`
       metres, or, once the radius is final, the mean truncated correspondence distance changes
       by less than relative_tolerance of itself: the fit has settled, and later steps only
@@ -182,7 +198,8 @@ def icp(cloud: ModelCloud, segment: np.ndarray, T_init: np.ndarray, iterations: 
     eyes = np.zeros((1, 3)) if eyes is None else np.asarray(eyes, float).reshape(-1, 3)
     work = _Work(cloud, F, F @ np.asarray(T_init, float), geometry.transform_points(F, eyes),
                  [_Visibility(cloud) for _ in eyes] if visible_only else None, T_cam_floor is not None,
-                 iterations, max_dist, max_dist_final, tolerance, coarse_stride, relative_tolerance)
+                 iterations, max_dist, max_dist_final, tolerance, coarse_stride, relative_tolerance,
+                 max(1, int(coarse_model_stride)))
     if from_model > 0:
         tree = kdtree(segment) if segment_tree is None else segment_tree
         T, it = _from_model(work, segment, tree, from_model)
@@ -215,15 +232,17 @@ class _Work:
     tolerance: float
     coarse_stride: int
     relative_tolerance: float
+    coarse_model_stride: int = 1
 
     def radius(self, it: int) -> float:
         return self.max_dist + (self.max_dist_final - self.max_dist) * min(1.0, (it - 1) / max(1, self.iterations // 2))
 
-    def visible(self, T: np.ndarray) -> np.ndarray | None:
-        """The model points facing a viewpoint at pose T (mesh -> work), None: all of them."""
+    def visible(self, T: np.ndarray, T_inv: np.ndarray | None = None) -> np.ndarray | None:
+        """The model points facing a viewpoint at pose T (mesh -> work), None: all of them;
+        T_inv: T's inverse where the caller has it."""
         if self.visibility is None:
             return None
-        T_inv = geometry.invert_T(T)
+        T_inv = geometry.invert_T(T) if T_inv is None else T_inv
         if len(self.eyes) == 1:
             return self.visibility[0].mask(np.append(self.eyes[0], 1.0) @ T_inv.T)
         sel = np.zeros(len(self.cloud.points), bool)
@@ -232,6 +251,14 @@ class _Work:
             if m is not None:  # None: that viewpoint faces too few points to count
                 sel |= m
         return None if np.count_nonzero(sel) < 30 else sel
+
+    def thinned(self) -> "_Work":
+        """This run on every coarse_model_stride-th model sample (itself for a stride of 1)."""
+        if self.coarse_model_stride <= 1:
+            return self
+        cloud = self.cloud.every(self.coarse_model_stride)
+        return dataclasses.replace(self, cloud=cloud, visibility=None if self.visibility is None else
+                                   [_Visibility(cloud) for _ in self.eyes], coarse_model_stride=1)
 
     def step(self, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
         return _step_planar(src, dst) if self.planar else _step_free(src, dst)
@@ -247,17 +274,24 @@ def _from_segment(w: _Work, seg: np.ndarray) -> tuple[np.ndarray, int]:
     T, cloud = w.T, w.cloud
     it, cost = 0, np.inf
     sel, tree = False, None  # the visible selection the tree was built on
+    # The coarse iterations' model samples (coarse_model_stride), with their own visibility.
+    thin = w.thinned()
+    # While the radius shrinks the pose is only roughed in: every coarse_stride-th point (one
+    # contiguous copy for all those iterations: the same points).
+    seg_coarse = np.ascontiguousarray(seg[::w.coarse_stride])
     for it in range(1, w.iterations + 1):
         radius = w.radius(it)
-        # While the radius shrinks the pose is only roughed in: every coarse_stride-th point.
-        pts = seg[::w.coarse_stride] if it <= w.iterations // 2 else seg
+        coarse = it <= w.iterations // 2
+        pts = seg_coarse if coarse else seg
         # Correspondences in the mesh frame: the visible model points stay where they are and
         # only the segment subset (fewer points) is moved; distances do not change.
         T_inv = geometry.invert_T(T)
-        visible = w.visible(T)
+        phase = thin if coarse else w
+        visible = phase.visible(T, T_inv)
         # Near convergence the visible selection stops changing: the same points give the
         # same tree, so it is kept.
-        if tree is None or not _same_selection(visible, sel):
+        if tree is None or cloud is not phase.cloud or not _same_selection(visible, sel):
+            cloud = phase.cloud
             sel, model = visible, cloud.points if visible is None else cloud.points[visible]
             tree = kdtree(model)
         d, idx = tree.query(geometry.transform_points(T_inv, pts), distance_upper_bound=radius)

@@ -83,6 +83,7 @@ class EdgeConfig:
     icp_max_points: int = 600  # segment points the ICP iterations use (0: all)
     icp_tolerance: float = 0.0005  # m, ICP stops once a step moves the model's box less
     icp_coarse_stride: int = 2  # every n-th subset point while the ICP radius shrinks
+    icp_coarse_model_stride: int = 1  # ... and every n-th model sample (1: all)
     icp_relative_tolerance: float = 0.01  # ICP stops once its mean distance changes less (final radius)
     icp_from_model: int = 0  # > 0: ICP correspondences from this many visible model points to the segment's one tree (0: segment -> model)
     icp_min_fitness: float = 0.3  # poses whose ICP fitness (segment points within icp_max_dist_final) is lower are dropped
@@ -133,7 +134,7 @@ class EdgeConfig:
 
 # Lower bounds of the counts that would otherwise fail deep inside a frame (0 keeps its
 # documented meaning where it has one: segment_screen_iterations, segment_fallback_max_models).
-_AT_LEAST = {"static_stride": 1, "static_period_s": 0, "static_mask_margin_px": 0, "model_candidates": 1, "segment_yaw_hypotheses": 1, "segment_screen_iterations": 0,
+_AT_LEAST = {"static_stride": 1, "icp_coarse_model_stride": 1, "static_period_s": 0, "static_mask_margin_px": 0, "model_candidates": 1, "segment_yaw_hypotheses": 1, "segment_screen_iterations": 0,
              "segment_screen_points": 10, "segment_fallback_max_models": 0}
 
 
@@ -577,7 +578,7 @@ class EdgeNode:
         return icp.icp(self._cloud(model), cand.points, T0, c.icp_iterations, c.icp_max_dist, c.icp_max_dist_final,
                        T_cam_floor, c.icp_visible_only, c.icp_tolerance, c.icp_max_points,
                        c.icp_coarse_stride, c.icp_relative_tolerance, segment_tree=cand.segment_tree(),
-                       figures=figures, from_model=c.icp_from_model)
+                       figures=figures, from_model=c.icp_from_model, coarse_model_stride=c.icp_coarse_model_stride)
 
     def _screen_icp(self, model, points: np.ndarray, T0, T_cam_floor) -> icp.IcpResult:
         """A short ICP (segment_screen_iterations) of a third of the model samples against
