@@ -73,6 +73,7 @@ segmenter:
   stride: 3                   # px, clustering runs on every stride-th pixel (the rest join their nearest);
                               #   3 px and 150 px find more far chairs than 2 px and 200 px (docs/edge.md)
   grow: true                  # grow instances over the depth points of the same object the network missed
+  grow_shared: false          #   one clustering of a class's candidates for all its seeds (faster; docs/edge.md)
   class_weights: {chair: 10, table: 10, person: 6}   # prior shift (docs/edge.md): class probability times this before the per-pixel decision; {}: none
 
 # The sensor links (runtime/security.py; docs/security.md): zenoh's TLS, user/password

@@ -23,7 +23,7 @@ exactly EdgeNode.process: detection and masks, floor plane, segments (back-proje
 grid, outlier filter, clustering), keypoints (ONNX predict), PnP (the keypoint stage minus
 the network), association (eq. 2), ICP refinement with the message built, message encoding.
 
---columns runs only the columns whose name holds one of the given texts (e.g. `online fp32`);
+--columns runs only the named columns (e.g. `fp32` `"online fp32 seg + fp32"`);
 --profile N runs each column's frame `repeats` more times under cProfile, after the timed runs
 (the profiler's overhead stays out of the table), and prints the N functions with the most
 own time (ms per frame).
@@ -255,8 +255,8 @@ def visible_objects(frame: Frame) -> int:
 def run(objects: int, repeats: int, zoo: Path, size, seed: int = 0, source: Path | None = None,
         camera: int | None = None, frame_index: int = 0, config: str | Path | None = None,
         overrides: list[str] = (), columns: list[str] | None = None, profile: int = 0) -> dict:
-    """The bench's figures; columns: only the runs whose name holds one of these texts (None:
-    every run); profile: see profile_node."""
+    """The bench's figures; columns: only the runs of these names (None: every run); profile:
+    see profile_node."""
     from runtime.edge.keypoints import KeypointModel
 
     cv2.setNumThreads(1)
@@ -276,7 +276,7 @@ def run(objects: int, repeats: int, zoo: Path, size, seed: int = 0, source: Path
     zoo_models = zoo_keypoint_models(zoo)
 
     def wanted(name: str) -> bool:
-        return columns is None or any(c in name for c in columns)
+        return columns is None or name in columns
 
     def bench(name: str, kms: dict, run_cfg: dict, detector=None) -> None:
         if wanted(name):
@@ -337,7 +337,7 @@ def main(argv=None) -> int:
     p.add_argument("--camera", type=int, default=None, help="--source camera (default: the one seeing the most objects)")
     p.add_argument("--frame", type=int, default=0, help="--source frame index")
     p.add_argument("--columns", nargs="+", default=None, metavar="TEXT",
-                   help="only the columns whose name holds one of these texts (e.g. 'online fp32')")
+                   help="only these columns (names as in the table, e.g. fp32 'online fp32 seg + fp32')")
     p.add_argument("--profile", type=int, default=0, metavar="N",
                    help="after the timed runs, the N functions of most own time per column (cProfile)")
     add_config_args(p, "runtime.yaml")

@@ -370,6 +370,34 @@ def test_grown_instances_recover_the_parts_the_network_missed(chair):
     assert np.allclose(dets[0].box, mask_box(ids == 0), atol=2)
 
 
+def test_shared_grow_grows_each_seed_over_its_own_object(chair):
+    """grow_shared (segmenter.grow_shared): one clustering for the seeds of both chairs; each
+    seat grows over its own chair and not the neighbour's, and the two fragments of one chair
+    still merge into one detection with the whole chair's box."""
+    from runtime.edge.segmentation import Detection2D, grow_detections, grow_shared, mask_box
+
+    poses = [(chair, np.eye(4)), (chair, geometry.make_T(np.eye(3), [0, 0.65, 0]))]
+    frame, ids = scene_frame(poses, w=200, h=150, eye=(2.0, 0.3, 1.4), target=(0, 0.3, 0.4))
+    pts = pointcloud.depth_points(frame.depth_m, frame.depth_m > 0, frame.K)
+    z = np.full(frame.depth_m.shape, np.nan)
+    vv, uu = np.nonzero(frame.depth_m > 0)
+    z[vv, uu] = geometry.transform_points(frame.T_world_cam, pts)[:, 2]
+    seats = [(ids == i) & (np.abs(z - 0.45) < 0.025) for i in (0, 1)]
+    assert all(50 < s.sum() < 0.5 * (ids == i).sum() for i, s in enumerate(seats))
+    grown = grow_shared(seats, ~(seats[0] | seats[1]), frame, radius=0.05)
+    for i, g in enumerate(grown):
+        assert (g & (ids == i)).sum() > 0.9 * (ids == i).sum()  # legs and backrest joined
+        assert not (g & (ids == 1 - i)).any()  # the neighbour did not
+    unchanged = grow_shared(seats, ~seats[0], dataclasses.replace(frame, floor_world=None))
+    assert all(np.array_equal(g, m) for g, m in zip(unchanged, seats))  # no floor plane: nothing grown
+    rail = (ids == 0) & (z > z[ids == 0].max() - 0.05)
+    found = seats[0] | rail
+    dets = grow_detections([Detection2D("chair", mask_box(m), m, 0.8) for m in (seats[0], rail)], ~found, frame,
+                           class_pixels={"chair": found}, shared=True)
+    assert len(dets) == 1
+    assert np.allclose(dets[0].box, mask_box(ids == 0), atol=2)
+
+
 def test_instance_labels_match_tree_query_everywhere():
     """The off-grid pixels settled by their neighbouring grid pixels (segmentation.
     _adjacent_labels) get the label the nearest-grid-point query gives; the radius graph's

@@ -416,3 +416,17 @@ def test_a_chair_under_a_seated_person_is_posed_from_its_segment(cfg, chair, tmp
 
     unsure = EdgeNode(cfg, [chair], {"chair": tmp_path / "chair.onnx"}, Unsure({chair.name: chair.cls}))
     assert unsure.process(frame) == []  # segment_fallback_unposed_min_score
+
+
+def test_bench_profile_lists_the_functions_of_most_own_time(cfg, chair):
+    """evaluation.bench_edge --profile: cProfile's table over the node's frames, ms per frame,
+    the functions of most own time first (the real node on a small rendered frame)."""
+    from evaluation.bench_edge import profile_node
+
+    frame, _ = _scene(chair)
+    node = EdgeNode(cfg, [chair], None, GroundTruthDetector({chair.name: chair.cls}))
+    assert node.process(frame)  # the frame has its chairs: the profile covers every stage
+    head, *rows = profile_node(node, frame, 2, 6).splitlines()
+    assert "2 frames" in head and len(rows) == 6
+    own = [float(r.split()[0]) for r in rows]
+    assert own == sorted(own, reverse=True) and all(float(r.split()[1]) >= float(r.split()[0]) - 1e-9 for r in rows)

@@ -176,7 +176,8 @@ class OnnxSegmenter:
     `segmenter:`."""
 
     def __init__(self, onnx_path: str | Path, cluster_radius: float = 0.05, min_pixels: int = 150,
-                 stride: int = 3, threads: int = 0, grow: bool = True, class_weights: dict | None = None):
+                 stride: int = 3, threads: int = 0, grow: bool = True, class_weights: dict | None = None,
+                 grow_shared: bool = False):
         self.path = Path(onnx_path)
         card = self.card = _read_card(self.path)
         classes = card.get("classes")
@@ -187,7 +188,7 @@ class OnnxSegmenter:
         self.session = _session(self.path, threads)
         self.input_name = self.session.get_inputs()[0].name
         self.cluster_radius, self.min_pixels, self.stride = cluster_radius, min_pixels, stride
-        self.grow = grow
+        self.grow, self.grow_shared = grow, grow_shared
         self.log_prior = self._log_prior(class_weights or {})
         self._last = None  # (the colour image, its labels) of the last detect
 
@@ -271,7 +272,8 @@ class OnnxSegmenter:
                 out.append(Detection2D(name, box, mask, _mean_in_box(prob[ci], mask, box)))
         if self.grow and frame.floor_world is not None:
             pixels = {c: lab == i for i, c in enumerate(self.classes) if c in CLASSES}
-            out = grow_detections(out, free, frame, self.cluster_radius, self.stride, class_pixels=pixels)
+            out = grow_detections(out, free, frame, self.cluster_radius, self.stride, class_pixels=pixels,
+                                  shared=self.grow_shared)
         return out
 
 
@@ -411,6 +413,59 @@ def grow_instance(mask: np.ndarray, free: np.ndarray, frame: Frame, radius: floa
     return out
 
 
+def grow_shared(masks: list[np.ndarray], free: np.ndarray, frame: Frame, radius: float = 0.05, stride: int = 2,
+                floor_margin: float = 0.03, reach: tuple[float, float, float] = (0.3, 1.0, 1.0),
+                min_overlap: float = 0.3, footprint_margin: float = 0.05) -> list[np.ndarray]:
+    """grow_instance for several seeds of one class with one clustering: the candidates of
+    every seed's region (the same `free` pixels) are clustered together, over the union of the
+    regions, and each seed's joining test runs on its own region's part of those clusters.
+
+    The seeds of one object and of neighbouring objects have regions that overlap (on the
+    bench frame the 20 seeds' regions cover 1.2 times the image), so clustering each region
+    on its own repeats most of the work. The result differs from grow_instance's where two
+    parts of a region connect only through points outside it (they are one cluster here), on
+    the stride grid (anchored at the union's corner, not the region's) and in the far-range
+    radius (from the union's depths); docs/edge.md gives what that changes."""
+    if frame.floor_world is None or not masks:
+        return list(masks)
+    regions = [_grow_region(m, reach) if m.any() else None for m in masks]
+    used = [r for r in regions if r is not None]
+    if not used:
+        return list(masks)
+    box = (min(r[0] for r in used), max(r[1] for r in used), min(r[2] for r in used), max(r[3] for r in used))
+    y0, y1, x0, x1 = box
+    inside = np.zeros(free.shape, bool)  # the union of the regions
+    seeds = np.zeros(free.shape, bool)
+    for m, r in zip(masks, regions):
+        if r is not None:
+            inside[r[0]:r[1], r[2]:r[3]] = True
+            seeds |= m
+    vv, uu, pts, in_seeds, xy = _candidates(frame, free & inside, seeds, box, floor_margin)
+    labels, count = _instance_labels(vv, uu, pts, float(frame.K[0, 0]), radius, 1, stride)
+    plane = pointcloud.transform_plane(frame.T_cam_world, np.asarray(frame.floor_world, float))
+    # Candidates near the floor are there for the seed they belong to only (as in grow_instance).
+    low = in_seeds & ~(pointcloud.plane_distance(plane, pts) > floor_margin)
+    v, u = vv + y0, uu + x0
+    out = []
+    for m, r in zip(masks, regions):
+        if r is None:
+            out.append(m)
+            continue
+        ry0, ry1, rx0, rx1 = r
+        # The candidates come in row-major order (np.nonzero's): the region's rows are one slice.
+        a, b = np.searchsorted(v, [ry0, ry1])
+        part = a + np.flatnonzero((u[a:b] >= rx0) & (u[a:b] < rx1))
+        own = m[v[part], u[part]]
+        keep = own | ~low[part]
+        part, own = part[keep], own[keep]
+        sel = _joining(labels[part], count, own, xy[part], int(m[ry0:ry1, rx0:rx1].sum()), min_overlap,
+                       footprint_margin)
+        grown = m.copy()
+        grown[v[part[sel]], u[part[sel]]] = True
+        out.append(grown)
+    return out
+
+
 def _grow_region(mask: np.ndarray, reach: tuple[float, float, float]) -> tuple[int, int, int, int]:
     """(y0, y1, x0, x1): the mask's box enlarged by reach (fractions of its longer side: to each
     side, above, below), clipped to the image."""
@@ -520,13 +575,16 @@ def _box_inside(a: np.ndarray, b: np.ndarray) -> float:
 
 def grow_detections(dets: list[Detection2D], free: np.ndarray, frame: Frame, radius: float = 0.05,
                     stride: int = 2, floor_margin: float = 0.03, merge_overlap: float = 0.5,
-                    class_pixels: dict[str, np.ndarray] | None = None) -> list[Detection2D]:
+                    class_pixels: dict[str, np.ndarray] | None = None, shared: bool = False) -> list[Detection2D]:
     """grow_instance for every detection (over `free` pixels and those of its own class in
     class_pixels, so the fragments of one object reach each other), then clean-up: a detection whose pixels lie mostly on
     the floor (the network's blob bled onto it) is dropped, and fragments of one object (which
     grow into the same object) are merged into the largest: a grown mask whose pixels lie for
     more than merge_overlap inside an earlier (larger) one of its class, or whose box lies for
-    more than 80 % inside that one's box, joins it."""
+    more than 80 % inside that one's box, joins it.
+
+    shared: the candidates of all a class's seeds are clustered once, over the union of their
+    regions (grow_shared), instead of once per seed over its own region."""
     plane = pointcloud.transform_plane(frame.T_cam_world, np.asarray(frame.floor_world, float))
     seeds = []
     for d in dets:
@@ -536,8 +594,15 @@ def grow_detections(dets: list[Detection2D], free: np.ndarray, frame: Frame, rad
         seeds.append(d)
     # The pixels an instance may take (free plus its class's): one whole-image OR per class.
     own = {c: free | class_pixels[c] if class_pixels and c in class_pixels else free for c in {d.cls for d in seeds}}
-    grown = [Detection2D(d.cls, d.box, grow_instance(d.mask, own[d.cls], frame, radius, stride, floor_margin),
-                         d.score, d.object_name, d.keypoints_2d) for d in seeds]
+    if shared:
+        masks = {}
+        for cls in own:
+            group = [d for d in seeds if d.cls == cls]
+            masks.update(zip(map(id, group), grow_shared([d.mask for d in group], own[cls], frame, radius, stride,
+                                                         floor_margin)))
+    else:
+        masks = {id(d): grow_instance(d.mask, own[d.cls], frame, radius, stride, floor_margin) for d in seeds}
+    grown = [Detection2D(d.cls, d.box, masks[id(d)], d.score, d.object_name, d.keypoints_2d) for d in seeds]
     sizes = {id(d): np.count_nonzero(d.mask) for d in grown}  # counted once: the sort and the merge test
     grown.sort(key=lambda d: -sizes[id(d)])
     boxes = {id(d): mask_box(d.mask) for d in grown}  # kept up to date as masks merge
