@@ -41,6 +41,15 @@ render:                   # chosen by measurement, see docs/scenegen.md
   light_threshold: 0.01
   threads: 0              # 0: all cores; the CLI sets 1 per worker process
   device: CPU             # CPU | CUDA | OPTIX: Cycles on an NVIDIA GPU (python -m pipeline gpu-round)
+  mode: frames            # frames: whole camera frames | crops: per target in view, the camera zoomed onto it
+                          #   (the crops section; keypoint training only: segmentation needs whole frames)
+  persistent_data: null   # keep Cycles' scene data between the renders of a scene; null: on in crop mode
+crops:                    # render.mode=crops (scenegen/crops.py, docs/dataset_format.md)
+  width: 160              # the keypoint network's input (configs/train.yaml: 128x192) times crop.padding
+  height: 240             #   (1.25), so its crop of the object is drawn at about one image pixel per input pixel
+  margin: 1.6             # the object's whole-mesh box times this is the rendered region (room for augmentation)
+  min_frame_px: 12        # skip an object whose whole-mesh box is smaller in the camera's frame
+  per_view: 2.5           # crops per camera frame the size plan expects (targets in view, measured)
 labels:
   min_pixels: 400         # at 640x480; scaled with the image area
   min_keypoints: 2        # visible keypoints (v > 0) an annotation needs

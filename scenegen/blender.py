@@ -69,6 +69,9 @@ class RenderSettings:
     denoise_prefilter: str = "FAST"  # FAST | ACCURATE | NONE
     threads: int = 0  # 0: Blender picks (all cores)
     device: str = "CPU"  # CPU | CUDA | OPTIX (an NVIDIA GPU through Cycles' CUDA or OptiX backend)
+    # Keep Cycles' scene data (geometry, BVH, shaders) between renders of one built scene, so
+    # only what moved is synced again: the crop mode renders many small views per build.
+    persistent_data: bool = False
 
     @classmethod
     def from_cfg(cls, cfg: dict) -> "RenderSettings":
@@ -123,6 +126,7 @@ def _reset(settings: RenderSettings, width: int, height: int, tmp: Path) -> "bpy
     cy.caustics_reflective = cy.caustics_refractive = False
     cy.light_sampling_threshold = float(settings.light_threshold)
     cy.seed = 0
+    sc.render.use_persistent_data = bool(settings.persistent_data)
     if settings.threads:
         sc.render.threads_mode = "FIXED"
         sc.render.threads = int(settings.threads)
@@ -159,6 +163,21 @@ def _compositor(sc, tmp: Path) -> None:
     for name, socket in (("depth", "Depth"), ("index", "IndexOB")):
         fo.file_slots.new(name)
         tree.links.new(rl.outputs[socket], fo.inputs[name])
+
+
+def _set_intrinsics(data, K: np.ndarray, width: int, height: int, name: str) -> None:
+    """A Blender camera's lens and shift for an OpenCV pinhole K at width x height; the
+    principal point may lie anywhere, also outside the image (zoomed views off the axis)."""
+    if abs(K[0, 0] - K[1, 1]) > 1e-6 * K[0, 0]:
+        raise ValueError(f"camera {name}: non-square pixels (fx != fy) are not supported")
+    data.sensor_fit = "HORIZONTAL" if width >= height else "VERTICAL"
+    data.sensor_width = data.sensor_height = 36.0
+    side = max(width, height)
+    data.lens = K[0, 0] * 36.0 / side
+    # Principal point offset from the centre, in units of the larger image side.
+    data.shift_x = -(K[0, 2] - (width / 2 - 0.5)) / side
+    data.shift_y = (K[1, 2] - (height / 2 - 0.5)) / side
+    data.clip_start, data.clip_end = 0.02, 100.0
 
 
 def _trimesh_of(shape: dict):
@@ -305,37 +324,56 @@ class BlenderRenderer:
         self._cams = []
         for c in scene.cameras:
             data = bpy.data.cameras.new(c.name)
-            K = c.K_np
-            if abs(K[0, 0] - K[1, 1]) > 1e-6 * K[0, 0]:
-                raise ValueError(f"camera {c.name}: non-square pixels (fx != fy) are not supported")
-            data.sensor_fit = "HORIZONTAL"
-            data.sensor_width = 36.0
-            data.lens = K[0, 0] * 36.0 / c.width
-            # Principal point offset from the centre, in units of the larger image side.
-            data.shift_x = -(K[0, 2] - (c.width / 2 - 0.5)) / max(c.width, c.height)
-            data.shift_y = (K[1, 2] - (c.height / 2 - 0.5)) / max(c.width, c.height)
-            data.clip_start, data.clip_end = 0.02, 100.0
+            _set_intrinsics(data, c.K_np, c.width, c.height, c.name)
             ob = bpy.data.objects.new(c.name, data)
             ob.matrix_world = Matrix((c.T_np @ CV_TO_BLENDER_CAM).tolist())
             self._bsc.collection.objects.link(ob)
             self._cams.append(ob)
+        self._view = bpy.data.objects.new("view", bpy.data.cameras.new("view"))  # render_view's camera
+        self._bsc.collection.objects.link(self._view)
         self._key = id(scene), scene.seed
 
     def render(self, scene: Scene, frame_index: int, camera_index: int = 0) -> dict:
+        self._pose(scene, frame_index)
+        cam = scene.cameras[camera_index]
+        self._resolution(cam.width, cam.height)
+        self._bsc.camera = self._cams[camera_index]
+        self._render()
+        return self._read(cam.K_np, cam.T_np)
+
+    def render_view(self, scene: Scene, frame_index: int, camera_index: int, K, width: int, height: int) -> dict:
+        """A camera of the scene at its pose with other intrinsics and size: a zoomed view of
+        part of its image (the crop mode, scenegen/crops.py). Returns the layers of `render`,
+        with this K."""
+        self._pose(scene, frame_index)
+        K = np.asarray(K, float)
+        _set_intrinsics(self._view.data, K, width, height, "view")
+        self._view.matrix_world = self._cams[camera_index].matrix_world.copy()
+        self._resolution(width, height)
+        self._bsc.camera = self._view
+        self._render()
+        return self._read(K, scene.cameras[camera_index].T_np)
+
+    def _pose(self, scene: Scene, frame_index: int) -> None:
         if self._key != (id(scene), scene.seed):
             self.build(scene)
         for ob, it in self._objects:
             ob.matrix_world = Matrix(it.pose(frame_index).tolist())
-        self._bsc.camera = self._cams[camera_index]
+
+    def _resolution(self, width: int, height: int) -> None:
+        r = self._bsc.render
+        if (r.resolution_x, r.resolution_y) != (int(width), int(height)):
+            r.resolution_x, r.resolution_y = int(width), int(height)
+
+    def _render(self) -> None:
         for f in self._tmp.glob("*"):
             f.unlink()
         t = time.perf_counter()
         with _quiet_stdout():
             bpy.ops.render.render(write_still=True)
         self.cycles_seconds += time.perf_counter() - t
-        return self._read(scene.cameras[camera_index])
 
-    def _read(self, cam) -> dict:
+    def _read(self, K: np.ndarray, T_world_cam: np.ndarray) -> dict:
         bgr = cv2.imread(str(self._tmp / "rgb.png"), cv2.IMREAD_COLOR)
         depth = cv2.imread(str(self._tmp / "depth0001.exr"), cv2.IMREAD_UNCHANGED)
         index = cv2.imread(str(self._tmp / "index0001.exr"), cv2.IMREAD_UNCHANGED)
@@ -349,8 +387,8 @@ class BlenderRenderer:
             "rgb": np.ascontiguousarray(bgr[..., ::-1]),
             "depth": depth,
             "instance": np.rint(index).astype(np.int32),
-            "K": cam.K_np.copy(),
-            "T_world_cam": cam.T_np.copy(),
+            "K": np.array(K, float),
+            "T_world_cam": np.array(T_world_cam, float),
         }
 
 

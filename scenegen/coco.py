@@ -6,8 +6,9 @@
     DIR/annotations/<split>.json        COCO keypoints (loads with pycocotools.coco.COCO)
 
 NNNNNNNN is the image id. Ids follow from the scene index alone, so shards never collide:
-image_id = scene_index * images_per_scene + frame * cameras + camera + 1, and
-annotation id = image_id * 1000 + instance id of the target.
+image_id = scene_index * images_per_scene + frame * cameras + camera + 1 (the crop mode: one
+slot per target in each camera's frame, `crop_image_id`), and annotation id = image_id * 1000 +
+instance id of the target.
 """
 from __future__ import annotations
 
@@ -34,6 +35,19 @@ class DatasetError(ValueError):
 
 def image_id(scene_index: int, frame: int, camera: int, frames: int, cameras: int) -> int:
     return scene_index * frames * cameras + frame * cameras + camera + 1
+
+
+def crop_image_id(scene_index: int, frame: int, camera: int, slot: int, frames: int, cameras: int,
+                  slots: int) -> int:
+    """The crop mode's image id: slot (target index) of a camera's frame, `slots` per frame."""
+    return ((scene_index * frames + frame) * cameras + camera) * slots + slot + 1
+
+
+def useful(ann: dict, min_keypoints: int, min_box_px: float) -> bool:
+    """A useful crop, the rule the keypoint trainer keeps a sample by (training.data): at least
+    `min_keypoints` keypoints with v > 0 and a box at least `min_box_px` wide and tall in its
+    image."""
+    return ann["num_keypoints"] >= min_keypoints and min(ann["bbox"][2], ann["bbox"][3]) >= min_box_px
 
 
 def annotation_id(img_id: int, instance_id: int) -> int:
@@ -98,14 +112,17 @@ def read_mask(root, split: str, img_id: int) -> np.ndarray:
 
 
 def image_entry(img_id: int, split: str, width: int, height: int, K, T_world_cam, scene_seed: int,
-                scene_index: int, frame: int, camera: int, sensor: str) -> dict:
+                scene_index: int, frame: int, camera: int, sensor: str, crop: dict | None = None) -> dict:
+    """An images[] entry; `crop` ({instance_id, frame_box}) for a view of the crop mode."""
+    extra = {} if crop is None else {"crop": {"instance_id": int(crop["instance_id"]),
+                                              "frame_box": [float(a) for a in crop["frame_box"]]}}
     return {
         "id": int(img_id), "file_name": f"{stem(img_id)}.jpg", "width": int(width), "height": int(height),
         "depth_file": f"depth/{split}/{stem(img_id)}.png", "mask_file": f"masks/{split}/{stem(img_id)}.png",
         "K": np.asarray(K, float).round(6).tolist(),
         "T_world_cam": [round(float(a), 7) for a in np.asarray(T_world_cam, float).ravel()],
         "scene_seed": int(scene_seed), "scene_index": int(scene_index), "frame": int(frame),
-        "camera": int(camera), "sensor": sensor,
+        "camera": int(camera), "sensor": sensor, **extra,
     }
 
 

@@ -77,10 +77,24 @@ def _from_catalogue(path: Path, cls: str, split: str) -> list[str]:
 
 # ---------------------------------------------------------------- scene jobs
 
+RENDER_MODES = ("frames", "crops")
+
+
+def render_mode(cfg: dict) -> str:
+    """render.mode: frames (whole camera frames, the default) or crops (scenegen/crops.py)."""
+    mode = str(cfg["render"].get("mode") or "frames")
+    if mode not in RENDER_MODES:
+        raise SystemExit(f"render.mode: {mode!r} is not one of {RENDER_MODES}")
+    return mode
+
+
 def plan(cfg: dict, size: str, split: str) -> tuple[int, int]:
-    """(number of scenes, images per scene) for a split and a size name or number."""
+    """(number of scenes, images per scene) for a split and a size name or number. In the crop
+    mode a camera's frame gives one image per target in view, `crops.per_view` on average:
+    the number of scenes follows from that estimate, the number of images from the scenes."""
     sc = cfg["scene"]
-    per_scene = int(sc["frames"]) * (int(sc["cameras"]["mounted"]) + int(sc["cameras"]["free"]))
+    views = int(sc["frames"]) * (int(sc["cameras"]["mounted"]) + int(sc["cameras"]["free"]))
+    per_scene = views if render_mode(cfg) == "frames" else max(1, round(views * float(cfg["crops"]["per_view"])))
     if size in cfg["sizes"]:
         images = int(cfg["sizes"][size][split])
     else:
@@ -110,12 +124,16 @@ _WORKER: dict = {}  # per worker process: its own renderer and loaded objects
 def _init_worker(render_cfg: dict) -> None:
     from scenegen.blender import BlenderRenderer, RenderSettings
 
-    _WORKER["renderer"] = BlenderRenderer(RenderSettings.from_cfg(render_cfg))
+    settings = RenderSettings.from_cfg(render_cfg)
+    if render_cfg.get("persistent_data") is None:  # on where a built scene gives many small views
+        settings.persistent_data = render_cfg.get("mode") == "crops"
+    _WORKER["renderer"] = BlenderRenderer(settings)
     _WORKER["models"] = {}
 
 
 def render_scene(job: dict) -> dict:
     """Sample, render, label and write one scene. Runs inside a worker process."""
+    from scenegen.crops import crop_views, max_views, view_slot
     from scenegen.labels import label_image
     from scenegen.scene import sample_scene
 
@@ -129,19 +147,30 @@ def render_scene(job: dict) -> dict:
     t0 = time.perf_counter()
     images, anns, render_s = [], [], 0.0
     F, C = scene.num_frames, len(scene.cameras)
+    crops = render_mode(cfg) == "crops"
     for frame in range(F):
         for cam in range(C):
-            t = time.perf_counter()
-            layers = _WORKER["renderer"].render(scene, frame, cam)
-            render_s += time.perf_counter() - t
-            iid = coco.image_id(job["index"], frame, cam, F, C)
-            coco.write_layers(out, split, iid, layers)
             c = scene.cameras[cam]
-            images.append(coco.image_entry(iid, split, c.width, c.height, layers["K"], layers["T_world_cam"],
-                                           job["seed"], job["index"], frame, cam, c.sensor))
-            for a in label_image(scene, frame, cam, layers, models, cfg["labels"]):
-                a.update(id=coco.annotation_id(iid, a["instance_id"]), image_id=iid)
-                anns.append(a)
+            views = crop_views(scene, frame, cam, models, cfg["crops"]) if crops else [None]
+            for view in views:
+                t = time.perf_counter()
+                if view is None:
+                    layers = _WORKER["renderer"].render(scene, frame, cam)
+                    iid = coco.image_id(job["index"], frame, cam, F, C)
+                    w, h = c.width, c.height
+                else:
+                    w, h = view["width"], view["height"]
+                    layers = _WORKER["renderer"].render_view(scene, frame, cam, view["K"], w, h)
+                    iid = coco.crop_image_id(job["index"], frame, cam, view_slot(view["instance_id"]), F, C,
+                                             max_views(cfg["scene"]))
+                render_s += time.perf_counter() - t
+                coco.write_layers(out, split, iid, layers)
+                images.append(coco.image_entry(iid, split, w, h, layers["K"], layers["T_world_cam"],
+                                               job["seed"], job["index"], frame, cam, c.sensor, crop=view))
+                only = None if view is None else view["instance_id"]
+                for a in label_image(scene, frame, cam, layers, models, cfg["labels"], only=only):
+                    a.update(id=coco.annotation_id(iid, a["instance_id"]), image_id=iid)
+                    anns.append(a)
     pdir = Path(job["part"]) / "scenes"
     record = {"scene_index": job["index"], "seed": job["seed"], "split": split, "images": images,
               "annotations": anns, "scene": scene.to_dict(),
@@ -190,8 +219,10 @@ def cmd_render(args, cfg: dict) -> int:
                 stats.append(st)
                 bar.update()
     bar.close()
-    if stats:
-        imgs = sum(s["images"] for s in stats)
+    imgs = sum(s["images"] for s in stats)
+    if stats and not imgs:
+        print(f"rendered {len(stats)} scenes and no images: no target in any camera's view (crops.min_frame_px)")
+    elif stats:
         print(f"rendered {len(stats)} scenes, {imgs} images, {sum(s['annotations'] for s in stats)} annotations; "
               f"{sum(s['total'] for s in stats) / imgs:.2f} s per image in the workers "
               f"(Cycles alone {sum(s['render'] for s in stats) / imgs:.2f} s)")

@@ -66,10 +66,11 @@ def visibility(uv: np.ndarray, z: np.ndarray, depth: np.ndarray, instance: np.nd
     return v
 
 
-def label_image(scene: Scene, frame: int, camera_index: int, layers: dict, models: dict, cfg: dict) -> list[dict]:
+def label_image(scene: Scene, frame: int, camera_index: int, layers: dict, models: dict, cfg: dict,
+                only: int | None = None) -> list[dict]:
     """Annotations (COCO fields plus the generator's extras, ids not yet assigned) of every
-    target object in one rendered image. `models`: object folder -> ObjectModel."""
-    cam = scene.cameras[camera_index]
+    target object in one rendered image, or of the target with instance id `only`.
+    `models`: object folder -> ObjectModel."""
     K, T_world_cam = layers["K"], layers["T_world_cam"]
     T_cam_world = invert_T(T_world_cam)
     depth, inst = layers["depth"], layers["instance"]
@@ -77,6 +78,8 @@ def label_image(scene: Scene, frame: int, camera_index: int, layers: dict, model
     min_px = cfg["min_pixels"] * (h * w) / REF_PIXELS
     out = []
     for it in scene.targets():
+        if only is not None and it.instance_id != only:
+            continue
         model = models[it.shape["folder"]]
         T_lab, kp_world, k = labelled_pose(model, it.pose(frame), T_world_cam[:3, 3])
         uv, z = project(K, T_cam_world, kp_world)
