@@ -12,6 +12,8 @@ data:
   val_split: val
   workers: 1                      # on 2 cores one worker keeps up (training/bench.py)
   turns: none                     # label: crops turned upright by quarter turns from the 3D labels (lying objects)
+  min_keypoints: 2                # a training sample (a useful crop, scenegen.coco.useful) has at least this many
+  min_box_px: 16                  #   keypoints with v > 0 and a box at least this wide and tall in its image
 model:
   backbone: mobilenet_v3_small
   head: deconv                    # deconv (ConvTranspose 4x4/2) or upsample (nearest 2x + 3x3 conv)

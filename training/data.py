@@ -23,7 +23,7 @@ from torch.utils.data import Dataset, Sampler
 
 from edgemap.schema import ClassSchema, class_schema
 from edgemap.topdown import box_center_size, crop_affine
-from scenegen.coco import DatasetError, load_annotations  # noqa: F401  (DatasetError re-exported)
+from scenegen.coco import DatasetError, load_annotations, useful  # noqa: F401  (DatasetError re-exported)
 from training.codec import HeatmapCodec
 from training.transforms import (AugmentConfig, CropConfig, apply_affine, draw_geometry, flip_keypoints,
                                  labelled_frame, normalize, photometric, relabel_after_flip, upright_turn)
@@ -73,14 +73,14 @@ class TopDownDataset(Dataset):
 
     def __init__(self, ann_file, images_dir, cls: str, crop: CropConfig, codec: HeatmapCodec,
                  augment: AugmentConfig | None = None, seed: int = 0, min_keypoints: int = 1,
-                 mean=None, std=None, turns: str = "none"):
+                 mean=None, std=None, turns: str = "none", min_box_px: float = 2.0):
         self.ann_file, self.images_dir = str(ann_file), Path(images_dir)
         self.schema = class_schema(cls)
         self.coco = load_coco(ann_file)
         self.category_id = find_category(self.coco, self.schema, self.ann_file)
         ann_ids = self.coco.getAnnIds(catIds=[self.category_id], iscrowd=False)
-        self.anns = [a for a in self.coco.loadAnns(ann_ids)
-                     if a["num_keypoints"] >= min_keypoints and a["bbox"][2] > 1 and a["bbox"][3] > 1]
+        # The samples kept are the useful crops the generator's benchmark counts (scenegen.bench).
+        self.anns = [a for a in self.coco.loadAnns(ann_ids) if useful(a, min_keypoints, min_box_px)]
         if not self.anns:
             raise DatasetError(f"{ann_file}: field 'annotations': no usable {cls} annotations")
         self.crop, self.codec, self.augment, self.seed = crop, codec, augment, seed

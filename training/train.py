@@ -75,13 +75,21 @@ def build_datasets(cfg: dict, model_cfg: ModelConfig, codec: HeatmapCodec):
 
     def make(root, split, augment):
         return TopDownDataset(root / "annotations" / f"{split}.json", root / "images" / split, d["cls"], crop, codec,
-                              augment=augment, seed=int(cfg["seed"]), min_keypoints=1 if augment else 0,
-                              turns=d.get("turns") or "none")
+                              augment=augment, seed=int(cfg["seed"]), turns=d.get("turns") or "none",
+                              **sample_rule(d, bool(augment)))
 
     parts = [make(r, d["train_split"], aug) for r in roots]
     train_set = parts[0] if len(parts) == 1 else EpochConcat(parts)
     val_root = resolve(d["val_root"]) if d.get("val_root") else roots[0]
     return train_set, make(val_root, d["val_split"], None)
+
+
+def sample_rule(data_cfg: dict, train: bool) -> dict:
+    """The loader's keep rule (scenegen.coco.useful): data.min_keypoints and data.min_box_px for
+    training; validation keeps every annotation with a box."""
+    if not train:
+        return {"min_keypoints": 0, "min_box_px": 2.0}
+    return {"min_keypoints": int(data_cfg.get("min_keypoints", 1)), "min_box_px": float(data_cfg.get("min_box_px", 2.0))}
 
 
 def lr_lambda(cfg: dict, total_steps: int):
