@@ -48,6 +48,7 @@ crops:                    # render.mode=crops (scenegen/crops.py, docs/dataset_f
   width: 160              # the keypoint network's input (configs/train.yaml: 128x192) times crop.padding
   height: 240             #   (1.25), so its crop of the object is drawn at about one image pixel per input pixel
   margin: 1.6             # the object's whole-mesh box times this is the rendered region (room for augmentation)
+  max_zoom: null          # at most this many crop pixels per camera pixel (smaller crops for far objects); null: no cap
   min_frame_px: 12        # skip an object whose whole-mesh box is smaller in the camera's frame
   per_view: 2.5           # crops per camera frame the size plan expects (targets in view, measured)
 labels:

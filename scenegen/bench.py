@@ -1,7 +1,7 @@
 """The dataset generator's cost: useful crops per core-hour for whole frames and the crop mode
 side by side, seconds per image, and the overhead over bare Cycles.
 
-    python -m scenegen.bench [--scenes 1] [--modes frames crops] [--json OUT] [--set render.samples=16 ...]
+    python -m scenegen.bench [--scenes 1] [--modes frames crops] [--crop-max-zoom 1] [--json OUT] [--set ...]
 
 Renders the same scenes (the train split's first seeds) once per render mode through the path
 of `scenegen.dataset render` (sample the scene, build it in Blender, render, read the layers
@@ -49,18 +49,23 @@ def train_rule(train_cfg: dict) -> dict:
             "input": [int(m["input_width"]), int(m["input_height"])], "padding": float(train_cfg["crop"]["padding"])}
 
 
-def bench_mode(cfg: dict, mode: str, cls: str, scenes: int, out: Path, rule: dict) -> dict:
+def bench_mode(cfg: dict, mode: str, cls: str, scenes: int, out: Path, rule: dict, max_zoom="config") -> dict:
     cfg = copy.deepcopy(cfg)
     cfg["render"]["mode"] = mode
+    label = mode
+    if max_zoom != "config":
+        cfg["crops"]["max_zoom"] = max_zoom
+        label = f"crops z<={max_zoom:g}"
+    out = out / label.replace(" ", "_").replace("<=", "")
     if not cfg["render"].get("threads"):
         cfg["render"]["threads"] = 1
     dataset._init_worker(cfg["render"])
     renderer = dataset._WORKER["renderer"]
     folders = dataset.object_folders(cfg, cls, "train")
-    part = out / mode / "parts" / "bench"
+    part = out / "parts" / "bench"
     cpu0, t0 = time.process_time(), time.perf_counter()
     for s in range(scenes):
-        job = dict(cfg=cfg, out=str(out / mode), split="train", index=s, seed=dataset.scene_seed(cfg, "train", s),
+        job = dict(cfg=cfg, out=str(out), split="train", index=s, seed=dataset.scene_seed(cfg, "train", s),
                    folders=folders, cls=cls, part=str(part))
         dataset.render_scene(job)
     cpu, total = time.process_time() - cpu0, time.perf_counter() - t0
@@ -69,7 +74,7 @@ def bench_mode(cfg: dict, mode: str, cls: str, scenes: int, out: Path, rule: dic
         rec = json.loads(f.read_text())
         images += rec["images"]
         anns += rec["annotations"]
-    return summarise(mode, images, anns, cpu, total, renderer.cycles_seconds, rule)
+    return summarise(label, images, anns, cpu, total, renderer.cycles_seconds, rule)
 
 
 def summarise(mode: str, images: list, anns: list, cpu: float, total: float, cycles: float, rule: dict) -> dict:
@@ -83,7 +88,8 @@ def summarise(mode: str, images: list, anns: list, cpu: float, total: float, cyc
             "cycles_s_per_image": round(cycles / n, 3), "overhead": round((total - cycles) / max(cycles, 1e-9), 4),
             "useful_per_core_hour": round(3600 * len(used) / max(cpu, 1e-9), 1),
             "input_px_per_image_px": round(float(np.median(scale)), 2) if scale else None,
-            "size": sorted({(i["width"], i["height"]) for i in images})}
+            "size": sorted({(i["width"], i["height"]) for i in images}),
+            "mean_pixels_per_image": round(float(np.mean([i["width"] * i["height"] for i in images])), 0) if images else 0}
 
 
 def report(results: list[dict], cfg: dict, rule: dict) -> str:
@@ -93,18 +99,18 @@ def report(results: list[dict], cfg: dict, rule: dict) -> str:
              f"denoiser {rc['denoiser']}, {rc['max_bounces']} bounces, {rc.get('threads') or 1} render thread; "
              f"useful crop: >= {rule['min_keypoints']} keypoints, box >= {rule['min_box_px']:g} px "
              f"(configs/train.yaml), network input {rule['input'][0]}x{rule['input'][1]}",
-             f"{'mode':<8}{'image':>9}{'images':>8}{'anns':>6}{'useful':>8}{'CPU s/img':>11}{'Cycles s/img':>14}"
+             f"{'mode':<12}{'image':>9}{'images':>8}{'anns':>6}{'useful':>8}{'CPU s/img':>11}{'Cycles s/img':>14}"
              f"{'overhead':>10}{'useful/core-h':>15}{'input px/img px':>17}"]
     for r in results:
-        w, h = r["size"][0] if len(r["size"]) == 1 else ("mixed", "")
+        size = "x".join(map(str, r["size"][0])) if len(r["size"]) == 1 else "varies"
         px = "-" if r["input_px_per_image_px"] is None else f"{r['input_px_per_image_px']:.2f}"
-        lines.append(f"{r['mode']:<8}{f'{w}x{h}':>9}{r['images']:>8}{r['annotations']:>6}{r['useful']:>8}"
+        lines.append(f"{r['mode']:<12}{size:>9}{r['images']:>8}{r['annotations']:>6}{r['useful']:>8}"
                      f"{r['cpu_s_per_image']:>11.2f}{r['cycles_s_per_image']:>14.2f}{100 * r['overhead']:>9.1f}%"
                      f"{r['useful_per_core_hour']:>15.0f}{px:>17}")
-    by = {r["mode"]: r for r in results}
-    if "frames" in by and "crops" in by and by["frames"]["useful_per_core_hour"] > 0:
-        lines.append(f"crops / frames: {by['crops']['useful_per_core_hour'] / by['frames']['useful_per_core_hour']:.2f}x "
-                     f"useful crops per core-hour")
+    base = next((r for r in results if r["mode"] == "frames"), None)
+    if base and base["useful_per_core_hour"] > 0:
+        lines += [f"{r['mode']} / frames: {r['useful_per_core_hour'] / base['useful_per_core_hour']:.2f}x useful crops "
+                  f"per core-hour" for r in results if r is not base]
     return "\n".join(lines)
 
 
@@ -116,6 +122,8 @@ def main(argv=None) -> int:
     p.add_argument("--modes", nargs="+", choices=dataset.RENDER_MODES, default=list(dataset.RENDER_MODES))
     p.add_argument("--train-config", type=Path, default=REPO_ROOT / "configs" / "train.yaml",
                    help="the trainer's config whose sample rule and input size define a useful crop")
+    p.add_argument("--crop-max-zoom", type=float, nargs="*", default=[],
+                   help="also the crop mode with crops.max_zoom at each of these values (1: the cameras' own pixel density)")
     p.add_argument("--json", type=Path, default=None, help="write the figures here")
     add_config_args(p, "dataset.yaml")
     args = p.parse_args(argv)
@@ -123,6 +131,7 @@ def main(argv=None) -> int:
     rule = train_rule(load_config(args.train_config))
     with tempfile.TemporaryDirectory(prefix="scenegen_bench_") as tmp:
         results = [bench_mode(cfg, m, args.cls, args.scenes, Path(tmp), rule) for m in args.modes]
+        results += [bench_mode(cfg, "crops", args.cls, args.scenes, Path(tmp), rule, z) for z in args.crop_max_zoom]
     print(report(results, cfg, rule), flush=True)
     if args.json:
         atomic_write_text(args.json, json.dumps({"rule": rule, "scenes": args.scenes, "modes": results}, indent=1) + "\n")

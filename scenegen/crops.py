@@ -4,7 +4,8 @@ the resolution it sees.
 
 A view keeps the camera's pose and changes only its intrinsics: the object's region of the
 camera's image (the projected box of the whole mesh, widened by `crops.margin` and to the crop's
-aspect) is mapped onto a `crops.width` x `crops.height` image. The rays are those of the whole
+aspect) is mapped onto a `crops.width` x `crops.height` image, or a smaller one where that
+would enlarge the camera's pixels more than `crops.max_zoom` times. The rays are those of the whole
 frame's pixels in that region, so a crop looks like the edge node's crop of a whole frame, only
 sharper; the principal point moves with the region and may lie outside the crop.
 
@@ -47,6 +48,19 @@ def region(box: np.ndarray, width: int, height: int, margin: float) -> np.ndarra
     return np.concatenate([c - half, c + half])
 
 
+def capped(reg: np.ndarray, width: int, height: int, max_zoom) -> tuple[np.ndarray, int, int]:
+    """(region, width, height) of the crop: width x height, unless that enlarges the camera's
+    pixels more than `max_zoom` times (null: no cap); then the region at max_zoom, its size
+    rounded to whole pixels and its height refitted about the centre so pixels stay square."""
+    rw = reg[2] - reg[0]
+    if max_zoom is None or width / rw <= float(max_zoom):
+        return reg, width, height
+    w = max(1, int(round(rw * float(max_zoom))))
+    h = max(1, int(round(w * height / width)))
+    cy, half = (reg[1] + reg[3]) / 2, h * rw / w / 2
+    return np.array([reg[0], cy - half, reg[2], cy + half]), w, h
+
+
 def zoom_intrinsics(K: np.ndarray, reg: np.ndarray, width: int, height: int) -> np.ndarray:
     """K of the image that shows region `reg` (pixel edges of K's image) on width x height
     pixels: u' = (u - x0) * s - 0.5 with s = width / region width (pixel centres at integers)."""
@@ -76,8 +90,8 @@ def crop_views(scene: Scene, frame: int, camera_index: int, models: dict, cfg: d
             continue
         if max(box[2] - box[0], box[3] - box[1]) < float(cfg["min_frame_px"]):
             continue
-        reg = region(box, W, H, float(cfg["margin"]))
-        views.append({"instance_id": it.instance_id, "K": zoom_intrinsics(K, reg, W, H), "width": W, "height": H,
+        reg, w, h = capped(region(box, W, H, float(cfg["margin"])), W, H, cfg.get("max_zoom"))
+        views.append({"instance_id": it.instance_id, "K": zoom_intrinsics(K, reg, w, h), "width": w, "height": h,
                       "frame_box": [round(float(reg[0]), 3), round(float(reg[1]), 3),
                                     round(float(reg[2] - reg[0]), 3), round(float(reg[3] - reg[1]), 3)]})
     return views

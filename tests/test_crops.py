@@ -9,7 +9,7 @@ import pytest
 
 from edgemap.geometry import invert_T, make_T, project
 from scenegen import coco
-from scenegen.crops import crop_views, region, zoom_intrinsics
+from scenegen.crops import capped, crop_views, region, zoom_intrinsics
 from scenegen.scene import intrinsics, look_at
 from test_scene import make_box_table
 
@@ -144,3 +144,15 @@ def test_the_trainer_reads_a_crop_mode_dataset(tmp_path):
                         HeatmapCodec(32, 48), augment=AugmentConfig(), min_keypoints=2, min_box_px=8)
     item = ds[0]
     assert item["image"].shape == (3, 48, 32) and float(item["weights"].sum()) >= 2
+
+
+def test_a_zoom_cap_keeps_far_objects_at_the_cameras_pixel_density():
+    reg = region(np.array([10.0, 10.0, 25.0, 30.0]), 48, 64, 1.3)
+    same, w, h = capped(reg, 48, 64, None)
+    assert (w, h) == (48, 64) and np.allclose(same, reg)
+    small, w, h = capped(reg, 48, 64, 1.0)
+    assert w == round(reg[2] - reg[0]) and h == round(w * 64 / 48)
+    K = zoom_intrinsics(intrinsics(70.0, 160, 120), small, w, h)
+    assert np.isclose(K[0, 0], intrinsics(70.0, 160, 120)[0, 0] * w / (reg[2] - reg[0]))
+    assert np.isclose((small[3] - small[1]) * w / (small[2] - small[0]), h)  # square pixels
+    assert np.allclose((small[:2] + small[2:]) / 2, (reg[:2] + reg[2:]) / 2)
