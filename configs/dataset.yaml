@@ -45,9 +45,9 @@ render:                   # chosen by measurement, see docs/scenegen.md
                           #   (the crops section; keypoint training only: segmentation needs whole frames)
   persistent_data: null   # keep Cycles' scene data between the renders of a scene; null: on in crop mode
 crops:                    # render.mode=crops (scenegen/crops.py, docs/dataset_format.md)
-  width: 160              # the keypoint network's input (configs/train.yaml: 128x192) times crop.padding
-  height: 240             #   (1.25), so its crop of the object is drawn at about one image pixel per input pixel
-  margin: 1.6             # the object's whole-mesh box times this is the rendered region (room for augmentation)
+  width: 144              # 1.125 x the keypoint network's input (configs/train.yaml: 128x192): the trainer's crop
+  height: 216             #   (box x crop.padding 1.25 = 120x180 of these pixels) is enlarged only 1.07x to the input
+  margin: 1.5             # the object's whole-mesh box times this is the rendered region (room for augmentation)
   max_zoom: null          # at most this many crop pixels per camera pixel (smaller crops for far objects); null: no cap
   min_frame_px: 12        # skip an object whose whole-mesh box is smaller in the camera's frame
   per_view: 2.5           # crops per camera frame the size plan expects (targets in view, measured)

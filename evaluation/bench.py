@@ -5,7 +5,7 @@
 
 | name | module | what |
 |---|---|---|
-| render | scenegen.bench | seconds per image of the dataset generator (Blender Cycles) |
+| render | scenegen.bench | useful crops per core-hour of the dataset generator, whole frames against the crop mode, and seconds per image (Blender Cycles, 480x360 scenes, one render thread) |
 | training | training.bench | training throughput, crops/s (real loader and in-memory batches; on make dataset's chair set, or a tiny one rendered for it) |
 | latency | export.latency | ONNX Runtime latency per precision of the zoo's models, 1 thread |
 | edge | evaluation.bench_edge | per-stage time of the edge node, six objects, one core |
@@ -111,8 +111,10 @@ def commands(full: bool, zoo: Path, tmp: Path, md: Path | None = None) -> dict[s
     small = not full
     lat = zoo_onnx(zoo)
     return {
-        "render": ("scenegen.bench", ["--scenes", "1"] + (
-            ["--set", "scene.frames=1", "--set", "scene.width=320", "--set", "scene.height=240"] if small else []), None),
+        "render": ("scenegen.bench", ["--scenes", "1" if small else "3", "--crop-max-zoom", "1",
+                                      "--set", "scene.width=480", "--set", "scene.height=360"]
+                   + (["--set", "scene.frames=2"] if small else []) + ["--json", str(tmp / "render.json")],
+                   tmp / "render.json"),
         "training": ("training.bench", (["--steps", "5", "--warmup", "1", "--workers", "0"] if small else [])
                      + ["--out", str(tmp / "training.json")], tmp / "training.json"),
         "latency": ("export.latency", lat + (["--runs", "20", "--warmup", "3"] if small else [])
