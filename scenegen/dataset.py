@@ -2,7 +2,7 @@
 
     python -m scenegen.dataset render --class chair --size small --split both --shard 0/1 --out DIR [--ray [ADDRESS]]
     python -m scenegen.dataset merge --out DIR
-    python -m scenegen.dataset validate --out DIR [--overlays 12]
+    python -m scenegen.dataset validate --out DIR [--overlays 12] [--sheet PNG]
     python -m scenegen.dataset from-recordings --class chair --recordings DIR --out DIR [--split train]
 
 Deterministic: scene s of a split uses seed `seed + s` (val: `seed + val_seed_offset + s`) and
@@ -28,7 +28,7 @@ from tqdm import tqdm
 
 import scenegen
 from edgemap.config import add_config_args, load_config, save_config
-from edgemap.fileio import atomic_write_text
+from edgemap.fileio import atomic_write_bytes, atomic_write_text
 from edgemap.objects import load_object
 from edgemap.schema import CLASSES, class_schema
 from scenegen import coco
@@ -377,6 +377,23 @@ def draw_overlay(rgb: np.ndarray, mask: np.ndarray, anns: list[dict], cls: str) 
     return img
 
 
+def write_sheet(path: Path, out: Path, split: str, images: list[dict], by_img: dict, cls: str, columns: int = 6) -> Path:
+    """A contact sheet: the overlays of `images` in a grid, each cell the size of the largest."""
+    import cv2
+
+    pics = [draw_overlay(coco.read_rgb(out, split, i["id"]), coco.read_mask(out, split, i["id"]),
+                         by_img.get(i["id"], []), cls) for i in images]
+    if not pics:
+        raise SystemExit(f"--sheet {path}: no {split} images in {out}")
+    h, w = max(p.shape[0] for p in pics), max(p.shape[1] for p in pics)
+    rows = -(-len(pics) // columns)
+    sheet = np.full((rows * h, min(columns, len(pics)) * w, 3), 255, np.uint8)
+    for k, p in enumerate(pics):
+        r, c = divmod(k, columns)
+        sheet[r * h:r * h + p.shape[0], c * w:c * w + p.shape[1]] = p
+    return atomic_write_bytes(path, coco.encode(Path(path).suffix or ".png", sheet))
+
+
 def cmd_validate(args, cfg: dict) -> int:
     import cv2
     from pycocotools.coco import COCO
@@ -413,6 +430,8 @@ def cmd_validate(args, cfg: dict) -> int:
                                by_img.get(img["id"], []), args.cls)
             odir.mkdir(parents=True, exist_ok=True)
             cv2.imwrite(str(odir / f"{split}_{coco.stem(img['id'])}.png"), pic)
+        if args.sheet and split == "train":
+            write_sheet(Path(args.sheet), out, split, doc["images"][:args.overlays], by_img, args.cls)
         kp = np.concatenate([np.asarray(a["keypoints"]).reshape(-1, 3)[:, 2] for a in doc["annotations"]] or [[]])
         print(f"{split}: {len(api.getImgIds())} images, {len(api.getAnnIds())} annotations, keypoint flags "
               f"v=2 {int((kp == 2).sum())}, v=1 {int((kp == 1).sum())}, v=0 {int((kp == 0).sum())}")
@@ -435,6 +454,8 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="dataset folder")
     p.add_argument("--workers", type=int, default=1, help="worker processes, each with its own Blender")
     p.add_argument("--overlays", type=int, default=12, help="validate: overlay pictures per split")
+    p.add_argument("--sheet", default=None, metavar="PNG",
+                   help="validate: also a contact sheet of the first --overlays train images' overlays")
     p.add_argument("--merge", action="store_true", help="render: merge all parts when done")
     p.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
                    help="render: one Ray task per scene instead of the local pool; without ADDRESS on a local "

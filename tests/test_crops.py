@@ -156,3 +156,17 @@ def test_a_zoom_cap_keeps_far_objects_at_the_cameras_pixel_density():
     assert np.isclose(K[0, 0], intrinsics(70.0, 160, 120)[0, 0] * w / (reg[2] - reg[0]))
     assert np.isclose((small[3] - small[1]) * w / (small[2] - small[0]), h)  # square pixels
     assert np.allclose((small[:2] + small[2:]) / 2, (reg[:2] + reg[2:]) / 2)
+
+
+def test_useful_crops_are_the_trainers_samples():
+    from scenegen.bench import summarise
+
+    anns = [{"num_keypoints": 6, "bbox": [0, 0, 40, 60]}, {"num_keypoints": 1, "bbox": [0, 0, 40, 60]},
+            {"num_keypoints": 4, "bbox": [0, 0, 15, 60]}]
+    assert [coco.useful(a, 2, 16) for a in anns] == [True, False, False]
+    rule = {"min_keypoints": 2, "min_box_px": 16, "input": [128, 192], "padding": 1.25}
+    images = [{"width": 144, "height": 216}] * 3
+    r = summarise("crops", images, anns, cpu=36.0, total=40.0, cycles=30.0, rule=rule)
+    assert r["useful"] == 1 and r["useful_per_core_hour"] == 100.0
+    # The trainer crops 40x60 * 1.25 = 50x75 pixels for the 192-high input: enlarged 2.56x.
+    assert r["input_px_per_image_px"] == 2.56
