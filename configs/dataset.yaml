@@ -50,7 +50,7 @@ crops:                    # render.mode=crops (scenegen/crops.py, docs/dataset_f
   margin: 1.5             # the object's whole-mesh box times this is the rendered region (room for augmentation)
   max_zoom: null          # at most this many crop pixels per camera pixel (smaller crops for far objects); null: no cap
   min_frame_px: 12        # skip an object whose whole-mesh box is smaller in the camera's frame
-  per_view: 2.5           # crops per camera frame the size plan expects (targets in view, measured)
+  per_view: 3.8           # crops per camera frame the size plan expects (3.3-4.1 measured, docs/scenegen.md)
 labels:
   min_pixels: 400         # at 640x480; scaled with the image area
   min_keypoints: 2        # visible keypoints (v > 0) an annotation needs
