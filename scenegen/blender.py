@@ -9,8 +9,10 @@ arrays with Cycles on the CPU.
     out["instance"]  (H, W) int32 object index pass (scenegen.scene id ranges; 0 background)
     out["K"]         (3, 3) pinhole, OpenCV
     out["T_world_cam"] (4, 4) OpenCV axes (x right, y down, z forward)
+    crop = renderer.render_view(scene, 0, 0, K, 144, 216)   # that camera with another K and size
 
-The Blender scene is built once per Scene and only objects and the camera move per frame.
+The Blender scene is built once per Scene and only objects and the camera move per frame
+(with render.persistent_data, Cycles keeps its scene data between these renders too).
 Depth and the object index come back through a compositor File Output node as 32-bit EXR.
 """
 from __future__ import annotations

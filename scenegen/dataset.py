@@ -133,11 +133,10 @@ def _init_worker(render_cfg: dict) -> None:
 
 def render_scene(job: dict) -> dict:
     """Sample, render, label and write one scene. Runs inside a worker process."""
-    from scenegen.crops import crop_views, max_views, view_slot
-    from scenegen.labels import label_image
+    from scenegen.crops import crop_views
     from scenegen.scene import sample_scene
 
-    cfg, out, split = job["cfg"], Path(job["out"]), job["split"]
+    cfg = job["cfg"]
     models = _WORKER["models"]
     for f in job["folders"]:
         if f not in models:
@@ -146,31 +145,15 @@ def render_scene(job: dict) -> dict:
     scene = sample_scene(rng, cfg["scene"], [models[f] for f in job["folders"]], job["seed"], job["cls"])
     t0 = time.perf_counter()
     images, anns, render_s = [], [], 0.0
-    F, C = scene.num_frames, len(scene.cameras)
     crops = render_mode(cfg) == "crops"
-    for frame in range(F):
-        for cam in range(C):
-            c = scene.cameras[cam]
-            views = crop_views(scene, frame, cam, models, cfg["crops"]) if crops else [None]
-            for view in views:
-                t = time.perf_counter()
-                if view is None:
-                    layers = _WORKER["renderer"].render(scene, frame, cam)
-                    iid = coco.image_id(job["index"], frame, cam, F, C)
-                    w, h = c.width, c.height
-                else:
-                    w, h = view["width"], view["height"]
-                    layers = _WORKER["renderer"].render_view(scene, frame, cam, view["K"], w, h)
-                    iid = coco.crop_image_id(job["index"], frame, cam, view_slot(view["instance_id"]), F, C,
-                                             max_views(cfg["scene"]))
-                render_s += time.perf_counter() - t
-                coco.write_layers(out, split, iid, layers)
-                images.append(coco.image_entry(iid, split, w, h, layers["K"], layers["T_world_cam"],
-                                               job["seed"], job["index"], frame, cam, c.sensor, crop=view))
-                only = None if view is None else view["instance_id"]
-                for a in label_image(scene, frame, cam, layers, models, cfg["labels"], only=only):
-                    a.update(id=coco.annotation_id(iid, a["instance_id"]), image_id=iid)
-                    anns.append(a)
+    for frame in range(scene.num_frames):
+        for cam in range(len(scene.cameras)):
+            for view in crop_views(scene, frame, cam, models, cfg["crops"]) if crops else [None]:
+                image, labels, seconds = _render_image(job, scene, models, frame, cam, view)
+                images.append(image)
+                anns += labels
+                render_s += seconds
+    split = job["split"]
     pdir = Path(job["part"]) / "scenes"
     record = {"scene_index": job["index"], "seed": job["seed"], "split": split, "images": images,
               "annotations": anns, "scene": scene.to_dict(),
@@ -178,6 +161,32 @@ def render_scene(job: dict) -> dict:
     atomic_write_text(pdir / f"{job['index']:06d}.json", json.dumps(record))
     atomic_write_text(pdir / f"{job['index']:06d}.done", "")
     return {"index": job["index"], "images": len(images), "annotations": len(anns), **record["seconds"]}
+
+
+def _render_image(job: dict, scene, models: dict, frame: int, cam: int, view: dict | None) -> tuple[dict, list, float]:
+    """Render one image (a whole camera frame, or a crop mode `view` of it), write its layers;
+    (its images[] entry, its annotations, seconds inside the renderer)."""
+    from scenegen.crops import max_views, view_slot
+    from scenegen.labels import label_image
+
+    cfg, out, split = job["cfg"], Path(job["out"]), job["split"]
+    F, C, c = scene.num_frames, len(scene.cameras), scene.cameras[cam]
+    t = time.perf_counter()
+    if view is None:
+        layers = _WORKER["renderer"].render(scene, frame, cam)
+        iid, w, h = coco.image_id(job["index"], frame, cam, F, C), c.width, c.height
+    else:
+        w, h = view["width"], view["height"]
+        layers = _WORKER["renderer"].render_view(scene, frame, cam, view["K"], w, h)
+        iid = coco.crop_image_id(job["index"], frame, cam, view_slot(view["instance_id"]), F, C, max_views(cfg["scene"]))
+    seconds = time.perf_counter() - t
+    coco.write_layers(out, split, iid, layers)
+    image = coco.image_entry(iid, split, w, h, layers["K"], layers["T_world_cam"], job["seed"], job["index"], frame,
+                             cam, c.sensor, crop=view)
+    anns = label_image(scene, frame, cam, layers, models, cfg["labels"], only=None if view is None else view["instance_id"])
+    for a in anns:
+        a.update(id=coco.annotation_id(iid, a["instance_id"]), image_id=iid)
+    return image, anns, seconds
 
 
 def cmd_render(args, cfg: dict) -> int:
