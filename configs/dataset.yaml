@@ -47,7 +47,8 @@ render:                   # chosen by measurement, see docs/scenegen.md
 crops:                    # render.mode=crops (scenegen/crops.py, docs/dataset_format.md)
   width: 144              # 1.125 x the keypoint network's input (configs/train.yaml: 128x192): the trainer's crop
   height: 216             #   (box x crop.padding 1.25 = 120x180 of these pixels) is enlarged only 1.07x to the input
-  margin: 1.5             # the object's whole-mesh box times this is the rendered region (room for augmentation)
+  margin: 1.5             # the object's whole-mesh box times this is the rendered region: room for augmentation
+                          #   (as little black fill in the trainer's crops as whole frames give, docs/scenegen.md)
   max_zoom: null          # at most this many crop pixels per camera pixel (smaller crops for far objects); null: no cap
   min_frame_px: 12        # skip an object whose whole-mesh box is smaller in the camera's frame
   per_view: 3.8           # crops per camera frame the size plan expects (3.3-4.1 measured, docs/scenegen.md)
