@@ -1,4 +1,5 @@
-# Semantic segmentation (background, chair, table, person) for the edge sensors:
+# Semantic segmentation (background, chair, table, person; floor, wall, ceiling where the data has
+# static labels) for the edge sensors:
 # LR-ASPP on MobileNetV3-Small, whole images at 320x240, trained on the generated datasets'
 # instance masks (docs/dataset_format.md). CPU-sized defaults.
 name: seg_small
@@ -12,13 +13,15 @@ data:
     - {root: cache/datasets/table, cls: table, train_split: train, val_split: val}
 model:
   backbone: mobilenet_v3_small
-  num_classes: 4
+  classes: null                          # null: background, chair, table, person, and floor, wall,
+                                         # ceiling when a training set has static labels
+  num_classes: null                      # follows the classes
   input_width: 320
   input_height: 240
   inter_channels: 128
   init_from: null                        # warm start: a checkpoint of an earlier segmentation run
 loss:
-  class_weights: null                    # per class (background, chair, table, person); null: unweighted
+  class_weights: null                    # one per class of model.classes, in order; null: unweighted
 optim:
   batch_size: 16
   lr: 3.0e-3

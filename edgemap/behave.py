@@ -12,7 +12,7 @@ Layout, relative to the dataset root:
     sequences/<seq>/objects.json                   extension: the objects of the sequence
     sequences/<seq>/t{:08.3f}/k<k>.color.jpg, k<k>.depth.png (uint16 mm),
         k<k>.obj_rend_mask.{jpg,png} | k<k>.obj_mask.{jpg,png}, k<k>.person_mask.{jpg,png},
-        k<k>.instance_mask.png (extension, uint16 instance ids, 0 = none),
+        k<k>.instance_mask.png (extension, uint16 instance ids, edgemap.masks; 0 = none),
         objects_gt.json (extension), <obj or category>/fit01/<obj or category>_fit.{pkl,ply}
 """
 from __future__ import annotations
@@ -30,6 +30,7 @@ from scipy.spatial.transform import Rotation
 from edgemap import geometry
 from edgemap.calibration import Camera  # the one camera type; re-exported as behave.Camera
 from edgemap.fileio import FieldError, atomic_write_bytes, atomic_write_text, json_numbers
+from edgemap.masks import STATIC_LABELS_KEY
 
 FRAME_FORMAT = "t{:08.3f}"
 MASK_STEMS = ("obj_rend_mask", "obj_mask")
@@ -461,7 +462,8 @@ def load_mask(path: Path | None) -> np.ndarray | None:
 
 
 def load_instance_mask(path: Path | None) -> np.ndarray | None:
-    """(H, W) uint16 instance ids (extension), 0 = no object."""
+    """(H, W) uint16 instance ids (extension): the objects' instance_id, the static scene's ids
+    where objects_gt.json says static_labels (edgemap.masks), 0 = none of them."""
     if path is None:
         return None
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
@@ -472,7 +474,9 @@ def load_instance_mask(path: Path | None) -> np.ndarray | None:
 
 def load_objects_gt(path: Path) -> dict:
     """Extension per frame: `{"stamp", "objects": [{"name", "class", "instance_id",
-    "T_world_object": 16 numbers row-major, "keypoints_2d": {"<k>": [[u, v, vis] * K]}}]}`."""
+    "T_world_object": 16 numbers row-major, "keypoints_2d": {"<k>": [[u, v, vis] * K]}}],
+    "static_labels": bool}` (static_labels false where the file has none: masks rendered before
+    the static scene's ids, edgemap.masks)."""
     data = _read_json(path)
     objs = data.get("objects")
     if not isinstance(objs, list):
@@ -490,7 +494,10 @@ def load_objects_gt(path: Path) -> dict:
             kps[int(cam)] = a
         out.append({"name": o["name"], "class": o["class"], "instance_id": int(o.get("instance_id", i + 1)),
                     "T_world_object": T, "keypoints_2d": kps})
-    return {"stamp": data.get("stamp"), "objects": out}
+    flag = data.get(STATIC_LABELS_KEY, False)
+    if not isinstance(flag, bool):
+        raise BehaveError(path, STATIC_LABELS_KEY, f"must be true or false, got {flag!r}")
+    return {"stamp": data.get("stamp"), "objects": out, STATIC_LABELS_KEY: flag}
 
 
 def save_frame(seq_dir: str | Path, stamp: float, camera_id: int, color: np.ndarray, depth_m: np.ndarray,
@@ -529,16 +536,20 @@ def save_mask(stem_path: str | Path, mask: np.ndarray, jpeg_quality: int = 95,
     return [atomic_write_bytes(f"{stem_path}{ext}", data[ext]()) for ext in exts]
 
 
-def save_objects_gt(seq_dir: str | Path, stamp: float, objects: list[dict]) -> Path:
+def save_objects_gt(seq_dir: str | Path, stamp: float, objects: list[dict], static_labels: bool = False) -> Path:
     """Extension: t*/objects_gt.json. objects: dicts with name, class, instance_id,
-    T_world_object (4, 4), keypoints_2d {camera_id: (K, 3) [u, v, visibility]}."""
+    T_world_object (4, 4), keypoints_2d {camera_id: (K, 3) [u, v, visibility]}. static_labels:
+    the frame's instance masks carry the static scene's ids too (edgemap.masks)."""
     out = []
     for o in objects:
         out.append({"name": o["name"], "class": o["class"], "instance_id": int(o["instance_id"]),
                     "T_world_object": [float(v) for v in np.asarray(o["T_world_object"]).reshape(-1)],
                     "keypoints_2d": {str(k): np.asarray(v, float).round(3).tolist()
                                      for k, v in (o.get("keypoints_2d") or {}).items()}})
-    return _write_json(Path(seq_dir) / frame_name(stamp) / "objects_gt.json", {"stamp": float(stamp), "objects": out})
+    doc = {"stamp": float(stamp), "objects": out}
+    if static_labels:
+        doc[STATIC_LABELS_KEY] = True
+    return _write_json(Path(seq_dir) / frame_name(stamp) / "objects_gt.json", doc)
 
 
 def load_template(root: Path, object_name: str):

@@ -51,8 +51,13 @@ SYMMETRIES = ("none", "yaw2", "yaw4")
 CLASSES = tuple(KEYPOINT_NAMES)
 # Category ids used in the project's COCO files and in object messages.
 CATEGORY_IDS = {"chair": 1, "table": 2}
-# Semantic segmentation classes (per-pixel labels), background first.
-SEG_CLASSES = ("background", "chair", "table", "person")
+# Semantic segmentation classes (per-pixel labels), background first: every name a segmenter's
+# card may list. A segmenter trained without static labels has the first four (the object
+# classes); one trained with them (edgemap.masks) has the static scene's floor, wall and ceiling
+# too, its "background" then being furniture, clutter and whatever else is not named.
+SEG_CLASSES = ("background", "chair", "table", "person", "floor", "wall", "ceiling")
+OBJECT_SEG_CLASSES = SEG_CLASSES[:4]
+STATIC_SEG_CLASSES = ("floor", "wall", "ceiling")
 
 
 @dataclass(frozen=True)

@@ -33,7 +33,7 @@ DEMO = REPO_ROOT / "assets" / "recordings" / "demo"
 
 def edge_packets(seq_dir: Path, cfg: dict) -> tuple[dict, list[float]]:
     """{stamp: [StaticPacket bytes of every camera]} and the edge's CPU seconds per view."""
-    from edgemap import behave
+    from edgemap import behave, masks
     from runtime.edge.node import EdgeConfig
     from runtime.edge.pointcloud import transform_plane
     from runtime.edge.staticcloud import StaticCloud, StaticCloudConfig
@@ -50,7 +50,7 @@ def edge_packets(seq_dir: Path, cfg: dict) -> tuple[dict, list[float]]:
         maker = StaticCloud(scfg, c.seed)
         for f in BehaveSource(seq_dir, cam, []):
             exclude = np.zeros(f.depth_m.shape, bool)
-            for m in (f.instance_mask is not None and f.instance_mask > 0, f.person_mask, f.object_mask):
+            for m in (f.instance_mask is not None and masks.is_target(f.instance_mask), f.person_mask, f.object_mask):
                 if m is not None and m is not False:
                     exclude |= m
             plane = transform_plane(f.T_cam_world, f.floor_world) if f.floor_world is not None else None

@@ -31,7 +31,7 @@ import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
-from edgemap import geometry
+from edgemap import geometry, masks
 from edgemap.fileio import atomic_write_text
 
 
@@ -63,7 +63,7 @@ def static_ground_truth(seq_dir: Path, objects, voxel: float, margin_px: int, mi
     for cam in sorted(seq.cameras):
         for f in BehaveSource(seq_dir, cam, objects):
             gone = np.zeros(f.depth_m.shape, bool)
-            for m in (f.instance_mask is not None and f.instance_mask > 0, f.person_mask, f.object_mask):
+            for m in (f.instance_mask is not None and masks.is_target(f.instance_mask), f.person_mask, f.object_mask):
                 if m is not None and m is not False:
                     gone |= m
             gone = cv2.dilate(gone.astype(np.uint8), np.ones((2 * margin_px + 1,) * 2, np.uint8)) > 0

@@ -139,7 +139,8 @@ def split_sets(ckpt: dict, split_key: str) -> list:
 
     cfg = run_config(ckpt)
     mc = SegModelConfig(**ckpt["model_config"])
-    return [make_set(d, split_key, mc, None, int(cfg["seed"])) for d in cfg["data"]["sets"] if d.get(split_key)]
+    classes = ckpt.get("classes")  # the labels in the model's classes (a model with static classes or not)
+    return [make_set(d, split_key, mc, None, int(cfg["seed"]), classes) for d in cfg["data"]["sets"] if d.get(split_key)]
 
 
 def joined(sets: list):

@@ -2,7 +2,7 @@
 
     DIR/images/<split>/NNNNNNNN.jpg     RGB colour, JPEG
     DIR/depth/<split>/NNNNNNNN.png      uint16 planar depth in millimetres, 0 = no geometry
-    DIR/masks/<split>/NNNNNNNN.png      uint16 instance ids (scenegen.scene id ranges)
+    DIR/masks/<split>/NNNNNNNN.png      uint16 instance ids (edgemap.masks id ranges)
     DIR/annotations/<split>.json        COCO keypoints (loads with pycocotools.coco.COCO)
 
 NNNNNNNN is the image id. Ids follow from the scene index alone, so shards never collide:
@@ -21,6 +21,7 @@ import numpy as np
 os.environ.setdefault("OPENCV_IO_ENABLE_OPENEXR", "1")
 import cv2  # noqa: E402
 
+from edgemap import masks  # noqa: E402
 from edgemap.fileio import atomic_write_bytes, atomic_write_text  # noqa: E402
 from edgemap.schema import SCHEMA_VERSION, class_schema  # noqa: E402
 
@@ -112,11 +113,13 @@ def read_mask(root, split: str, img_id: int) -> np.ndarray:
 
 
 def image_entry(img_id: int, split: str, width: int, height: int, K, T_world_cam, scene_seed: int,
-                scene_index: int, frame: int, camera: int, sensor: str, crop: dict | None = None) -> dict:
-    """An images[] entry; `crop` ({instance_id, frame_box}) for a view of the crop mode."""
+                scene_index: int, frame: int, camera: int, sensor: str, crop: dict | None = None,
+                static_labels: bool = False) -> dict:
+    """An images[] entry; `crop` ({instance_id, frame_box}) for a view of the crop mode;
+    static_labels: its mask carries the static scene's ids (edgemap.masks)."""
     extra = {} if crop is None else {"crop": {"instance_id": int(crop["instance_id"]),
                                               "frame_box": [float(a) for a in crop["frame_box"]]}}
-    return {
+    entry = {
         "id": int(img_id), "file_name": f"{stem(img_id)}.jpg", "width": int(width), "height": int(height),
         "depth_file": f"depth/{split}/{stem(img_id)}.png", "mask_file": f"masks/{split}/{stem(img_id)}.png",
         "K": np.asarray(K, float).round(6).tolist(),
@@ -124,6 +127,9 @@ def image_entry(img_id: int, split: str, width: int, height: int, K, T_world_cam
         "scene_seed": int(scene_seed), "scene_index": int(scene_index), "frame": int(frame),
         "camera": int(camera), "sensor": sensor, **extra,
     }
+    if static_labels:
+        entry[masks.STATIC_LABELS_KEY] = True
+    return entry
 
 
 def coco_document(cls: str, images: list[dict], annotations: list[dict], info: dict | None = None) -> dict:
@@ -131,7 +137,7 @@ def coco_document(cls: str, images: list[dict], annotations: list[dict], info: d
     info.setdefault("format_version", FORMAT_VERSION)
     info.setdefault("keypoint_schema_version", SCHEMA_VERSION)
     return {"info": info, "licenses": [], "images": images, "annotations": annotations,
-            "categories": [class_schema(cls).coco_category()]}
+            "categories": [class_schema(cls).coco_category(), *masks.coco_mask_categories()]}
 
 
 def write_annotations(path, cls: str, images: list[dict], annotations: list[dict], info: dict | None = None) -> Path:

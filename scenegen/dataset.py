@@ -182,7 +182,7 @@ def _render_image(job: dict, scene, models: dict, frame: int, cam: int, view: di
     seconds = time.perf_counter() - t
     coco.write_layers(out, split, iid, layers)
     image = coco.image_entry(iid, split, w, h, layers["K"], layers["T_world_cam"], job["seed"], job["index"], frame,
-                             cam, c.sensor, crop=view)
+                             cam, c.sensor, crop=view, static_labels=True)  # crops render the same ids
     anns = label_image(scene, frame, cam, layers, models, cfg["labels"], only=None if view is None else view["instance_id"])
     for a in anns:
         a.update(id=coco.annotation_id(iid, a["instance_id"]), image_id=iid)

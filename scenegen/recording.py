@@ -36,7 +36,7 @@ import numpy as np
 import trimesh
 from tqdm import tqdm
 
-from edgemap import behave, geometry
+from edgemap import behave, geometry, masks
 from edgemap.config import REPO_ROOT, add_config_args, load_config, save_config
 from edgemap.fileio import atomic_write_bytes, atomic_write_text
 from edgemap.objects import ObjectModel, load_object
@@ -292,15 +292,15 @@ def silhouette(mesh: trimesh.Trimesh, T_cam_mesh: np.ndarray, K: np.ndarray, w: 
 def image_labels(scene: S.Scene, frame: int, cam_index: int, layers: dict, models: dict, cfg: dict) -> dict:
     """Masks and per-object keypoints of one rendered image.
 
-    Returns instance (H, W) uint16 target ids, person (H, W) bool, primary (H, W) bool (the
+    Returns instance (H, W) uint16 ids of the targets and the static scene (edgemap.masks),
+    person (H, W) bool, primary (H, W) bool (the
     first object's silhouette where it is visible or hidden only by a person) and
     keypoints {instance_id: (K, 3) [u, v, visibility]}."""
     inst, depth = layers["instance"], layers["depth"]
     K, T_world_cam = layers["K"], layers["T_world_cam"]
     T_cam_world = geometry.invert_T(T_world_cam)
     targets = scene.targets()
-    is_target = (inst >= S.TARGET_ID0) & (inst < S.PERSON_ID0)
-    person = (inst >= S.PERSON_ID0) & (inst < S.DISTRACTOR_ID0)
+    is_target, person = masks.is_target(inst), masks.is_person(inst)
     first = targets[0]
     m0 = models[first.shape["folder"]]
     sil = silhouette(m0.mesh, T_cam_world @ first.pose(frame), K, depth.shape[1], depth.shape[0])
@@ -316,7 +316,9 @@ def image_labels(scene: S.Scene, frame: int, cam_index: int, layers: dict, model
         kp[v > 0, :2] = uv[v > 0]
         kp[:, 2] = v
         kps[it.instance_id] = kp
-    return {"instance": np.where(is_target, inst, 0).astype(np.uint16), "person": person, "primary": primary,
+    # Targets and the static scene keep their ids; persons have their own mask.
+    keep = is_target | masks.is_static(inst)
+    return {"instance": np.where(keep, inst, 0).astype(np.uint16), "person": person, "primary": primary,
             "keypoints": kps}
 
 
@@ -405,7 +407,7 @@ def write_frame_set(renderer, scene: S.Scene, frame: int, stamp: float, seq_dir:
                           lab["instance"], int(cfg["jpeg_quality"]))
         for iid, kp in lab["keypoints"].items():
             gt[iid]["keypoints_2d"][k] = kp
-    behave.save_objects_gt(tmp_seq, stamp, list(gt.values()))
+    behave.save_objects_gt(tmp_seq, stamp, list(gt.values()), static_labels=True)
     first = targets[0]
     pname = behave_name(models[first.shape["folder"]].name)
     template = templates[first.shape["folder"]]

@@ -10,8 +10,9 @@ them. Every camera frame with at least one labelled object of the class becomes 
 JPEG copied as it is); annotations follow scenegen.labels' rules (the same visible-pixel and
 visible-keypoint minimums) from the recording's own labels: instance masks, objects_gt.json's
 poses and 2D keypoints (labelled with the symmetry rule when the recording was made).
-Masks: the class's objects keep their ids (1..999), persons are 1000, objects of other
-classes 2000 + id, so that the other class never counts as this one. Depth: the recording's
+Masks (edgemap.masks): the class's objects keep their ids (1..999), persons are 1000, objects of
+other classes 2000 + id, so that the other class never counts as this one; the static scene's
+ids stay as recorded (images of frames whose objects_gt.json says `static_labels` say so too). Depth: the recording's
 (with its simulated sensor noise; images say `depth_noise`). Writes are atomic and the
 annotation file comes last, so a cut-off conversion is simply run again.
 """
@@ -23,13 +24,13 @@ import numpy as np
 from tqdm import tqdm
 
 import scenegen
-from edgemap import behave, geometry
+from edgemap import behave, geometry, masks
 from edgemap.fileio import atomic_write_bytes
 from edgemap.objects import load_object
 from scenegen import coco
 from scenegen.labels import REF_PIXELS, annotation, labelled_pose
 
-PERSON_ID, OTHER_CLASS_ID0 = 1000, 2000
+PERSON_ID, OTHER_CLASS_ID0 = masks.PERSONS[0], masks.OTHERS[0]
 
 
 def frame_annotations(cls: str, seq: behave.Sequence, fp: behave.FramePaths, k: int, inst: np.ndarray,
@@ -58,9 +59,10 @@ def frame_annotations(cls: str, seq: behave.Sequence, fp: behave.FramePaths, k: 
 
 
 def class_mask(inst: np.ndarray, person: np.ndarray | None, keep: set[int]) -> np.ndarray:
-    """Instance ids in the dataset's convention: `keep` ids as they are, persons 1000, every
-    other object 2000 + id."""
-    out = np.where(np.isin(inst, list(keep)), inst, np.where(inst > 0, OTHER_CLASS_ID0 + inst.astype(np.int32), 0))
+    """Instance ids in the dataset's convention (edgemap.masks): `keep` ids and the static
+    scene's as they are, persons 1000, every other object 2000 + id."""
+    other = masks.is_target(inst) & ~np.isin(inst, list(keep))
+    out = np.where(other, OTHER_CLASS_ID0 + inst.astype(np.int32), inst)
     if person is not None:
         out[person & (out == 0)] = PERSON_ID
     return out.astype(np.uint16)
@@ -93,6 +95,8 @@ def convert(cls: str, recordings: Path, out: Path, split: str, lab_cfg: dict) ->
                 entry = coco.image_entry(img_id, split, cam.width, cam.height, cam.K, cam.T_world_cam, -1, -1,
                                          len(images), k, "recording")
                 entry.update(source=str(fp.color[k]), depth_noise=True)
+                if behave.load_objects_gt(fp.objects_gt)[masks.STATIC_LABELS_KEY]:
+                    entry[masks.STATIC_LABELS_KEY] = True
                 images.append(entry)
                 for a in found:
                     a.update(id=coco.annotation_id(img_id, a["instance_id"]), image_id=img_id)

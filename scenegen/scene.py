@@ -18,16 +18,17 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from edgemap import masks
 from edgemap.geometry import make_T, transform_points
 from edgemap.objects import ObjectModel
 from scenegen import people as P
 from scenegen.materials import (CEILING_KINDS, FLOOR_KINDS, OBJECT_KINDS, WALL_KINDS, blackbody_rgb,
                                 sample_material, sample_of)
 
-# Instance ids written into the instance pass and the masks: 0 is background (room
-# structure, windows, empty space); targets 1..999 (target index + 1); people and
-# distractors in their own ranges so labels can tell them apart.
-TARGET_ID0, PERSON_ID0, DISTRACTOR_ID0 = 1, 1000, 2000
+# Instance ids written into the instance pass and the masks (edgemap.masks): targets 1..999
+# (target index + 1), people 1000 + j, the room's floor, walls and ceiling one id each (windows
+# are wall), distractors (the static scene's furniture and clutter) 3100 + j; 0 is empty space.
+TARGET_ID0, PERSON_ID0 = masks.TARGETS[0], masks.PERSONS[0]
 
 # Camera models: horizontal field of view in degrees. Pixels are square; the vertical field
 # of view follows from the image aspect (the real sensors' 65 and 59 degrees come from their
@@ -167,18 +168,20 @@ def _box(name, role, size, centre, material, iid=0, yaw=0.0) -> Item:
 def room_items(rng: np.random.Generator, room: dict, cfg: dict) -> list[Item]:
     """Floor, ceiling, four walls, the L-shape block and emissive windows."""
     W, D, H, t = room["width"], room["depth"], room["height"], 0.1
+    wall = masks.WALL
     items = [
-        _box("floor", "structure", (W + 2 * t, D + 2 * t, t), (W / 2, D / 2, -t / 2), room["floor"]),
-        _box("ceiling", "structure", (W + 2 * t, D + 2 * t, t), (W / 2, D / 2, H + t / 2), room["ceiling"]),
-        _box("wall_s", "structure", (W + 2 * t, t, H), (W / 2, -t / 2, H / 2), room["wall"]),
-        _box("wall_n", "structure", (W + 2 * t, t, H), (W / 2, D + t / 2, H / 2), room["wall"]),
-        _box("wall_w", "structure", (t, D, H), (-t / 2, D / 2, H / 2), room["wall"]),
-        _box("wall_e", "structure", (t, D, H), (W + t / 2, D / 2, H / 2), room["wall"]),
+        _box("floor", "structure", (W + 2 * t, D + 2 * t, t), (W / 2, D / 2, -t / 2), room["floor"], masks.FLOOR),
+        _box("ceiling", "structure", (W + 2 * t, D + 2 * t, t), (W / 2, D / 2, H + t / 2), room["ceiling"],
+             masks.CEILING),
+        _box("wall_s", "structure", (W + 2 * t, t, H), (W / 2, -t / 2, H / 2), room["wall"], wall),
+        _box("wall_n", "structure", (W + 2 * t, t, H), (W / 2, D + t / 2, H / 2), room["wall"], wall),
+        _box("wall_w", "structure", (t, D, H), (-t / 2, D / 2, H / 2), room["wall"], wall),
+        _box("wall_e", "structure", (t, D, H), (W + t / 2, D / 2, H / 2), room["wall"], wall),
     ]
     b = room.get("block")
     if b:
         items.append(_box("block", "structure", (b[2] - b[0], b[3] - b[1], H),
-                          ((b[0] + b[2]) / 2, (b[1] + b[3]) / 2, H / 2), room["wall"]))
+                          ((b[0] + b[2]) / 2, (b[1] + b[3]) / 2, H / 2), room["wall"], wall))
     if rng.random() < cfg.get("window_prob", 0.5):
         for k in range(int(rng.integers(1, 3))):
             wall = int(rng.integers(4))
@@ -191,7 +194,7 @@ def room_items(rng: np.random.Generator, room: dict, cfg: dict) -> list[Item]:
             eps = 0.002
             centre, size = {0: ((s, eps, z), (ww, 0.001, wh)), 1: ((W - eps, s, z), (0.001, ww, wh)),
                             2: ((s, D - eps, z), (ww, 0.001, wh)), 3: ((eps, s, z), (0.001, ww, wh))}[wall]
-            items.append(_box(f"window{k}", "window", size, centre, mat))
+            items.append(_box(f"window{k}", "window", size, centre, mat, wall))
     return items
 
 
@@ -306,7 +309,7 @@ def sample_distractors(rng, floor: Floor, cfg: dict) -> list[Item]:
                 xy, yaw = floor.random_point(rng, r), float(rng.uniform(-np.pi, np.pi))
                 ok = floor.free(xy, r)
             if ok:
-                iid = DISTRACTOR_ID0 + j
+                iid = masks.furniture_id(j)
                 floor.take(f"distractor{j}", xy, r)
                 items += _compose(f"{kind}{j}", parts, xy, yaw, iid)
                 break

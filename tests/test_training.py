@@ -244,7 +244,8 @@ def test_segmentation_labels_metrics_and_a_short_run(tiny_coco, tmp_path):
     from training import segmentation as seg
 
     ids = np.array([[0, 1, 7], [1000, 1003, 2001]], np.uint16)
-    assert seg.semantic_labels(ids, target_class=2).tolist() == [[0, 2, 2], [3, 3, 0]]
+    u = seg.UNKNOWN_STATIC  # no static labels: background or a static class, not known which
+    assert seg.semantic_labels(ids, target_class=2).tolist() == [[u, 2, 2], [3, 3, u]]
     labels = np.array([0, 1, 1, 3, 3, 0])
     assert seg.iou_from_confusion(seg.confusion(labels, labels, 4))["mIoU"] == 1.0
     half = seg.iou_from_confusion(seg.confusion(np.array([0, 1, 0, 3, 3, 0]), labels, 4))
