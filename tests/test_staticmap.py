@@ -14,7 +14,7 @@ from edgemap.geometry import invert_T, make_T
 from edgemap.messages import MessageError
 from runtime.backend.node import Backend, static_state_path
 from runtime.backend.staticmap import StaticMap
-from runtime.edge.staticcloud import StaticCloud, StaticCloudConfig
+from runtime.edge.staticcloud import StaticCloud, StaticCloudConfig, scene_labels, view_change
 from runtime.sources import Frame
 from runtime.transport import (STATIC_LABELS, FramePacket, StaticPacket, objects_key, static_key)
 
@@ -318,3 +318,104 @@ def test_the_map_goes_out_as_a_ros2_point_cloud_at_its_write_period(tmp_path):
     assert len(logged) == 3 and logged[-1][0] == rt.POINTCLOUD
     last = logged[-1][1]
     assert last.width == len(centres) and bytes(last.data) == clouds["edgemap"].data.tobytes()
+
+
+def _frame(cam, meshes, stamp):
+    depth, which = render(meshes, cam)
+    return Frame(cam.sensor_id, stamp, np.zeros((H, W, 3), np.uint8), depth, K, np.zeros(0), cam.T_world_cam), which
+
+
+def test_static_view_is_sent_on_change_or_keepalive():
+    """One look a second; a view goes out first, then only when the scene changed (the box
+    moved away) or the keepalive passed; a person stepping in front (cleared pixels) is no change."""
+    cam = cameras(1)[0]
+    cloud = StaticCloud(StaticCloudConfig(stride=2, period_s=1.0, keepalive_s=5.0), 0)
+    box, gone = [_floor(), _box((0.0, 0.0), BOX)], [_floor()]
+    sent = []
+    for stamp in range(12):
+        meshes = box if stamp < 3 else gone
+        frame, which = _frame(cam, meshes, float(stamp))
+        person = np.zeros(which.shape, bool)
+        if stamp == 5:
+            person[:, W // 3:W // 2] = True  # a person in front of the floor
+        if cloud.make(frame, person, None) is not None:
+            sent.append(stamp)
+    assert sent == [0, 3, 8] and cloud.looks == 12 and cloud.sent == 3
+    same = np.full((4, 4), 2.0)
+    assert view_change(same, same + 0.01, 0.05) == 0.0 and view_change(same, same + 0.2, 0.05) == 1.0
+    assert view_change(np.zeros((4, 4)), same, 0.05) == 1.0 and view_change(same, np.zeros((4, 4)), 0.05) == 0.0
+
+
+def test_static_view_takes_the_segmenters_static_classes():
+    """A segmenter with floor, wall and ceiling labels the view (its other classes: other); the
+    published 4-class one does not, and geometry labels the view."""
+    cam = cameras(1)[0]
+    frame, which = _frame(cam, [_floor()], 0.0)
+    with_static = ["background", "chair", "table", "person", "floor", "wall", "ceiling"]
+    seg = np.full((H, W), with_static.index("wall"), np.uint8)
+    seg[H // 2:] = with_static.index("background")
+    scene = scene_labels(with_static, seg)
+    assert scene_labels(["background", "chair", "table", "person"], seg[:, :] * 0) is None
+    p = StaticCloud(StaticCloudConfig(stride=2), 0).make(frame, None, None, scene)
+    assert np.all(p.labels[:H // 4 - 1] == STATIC_LABELS.index("wall"))
+    assert np.all(p.labels[H // 4 + 1:] == STATIC_LABELS.index("other"))
+
+
+def test_grid_snapshot_has_open3d_voxel_layout():
+    smap = StaticMap()
+    integrate(smap, cameras(), [_floor(), _box(*CABINET)])
+    snap = smap.snapshot()
+    coords, _ = smap.grid.voxel_coordinates_and_flattened_indices()
+    ours = snap.voxel_indices() * smap.voxel_size
+    assert np.allclose(np.sort(ours, 0), np.sort(coords.numpy(), 0), atol=1e-5)
+    centres, labels = snap.occupied()
+    assert len(centres) > 300 and (labels == FLOOR).any()
+
+
+def test_the_map_is_written_off_the_frame_set_loop(tmp_path, monkeypatch):
+    """A write that has not finished does not hold up the frame-sets: they go on while the writer
+    thread is blocked, and the finished map reaches the outputs at the next frame-set (and all
+    writes before close returns)."""
+    import threading
+
+    from runtime.backend import staticmap
+
+    release, started = threading.Event(), threading.Event()
+    real = staticmap.GridSnapshot.write
+
+    def slow(self, path, boxes=()):
+        started.set()
+        assert release.wait(60)
+        return real(self, path, boxes)
+
+    monkeypatch.setattr(staticmap.GridSnapshot, "write", slow)
+
+    class Taker:
+        def __init__(self):
+            self.maps, self.threads = [], set()
+
+        def log_static_map(self, centres, labels, voxel_size):
+            self.maps.append(len(centres))
+            self.threads.add(threading.current_thread())
+
+        def log_frame(self, backend, result):
+            pass
+
+        def close(self):
+            pass
+
+    cams, taker, now = cameras(1), Taker(), [0.0]
+    cfg = {"sync": {"max_lag_s": None, "timeout_s": None}, "static_map": {"write_period_s": 1.0}}
+    b = Backend(cfg, [make_chair(tmp_path / "chair")], cams, clock=lambda: now[0], static_map_path=tmp_path / "MAP.ply",
+                outputs=[taker])
+    meshes = [_floor(), _box(*CABINET)]
+    for s in (1.0, 2.0, 3.0):
+        now[0] += 2.0
+        b.receive(static_key(0), view(cams[0], meshes, stamp=s, seq=int(s)).encode())
+        b.receive(objects_key(0), FramePacket(0, int(s), s).encode())
+    b.flush()
+    assert started.wait(60) and b.counters.frame_sets == 3 and taker.maps == []  # frame-sets went on
+    release.set()
+    b.close()
+    assert len(taker.maps) >= 2 and taker.threads == {threading.main_thread()}
+    assert (tmp_path / "MAP.ply").is_file()

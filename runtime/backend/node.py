@@ -141,6 +141,11 @@ class Backend:
             from runtime.backend.staticmap import StaticMap
 
             self.static_map = StaticMap(**self.cfg["static_map"])
+        self._map_writer = None
+        if self.static_map is not None:
+            from runtime.backend.mapwriter import MapWriter
+
+            self._map_writer = MapWriter(self.static_map_path)
         self.writer = TracksWriter(out_path, append=resumed) if out_path else None
 
     # ----- input -----
@@ -247,6 +252,7 @@ class Backend:
         when due (and always when `final`)."""
         if self.static_map is None:
             return
+        self._publish_static_map()
         c = self.cfg["static_map"]
         budget = int(c["views_per_frame_set"])
         n = len(self._static_pending) if final or budget <= 0 else budget
@@ -255,18 +261,24 @@ class Backend:
             self.static_map.integrate(p.depth_m, p.labels, p.K, self.cameras[p.sensor_id].T_world_cam, self._last_boxes)
         now = self.clock()
         if final or now - self._static_written >= float(c["write_period_s"]):
-            self.write_static_map()
+            self.write_static_map(wait=final)
             self._static_written = now
         if self.state_path and (final or now - self._static_saved >= float(c["state_period_s"])):
             self.static_map.save(static_state_path(self.state_path))
             self._static_saved = now
 
-    def write_static_map(self) -> None:
-        path, n = self.static_map.write(self.static_map_path, self._last_boxes)
-        log.info("backend: static map %s: %d voxels from %d views", path, n, self.static_map.packets)
-        takers = [o for o in (self.viz, *self.outputs) if hasattr(o, "log_static_map")]  # rerun, ROS 2
-        if takers:
-            centres, labels = self.static_map.occupied(self._last_boxes)
+    def write_static_map(self, wait: bool = False) -> None:
+        """MAP.ply of the map now, written by the writer thread (runtime/backend/mapwriter.py):
+        the loop only copies the grid's blocks. wait: until it (and every earlier write) is on
+        disk and has gone to the outputs."""
+        self._map_writer.submit(self.static_map.snapshot(), self._last_boxes, self.static_map.packets, always=wait)
+        if wait:
+            self._publish_static_map(wait=True)
+
+    def _publish_static_map(self, wait: bool = False) -> None:
+        """The maps the writer finished, to the rerun and ROS 2 outputs (from this thread)."""
+        takers = [o for o in (self.viz, *self.outputs) if hasattr(o, "log_static_map")]
+        for centres, labels in self._map_writer.finished(wait):
             for o in takers:
                 o.log_static_map(centres, labels, self.static_map.voxel_size)
 
@@ -432,6 +444,8 @@ class Backend:
             return
         self._closed = True
         self._update_static(final=True)
+        if self._map_writer is not None:
+            self._map_writer.close()
         for out in self.outputs:
             out.close()
         if self.message_log is not None:

@@ -135,52 +135,32 @@ class StaticMap:
         ok &= (d > 0) & (z - size * 0.87 < d)
         return keys[ok].astype(np.int32)
 
-    def in_boxes(self, pts: np.ndarray, boxes) -> np.ndarray:
-        """Which world points lie inside any (T_world_object, lo, hi) box grown by object_margin."""
-        inside = np.zeros(len(pts), bool)
-        m = self.object_margin
-        for T, lo, hi in boxes:
-            p = geometry.transform_points(geometry.invert_T(T), pts)
-            inside |= np.all((p >= np.asarray(lo) - m) & (p <= np.asarray(hi) + m), axis=1)
-        return inside
-
     # ----- the map
+    def snapshot(self) -> "GridSnapshot":
+        """A copy of the grid's active blocks (TSDF, weights, class shares): what the occupied
+        voxels are found from, safe to read in another thread while the grid takes new views."""
+        hm = self.grid.hashmap()
+        buf = hm.active_buf_indices().numpy().astype(np.int64)
+        keys = hm.key_tensor().numpy()[buf].astype(np.int64)
+
+        def copy(name):  # fancy indexing copies the active blocks out of Open3D's buffer
+            return self.grid.attribute(name).numpy()[buf]
+
+        return GridSnapshot(keys, copy("tsdf")[..., 0], copy("weight")[..., 0], copy("color"), self.voxel_size,
+                            self.res, self.min_weight, self.object_margin)
+
     def occupied(self, boxes=()) -> tuple[np.ndarray, np.ndarray]:
         """(N, 3) world centres of the occupied voxels and their (N,) labels (uint8)."""
-        coords, flat = self.grid.voxel_coordinates_and_flattened_indices()
-        flat = flat.numpy()
-        idx = np.round(coords.numpy() / self.voxel_size).astype(np.int64)
-        keys = _pack(idx)
-        order = np.argsort(keys)
-        keys, idx, flat = keys[order], idx[order], flat[order]
-        tsdf = self.grid.attribute("tsdf").numpy().reshape(-1)[flat]
-        seen = self.grid.attribute("weight").numpy().reshape(-1)[flat] >= self.min_weight
-        occ = np.zeros(len(keys), bool)
-        for step in np.eye(3, dtype=np.int64):
-            j, has = _lookup(keys, idx + step)
-            a = np.flatnonzero(has & seen & seen[j] & (np.sign(tsdf) != np.sign(tsdf[j])))
-            b = j[a]
-            nearer = np.abs(tsdf[a]) <= np.abs(tsdf[b])
-            occ[a[nearer]] = True
-            occ[b[~nearer]] = True
-        centres, labels = idx[occ] * self.voxel_size, self._labels(flat[occ])
-        keep = ~(self.in_boxes(centres, boxes) & (labels != FLOOR))
-        return centres[keep], labels[keep]
+        return self.snapshot().occupied(boxes)
 
-    def _labels(self, flat: np.ndarray) -> np.ndarray:
-        """The class of each voxel: the largest of its class shares (the one-hot colour
-        channel), "other" being the rest."""
-        share = self.grid.attribute("color").numpy().reshape(-1, 3)[flat] / 255.0  # Open3D keeps float colour x 255
-        full = np.concatenate([1.0 - share.sum(1, keepdims=True), share], axis=1)
-        return CLASS_OF_CODE[np.argmax(full, axis=1)]
+    def in_boxes(self, pts: np.ndarray, boxes) -> np.ndarray:
+        """Which world points lie inside any (T_world_object, lo, hi) box grown by object_margin."""
+        return in_boxes(pts, boxes, self.object_margin)
 
     def write(self, path: str | Path, boxes=()) -> tuple[Path, int]:
         """MAP.ply (x, y, z float, label uchar per occupied voxel) and MAP.json beside it,
         both atomically; returns (path, voxel count)."""
-        centres, labels = self.occupied(boxes)
-        path = Path(path)
-        write_map(path, centres, labels, self.voxel_size)
-        return path, len(centres)
+        return self.snapshot().write(path, boxes)[:2]
 
     # ----- restart
     def save(self, path: str | Path) -> Path:
@@ -215,6 +195,71 @@ class StaticMap:
             raise StaticMapError(f"{path}: field 'voxel_size' is {have}, the config asks for {want}; "
                                  "delete the file or use its voxel size")
         return cls(**cfg, grid=grid)
+
+
+class GridSnapshot:
+    """The active blocks of a StaticMap's grid, copied (StaticMap.snapshot): keys (B, 3) block
+    coordinates, tsdf and weight (B, res, res, res), share (B, res, res, res, 3) the class
+    shares x 255 (Open3D's colour scale). Open3D's voxel order inside a block is z, y, x
+    (voxel_coordinates_and_flattened_indices gives the same centres: test_staticmap)."""
+
+    def __init__(self, keys, tsdf, weight, share, voxel_size, res, min_weight, object_margin):
+        self.keys, self.tsdf, self.weight, self.share = keys, tsdf, weight, share
+        self.voxel_size, self.res, self.min_weight, self.object_margin = voxel_size, res, min_weight, object_margin
+
+    def voxel_indices(self) -> np.ndarray:
+        """(B * res^3, 3) integer voxel coordinates (centre = index * voxel_size), in the order
+        of the flattened tsdf / weight / share."""
+        r = np.arange(self.res)
+        zz, yy, xx = np.meshgrid(r, r, r, indexing="ij")
+        local = np.stack([xx, yy, zz], -1).reshape(1, -1, 3)
+        return (self.keys[:, None, :] * self.res + local).reshape(-1, 3)
+
+    def occupied(self, boxes=()) -> tuple[np.ndarray, np.ndarray]:
+        """(N, 3) world centres of the occupied voxels and their (N,) labels (uint8): voxels
+        where the TSDF changes sign to a neighbour (the one of the pair nearer the surface),
+        both seen with at least min_weight; those inside the boxes (floor excepted) left out."""
+        idx = self.voxel_indices()
+        keys = _pack(idx)
+        order = np.argsort(keys)
+        keys, idx = keys[order], idx[order]
+        tsdf = self.tsdf.reshape(-1)[order]
+        seen = self.weight.reshape(-1)[order] >= self.min_weight
+        occ = np.zeros(len(keys), bool)
+        for step in np.eye(3, dtype=np.int64):
+            j, has = _lookup(keys, idx + step)
+            a = np.flatnonzero(has & seen & seen[j] & (np.sign(tsdf) != np.sign(tsdf[j])))
+            b = j[a]
+            nearer = np.abs(tsdf[a]) <= np.abs(tsdf[b])
+            occ[a[nearer]] = True
+            occ[b[~nearer]] = True
+        share = self.share.reshape(-1, 3)[order[occ]] / 255.0
+        centres, labels = idx[occ] * self.voxel_size, _labels(share)
+        keep = ~(in_boxes(centres, boxes, self.object_margin) & (labels != FLOOR))
+        return centres[keep], labels[keep]
+
+    def write(self, path: str | Path, boxes=()) -> tuple[Path, int, tuple[np.ndarray, np.ndarray]]:
+        """MAP.ply and MAP.json of the occupied voxels, atomically: (path, voxel count, (centres, labels))."""
+        centres, labels = self.occupied(boxes)
+        path = Path(path)
+        write_map(path, centres, labels, self.voxel_size)
+        return path, len(centres), (centres, labels)
+
+
+def _labels(share: np.ndarray) -> np.ndarray:
+    """The class of each voxel: the largest of its class shares (the one-hot colour channel),
+    "other" being the rest."""
+    full = np.concatenate([1.0 - share.sum(1, keepdims=True), share], axis=1)
+    return CLASS_OF_CODE[np.argmax(full, axis=1)]
+
+
+def in_boxes(pts: np.ndarray, boxes, margin: float) -> np.ndarray:
+    """Which world points lie inside any (T_world_object, lo, hi) box grown by `margin`."""
+    inside = np.zeros(len(pts), bool)
+    for T, lo, hi in boxes:
+        p = geometry.transform_points(geometry.invert_T(T), pts)
+        inside |= np.all((p >= np.asarray(lo) - margin) & (p <= np.asarray(hi) + margin), axis=1)
+    return inside
 
 
 def _lookup(keys: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

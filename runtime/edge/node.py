@@ -33,7 +33,7 @@ from runtime.edge.keypoints import KeypointModel
 from edgemap.messages import ObjectMessage, SegmentMessage, object_id
 from edgemap.objects import ObjectModel
 from runtime.edge.orientation import TurnModel
-from runtime.edge.staticcloud import StaticCloud, StaticCloudConfig
+from runtime.edge.staticcloud import StaticCloud, StaticCloudConfig, scene_labels
 from edgemap.schema import CATEGORY_IDS
 from runtime.edge.segmentation import Detection2D, Detector, detector_person_mask, mask_box
 from runtime.sources import Frame
@@ -100,9 +100,13 @@ class EdgeConfig:
     max_segment_points: int = 2000  # points sent in a SegmentMessage
     send_segments: bool = True
     # The static scene (runtime/edge/staticcloud.py): a labelled low-resolution depth image,
-    # objects and people cleared, every static_period_s of stamps.
+    # objects and people cleared, looked at every static_period_s of stamps and sent when it
+    # changed (static_change_fraction of its pixels by static_change_m) or every static_keepalive_s.
     send_static: bool = True
     static_period_s: float = 1.0
+    static_keepalive_s: float = 10.0
+    static_change_fraction: float = 0.02
+    static_change_m: float = 0.05
     static_stride: int = 4
     static_mask_margin_px: int = 4
     static_floor_margin: float = 0.05
@@ -134,8 +138,18 @@ class EdgeConfig:
 
 # Lower bounds of the counts that would otherwise fail deep inside a frame (0 keeps its
 # documented meaning where it has one: segment_screen_iterations, segment_fallback_max_models).
-_AT_LEAST = {"static_stride": 1, "icp_coarse_model_stride": 1, "static_period_s": 0, "static_mask_margin_px": 0, "model_candidates": 1, "segment_yaw_hypotheses": 1, "segment_screen_iterations": 0,
+_AT_LEAST = {"static_stride": 1, "icp_coarse_model_stride": 1, "static_period_s": 0, "static_keepalive_s": 0,
+             "static_change_fraction": 0, "static_change_m": 0, "static_mask_margin_px": 0, "model_candidates": 1,
+             "segment_yaw_hypotheses": 1, "segment_screen_iterations": 0,
              "segment_screen_points": 10, "segment_fallback_max_models": 0}
+
+
+def detector_scene_labels(detector, frame: Frame) -> np.ndarray | None:
+    """(H, W) STATIC_LABELS indices from the detector's per-pixel classes (its frame_classes,
+    a segmenter's) when it has static classes; None otherwise (geometry labels the view)."""
+    fn = getattr(detector, "frame_classes", None)
+    got = fn(frame) if callable(fn) else None
+    return None if got is None else scene_labels(*got)
 
 
 def person_beside(mask: np.ndarray, person: np.ndarray | None) -> float:
@@ -286,7 +300,8 @@ class EdgeNode:
         self._floor_age = 0
         c = self.cfg
         self.static_cloud = StaticCloud(StaticCloudConfig(
-            period_s=c.static_period_s, stride=c.static_stride, mask_margin_px=c.static_mask_margin_px,
+            period_s=c.static_period_s, keepalive_s=c.static_keepalive_s, change_fraction=c.static_change_fraction,
+            change_m=c.static_change_m, stride=c.static_stride, mask_margin_px=c.static_mask_margin_px,
             floor_margin=c.static_floor_margin, ceiling_min_height=c.static_ceiling_min_height,
             wall_min_height=c.static_wall_min_height), c.seed) if c.send_static else None
         self._static_view = None  # (frame, detections) of the last process(), for static_packet
@@ -368,7 +383,9 @@ class EdgeNode:
 
     def static_packet(self) -> StaticPacket | None:
         """The static scene of the frame the last process() saw (runtime/edge/staticcloud.py),
-        when one is due (edge.static_period_s); None otherwise or with send_static off."""
+        when one is due and changed or the keepalive has passed (edge.static_period_s,
+        static_keepalive_s, static_change_*); None otherwise or with send_static off. Labelled
+        by the segmenter where it has static classes, else by geometry."""
         if self.static_cloud is None or self._static_view is None:
             return None
         frame, dets, plane = self._static_view
@@ -380,7 +397,7 @@ class EdgeNode:
             exclude |= frame.person_mask
         if plane is None:
             plane = self.floor_plane(frame, dets)
-        return self.static_cloud.make(frame, exclude, plane)
+        return self.static_cloud.make(frame, exclude, plane, detector_scene_labels(self.detector, frame))
 
     # ------------------------------------------------------------------ stages
 

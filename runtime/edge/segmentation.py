@@ -5,7 +5,8 @@ object instance with its class, COCO box, visible-pixel mask and score. Two dete
 - GroundTruthDetector: a recording's own masks (instance masks of the project's recordings, or
   BEHAVE's obj_rend_mask with the sequence's known object class), minus the person mask.
 - OnnxSegmenter: an ONNX semantic segmentation network (the zoo's, or a user's; per-pixel
-  classes from its JSON card, e.g. background/chair/table/person); instances are split by
+  classes from its JSON card, e.g. background/chair/table/person, and floor/wall/ceiling where
+  it was trained with static labels, which the static view then takes); instances are split by
   clustering the class's depth points in 3D.
 - OnnxDetector: a user's own ONNX box detector (boxes, scores, labels; card in docs/edge.md);
   each box's instance pixels are the largest depth cluster inside it (or the segmenter's class
@@ -27,7 +28,7 @@ from edgemap.behave import CATEGORY_OF_OBJECT
 from edgemap.config import ConfigError
 from edgemap.model_card import ModelCardError, card_path, load_segmentation_card
 from runtime.edge.keypoints import pick_providers
-from edgemap.schema import CLASSES, SEG_CLASSES
+from edgemap.schema import CLASSES, SEG_CLASSES, STATIC_SEG_CLASSES
 from runtime.sources import Frame
 
 
@@ -248,6 +249,12 @@ class OnnxSegmenter:
         same = self._last is not None and self._last[0] is frame.color
         return (self._last[1] if same else self.frame_labels(frame)) == self.classes.index("person")
 
+    def frame_classes(self, frame: Frame) -> tuple[list[str], np.ndarray]:
+        """(classes, (H, W) class index per pixel) of `frame`: the last detect's labels when they
+        were this frame's (the static view asks right after detecting)."""
+        same = self._last is not None and self._last[0] is frame.color
+        return self.classes, (self._last[1] if same else self.frame_labels(frame))
+
     def frame_labels(self, frame: Frame) -> np.ndarray:
         """labels(frame.color), run now and kept for person_mask of the same frame (the edge asks
         right after detecting, so the two share one network run)."""
@@ -260,7 +267,7 @@ class OnnxSegmenter:
         self._last = (frame.color, lab)  # for person_mask of the same frame
         out = []
         free = np.zeros(lab.shape, bool)
-        for i in (i for i, c in enumerate(self.classes) if c == "background"):
+        for i in (i for i, c in enumerate(self.classes) if c == "background" or c in STATIC_SEG_CLASSES):
             free |= lab == i  # np.isin sorts the whole image; an equality per class is linear
         for ci, name in enumerate(self.classes):
             if name not in CLASSES:

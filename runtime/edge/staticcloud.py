@@ -13,8 +13,15 @@ plane the node already estimates:
   `wall_min_height` above the floor and spans `wall_min_extent` along it;
 - other: the rest (furniture, clutter).
 
-The segmentation network names none of these classes (its classes are background, chair,
-table, person), so geometry is all there is to label them by.
+A segmentation network with static classes (its card lists floor, wall or ceiling) labels
+the pixels instead: its floor, wall and ceiling as they are, everything else "other"
+(scene_labels). The published 4-class network names none of them, so geometry labels its views.
+
+Sending: a view is made at most every `period_s` of stamps, and sent only when it differs
+from the last one sent (more than `change_fraction` of its measured pixels are new or moved by
+more than `change_m`, growing with range as the margins do) or `keepalive_s` has passed since:
+a static camera looking at a static room sends a view every keepalive, a moved chair or a
+person who walks away sends one at once.
 """
 from __future__ import annotations
 
@@ -30,7 +37,10 @@ FLOOR, WALL, CEILING, OTHER = (STATIC_LABELS.index(n) for n in ("floor", "wall",
 
 @dataclass
 class StaticCloudConfig:
-    period_s: float = 1.0  # s of frame stamps between two packets of one sensor
+    period_s: float = 1.0  # s of frame stamps between two looks at the view
+    keepalive_s: float = 10.0  # s, a view is sent at least this often (0: every look)
+    change_fraction: float = 0.02  # share of the view's pixels that must change to send before the keepalive
+    change_m: float = 0.05  # m, a pixel whose depth moves more than this (x the range factor) has changed
     stride: int = 4  # px, downsampling of the depth (4: 160 x 120 from 640 x 480)
     mask_margin_px: int = 4  # px, object and person masks grow by this before they clear the depth
     floor_margin: float = 0.05  # m
@@ -43,26 +53,45 @@ class StaticCloudConfig:
 
 
 class StaticCloud:
-    """Makes one sensor's StaticPacket every `period_s` of stamps (`make` returns None between)."""
+    """Makes one sensor's StaticPacket: looks every `period_s` of stamps, sends on change or
+    keepalive (module docstring); `make` returns None when nothing is sent."""
 
     def __init__(self, cfg: StaticCloudConfig, seed: int = 0):
         self.cfg = cfg
         self.rng = np.random.default_rng(seed)
-        self._last_stamp: float | None = None
+        self._last_stamp: float | None = None  # the last look
+        self._sent: tuple[float, np.ndarray] | None = None  # (stamp, depth) of the last view sent
+        self.looks = self.sent = 0
 
     def due(self, stamp: float) -> bool:
         last = self._last_stamp
         return last is None or stamp - last >= self.cfg.period_s - 1e-6 or stamp < last
 
-    def make(self, frame, exclude: np.ndarray | None, plane: np.ndarray | None) -> StaticPacket | None:
+    def make(self, frame, exclude: np.ndarray | None, plane: np.ndarray | None,
+             scene: np.ndarray | None = None) -> StaticPacket | None:
         """frame: runtime.sources.Frame (depth already range-checked); exclude: (H, W) bool
-        pixels of objects and people; plane: (4,) floor in the camera frame, n up, or None."""
+        pixels of objects and people; plane: (4,) floor in the camera frame, n up, or None;
+        scene: (H, W) uint8 STATIC_LABELS index per pixel from the segmenter (scene_labels),
+        None to label by geometry."""
         if not self.due(frame.stamp):
             return None
         self._last_stamp = float(frame.stamp)
+        self.looks += 1
         depth, K = downsample(frame.depth_m, frame.K, exclude, self.cfg.stride, self.cfg.mask_margin_px)
-        labels = self.label(depth, K, plane)
+        if not self._should_send(float(frame.stamp), depth):
+            return None
+        self._sent = (float(frame.stamp), depth)
+        self.sent += 1
+        labels = self.label(depth, K, plane) if scene is None else sample_cells(scene, self.cfg.stride, depth.shape)
         return StaticPacket(int(frame.sensor_id), int(frame.seq), float(frame.stamp), depth, labels, K)
+
+    def _should_send(self, stamp: float, depth: np.ndarray) -> bool:
+        c = self.cfg
+        if self._sent is None or c.keepalive_s <= 0 or stamp < self._sent[0] or depth.shape != self._sent[1].shape:
+            return True
+        if stamp - self._sent[0] >= c.keepalive_s - 1e-6:
+            return True
+        return view_change(self._sent[1], depth, c.change_m) > c.change_fraction
 
     def label(self, depth: np.ndarray, K: np.ndarray, plane: np.ndarray | None) -> np.ndarray:
         labels = np.full(depth.shape, OTHER, np.uint8)
@@ -118,6 +147,35 @@ class StaticCloud:
             return False
         along = np.cross(n, up)
         return float(np.ptp(pts @ along)) >= self.cfg.wall_min_extent
+
+
+def view_change(before: np.ndarray, now: np.ndarray, change_m: float) -> float:
+    """Share of `now`'s measured pixels that `before` did not have or that moved by more than
+    change_m (x the range factor of the labels' margins). Pixels measured before and cleared
+    now (a person stepped in front) are no change: nothing new is known about them."""
+    valid = now > 0
+    if not valid.any():
+        return 0.0
+    tol = change_m * np.clip((now / 3.0) ** 2, 1.0, 3.0)
+    changed = valid & ((before <= 0) | (np.abs(now - before) > tol))
+    return float(changed.sum() / valid.sum())
+
+
+def scene_labels(classes, labels: np.ndarray) -> np.ndarray | None:
+    """(H, W) STATIC_LABELS indices from a segmenter's labels (indices into its `classes`): its
+    floor, wall and ceiling as they are, every other class "other". None when the segmenter has
+    none of the static classes (the view is then labelled by geometry)."""
+    if not any(c in STATIC_LABELS and c != "other" for c in classes):
+        return None
+    table = np.array([STATIC_LABELS.index(c) if c in STATIC_LABELS else OTHER for c in classes], np.uint8)
+    return table[labels]
+
+
+def sample_cells(image: np.ndarray, stride: int, shape: tuple[int, int]) -> np.ndarray:
+    """The centre pixel of every `stride` cell (as downsample samples the depth), (h, w) = shape."""
+    s = max(1, int(stride))
+    h, w = shape
+    return np.ascontiguousarray(image[s // 2:h * s:s, s // 2:w * s:s])
 
 
 def downsample(depth_m: np.ndarray, K: np.ndarray, exclude: np.ndarray | None, stride: int,
