@@ -21,7 +21,7 @@ model:
   inter_channels: 128
   init_from: null                        # warm start: a checkpoint of an earlier segmentation run
 loss:
-  class_weights: null                    # one per class of model.classes, in order; null: unweighted
+  class_weights: null                    # {class: weight} (the rest 1), or one per class of model.classes; null: unweighted
 optim:
   batch_size: 16
   lr: 3.0e-3

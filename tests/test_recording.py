@@ -267,8 +267,9 @@ def test_recordings_train_the_segmentation(recording, tmp_path):
     metrics = seg.main(seg.get_args_parser().parse_args(
         ["train", "--set", f"data.sets={sets}", "--set", f"output.dir={tmp_path}", "--set", "name=seg",
          "--set", "data.workers=0", "--set", "model.input_width=64", "--set", "model.input_height=48",
-         "--set", "optim.batch_size=2", "--set", "schedule.max_steps=2", "--set", "loss.class_weights=[1, 4, 3, 2]"]))
+         "--set", "optim.batch_size=2", "--set", "schedule.max_steps=2", "--set", "loss.class_weights={chair: 4, table: 3, person: 2}"]))
     assert 0.0 <= metrics["mIoU"] <= 1.0 and metrics["IoU"]["chair"] is not None
+    assert metrics["IoU"]["floor"] is not None  # the recordings' static labels give the static classes
 
 
 def test_count_renders_consecutive_seeds_and_guards_the_held_out_ones(tmp_path, monkeypatch):
@@ -308,3 +309,28 @@ def test_recordings_as_a_keypoint_dataset(recording, tmp_path):
         person = behave.load_mask(fp.person_mask[k])
         assert np.all(mask[person & (behave.load_instance_mask(fp.instance_mask[k]) == 0)] == 1000)
         assert (coco.read_rgb(out, "train", img["id"]) == behave.load_color(src)).all()
+
+
+def test_recording_masks_label_the_static_scene(recording, tmp_path):
+    """Instance masks carry the targets' ids and the room's (edgemap.masks), persons stay in
+    their own mask, objects_gt.json says so; a keypoint dataset made from the recording keeps
+    the static ids and the flag."""
+    from edgemap import masks
+    from scenegen import coco
+    from scenegen import dataset as D
+
+    root, seq = recording
+    s = behave.load_sequence(seq)
+    fp = s.frames[0]
+    assert behave.load_objects_gt(fp.objects_gt)[masks.STATIC_LABELS_KEY] is True
+    inst = np.stack([behave.load_instance_mask(fp.instance_mask[k]) for k in sorted(s.cameras)])
+    person = np.stack([behave.load_mask(fp.person_mask[k]) for k in sorted(s.cameras)])
+    assert (inst == masks.FLOOR).any() and masks.is_target(inst).any()
+    assert not masks.is_person(inst).any() and np.all(inst[person] == 0)
+    out = tmp_path / "chair_rec"
+    assert D.main(["from-recordings", "--class", "chair", "--recordings", str(root), "--out", str(out),
+                   "--set", "labels.min_pixels=50"]) == 0
+    doc = json.loads(coco.annotations_path(out, "train").read_text())
+    assert all(img[masks.STATIC_LABELS_KEY] for img in doc["images"])
+    mask = coco.read_mask(out, "train", doc["images"][0]["id"])
+    assert (mask == masks.FLOOR).any() and not masks.in_range(mask, (5000, 65536)).any()

@@ -360,6 +360,8 @@ def test_segmentation_class_weights_are_checked():
 
     assert seg.class_weights({}, 4) is None
     assert seg.class_weights({"loss": {"class_weights": [1, 4, 3, 2]}}, 4).tolist() == [1.0, 4.0, 3.0, 2.0]
-    for bad in ([1, 2], [1, 0, 1, 1], "heavy"):
+    for bad in ([1, 2], [1, 0, 1, 1], "heavy", {"sofa": 2}, {"chair": 0}):
         with pytest.raises(ValueError, match="loss.class_weights"):
             seg.class_weights({"loss": {"class_weights": bad}}, 4)
+    weights = seg.class_weights({"loss": {"class_weights": {"chair": 4, "floor": 2}}}, 7, seg.SEG_CLASSES)
+    assert weights.tolist() == [1.0, 4.0, 1.0, 1.0, 2.0, 1.0, 1.0]

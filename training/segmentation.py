@@ -543,10 +543,20 @@ def class_weights(cfg: dict, num_classes: int, classes=None) -> torch.Tensor | N
     w = (cfg.get("loss") or {}).get("class_weights")
     if w is None:
         return None
-    if not isinstance(w, (list, tuple)) or len(w) != num_classes or not all(
-            isinstance(x, (int, float)) and x > 0 for x in w):
+    classes = list(classes or OBJECT_SEG_CLASSES[:num_classes])
+
+    def positive(x):
+        return isinstance(x, (int, float)) and not isinstance(x, bool) and x > 0
+
+    if isinstance(w, dict):  # {class: weight}, the rest 1: the same config for any class list
+        bad = [k for k, x in w.items() if k not in SEG_CLASSES or not positive(x)]
+        if bad:
+            raise ValueError(f"segmentation config: loss.class_weights.{bad[0]}: must be a class of {SEG_CLASSES} "
+                             f"with a positive weight, got {w[bad[0]]!r}")
+        return torch.tensor([float(w.get(c, 1.0)) for c in classes])
+    if not isinstance(w, (list, tuple)) or len(w) != num_classes or not all(positive(x) for x in w):
         raise ValueError(f"segmentation config: loss.class_weights must be {num_classes} positive numbers "
-                         f"(one per class: {', '.join(classes or OBJECT_SEG_CLASSES)}), got {w!r}")
+                         f"(one per class: {', '.join(classes)}) or a mapping {{class: weight}}, got {w!r}")
     return torch.tensor([float(x) for x in w])
 
 
