@@ -431,3 +431,40 @@ def test_instance_labels_match_tree_query_everywhere():
     n, ref = connected_components(sym, directed=False)
     got = pointcloud.cluster_labels(cloud, 0.08)
     assert got[0] == n and np.array_equal(got[1], ref)
+
+
+def _conv_segmenter(path: Path, classes: list[str], rows: dict, w: int, h: int) -> OnnxSegmenter:
+    """A 1x1-convolution segmenter: rows {class: RGB weights}, the other classes' logits 0."""
+    wt = np.zeros((len(classes), 3, 1, 1), np.float32)
+    for name, rgb in rows.items():
+        wt[classes.index(name), :, 0, 0] = rgb
+    graph = helper.make_graph([helper.make_node("Conv", ["input", "W"], ["logits"])], "seg",
+                              [helper.make_tensor_value_info("input", TensorProto.FLOAT, [1, 3, h, w])],
+                              [helper.make_tensor_value_info("logits", TensorProto.FLOAT, [1, len(classes), h, w])],
+                              [numpy_helper.from_array(wt, "W")])
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]), path)
+    path.with_suffix(".json").write_text(json.dumps({"classes": classes, "input_width": w, "input_height": h}))
+    return OnnxSegmenter(path, cluster_radius=0.1, min_pixels=50)
+
+
+def test_the_static_view_takes_a_segmenters_static_classes(tmp_path, chair):
+    """A segmenter with static classes (red: chair, the rest: wall) labels the node's static view;
+    the 4-class one leaves the labels to geometry (no wall plane here: all "other")."""
+    from edgemap.schema import SEG_CLASSES
+    from runtime.edge.node import EdgeConfig, EdgeNode
+    from runtime.transport import STATIC_LABELS
+
+    frame, ids = scene_frame([(chair, np.eye(4))], w=200, h=150, eye=(2.0, 0.3, 1.4), target=(0, 0.3, 0.4))
+    frame.depth_m = np.where(frame.depth_m > 0, frame.depth_m, 4.0).astype(np.float32)  # a backdrop 4 m away
+    rows = {"chair": [1.0, -0.5, -0.5], "wall": [0.0, 0.5, 0.5]}
+    labels = {}
+    for name, classes in (("seven", list(SEG_CLASSES)), ("four", list(SEG_CLASSES[:4]))):
+        seg = _conv_segmenter(tmp_path / f"{name}.onnx", classes, {k: v for k, v in rows.items() if k in classes},
+                              200, 150)
+        node = EdgeNode(EdgeConfig(), [chair], None, seg)
+        node.process(frame)
+        p = node.static_packet()
+        labels[name] = p.labels[p.depth_m > 0]
+        assert p.depth_m[ids[2::4, 2::4][:p.depth_m.shape[0], :p.depth_m.shape[1]] >= 0].max() == 0  # chair cleared
+    assert np.mean(labels["seven"] == STATIC_LABELS.index("wall")) > 0.95
+    assert not np.any(labels["four"] == STATIC_LABELS.index("wall"))

@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from edgemap.config import CONFIG_DIR
-from edgemap.schema import SEG_CLASSES
+from edgemap.schema import OBJECT_SEG_CLASSES as SEG_CLASSES  # the 4-class model these tests export
 from training.segmentation import SegModelConfig, SegNet
 from training.transforms import IMAGENET_MEAN, IMAGENET_STD
 
