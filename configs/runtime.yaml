@@ -58,10 +58,14 @@ edge:
   send_segments: true
   send_static: true           # the static scene view (runtime/edge/staticcloud.py; docs/edge.md): a labelled
                               #   low-resolution depth image, objects and people cleared
-  static_period_s: 1.0        # s of frame stamps between two static views of a sensor
+  static_period_s: 1.0        # s of frame stamps between two looks at the static view
+  static_keepalive_s: 10.0    # s, a view is sent at least this often; between, only when it changed (0: every look)
+  static_change_fraction: 0.02  # a view changed when this share of its pixels is new or moved ...
+  static_change_m: 0.05       # m, ... by more than this (growing with range, up to 3x at 5 m)
   static_stride: 4            # px, the static view's depth is every 4th pixel (160 x 120 from 640 x 480)
   static_mask_margin_px: 4    # px, object and person masks grow by this before they clear the depth
-  static_floor_margin: 0.05   # m, points this close to the floor are labelled floor
+  static_floor_margin: 0.05   # m, points this close to the floor are labelled floor (labels by geometry: a
+                              #   segmenter with floor / wall / ceiling classes labels the view instead)
   static_ceiling_min_height: 1.9  # m, downward-facing points this high are labelled ceiling
   static_wall_min_height: 1.8 # m, a vertical plane reaching this high (and 1 m wide) is a wall
   seed: 0

@@ -57,7 +57,8 @@ def test_iou_bandwidth_tracking_and_report(fixture_report):
     assert b["object_messages"] > 0 and b["object_message_bytes"] == 84 * b["object_messages"]
     assert b["frame_packets"] == 12 and b["frame_packet_bytes"] == 22 * 12 + b["object_message_bytes"]
     assert b["segment_messages"] == b["object_messages"] and b["segment_message_bytes"] > 0
-    assert b["static_packets"] == 12 and b["static_packet_bytes"] > 12 * 1000  # one static view per camera frame
+    # A view per camera when it starts, then only views that changed (the chair moves): 4 to 12.
+    assert 4 <= b["static_packets"] <= 12 and b["static_packet_bytes"] > b["static_packets"] * 1000
     m = next(iter(res["static_map"].values()))
     assert m["voxels"] > 1000 and m["precision"] > 0.8 and m["ghosts"] == 0 and m["object_voxels"] == 0
     t = next(iter(res["tracking"].values()))
