@@ -104,3 +104,5 @@ def test_static_classes_train_beside_older_data_from_a_four_class_model(static_s
     # The object classes' classifier rows are the 4-class model's (a near-zero learning rate).
     w4, w7 = m4.net.classifier.high_classifier.weight, m7.net.classifier.high_classifier.weight
     assert w7.shape[0] == 7 and np.allclose(w7[:4].detach().numpy(), w4.detach().numpy(), atol=1e-4)
+    # The static classes start from the background row (they split off from it).
+    assert np.allclose(w7[4:].detach().numpy(), w4[:1].detach().numpy().repeat(3, 0), atol=1e-4)

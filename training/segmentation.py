@@ -646,8 +646,8 @@ def warm_start(model: SegNet, classes: list[str], src: Path, loader) -> str:
     zoo's; training.onnx_import, its folded BatchNorms re-scaled on the first batches of
     `loader`). A source with other classes (the published 4-class model for a model with the
     static classes) is loaded into a model of its own classes first; then every weight is
-    copied, the classifier's rows by class name, and the classes it lacks keep their fresh
-    initialisation."""
+    copied, the classifier's rows by class name, and the static classes it lacks start as
+    copies of its background row (expand_classes)."""
     have = source_classes(src)
     mc = model.cfg
     target = model if have == list(classes) else SegNet(SegModelConfig(**{**asdict(mc), "num_classes": len(have)}))
@@ -662,16 +662,23 @@ def warm_start(model: SegNet, classes: list[str], src: Path, loader) -> str:
     if target is model:
         return line
     copied = expand_classes(target, model, have, list(classes))
-    return f"{line} ({', '.join(have)}); classifier rows copied for {', '.join(copied)}, fresh for " \
-           f"{', '.join(c for c in classes if c not in copied) or 'none'}"
+    new = [c for c in classes if c not in have]
+    return f"{line} ({', '.join(have)}); classifier rows copied for {', '.join(copied)}" + \
+        (f", {', '.join(new)} start from the background row" if new else "")
 
 
 def expand_classes(src: SegNet, dst: SegNet, src_classes: list[str], dst_classes: list[str]) -> list[str]:
     """Copy src's weights into dst: equal shapes whole, the per-class tensors (the classifier's
-    output rows) row by class name. Returns the classes copied."""
+    output rows) row by class name. A static class src lacks starts as a copy of src's
+    background row: the pixels it will take were background there, and with equal logits the
+    argmax keeps background (the lower index), so before training the expanded model labels
+    every pixel as src does (fresh random rows measured worse: they outvote background at
+    once). Returns the classes copied by name."""
     common = [c for c in dst_classes if c in src_classes]
-    rows_dst = torch.tensor([dst_classes.index(c) for c in common])
-    rows_src = torch.tensor([src_classes.index(c) for c in common])
+    pairs = [(dst_classes.index(c), src_classes.index(c if c in src_classes else "background"))
+             for c in dst_classes if c in src_classes or c in STATIC_SEG_CLASSES]
+    rows_dst = torch.tensor([d for d, _ in pairs])
+    rows_src = torch.tensor([s for _, s in pairs])
     theirs = src.state_dict()
     with torch.no_grad():
         for name, t in dst.state_dict().items():
