@@ -468,3 +468,18 @@ def test_the_static_view_takes_a_segmenters_static_classes(tmp_path, chair):
         assert p.depth_m[ids[2::4, 2::4][:p.depth_m.shape[0], :p.depth_m.shape[1]] >= 0].max() == 0  # chair cleared
     assert np.mean(labels["seven"] == STATIC_LABELS.index("wall")) > 0.95
     assert not np.any(labels["four"] == STATIC_LABELS.index("wall"))
+
+
+def test_ground_truth_masks_label_the_static_view_where_they_have_static_ids():
+    from edgemap import masks
+    from edgemap.schema import SEG_CLASSES
+    from runtime.edge.segmentation import GroundTruthDetector
+    from runtime.sources import Frame
+
+    inst = np.array([[masks.FLOOR, masks.WALL, masks.CEILING, 3105, 1, 0]], np.uint16)
+    frame = Frame(0, 0.0, np.zeros((1, 6, 3), np.uint8), np.ones((1, 6), np.float32), np.eye(3), np.zeros(5),
+                  np.eye(4), instance_mask=inst)
+    classes, labels = GroundTruthDetector().frame_classes(frame)
+    assert [classes[i] for i in labels[0]] == ["floor", "wall", "ceiling", "background", "background", "background"]
+    frame.instance_mask = np.array([[1, 0, 2]], np.uint16)  # an older recording: targets only
+    assert GroundTruthDetector().frame_classes(frame) is None and classes == list(SEG_CLASSES)

@@ -664,7 +664,7 @@ def warm_start(model: SegNet, classes: list[str], src: Path, loader) -> str:
     copied = expand_classes(target, model, have, list(classes))
     new = [c for c in classes if c not in have]
     return f"{line} ({', '.join(have)}); classifier rows copied for {', '.join(copied)}" + \
-        (f", {', '.join(new)} start from the background row" if new else "")
+        (f"; {', '.join(new)} start from the background row" if new else "")
 
 
 def expand_classes(src: SegNet, dst: SegNet, src_classes: list[str], dst_classes: list[str]) -> list[str]:

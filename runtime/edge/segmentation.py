@@ -3,7 +3,8 @@
 The interface is one method: `Detector.detect(frame) -> list[Detection2D]`, one entry per
 object instance with its class, COCO box, visible-pixel mask and score. Two detectors:
 - GroundTruthDetector: a recording's own masks (instance masks of the project's recordings, or
-  BEHAVE's obj_rend_mask with the sequence's known object class), minus the person mask.
+  BEHAVE's obj_rend_mask with the sequence's known object class), minus the person mask; the
+  static scene's classes from the instance mask's static ids where it has them.
 - OnnxSegmenter: an ONNX semantic segmentation network (the zoo's, or a user's; per-pixel
   classes from its JSON card, e.g. background/chair/table/person, and floor/wall/ceiling where
   it was trained with static labels, which the static view then takes); instances are split by
@@ -24,6 +25,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from runtime.edge import pointcloud
+from edgemap import masks
 from edgemap.behave import CATEGORY_OF_OBJECT
 from edgemap.config import ConfigError
 from edgemap.model_card import ModelCardError, card_path, load_segmentation_card
@@ -99,6 +101,18 @@ class GroundTruthDetector:
     def person_mask(self, frame: Frame) -> np.ndarray | None:
         """The recording's person mask (ground truth, like the object masks)."""
         return frame.person_mask
+
+    def frame_classes(self, frame: Frame) -> tuple[list[str], np.ndarray] | None:
+        """(SEG_CLASSES, (H, W) class index) of the static scene from the recording's instance
+        mask where it has the static ids (edgemap.masks), for the static view; None otherwise
+        (older recordings: the view is labelled by geometry)."""
+        inst = frame.instance_mask
+        if inst is None or not masks.is_static(inst).any():
+            return None
+        labels = np.zeros(inst.shape, np.uint8)  # background: furniture, objects, the rest
+        for r, seg_class in masks.STATIC_CLASSES.values():
+            labels[masks.in_range(inst, r)] = SEG_CLASSES.index(seg_class)
+        return list(SEG_CLASSES), labels
 
     def _add(self, out, cls, full, visible, name, keypoints):
         # The box comes from the full silhouette (as ground-truth boxes do); the mask is the
