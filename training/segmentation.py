@@ -707,7 +707,7 @@ def load_seg_onnx(path: Path, model_cfg: dict) -> tuple[SegNet, dict]:
     when it has one (the zoo exports at another size than training's)."""
     from training import onnx_import
 
-    fields = {k: v for k, v in model_cfg.items() if k in SegModelConfig.__dataclass_fields__}
+    fields = {k: v for k, v in model_cfg.items() if k in SegModelConfig.__dataclass_fields__ and v is not None}
     if card_path(path).is_file():
         c = read_card_beside(path)
         fields.update({k: int(c[k]) for k in ("input_width", "input_height") if k in c})
