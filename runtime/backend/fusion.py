@@ -88,21 +88,52 @@ def to_world(msg, T_world_cam: np.ndarray, points_cam: np.ndarray | None = None,
                        msg.detection, float(msg.confidence), pts)
 
 
-@dataclass
 class Observations:
     """A frame-set's views as arrays, one row per view (the batch form of Observation).
-    Indexing or iterating gives Observation objects."""
+    Indexing or iterating gives Observation objects.
 
-    sensor_id: np.ndarray  # (N,) int
-    class_id: np.ndarray  # (N,) int
-    object_id: np.ndarray  # (N,) int
-    T_world_object: np.ndarray  # (N, 4, 4)
-    assoc_distance: np.ndarray  # (N,)
-    covariance: np.ndarray  # (N, 3, 3) world frame, m^2
-    detection: np.ndarray  # (N,) int
-    confidence: np.ndarray  # (N,)
-    points: list | None  # N entries, (M, 3) world-frame segment points or None; None: no view has points
-    quaternion: np.ndarray | None = None  # (N, 4) x, y, z, w of T_world_object's rotation, if known
+    Built from messages (world_observations), the views are kept as positions, quaternions and
+    covariances as 6-vectors (xx xy xz yy yz zz): the (N, 4, 4) poses and (N, 3, 3) covariances
+    are made from them only when asked for (`T_world_object`, `covariance`), because at 6,400
+    views per frame-set building and gathering them costs more than the fusion that needs a
+    few of their rows (`poses`)."""
+
+    def __init__(self, sensor_id, class_id, object_id, T_world_object, assoc_distance, covariance, detection,
+                 confidence, points, quaternion=None, *, positions=None, cov6=None):
+        self.sensor_id = sensor_id  # (N,) int
+        self.class_id = class_id  # (N,) int
+        self.object_id = object_id  # (N,) int
+        self._T = T_world_object  # (N, 4, 4) or None: made from positions and quaternion when asked for
+        self.assoc_distance = assoc_distance  # (N,)
+        self._cov = covariance  # (N, 3, 3) world frame, m^2, or None: made from cov6 when asked for
+        self.detection = detection  # (N,) int
+        self.confidence = confidence  # (N,)
+        self.points = points  # N entries, (M, 3) world-frame segment points or None; None: no view has points
+        self.quaternion = quaternion  # (N, 4) x, y, z, w of T_world_object's rotation, if known
+        self._pos = positions  # (N, 3), when T_world_object is not given
+        self.cov6 = cov6  # (N, 6) world-frame covariances as xx xy xz yy yz zz, when covariance is not given
+
+    @property
+    def T_world_object(self) -> np.ndarray:
+        """(N, 4, 4) mesh -> world."""
+        if self._T is None:
+            self._T = _poses(self._pos, self.quaternion)
+        return self._T
+
+    @T_world_object.setter
+    def T_world_object(self, T) -> None:
+        self._T, self._pos = T, None
+
+    @property
+    def covariance(self) -> np.ndarray:
+        """(N, 3, 3) world frame, m^2."""
+        if self._cov is None:
+            self._cov = _cov_matrices(self.cov6)
+        return self._cov
+
+    @covariance.setter
+    def covariance(self, C) -> None:
+        self._cov, self.cov6 = C, None
 
     def __len__(self) -> int:
         return len(self.sensor_id)
@@ -117,7 +148,17 @@ class Observations:
 
     @property
     def positions(self) -> np.ndarray:
-        return self.T_world_object[:, :3, 3]
+        return self._T[:, :3, 3] if self._T is not None else self._pos
+
+    def poses(self, idx: np.ndarray) -> np.ndarray:
+        """(len(idx), 4, 4) T_world_object of the rows idx, without making every row's."""
+        if self._T is not None:
+            return self._T[idx]
+        return _poses(self._pos[idx], self.quaternion[idx])
+
+    def covariances(self, idx: np.ndarray) -> np.ndarray:
+        """(len(idx), 3, 3) world-frame covariances of the rows idx."""
+        return self._cov[idx] if self._cov is not None else _cov_matrices(self.cov6[idx])
 
     def points_of(self, i: int) -> np.ndarray | None:
         return None if self.points is None else self.points[i]
@@ -125,10 +166,12 @@ class Observations:
     def take(self, idx: np.ndarray) -> "Observations":
         """The rows `idx` (indices or a boolean mask), in that order."""
         idx = np.flatnonzero(idx) if np.asarray(idx).dtype == bool else np.asarray(idx, np.int64)
-        return Observations(self.sensor_id[idx], self.class_id[idx], self.object_id[idx], self.T_world_object[idx],
-                            self.assoc_distance[idx], self.covariance[idx], self.detection[idx],
-                            self.confidence[idx], None if self.points is None else [self.points[i] for i in idx],
-                            None if self.quaternion is None else self.quaternion[idx])
+        sub = lambda a: None if a is None else a[idx]  # noqa: E731
+        return Observations(self.sensor_id[idx], self.class_id[idx], self.object_id[idx], sub(self._T),
+                            self.assoc_distance[idx], sub(self._cov), self.detection[idx], self.confidence[idx],
+                            None if self.points is None else [self.points[i] for i in idx], sub(self.quaternion),
+                            positions=None if self._T is not None else sub(self._pos),
+                            cov6=None if self._cov is not None else sub(self.cov6))
 
     @classmethod
     def from_list(cls, obs: list[Observation]) -> "Observations":
@@ -151,30 +194,73 @@ def world_observations(msgs: np.ndarray, T_world_cam: np.ndarray, camera: np.nda
     """Decoded object messages (edgemap.messages.OBJECT_DTYPE rows, camera frames) -> world-frame
     Observations. `T_world_cam`: (C, 4, 4) camera poses, `camera`: (N,) each message's index
     into them (None: one camera, C = 1); `points_cam`: N entries, each (M, 3) camera-frame
-    segment points or None."""
+    segment points or None.
+
+    Position, orientation and covariance of a view are linear in the message's (position,
+    quaternion, covariance 6-vector) for a given camera (R p + t, the quaternion product
+    q_cam * q, R C R^T), so each run of one camera's views is moved by one matrix product
+    (`_camera_maps`): at 6,400 views the (N, 3, 3) products R C R^T alone took longer than the
+    whole fusion."""
     n = len(msgs)
     T_world_cam = np.asarray(T_world_cam, float).reshape(-1, 4, 4)
     camera = np.zeros(n, np.int64) if camera is None else np.asarray(camera, np.int64)
-    R_cam_object = Rotation.from_quat(msgs["quaternion"].astype(float)) if n else None
-    T_cam = np.zeros((n, 4, 4))
-    T_cam[:, :3, :3] = R_cam_object.as_matrix() if n else np.zeros((0, 3, 3))
-    T_cam[:, :3, 3] = msgs["position"]
-    T_cam[:, 3, 3] = 1.0
-    T_wc = T_world_cam[camera]
-    R = T_wc[:, :3, :3]
-    c = msgs["covariance"].astype(float)  # xx xy xz yy yz zz
-    C = c[:, [0, 1, 2, 1, 3, 4, 2, 4, 5]].reshape(n, 3, 3)
+    x = np.empty((n, 13))
+    x[:, :3] = msgs["position"]
+    q = msgs["quaternion"].astype(float)
+    x[:, 3:7] = q / np.sqrt(np.einsum("ij,ij->i", q, q))[:, None]  # unit, as scipy's from_quat makes it
+    x[:, 7:] = msgs["covariance"]  # xx xy xz yy yz zz
+    maps, shift = _camera_maps(T_world_cam.tobytes())
+    y = np.empty((n, 13))
+    runs = np.flatnonzero(np.r_[True, camera[1:] != camera[:-1]]) if n else np.zeros(0, np.int64)
+    for s, e in zip(runs.tolist(), np.r_[runs[1:], n].tolist()):  # node.observations: one run per camera
+        c = int(camera[s])
+        np.matmul(x[s:e], maps[c], out=y[s:e])
+        y[s:e, :3] += shift[c]
     pts = None
     if points_cam is not None:
+        T_wc = T_world_cam[camera]
         pts = [None if p is None else transform_points(T_wc[i], p) for i, p in enumerate(points_cam)]
-    # The world orientations as quaternions too (composed, not read back from the matrices:
-    # scipy's from_matrix costs more than the rest of this function).
-    q = quat_multiply(_quaternions(T_world_cam[:, :3, :3].tobytes())[camera], R_cam_object.as_quat()) \
-        if n else np.zeros((0, 4))
     return Observations(msgs["sensor_id"].astype(np.int64), msgs["class_id"].astype(np.int64),
-                        msgs["object_id"].astype(np.int64), T_wc @ T_cam, msgs["assoc_distance"].astype(float),
-                        R @ C @ np.swapaxes(R, 1, 2), msgs["detection"].astype(np.int64),
-                        msgs["confidence"].astype(float), pts, q)
+                        msgs["object_id"].astype(np.int64), None, msgs["assoc_distance"].astype(float), None,
+                        msgs["detection"].astype(np.int64), msgs["confidence"].astype(float), pts, y[:, 3:7],
+                        positions=y[:, :3], cov6=y[:, 7:])
+
+
+_PAIRS = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]  # the 6-vector of a symmetric 3 x 3: xx xy xz yy yz zz
+_SYM9 = [0, 1, 2, 1, 3, 4, 2, 4, 5]  # 6-vector -> row-major 3 x 3
+
+
+@lru_cache(maxsize=64)
+def _camera_maps(T_world_cam: bytes) -> tuple[np.ndarray, np.ndarray]:
+    """(C, 13, 13) maps M and (C, 3) shifts t, one per camera pose of (C, 4, 4) float64 bytes:
+    a message row [p, q, c] (camera-frame position, unit quaternion x y z w, covariance
+    6-vector) times M, plus t on its first three, is the world row [R p + t, q_cam * q,
+    R C R^T as a 6-vector]. Cached: the cameras are the same frame-set after frame-set."""
+    T = np.frombuffer(T_world_cam, float).reshape(-1, 4, 4)
+    maps = np.zeros((len(T), 13, 13))
+    for c, (R, (ax, ay, az, aw)) in enumerate(zip(T[:, :3, :3], _quaternions(T[:, :3, :3].tobytes()))):
+        maps[c, :3, :3] = R.T
+        # q_cam * q = L q (the Hamilton product of edgemap.geometry.quat_multiply, q_cam fixed)
+        maps[c, 3:7, 3:7] = np.array([[aw, -az, ay, ax], [az, aw, -ax, ay], [-ay, ax, aw, az], [-ax, -ay, -az, aw]]).T
+        for o, (i, j) in enumerate(_PAIRS):  # (R C R^T)_ij = sum_kl R_ik R_jl C_kl, C_kl = C_lk stored once
+            for m, (k, l) in enumerate(_PAIRS):
+                maps[c, 7 + m, 7 + o] = R[i, k] * R[j, l] + (R[i, l] * R[j, k] if k != l else 0.0)
+    return maps, np.ascontiguousarray(T[:, :3, 3])
+
+
+def _poses(positions: np.ndarray, quaternion: np.ndarray) -> np.ndarray:
+    """(N, 4, 4) poses from (N, 3) positions and (N, 4) quaternions x, y, z, w."""
+    T = np.zeros((len(positions), 4, 4))
+    if len(T):
+        T[:, :3, :3] = Rotation.from_quat(quaternion).as_matrix()
+    T[:, :3, 3] = positions
+    T[:, 3, 3] = 1.0
+    return T
+
+
+def _cov_matrices(cov6: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) symmetric matrices of (N, 6) xx xy xz yy yz zz."""
+    return cov6[:, _SYM9].reshape(-1, 3, 3)
 
 
 def known_objects(object_id: np.ndarray, class_id: np.ndarray, class_ids: dict[int, int]) -> np.ndarray:
@@ -290,6 +376,8 @@ def resolve_identities(obs, identity_radius: float):
     if identity_radius <= 0 or not len(obs):
         return (obs if isinstance(obs, Observations) else list(obs)), 0
     keep = identity_keep(_as_batch(obs), identity_radius)
+    if keep.all():
+        return obs if isinstance(obs, Observations) else list(obs), 0
     kept = obs.take(keep) if isinstance(obs, Observations) else [o for o, k in zip(obs, keep) if k]
     return kept, int((~keep).sum())
 
@@ -392,6 +480,9 @@ def fuse_groups(obs: Observations, groups: list[np.ndarray], symmetries_of: dict
     return fuse_ordered(obs, np.concatenate(groups), np.array([len(g) for g in groups]), symmetries_of)
 
 
+_LOWER_I, _LOWER_J = np.tril_indices(4)  # the 10 entries of w q q^T that numpy's eigh reads (its lower triangle)
+
+
 def fuse_ordered(obs: Observations, order: np.ndarray, sizes: np.ndarray, symmetries_of: dict) -> list[FusedObject]:
     """One FusedObject per group of grouped_order's (order, sizes), in group order: symmetric
     views aligned with the group's reference view (the smallest association distance),
@@ -403,17 +494,18 @@ def fuse_ordered(obs: Observations, order: np.ndarray, sizes: np.ndarray, symmet
     starts = np.r_[0, np.cumsum(sizes)[:-1]]
     first = order[starts]
     cls, oid = obs.class_id[first].tolist(), obs.object_id[first].tolist()
-    sid, sizes_l = obs.sensor_id[order].tolist(), sizes.tolist()
+    sid, sizes_l, starts_l = obs.sensor_id[order].tolist(), sizes.tolist(), starts.tolist()
     out: list = [None] * len(sizes)
+    one = np.flatnonzero(sizes == 1)
+    if len(one):
+        rows = first[one]
+        T_one, cov_one, d_one = obs.poses(rows), obs.covariances(rows), obs.assoc_distance[rows].tolist()
+        for k, (j, i) in enumerate(zip(one.tolist(), rows.tolist())):
+            out[j] = FusedObject(cls[j], oid[j], T_one[k], cov_one[k], d_one[k], [sid[starts_l[j]]], obs.points_of(i))
     multi = np.flatnonzero(sizes > 1)
-    for j in np.flatnonzero(sizes == 1).tolist():
-        i = int(first[j])
-        out[j] = FusedObject(cls[j], oid[j], obs.T_world_object[i].copy(), obs.covariance[i].copy(),
-                             float(obs.assoc_distance[i]), [sid[starts[j]]], obs.points_of(i))
     if not len(multi):
         return out
-    in_multi = np.repeat(sizes > 1, sizes)
-    idx = order[in_multi]
+    idx = order[np.repeat(sizes > 1, sizes)]
     m_sizes = sizes[multi]
     m_starts = np.r_[0, np.cumsum(m_sizes)[:-1]]
     gid = np.repeat(np.arange(len(multi)), m_sizes)
@@ -422,24 +514,27 @@ def fuse_ordered(obs: Observations, order: np.ndarray, sizes: np.ndarray, symmet
     w /= np.add.reduceat(w, m_starts)[gid]
     ref = idx[np.minimum.reduceat(np.where(d == np.minimum.reduceat(d, m_starts)[gid], np.arange(len(d)), len(d)),
                                   m_starts)]
-    T = obs.T_world_object
-    position = T[idx, :3, 3]
-    q = Rotation.from_matrix(T[idx, :3, :3]).as_quat() if obs.quaternion is None else obs.quaternion[idx]
+    position = obs.positions[idx]
+    q = Rotation.from_matrix(obs.T_world_object[idx, :3, :3]).as_quat() if obs.quaternion is None else obs.quaternion[idx]
     symmetric = np.array([len(symmetries_of.get(oid[j]) or ()) > 1 for j in multi.tolist()])[gid]
     if symmetric.any():  # only these views can change: the others keep their pose
         r = np.flatnonzero(symmetric)
-        T_r, q[r] = align_symmetric_batch(T[idx[r]], T[ref[gid[r]]], obs.object_id[idx[r]], symmetries_of, q[r])
+        T_r, q[r] = align_symmetric_batch(obs.poses(idx[r]), obs.poses(ref[gid[r]]), obs.object_id[idx[r]],
+                                          symmetries_of, q[r])
         position[r] = T_r[:, :3, 3]
-    wq = w[:, None] * q
-    K = np.add.reduceat(wq[:, :, None] * q[:, None, :], m_starts) / m_sizes[:, None, None]
+    K = np.zeros((len(multi), 4, 4))
+    K[:, _LOWER_I, _LOWER_J] = np.add.reduceat((w[:, None] * q)[:, _LOWER_I] * q[:, _LOWER_J], m_starts) / m_sizes[:, None]
     T_fused = np.zeros((len(multi), 4, 4))
     T_fused[:, :3, :3] = Rotation.from_quat(np.linalg.eigh(K)[1][..., -1]).as_matrix()
     T_fused[:, :3, 3] = np.add.reduceat(w[:, None] * position, m_starts)
     T_fused[:, 3, 3] = 1.0
-    cov = np.add.reduceat(w[:, None, None] * obs.covariance[idx], m_starts)
+    if obs.cov6 is not None:  # the 6-vectors' weighted mean, then the matrices
+        cov = _cov_matrices(np.add.reduceat(w[:, None] * obs.cov6[idx], m_starts))
+    else:
+        cov = np.add.reduceat(w[:, None, None] * obs.covariance[idx], m_starts)
     assoc = np.add.reduceat(w * d, m_starts).tolist()
     for k, j in enumerate(multi.tolist()):
-        a = int(starts[j])
+        a = starts_l[j]
         pts = None
         if obs.points is not None:
             pts = [p for p in (obs.points[i] for i in order[a:a + sizes_l[j]]) if p is not None and len(p)]
