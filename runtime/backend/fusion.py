@@ -450,12 +450,7 @@ def align_symmetric_batch(T: np.ndarray, T_ref: np.ndarray, object_id: np.ndarra
     With `quaternion` ((N, 4), T's rotations), returns (aligned poses, their quaternions)."""
     out = np.array(T, float, copy=True)
     q_out = None if quaternion is None else np.array(quaternion, float, copy=True)
-    by_order: dict[int, list[int]] = {}
-    for oid in np.unique(object_id).tolist():
-        k = len(symmetries_of.get(oid) or ())
-        if k > 1:
-            by_order.setdefault(k, []).append(oid)
-    for k, oids in by_order.items():
+    for k, oids in _by_order(object_id, symmetries_of).items():
         rows = np.flatnonzero(np.isin(object_id, oids))
         table = np.array([symmetries_of[o] for o in oids], float)  # (M, K, 4, 4), oids ascending
         model = np.searchsorted(oids, object_id[rows])
@@ -471,6 +466,38 @@ def align_symmetric_batch(T: np.ndarray, T_ref: np.ndarray, object_id: np.ndarra
             q_sym = _quaternions(table[..., :3, :3].tobytes()).reshape(len(oids), k, 4)
             q_out[r] = quat_multiply(q_out[r], q_sym[model[turned], best[turned]])
     return out if q_out is None else (out, q_out)
+
+
+def _by_order(object_id: np.ndarray, symmetries_of: dict) -> dict[int, list[int]]:
+    """Symmetry order K > 1 -> the object ids (ascending) among object_id with K symmetries."""
+    by_order: dict[int, list[int]] = {}
+    for oid in np.unique(object_id).tolist():
+        k = len(symmetries_of.get(oid) or ())
+        if k > 1:
+            by_order.setdefault(k, []).append(oid)
+    return by_order
+
+
+def align_symmetric_quat(position: np.ndarray, q: np.ndarray, q_ref: np.ndarray, object_id: np.ndarray,
+                         symmetries_of: dict) -> tuple[np.ndarray, np.ndarray]:
+    """align_symmetric_batch on (N, 3) positions and (N, 4) quaternions against (N, 4)
+    reference quaternions: (aligned positions, aligned quaternions). The angle between R S_k
+    and R_ref is 2 acos |<s_k, q^-1 q_ref>| (s_k the symmetry's quaternion), so the nearest
+    equivalent is the one with the largest |<s_k, q^-1 q_ref>|: one quaternion product per
+    view instead of 3 x 3 products per view and symmetry."""
+    pos, q_out = np.array(position, float, copy=True), np.array(q, float, copy=True)
+    for k, oids in _by_order(object_id, symmetries_of).items():
+        rows = np.flatnonzero(np.isin(object_id, oids))
+        table = np.array([symmetries_of[o] for o in oids], float)  # (M, K, 4, 4), oids ascending
+        q_sym = _quaternions(table[..., :3, :3].tobytes()).reshape(len(oids), k, 4)
+        model = np.searchsorted(oids, object_id[rows])
+        rel = quat_multiply(q[rows] * [-1.0, -1.0, -1.0, 1.0], q_ref[rows])  # q^-1 q_ref
+        best = np.argmax(np.abs(np.einsum("nkj,nj->nk", q_sym[model], rel)), axis=1)
+        turned = best > 0  # S_0 is the identity: the other rows keep their pose
+        r, m, b = rows[turned], model[turned], best[turned]
+        q_out[r] = quat_multiply(q[r], q_sym[m, b])
+        pos[r] = position[r] + Rotation.from_quat(q[r]).apply(table[m, b, :3, 3])
+    return pos, q_out
 
 
 def fuse_groups(obs: Observations, groups: list[np.ndarray], symmetries_of: dict) -> list[FusedObject]:
@@ -519,9 +546,9 @@ def fuse_ordered(obs: Observations, order: np.ndarray, sizes: np.ndarray, symmet
     symmetric = np.array([len(symmetries_of.get(oid[j]) or ()) > 1 for j in multi.tolist()])[gid]
     if symmetric.any():  # only these views can change: the others keep their pose
         r = np.flatnonzero(symmetric)
-        T_r, q[r] = align_symmetric_batch(obs.poses(idx[r]), obs.poses(ref[gid[r]]), obs.object_id[idx[r]],
-                                          symmetries_of, q[r])
-        position[r] = T_r[:, :3, 3]
+        q_ref = obs.quaternion[ref[gid[r]]] if obs.quaternion is not None else \
+            Rotation.from_matrix(obs.T_world_object[ref[gid[r]], :3, :3]).as_quat()
+        position[r], q[r] = align_symmetric_quat(position[r], q[r], q_ref, obs.object_id[idx[r]], symmetries_of)
     K = np.zeros((len(multi), 4, 4))
     K[:, _LOWER_I, _LOWER_J] = np.add.reduceat((w[:, None] * q)[:, _LOWER_I] * q[:, _LOWER_J], m_starts) / m_sizes[:, None]
     T_fused = np.zeros((len(multi), 4, 4))

@@ -22,6 +22,7 @@ is neither late nor a duplicate.
 """
 from __future__ import annotations
 
+import bisect
 import logging
 import time
 from collections import deque
@@ -98,11 +99,15 @@ class Synchronizer:
         self.pending: list[FrameSet] = []
         self.last_emitted: float = -np.inf
         self.latest_stamp: dict[int, float] = {}  # the stamp of each sensor's most recent frame
+        # (stamp, sensor) of latest_stamp, sorted: the consensus (median, front) of every
+        # frame is read off it instead of sorting the sensors' stamps for each frame.
+        self._by_stamp: list[tuple[float, int]] = []
         self.heard: dict[int, float] = {}  # clock() when each sensor's most recent frame came
         self.stats = SyncStats()
         self._warned: dict = {}  # (kind, sensor) -> clock() of its last warning
         self.ended: set[int] = set()
         self._seen: dict[int, deque] = {s: deque(maxlen=dedup_window) for s in self.sensors}
+        self._seen_keys: dict[int, set] = {s: set() for s in self.sensors}  # the same keys, for the look-up
         self._arrival: dict[int, deque] = {s: deque(maxlen=50) for s in self.sensors}
 
     def corrected(self, sensor_id: int, stamp: float) -> float:
@@ -124,11 +129,15 @@ class Synchronizer:
             return []
         frame.received = frame.received or self.clock()
         key = (frame.seq, frame.stamp)
-        if key in self._seen[frame.sensor_id]:
+        seen, keys = self._seen[frame.sensor_id], self._seen_keys[frame.sensor_id]
+        if key in keys:
             self.stats.duplicate += 1
             log.info("sync: duplicate frame sensor %d seq %d; dropped", frame.sensor_id, frame.seq)
             return []
-        self._seen[frame.sensor_id].append(key)
+        if len(seen) == seen.maxlen:
+            keys.discard(seen[0])  # leaves the window with the append
+        seen.append(key)
+        keys.add(key)
         if self.estimate_offsets:
             self._update_offset_estimate(frame)
         t = self.corrected(frame.sensor_id, frame.stamp)
@@ -147,7 +156,7 @@ class Synchronizer:
                        "out); dropped (%d late frames in all)", frame.sensor_id, frame.seq, t, self.last_emitted,
                        self.stats.late)
             return []
-        self.latest_stamp[frame.sensor_id] = t
+        self._set_latest(frame.sensor_id, t)
         self.heard[frame.sensor_id] = frame.received
         self._insert(frame, t)
         return self.poll()
@@ -159,14 +168,42 @@ class Synchronizer:
         future (or past) must not make every real frame after it late. "clock": a live
         sensor's stamp more than clock_window_s from the backend's wall clock."""
         now = self.clock()  # stopped sensors' old stamps are no reference for one that goes on
-        running = {s: v for s, v in self.latest_stamp.items() if not self._stopped(s, now)}
-        others = [v for s, v in running.items() if s != sensor]
-        ref = float(np.median(others)) if others else running.get(sensor)
+        ref = self._median_of_others(sensor, self._running(now))
         if ref is not None and abs(t - ref) > self.max_jump_s:
             return "jump"
         if sensor in self.live_sensors and abs(t - self.wall_clock()) > self.clock_window_s:
             return "clock"
         return None
+
+    def _set_latest(self, sensor: int, t: float) -> None:
+        old = self.latest_stamp.get(sensor)
+        if old is not None:
+            del self._by_stamp[bisect.bisect_left(self._by_stamp, (old, sensor))]
+        bisect.insort(self._by_stamp, (t, sensor))
+        self.latest_stamp[sensor] = t
+
+    def _running(self, now: float) -> list[tuple[float, int]]:
+        """(stamp, sensor) of the running sensors' latest stamps, sorted. The usual case, no
+        sensor stopped, is told without looking at every sensor's stamp."""
+        if (not self.ended or self.ended.isdisjoint(self.latest_stamp)) and \
+                (self.alive_s == np.inf or not self.heard or now - min(self.heard.values()) <= self.alive_s):
+            return self._by_stamp
+        return [e for e in self._by_stamp if not self._stopped(e[1], now)]
+
+    def _median_of_others(self, sensor: int, running: list[tuple[float, int]]) -> float | None:
+        """The median of the running sensors' latest stamps but `sensor`'s (as np.median of
+        them); `sensor`'s own latest while it is the only one running; None if none runs."""
+        own = self.latest_stamp.get(sensor)
+        i = len(running)  # where `sensor` sits in `running`, len: not there
+        if own is not None:
+            j = bisect.bisect_left(running, (own, sensor))
+            if j < len(running) and running[j][1] == sensor:
+                i = j
+        n = len(running) - (i < len(running))
+        if n == 0:
+            return own if i < len(running) else None
+        at = lambda k: running[k if k < i else k + 1][0]  # noqa: E731  the k-th of the others
+        return float(at(n // 2)) if n % 2 else float((at(n // 2 - 1) + at(n // 2)) / 2)
 
     def _warn(self, kind: str, sensor: int, fmt: str, *args) -> None:
         """log.warning at most once a second per kind and sensor: a stream of bad stamps must
@@ -202,10 +239,10 @@ class Synchronizer:
         ahead of the others cannot move it, so it cannot release or make late the others'
         frames."""
         now = self.clock() if now is None else now
-        running = sorted(v for s, v in self.latest_stamp.items() if not self._stopped(s, now))
+        running = self._running(now)
         if not running:
-            return max(self.latest_stamp.values(), default=-np.inf)
-        return running[-2] if len(running) > 1 else running[-1]
+            return self._by_stamp[-1][0] if self._by_stamp else -np.inf
+        return running[-2][0] if len(running) > 1 else running[-1][0]
 
     def _can_still_come(self, sensor: int, fs: FrameSet, now: float, front: float) -> bool:
         """Whether a frame of `sensor` for `fs` may still arrive. A sensor that never delivered
@@ -221,8 +258,9 @@ class Synchronizer:
         return not (self._stopped(sensor, now) or later)
 
     def _ready(self, fs: FrameSet, now: float, front: float) -> bool:
-        missing = [s for s in self.sensors if s not in fs.frames]
-        if not any(self._can_still_come(s, fs, now, front) for s in missing):
+        if len(fs.frames) == len(self.sensors):  # add() takes frames of these sensors only
+            return True
+        if not any(self._can_still_come(s, fs, now, front) for s in self.sensors if s not in fs.frames):
             return True
         if front > fs.stamp + self.max_lag_s:
             return True
