@@ -69,6 +69,53 @@ class FusedObject:
         return self.T_world_object[:3, 3]
 
 
+@dataclass
+class FusedArrays:
+    """The fields the tracker reads of a frame-set's fused objects, one row per object."""
+
+    T_world_object: np.ndarray  # (O, 4, 4)
+    covariance: np.ndarray  # (O, 3, 3)
+    class_id: np.ndarray  # (O,) int
+    object_id: np.ndarray  # (O,) int
+    views: np.ndarray  # (O,) int, FusedObject.views
+
+    @property
+    def keys(self) -> np.ndarray:
+        """(O,) class id << 32 | object id."""
+        return self.class_id << 32 | self.object_id
+
+    def take(self, idx: np.ndarray) -> "FusedArrays":
+        return FusedArrays(self.T_world_object[idx], self.covariance[idx], self.class_id[idx], self.object_id[idx],
+                           self.views[idx])
+
+
+class FusedList(list):
+    """fuse_ordered's list of FusedObject, with the same fields as FusedArrays: each object's
+    pose and covariance are rows of them, so the tracker reads the arrays instead of
+    gathering every object's (fused_arrays)."""
+
+    def __init__(self, objects: list, arrays: FusedArrays):
+        super().__init__(objects)
+        self.arrays = arrays
+        self._items = tuple(objects)
+
+
+def fused_arrays(objects: list) -> FusedArrays:
+    """The FusedArrays of a list of FusedObject: a FusedList's own while its objects and their
+    poses and covariances are the ones it was made with, else gathered."""
+    a = getattr(objects, "arrays", None)
+    if a is not None and len(objects) == len(objects._items) and all(
+            o is m and o.T_world_object.base is a.T_world_object and o.covariance.base is a.covariance
+            for o, m in zip(objects, objects._items)):
+        return a
+    if not len(objects):
+        i = np.zeros(0, np.int64)
+        return FusedArrays(np.zeros((0, 4, 4)), np.zeros((0, 3, 3)), i, i, i)
+    return FusedArrays(np.array([o.T_world_object for o in objects], float), np.array([o.covariance for o in objects], float),
+                       np.array([o.class_id for o in objects], np.int64), np.array([o.object_id for o in objects], np.int64),
+                       np.array([o.views for o in objects], np.int64))
+
+
 def message_pose(position, quaternion) -> np.ndarray:
     """(4, 4) T_cam_object from a message's position (3,) and quaternion x, y, z, w (4,)."""
     return make_T(Rotation.from_quat(np.asarray(quaternion, float)).as_matrix(), np.asarray(position, float))
@@ -510,64 +557,74 @@ def fuse_groups(obs: Observations, groups: list[np.ndarray], symmetries_of: dict
 _LOWER_I, _LOWER_J = np.tril_indices(4)  # the 10 entries of w q q^T that numpy's eigh reads (its lower triangle)
 
 
-def fuse_ordered(obs: Observations, order: np.ndarray, sizes: np.ndarray, symmetries_of: dict) -> list[FusedObject]:
+def fuse_ordered(obs: Observations, order: np.ndarray, sizes: np.ndarray, symmetries_of: dict) -> FusedList:
     """One FusedObject per group of grouped_order's (order, sizes), in group order: symmetric
     views aligned with the group's reference view (the smallest association distance),
     weights 1 / distance, weighted mean position and covariance, weighted quaternion mean
     (Markley: the principal eigenvector of the mean of w q q^T, as scipy's Rotation.mean); all
     groups at once. A group of one view is that view."""
-    if not len(sizes):
-        return []
+    G = len(sizes)
+    T_all, cov_all, assoc = np.zeros((G, 4, 4)), np.zeros((G, 3, 3)), np.zeros(G)
+    if not G:
+        i = np.zeros(0, np.int64)
+        return FusedList([], FusedArrays(T_all, cov_all, i, i, i))
     starts = np.r_[0, np.cumsum(sizes)[:-1]]
     first = order[starts]
-    cls, oid = obs.class_id[first].tolist(), obs.object_id[first].tolist()
-    sid, sizes_l, starts_l = obs.sensor_id[order].tolist(), sizes.tolist(), starts.tolist()
-    out: list = [None] * len(sizes)
+    sid_sorted = obs.sensor_id[order]
     one = np.flatnonzero(sizes == 1)
     if len(one):
         rows = first[one]
-        T_one, cov_one, d_one = obs.poses(rows), obs.covariances(rows), obs.assoc_distance[rows].tolist()
-        for k, (j, i) in enumerate(zip(one.tolist(), rows.tolist())):
-            out[j] = FusedObject(cls[j], oid[j], T_one[k], cov_one[k], d_one[k], [sid[starts_l[j]]], obs.points_of(i))
+        T_all[one], cov_all[one], assoc[one] = obs.poses(rows), obs.covariances(rows), obs.assoc_distance[rows]
     multi = np.flatnonzero(sizes > 1)
-    if not len(multi):
-        return out
-    idx = order[np.repeat(sizes > 1, sizes)]
-    m_sizes = sizes[multi]
-    m_starts = np.r_[0, np.cumsum(m_sizes)[:-1]]
-    gid = np.repeat(np.arange(len(multi)), m_sizes)
+    if len(multi):
+        T_all[multi], cov_all[multi], assoc[multi] = _fuse_multi(obs, order[np.repeat(sizes > 1, sizes)], sizes[multi],
+                                                                 obs.object_id[first[multi]], symmetries_of)
+    gid = np.repeat(np.arange(G), sizes)  # distinct sensors per group: FusedObject.views
+    pairs = np.unique(gid * (int(sid_sorted.max()) + 1) + sid_sorted) // (int(sid_sorted.max()) + 1)
+    arrays = FusedArrays(T_all, cov_all, obs.class_id[first], obs.object_id[first], np.bincount(pairs, minlength=G))
+    cls, oid, sid, assoc_l = arrays.class_id.tolist(), arrays.object_id.tolist(), sid_sorted.tolist(), assoc.tolist()
+    out = []
+    for j, (a, n) in enumerate(zip(starts.tolist(), sizes.tolist())):
+        pts = None
+        if obs.points is not None and n == 1:
+            pts = obs.points[int(order[a])]  # a group of one view is that view
+        elif obs.points is not None:
+            pts = [p for p in (obs.points[i] for i in order[a:a + n].tolist()) if p is not None and len(p)]
+            pts = np.concatenate(pts) if pts else None
+        out.append(FusedObject(cls[j], oid[j], T_all[j], cov_all[j], assoc_l[j], sid[a:a + n], pts))
+    return FusedList(out, arrays)
+
+
+def _fuse_multi(obs: Observations, idx: np.ndarray, sizes: np.ndarray, object_id: np.ndarray,
+                symmetries_of: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(G, 4, 4) poses, (G, 3, 3) covariances, (G,) association distances of the groups of
+    two views or more: `idx` their views group after group, `sizes` how many each."""
+    starts = np.r_[0, np.cumsum(sizes)[:-1]]
+    gid = np.repeat(np.arange(len(sizes)), sizes)
     d = np.maximum(obs.assoc_distance[idx], MIN_DISTANCE_M)
     w = 1.0 / d
-    w /= np.add.reduceat(w, m_starts)[gid]
-    ref = idx[np.minimum.reduceat(np.where(d == np.minimum.reduceat(d, m_starts)[gid], np.arange(len(d)), len(d)),
-                                  m_starts)]
+    w /= np.add.reduceat(w, starts)[gid]
+    ref = idx[np.minimum.reduceat(np.where(d == np.minimum.reduceat(d, starts)[gid], np.arange(len(d)), len(d)),
+                                  starts)]
     position = obs.positions[idx]
     q = Rotation.from_matrix(obs.T_world_object[idx, :3, :3]).as_quat() if obs.quaternion is None else obs.quaternion[idx]
-    symmetric = np.array([len(symmetries_of.get(oid[j]) or ()) > 1 for j in multi.tolist()])[gid]
+    symmetric = np.array([len(symmetries_of.get(o) or ()) > 1 for o in object_id.tolist()])[gid]
     if symmetric.any():  # only these views can change: the others keep their pose
         r = np.flatnonzero(symmetric)
         q_ref = obs.quaternion[ref[gid[r]]] if obs.quaternion is not None else \
             Rotation.from_matrix(obs.T_world_object[ref[gid[r]], :3, :3]).as_quat()
         position[r], q[r] = align_symmetric_quat(position[r], q[r], q_ref, obs.object_id[idx[r]], symmetries_of)
-    K = np.zeros((len(multi), 4, 4))
-    K[:, _LOWER_I, _LOWER_J] = np.add.reduceat((w[:, None] * q)[:, _LOWER_I] * q[:, _LOWER_J], m_starts) / m_sizes[:, None]
-    T_fused = np.zeros((len(multi), 4, 4))
-    T_fused[:, :3, :3] = Rotation.from_quat(np.linalg.eigh(K)[1][..., -1]).as_matrix()
-    T_fused[:, :3, 3] = np.add.reduceat(w[:, None] * position, m_starts)
-    T_fused[:, 3, 3] = 1.0
+    K = np.zeros((len(sizes), 4, 4))
+    K[:, _LOWER_I, _LOWER_J] = np.add.reduceat((w[:, None] * q)[:, _LOWER_I] * q[:, _LOWER_J], starts) / sizes[:, None]
+    T = np.zeros((len(sizes), 4, 4))
+    T[:, :3, :3] = Rotation.from_quat(np.linalg.eigh(K)[1][..., -1]).as_matrix()
+    T[:, :3, 3] = np.add.reduceat(w[:, None] * position, starts)
+    T[:, 3, 3] = 1.0
     if obs.cov6 is not None:  # the 6-vectors' weighted mean, then the matrices
-        cov = _cov_matrices(np.add.reduceat(w[:, None] * obs.cov6[idx], m_starts))
+        cov = _cov_matrices(np.add.reduceat(w[:, None] * obs.cov6[idx], starts))
     else:
-        cov = np.add.reduceat(w[:, None, None] * obs.covariance[idx], m_starts)
-    assoc = np.add.reduceat(w * d, m_starts).tolist()
-    for k, j in enumerate(multi.tolist()):
-        a = starts_l[j]
-        pts = None
-        if obs.points is not None:
-            pts = [p for p in (obs.points[i] for i in order[a:a + sizes_l[j]]) if p is not None and len(p)]
-        out[j] = FusedObject(cls[j], oid[j], T_fused[k], cov[k], assoc[k], sid[a:a + sizes_l[j]],
-                             np.concatenate(pts) if pts else None)
-    return out
+        cov = np.add.reduceat(w[:, None, None] * obs.covariance[idx], starts)
+    return T, cov, np.add.reduceat(w * d, starts)
 
 
 def fuse_group(group: list[Observation], symmetries: list[np.ndarray] | None = None) -> FusedObject:

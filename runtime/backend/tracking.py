@@ -25,7 +25,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial.transform import Rotation
 
-from runtime.backend.fusion import FusedObject, align_symmetric_batch
+from runtime.backend.fusion import FusedArrays, FusedObject, align_symmetric_batch, fused_arrays
 
 DEFAULTS = dict(tau_track=0.75, velocity_window=4, t_lost=10.0, n_min=2, n_window=3, confirm_views=2,
                 position_gain=1.0, rotation_gain=0.8, rotation_snap_deg=20.0, max_speed=2.0,
@@ -80,6 +80,11 @@ class Track:
                    int(d.get("views", 0)))
 
 
+def _track_keys(tracks: list[Track]) -> np.ndarray:
+    """(T,) class id << 32 | object id of each track: a track takes only objects of its key."""
+    return np.array([t.class_id << 32 | t.object_id for t in tracks], np.int64)
+
+
 class Tracker:
     def __init__(self, params: dict | None = None, symmetries_of: dict | None = None):
         unknown = set(params or {}) - set(DEFAULTS)
@@ -91,20 +96,19 @@ class Tracker:
         self.next_id = 1
         self.last_matches: dict[int, int] = {}
 
-    def predictions(self, stamp: float) -> np.ndarray:
-        """(T, 3) every track's predicted position at `stamp` (Track.predict, all tracks at once)."""
+    def predictions(self, stamp: float, positions: np.ndarray | None = None) -> np.ndarray:
+        """(T, 3) every track's predicted position at `stamp` (Track.predict, all tracks at once).
+        `positions`: the tracks' current positions, when the caller has them as an array."""
         p = self.p
         if not self.tracks:
             return np.zeros((0, 3))
         window = p["velocity_window"]
-        first, last, pos, seen = [], [], [], []
-        for t in self.tracks:
-            h = t.history[-window:] if t.history else [(0.0, 0.0, 0.0, 0.0)]
-            first.append(h[0])
-            last.append(h[-1])
-            pos.append(t.position)
-            seen.append(t.last_seen)
-        first, last = np.array(first, float), np.array(last, float)
+        none = (0.0, 0.0, 0.0, 0.0)
+        first = np.array([(t.history[-window] if len(t.history) >= window else t.history[0]) if t.history else none
+                          for t in self.tracks], float)
+        last = np.array([t.history[-1] if t.history else none for t in self.tracks], float)
+        seen = np.array([t.last_seen for t in self.tracks], float)
+        pos = np.array([t.position for t in self.tracks]) if positions is None else positions
         dt = last[:, 0] - first[:, 0]
         moving = dt > 0  # one position, or no time between the first and last: no velocity
         v = np.where(moving[:, None], (last[:, 1:] - first[:, 1:]) / np.where(moving, dt, 1.0)[:, None], 0.0)
@@ -112,41 +116,46 @@ class Tracker:
         # A bad fusion in the window must not fling the track across the room.
         fast = speed > p["max_speed"]
         v[fast] *= (p["max_speed"] / speed[fast])[:, None]
-        return np.array(pos) + v * np.maximum(0.0, stamp - np.array(seen))[:, None]
+        return pos + v * np.maximum(0.0, stamp - seen)[:, None]
 
     def cost_matrix(self, objects: list[FusedObject], stamp: float, pred: np.ndarray | None = None) -> np.ndarray:
         """(T, O) distances prediction -> observation; _BIG where gated out. `pred`: the
         predictions at `stamp`, when the caller has them."""
-        p = self.p
         if not self.tracks or not objects:
             return np.full((len(self.tracks), len(objects)), _BIG)
         pred = self.predictions(stamp) if pred is None else pred
-        pos = np.array([o.position for o in objects])
-        D = np.linalg.norm(pred[:, None, :] - pos[None, :, :], axis=2)
-        same = (np.array([t.object_id for t in self.tracks])[:, None] == np.array([o.object_id for o in objects])[None]) & \
-               (np.array([t.class_id for t in self.tracks])[:, None] == np.array([o.class_id for o in objects])[None])
-        gate = np.inf if p["unique_objects"] else p["tau_track"]
-        return np.where(same & (D <= gate), D, _BIG)
+        return self._costs(pred, _track_keys(self.tracks), fused_arrays(objects))
+
+    def _costs(self, pred: np.ndarray, keys: np.ndarray, obj: "FusedArrays") -> np.ndarray:
+        D = np.linalg.norm(pred[:, None, :] - obj.T_world_object[None, :, :3, 3], axis=2)
+        gate = np.inf if self.p["unique_objects"] else self.p["tau_track"]
+        return np.where((keys[:, None] == obj.keys[None, :]) & (D <= gate), D, _BIG)
 
     def update(self, stamp: float, objects: list[FusedObject]) -> list[Track]:
         """Advance to a frame-set: associate, update, start and clean up tracks. Returns the
-        confirmed tracks."""
-        pred = self.predictions(stamp)
-        C = self.cost_matrix(objects, stamp, pred)
-        matched_t, matched_o = set(), set()
+        confirmed tracks. The tracks and objects go through as arrays (one gather of each
+        field), the Python per track is the bookkeeping of its fields."""
+        obj = fused_arrays(objects)
+        T_track = np.array([t.T_world_object for t in self.tracks]) if self.tracks else np.zeros((0, 4, 4))
+        pred = self.predictions(stamp, T_track[:, :3, 3])
         self.last_matches = {}  # track id -> index of the fused object it took this frame-set
-        pairs = []
-        if C.size:
-            pairs = [(int(i), int(j)) for i, j in zip(*linear_sum_assignment(C)) if C[i, j] < _BIG]
-        self._correct([self.tracks[i] for i, _ in pairs], [objects[j] for _, j in pairs], stamp, pred[[i for i, _ in pairs]])
-        for i, j in pairs:
+        rows = cols = np.zeros(0, np.int64)
+        if self.tracks and len(objects):
+            C = self._costs(pred, _track_keys(self.tracks), obj)
+            rows, cols = linear_sum_assignment(C)
+            real = C[rows, cols] < _BIG
+            rows, cols = rows[real], cols[real]
+        rows_l, cols_l = rows.tolist(), cols.tolist()
+        self._correct([self.tracks[i] for i in rows_l], obj.take(cols), stamp, pred[rows], T_track[rows])
+        matched_o = set(cols_l)
+        for i, j in zip(rows_l, cols_l):
             self.last_matches[self.tracks[i].track_id] = j
-            matched_t.add(i)
-            matched_o.add(j)
-        for i, t in enumerate(self.tracks):
-            if i not in matched_t:
-                t.age += 1
-                t.views = 0
+        unmatched = np.ones(len(self.tracks), bool)
+        unmatched[rows] = False
+        for i in np.flatnonzero(unmatched).tolist():
+            t = self.tracks[i]
+            t.age += 1
+            t.views = 0
         for j, o in enumerate(objects):
             if j not in matched_o:
                 self.last_matches[self._start(o, stamp).track_id] = j
@@ -162,15 +171,15 @@ class Tracker:
         T[:3, 3] = t.predict(stamp, self.p["velocity_window"], self.p["max_speed"])
         return T
 
-    def _correct(self, tracks: list[Track], objs: list[FusedObject], stamp: float, pred: np.ndarray) -> None:
-        """Update the matched tracks with their observations (`pred`: their predicted positions),
-        all in one batch: scipy's and numpy's per-call overhead dominates otherwise."""
+    def _correct(self, tracks: list[Track], obj: "FusedArrays", stamp: float, pred: np.ndarray,
+                 T_track: np.ndarray) -> None:
+        """Update the matched tracks (`T_track`: their poses, `pred`: their predicted positions)
+        with their observations `obj`, all in one batch: scipy's and numpy's per-call overhead
+        dominates otherwise."""
         if not tracks:
             return
         p = self.p
-        T_track = np.array([t.T_world_object for t in tracks])
-        T_obs = align_symmetric_batch(np.array([o.T_world_object for o in objs]), T_track,
-                                      np.array([o.object_id for o in objs], np.int64), self.symmetries_of)
+        T_obs = align_symmetric_batch(obj.T_world_object, T_track, obj.object_id, self.symmetries_of)
         R_track = Rotation.from_matrix(T_track[:, :3, :3])
         delta = (R_track.inv() * Rotation.from_matrix(T_obs[:, :3, :3])).as_rotvec()
         turn = np.degrees(np.linalg.norm(delta, axis=1))
@@ -181,15 +190,17 @@ class Tracker:
         T_new[:, :3, 3] = pred + p["position_gain"] * (T_obs[:, :3, 3] - pred)
         T_new[:, 3, 3] = 1.0
         keep = max(p["velocity_window"], 2)
-        for t, o, T, Tn in zip(tracks, objs, T_obs, T_new):
+        seen = [(stamp, *xyz) for xyz in T_obs[:, :3, 3].tolist()]
+        n_min, n_window = p["n_min"], p["n_window"]
+        for t, cov, views, Tn, h in zip(tracks, obj.covariance, obj.views.tolist(), T_new, seen):
             t.T_world_object = Tn
-            t.covariance = o.covariance
-            t.history = (t.history + [(stamp, *T[:3, 3])])[-keep:]
+            t.covariance = cov
+            t.history = (t.history + [h])[-keep:]
             t.last_seen = stamp
             t.hits += 1
             t.age += 1
-            t.views = o.views
-            if not t.confirmed and t.hits >= p["n_min"] and t.age <= p["n_window"]:
+            t.views = views
+            if not t.confirmed and t.hits >= n_min and t.age <= n_window:
                 t.confirmed = True
 
     def _start(self, o: FusedObject, stamp: float) -> Track:
