@@ -159,6 +159,7 @@ class Observations:
         self.quaternion = quaternion  # (N, 4) x, y, z, w of T_world_object's rotation, if known
         self._pos = positions  # (N, 3), when T_world_object is not given
         self.cov6 = cov6  # (N, 6) world-frame covariances as xx xy xz yy yz zz, when covariance is not given
+        self._by_model = None  # by_model(), once asked for
 
     @property
     def T_world_object(self) -> np.ndarray:
@@ -169,7 +170,19 @@ class Observations:
 
     @T_world_object.setter
     def T_world_object(self, T) -> None:
-        self._T, self._pos = T, None
+        self._T, self._pos, self._by_model = T, None, None
+
+    def by_model(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(order, starts, positions[order]): the views sorted by (class, model), stable, and
+        where each model's run starts in that order. Kept once made: the identity vote and
+        the grouping both read it."""
+        if self._by_model is None:
+            key = self.class_id.astype(np.int64) << 32 | self.object_id
+            order = np.argsort(key, kind="stable")
+            k = key[order]
+            starts = np.flatnonzero(np.concatenate(([len(k) > 0], k[1:] != k[:-1])))
+            self._by_model = (order, starts, self.positions[order])
+        return self._by_model
 
     @property
     def covariance(self) -> np.ndarray:
@@ -362,18 +375,15 @@ def _models_apart(obs: Observations, radius: float, max_models: int = 2000) -> b
     the models' bounding boxes grown by `radius` (the usual frame-set: every object's views
     tight around it, objects apart): then the identity vote changes nothing. False when it
     cannot tell cheaply (more than max_models models)."""
-    key = obs.class_id.astype(np.int64) << 32 | obs.object_id
-    order = np.argsort(key, kind="stable")
-    k = key[order]
-    starts = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
+    order, starts, pos = obs.by_model()
     if len(starts) > max_models:
         return False
-    pos = obs.positions[order]
     margin = radius * (1 + 1e-9) + 1e-12  # a pair at exactly `radius` counts as near whatever the rounding
     lo, hi = np.minimum.reduceat(pos, starts) - margin, np.maximum.reduceat(pos, starts)
     cls = obs.class_id[order][starts]
-    near = (lo[:, None, :] <= hi[None, :, :]).all(2) & (lo[None, :, :] <= hi[:, None, :]).all(2)
-    near &= cls[:, None] == cls[None, :]
+    near = cls[:, None] == cls[None, :]
+    for a in range(3):  # the boxes overlap on every axis (three (M, M) tests: numpy's all() over an axis of 3 is slow)
+        near &= (lo[:, None, a] <= hi[None, :, a]) & (lo[None, :, a] <= hi[:, None, a])
     np.fill_diagonal(near, False)
     return not near.any()
 
@@ -438,11 +448,8 @@ def grouped_order(obs: Observations, cluster_distance: float) -> tuple[np.ndarra
     complete-linkage tree's root, the largest pairwise distance, is within the cut)."""
     if not len(obs):
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    order = np.lexsort((obs.object_id, obs.class_id))  # stable: views keep their order within a model
-    key = obs.class_id[order] << 32 | obs.object_id[order]
-    starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
+    order, starts, pos = obs.by_model()  # stable: views keep their order within a model
     sizes = np.diff(np.r_[starts, len(order)])
-    pos = obs.positions[order]
     centroid = np.add.reduceat(pos, starts) / sizes[:, None]
     radius = np.linalg.norm(pos - np.repeat(centroid, sizes, axis=0), axis=1)
     compact = (np.maximum.reduceat(radius, starts) <= cluster_distance / 2 * (1 - 1e-9)) | (sizes == 1)
@@ -534,10 +541,11 @@ def align_symmetric_quat(position: np.ndarray, q: np.ndarray, q_ref: np.ndarray,
     view instead of 3 x 3 products per view and symmetry."""
     pos, q_out = np.array(position, float, copy=True), np.array(q, float, copy=True)
     for k, oids in _by_order(object_id, symmetries_of).items():
-        rows = np.flatnonzero(np.isin(object_id, oids))
-        table = np.array([symmetries_of[o] for o in oids], float)  # (M, K, 4, 4), oids ascending
+        j = np.minimum(np.searchsorted(oids, object_id), len(oids) - 1)  # oids ascending
+        rows = np.flatnonzero(np.asarray(oids)[j] == object_id)
+        table = np.array([symmetries_of[o] for o in oids], float)  # (M, K, 4, 4)
         q_sym = _quaternions(table[..., :3, :3].tobytes()).reshape(len(oids), k, 4)
-        model = np.searchsorted(oids, object_id[rows])
+        model = j[rows]
         rel = quat_multiply(q[rows] * [-1.0, -1.0, -1.0, 1.0], q_ref[rows])  # q^-1 q_ref
         best = np.argmax(np.abs(np.einsum("nkj,nj->nk", q_sym[model], rel)), axis=1)
         turned = best > 0  # S_0 is the identity: the other rows keep their pose
@@ -579,9 +587,7 @@ def fuse_ordered(obs: Observations, order: np.ndarray, sizes: np.ndarray, symmet
     if len(multi):
         T_all[multi], cov_all[multi], assoc[multi] = _fuse_multi(obs, order[np.repeat(sizes > 1, sizes)], sizes[multi],
                                                                  obs.object_id[first[multi]], symmetries_of)
-    gid = np.repeat(np.arange(G), sizes)  # distinct sensors per group: FusedObject.views
-    pairs = np.unique(gid * (int(sid_sorted.max()) + 1) + sid_sorted) // (int(sid_sorted.max()) + 1)
-    arrays = FusedArrays(T_all, cov_all, obs.class_id[first], obs.object_id[first], np.bincount(pairs, minlength=G))
+    arrays = FusedArrays(T_all, cov_all, obs.class_id[first], obs.object_id[first], _distinct_per_group(sid_sorted, sizes))
     cls, oid, sid, assoc_l = arrays.class_id.tolist(), arrays.object_id.tolist(), sid_sorted.tolist(), assoc.tolist()
     out = []
     for j, (a, n) in enumerate(zip(starts.tolist(), sizes.tolist())):
@@ -593,6 +599,18 @@ def fuse_ordered(obs: Observations, order: np.ndarray, sizes: np.ndarray, symmet
             pts = np.concatenate(pts) if pts else None
         out.append(FusedObject(cls[j], oid[j], T_all[j], cov_all[j], assoc_l[j], sid[a:a + n], pts))
     return FusedList(out, arrays)
+
+
+def _distinct_per_group(values: np.ndarray, sizes: np.ndarray) -> np.ndarray:
+    """(G,) how many distinct values (small non-negative ints: sensor ids) each run of
+    `sizes` holds: a (G, max + 1) table of flags where that is small, else a sort."""
+    gid = np.repeat(np.arange(len(sizes)), sizes)
+    m = int(values.max()) + 1
+    if len(sizes) * m <= 1 << 22:
+        flags = np.zeros((len(sizes), m), bool)
+        flags[gid, values] = True
+        return np.count_nonzero(flags, axis=1)
+    return np.bincount(np.unique(gid * m + values) // m, minlength=len(sizes))
 
 
 def _fuse_multi(obs: Observations, idx: np.ndarray, sizes: np.ndarray, object_id: np.ndarray,

@@ -127,9 +127,14 @@ class Tracker:
         return self._costs(pred, _track_keys(self.tracks), fused_arrays(objects))
 
     def _costs(self, pred: np.ndarray, keys: np.ndarray, obj: "FusedArrays") -> np.ndarray:
-        D = np.linalg.norm(pred[:, None, :] - obj.T_world_object[None, :, :3, 3], axis=2)
+        """cost_matrix from the predictions and the tracks' keys (_track_keys): the distances
+        are taken only for the pairs of one key (about one per track)."""
+        C = np.full((len(pred), len(obj.keys)), _BIG)
+        i, j = np.nonzero(keys[:, None] == obj.keys[None, :])
+        D = np.linalg.norm(pred[i] - obj.T_world_object[j, :3, 3], axis=1)
         gate = np.inf if self.p["unique_objects"] else self.p["tau_track"]
-        return np.where((keys[:, None] == obj.keys[None, :]) & (D <= gate), D, _BIG)
+        C[i, j] = np.where(D <= gate, D, _BIG)
+        return C
 
     def update(self, stamp: float, objects: list[FusedObject]) -> list[Track]:
         """Advance to a frame-set: associate, update, start and clean up tracks. Returns the
