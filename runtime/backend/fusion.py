@@ -78,6 +78,7 @@ class FusedArrays:
     class_id: np.ndarray  # (O,) int
     object_id: np.ndarray  # (O,) int
     views: np.ndarray  # (O,) int, FusedObject.views
+    quaternion: np.ndarray  # (O, 4) x y z w of T_world_object's rotation
 
     @property
     def keys(self) -> np.ndarray:
@@ -86,7 +87,7 @@ class FusedArrays:
 
     def take(self, idx: np.ndarray) -> "FusedArrays":
         return FusedArrays(self.T_world_object[idx], self.covariance[idx], self.class_id[idx], self.object_id[idx],
-                           self.views[idx])
+                           self.views[idx], self.quaternion[idx])
 
 
 class FusedList(list):
@@ -110,10 +111,11 @@ def fused_arrays(objects: list) -> FusedArrays:
         return a
     if not len(objects):
         i = np.zeros(0, np.int64)
-        return FusedArrays(np.zeros((0, 4, 4)), np.zeros((0, 3, 3)), i, i, i)
-    return FusedArrays(np.array([o.T_world_object for o in objects], float), np.array([o.covariance for o in objects], float),
+        return FusedArrays(np.zeros((0, 4, 4)), np.zeros((0, 3, 3)), i, i, i, np.zeros((0, 4)))
+    T = np.array([o.T_world_object for o in objects], float)
+    return FusedArrays(T, np.array([o.covariance for o in objects], float),
                        np.array([o.class_id for o in objects], np.int64), np.array([o.object_id for o in objects], np.int64),
-                       np.array([o.views for o in objects], np.int64))
+                       np.array([o.views for o in objects], np.int64), Rotation.from_matrix(T[:, :3, :3]).as_quat())
 
 
 def message_pose(position, quaternion) -> np.ndarray:
@@ -572,10 +574,10 @@ def fuse_ordered(obs: Observations, order: np.ndarray, sizes: np.ndarray, symmet
     (Markley: the principal eigenvector of the mean of w q q^T, as scipy's Rotation.mean); all
     groups at once. A group of one view is that view."""
     G = len(sizes)
-    T_all, cov_all, assoc = np.zeros((G, 4, 4)), np.zeros((G, 3, 3)), np.zeros(G)
+    T_all, cov_all, assoc, q_all = np.zeros((G, 4, 4)), np.zeros((G, 3, 3)), np.zeros(G), np.zeros((G, 4))
     if not G:
         i = np.zeros(0, np.int64)
-        return FusedList([], FusedArrays(T_all, cov_all, i, i, i))
+        return FusedList([], FusedArrays(T_all, cov_all, i, i, i, q_all))
     starts = np.r_[0, np.cumsum(sizes)[:-1]]
     first = order[starts]
     sid_sorted = obs.sensor_id[order]
@@ -583,11 +585,14 @@ def fuse_ordered(obs: Observations, order: np.ndarray, sizes: np.ndarray, symmet
     if len(one):
         rows = first[one]
         T_all[one], cov_all[one], assoc[one] = obs.poses(rows), obs.covariances(rows), obs.assoc_distance[rows]
+        q_all[one] = obs.quaternion[rows] if obs.quaternion is not None else \
+            Rotation.from_matrix(T_all[one, :3, :3]).as_quat()
     multi = np.flatnonzero(sizes > 1)
     if len(multi):
-        T_all[multi], cov_all[multi], assoc[multi] = _fuse_multi(obs, order[np.repeat(sizes > 1, sizes)], sizes[multi],
+        T_all[multi], cov_all[multi], assoc[multi], q_all[multi] = _fuse_multi(obs, order[np.repeat(sizes > 1, sizes)], sizes[multi],
                                                                  obs.object_id[first[multi]], symmetries_of)
-    arrays = FusedArrays(T_all, cov_all, obs.class_id[first], obs.object_id[first], _distinct_per_group(sid_sorted, sizes))
+    arrays = FusedArrays(T_all, cov_all, obs.class_id[first], obs.object_id[first], _distinct_per_group(sid_sorted, sizes),
+                         q_all)
     cls, oid, sid, assoc_l = arrays.class_id.tolist(), arrays.object_id.tolist(), sid_sorted.tolist(), assoc.tolist()
     out = []
     for j, (a, n) in enumerate(zip(starts.tolist(), sizes.tolist())):
@@ -614,8 +619,8 @@ def _distinct_per_group(values: np.ndarray, sizes: np.ndarray) -> np.ndarray:
 
 
 def _fuse_multi(obs: Observations, idx: np.ndarray, sizes: np.ndarray, object_id: np.ndarray,
-                symmetries_of: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(G, 4, 4) poses, (G, 3, 3) covariances, (G,) association distances of the groups of
+                symmetries_of: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(G, 4, 4) poses, (G, 3, 3) covariances, (G,) association distances, (G, 4) quaternions of the groups of
     two views or more: `idx` their views group after group, `sizes` how many each."""
     starts = np.r_[0, np.cumsum(sizes)[:-1]]
     gid = np.repeat(np.arange(len(sizes)), sizes)
@@ -635,14 +640,15 @@ def _fuse_multi(obs: Observations, idx: np.ndarray, sizes: np.ndarray, object_id
     K = np.zeros((len(sizes), 4, 4))
     K[:, _LOWER_I, _LOWER_J] = np.add.reduceat((w[:, None] * q)[:, _LOWER_I] * q[:, _LOWER_J], starts) / sizes[:, None]
     T = np.zeros((len(sizes), 4, 4))
-    T[:, :3, :3] = Rotation.from_quat(np.linalg.eigh(K)[1][..., -1]).as_matrix()
+    r_mean = Rotation.from_quat(np.linalg.eigh(K)[1][..., -1])
+    T[:, :3, :3] = r_mean.as_matrix()
     T[:, :3, 3] = np.add.reduceat(w[:, None] * position, starts)
     T[:, 3, 3] = 1.0
     if obs.cov6 is not None:  # the 6-vectors' weighted mean, then the matrices
         cov = _cov_matrices(np.add.reduceat(w[:, None] * obs.cov6[idx], starts))
     else:
         cov = np.add.reduceat(w[:, None, None] * obs.covariance[idx], starts)
-    return T, cov, np.add.reduceat(w * d, starts)
+    return T, cov, np.add.reduceat(w * d, starts), r_mean.as_quat()
 
 
 def fuse_group(group: list[Observation], symmetries: list[np.ndarray] | None = None) -> FusedObject:

@@ -25,7 +25,8 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial.transform import Rotation
 
-from runtime.backend.fusion import FusedArrays, FusedObject, align_symmetric_batch, fused_arrays
+from edgemap.geometry import quat_multiply
+from runtime.backend.fusion import FusedArrays, FusedObject, align_symmetric_quat, fused_arrays
 
 DEFAULTS = dict(tau_track=0.75, velocity_window=4, t_lost=10.0, n_min=2, n_window=3, confirm_views=2,
                 position_gain=1.0, rotation_gain=0.8, rotation_snap_deg=20.0, max_speed=2.0,
@@ -48,6 +49,9 @@ class Track:
     age: int = 1  # frame-sets since birth, this one included
     confirmed: bool = False
     views: int = 0  # cameras that contributed in the latest frame-set (0 while predicted)
+    # (the T_world_object it belongs to, its rotation's quaternion x y z w): kept by the tracker,
+    # read back only while T_world_object is still that array (scipy's from_matrix costs 2 us a track)
+    quat: tuple | None = field(default=None, repr=False, compare=False)
 
     @property
     def position(self) -> np.ndarray:
@@ -83,6 +87,19 @@ class Track:
 def _track_keys(tracks: list[Track]) -> np.ndarray:
     """(T,) class id << 32 | object id of each track: a track takes only objects of its key."""
     return np.array([t.class_id << 32 | t.object_id for t in tracks], np.int64)
+
+
+def _track_quaternions(tracks: list[Track], T: np.ndarray) -> np.ndarray:
+    """(T, 4) the tracks' orientations as quaternions (`T`: their poses): the kept ones where
+    they still belong to the pose, the others from the matrices."""
+    kept = [t.quat is not None and t.quat[0] is t.T_world_object for t in tracks]
+    if all(kept):
+        return np.array([t.quat[1] for t in tracks], float)
+    q = Rotation.from_matrix(T[:, :3, :3]).as_quat()
+    for i, t in enumerate(tracks):
+        if kept[i]:
+            q[i] = t.quat[1]
+    return q
 
 
 class Tracker:
@@ -163,7 +180,7 @@ class Tracker:
             t.views = 0
         for j, o in enumerate(objects):
             if j not in matched_o:
-                self.last_matches[self._start(o, stamp).track_id] = j
+                self.last_matches[self._start(o, stamp, obj.quaternion[j]).track_id] = j
         self._clean(stamp)
         return self.confirmed()
 
@@ -184,21 +201,25 @@ class Tracker:
         if not tracks:
             return
         p = self.p
-        T_obs = align_symmetric_batch(obj.T_world_object, T_track, obj.object_id, self.symmetries_of)
-        R_track = Rotation.from_matrix(T_track[:, :3, :3])
-        delta = (R_track.inv() * Rotation.from_matrix(T_obs[:, :3, :3])).as_rotvec()
+        q_track = _track_quaternions(tracks, T_track)
+        pos_obs, q_obs = align_symmetric_quat(obj.T_world_object[:, :3, 3], obj.quaternion, q_track, obj.object_id,
+                                              self.symmetries_of)
+        delta = Rotation.from_quat(quat_multiply(q_track * [-1.0, -1.0, -1.0, 1.0], q_obs)).as_rotvec()
         turn = np.degrees(np.linalg.norm(delta, axis=1))
         gain = np.where(turn <= p["rotation_snap_deg"], p["rotation_gain"], 1.0)
         # Slerp from the track's orientation towards the observation by `gain`.
+        q_new = Rotation.from_quat(quat_multiply(q_track, Rotation.from_rotvec(delta * gain[:, None]).as_quat()))
         T_new = np.zeros((len(tracks), 4, 4))
-        T_new[:, :3, :3] = (R_track * Rotation.from_rotvec(delta * gain[:, None])).as_matrix()
-        T_new[:, :3, 3] = pred + p["position_gain"] * (T_obs[:, :3, 3] - pred)
+        T_new[:, :3, :3] = q_new.as_matrix()
+        T_new[:, :3, 3] = pred + p["position_gain"] * (pos_obs - pred)
         T_new[:, 3, 3] = 1.0
+        q_new = q_new.as_quat()
         keep = max(p["velocity_window"], 2)
-        seen = [(stamp, *xyz) for xyz in T_obs[:, :3, 3].tolist()]
+        seen = [(stamp, *xyz) for xyz in pos_obs.tolist()]
         n_min, n_window = p["n_min"], p["n_window"]
-        for t, cov, views, Tn, h in zip(tracks, obj.covariance, obj.views.tolist(), T_new, seen):
+        for t, cov, views, Tn, qn, h in zip(tracks, obj.covariance, obj.views.tolist(), T_new, q_new, seen):
             t.T_world_object = Tn
+            t.quat = (Tn, qn)
             t.covariance = cov
             t.history = (t.history + [h])[-keep:]
             t.last_seen = stamp
@@ -208,9 +229,11 @@ class Tracker:
             if not t.confirmed and t.hits >= n_min and t.age <= n_window:
                 t.confirmed = True
 
-    def _start(self, o: FusedObject, stamp: float) -> Track:
+    def _start(self, o: FusedObject, stamp: float, quaternion: np.ndarray | None = None) -> Track:
         t = Track(self.next_id, o.class_id, o.object_id, o.T_world_object.copy(), o.covariance, stamp, stamp,
                   [(stamp, *o.position)], views=o.views)
+        if quaternion is not None:
+            t.quat = (t.T_world_object, quaternion)
         t.confirmed = o.views >= self.p["confirm_views"] or self.p["n_min"] <= 1
         self.next_id += 1
         self.tracks.append(t)
