@@ -102,13 +102,26 @@ def canonical_label_index(T_world_mesh: np.ndarray, symmetries: list[np.ndarray]
     return int(np.argmax(scores))
 
 
+def _hamilton() -> np.ndarray:
+    """(16, 4): row 4 i + j holds the signs with which a_i b_j enters each component of the
+    Hamilton product a * b (x, y, z, w)."""
+    H = np.zeros((4, 4, 4))
+    terms = {0: [(3, 0, 1), (0, 3, 1), (1, 2, 1), (2, 1, -1)], 1: [(3, 1, 1), (0, 2, -1), (1, 3, 1), (2, 0, 1)],
+             2: [(3, 2, 1), (0, 1, 1), (1, 0, -1), (2, 3, 1)], 3: [(3, 3, 1), (0, 0, -1), (1, 1, -1), (2, 2, -1)]}
+    for k, ts in terms.items():
+        for i, j, sign in ts:
+            H[i, j, k] = sign
+    return H.reshape(16, 4)
+
+
+_HAMILTON = _hamilton()
+
+
 def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """(N, 4) Hamilton products a * b of x, y, z, w quaternions (the rotation a after b, as
     scipy's Rotation(a) * Rotation(b)). Written out because scipy's composition costs about
-    1 us per rotation, which a backend fusing thousands of views per frame-set cannot pay."""
-    ax, ay, az, aw = np.moveaxis(np.asarray(a, float), -1, 0)
-    bx, by, bz, bw = np.moveaxis(np.asarray(b, float), -1, 0)
-    return np.stack([aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw,
-                     aw * bw - ax * bx - ay * by - az * bz], axis=-1)
+    1 us per rotation, which a backend fusing thousands of views per frame-set cannot pay:
+    the 16 products a_i b_j times their signs, two numpy calls whatever N."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    outer = a[..., :, None] * b[..., None, :]
+    return outer.reshape(*outer.shape[:-2], 16) @ _HAMILTON

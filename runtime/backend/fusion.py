@@ -499,31 +499,6 @@ def _quaternions(rotations: bytes) -> np.ndarray:
     return Rotation.from_matrix(np.frombuffer(rotations, float).reshape(-1, 3, 3)).as_quat()
 
 
-def align_symmetric_batch(T: np.ndarray, T_ref: np.ndarray, object_id: np.ndarray, symmetries_of: dict,
-                          quaternion: np.ndarray | None = None):
-    """align_symmetric for (N, 4, 4) poses against (N, 4, 4) references; row i uses the
-    symmetries of object_id[i] (symmetries_of: object id -> list of (4, 4), identity first).
-    With `quaternion` ((N, 4), T's rotations), returns (aligned poses, their quaternions)."""
-    out = np.array(T, float, copy=True)
-    q_out = None if quaternion is None else np.array(quaternion, float, copy=True)
-    for k, oids in _by_order(object_id, symmetries_of).items():
-        rows = np.flatnonzero(np.isin(object_id, oids))
-        table = np.array([symmetries_of[o] for o in oids], float)  # (M, K, 4, 4), oids ascending
-        model = np.searchsorted(oids, object_id[rows])
-        # The angle between R S and R_ref from trace((R S)^T R_ref) = sum_ij S_ij (R^T R_ref)_ij:
-        # one 3x3 product per view instead of one per view and symmetry.
-        rel = np.swapaxes(T[rows, :3, :3], 1, 2) @ T_ref[rows, :3, :3]
-        tr = (table[model, :, :3, :3].reshape(len(rows), k, 9) @ rel.reshape(len(rows), 9, 1))[..., 0]
-        best = np.argmin(np.degrees(np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0))), axis=1)
-        turned = best > 0  # S_0 is the identity: the other rows keep their pose
-        r = rows[turned]
-        out[r] = T[r] @ table[model[turned], best[turned]]
-        if q_out is not None:
-            q_sym = _quaternions(table[..., :3, :3].tobytes()).reshape(len(oids), k, 4)
-            q_out[r] = quat_multiply(q_out[r], q_sym[model[turned], best[turned]])
-    return out if q_out is None else (out, q_out)
-
-
 def _by_order(object_id: np.ndarray, symmetries_of: dict) -> dict[int, list[int]]:
     """Symmetry order K > 1 -> the object ids (ascending) among object_id with K symmetries."""
     by_order: dict[int, list[int]] = {}
@@ -536,8 +511,9 @@ def _by_order(object_id: np.ndarray, symmetries_of: dict) -> dict[int, list[int]
 
 def align_symmetric_quat(position: np.ndarray, q: np.ndarray, q_ref: np.ndarray, object_id: np.ndarray,
                          symmetries_of: dict) -> tuple[np.ndarray, np.ndarray]:
-    """align_symmetric_batch on (N, 3) positions and (N, 4) quaternions against (N, 4)
-    reference quaternions: (aligned positions, aligned quaternions). The angle between R S_k
+    """align_symmetric for (N, 3) positions and (N, 4) quaternions against (N, 4) reference
+    quaternions, row i with the symmetries of object_id[i] (symmetries_of: object id -> list
+    of (4, 4), identity first): (aligned positions, aligned quaternions). The angle between R S_k
     and R_ref is 2 acos |<s_k, q^-1 q_ref>| (s_k the symmetry's quaternion), so the nearest
     equivalent is the one with the largest |<s_k, q^-1 q_ref>|: one quaternion product per
     view instead of 3 x 3 products per view and symmetry."""
