@@ -148,7 +148,7 @@ class Observations:
     few of their rows (`poses`)."""
 
     def __init__(self, sensor_id, class_id, object_id, T_world_object, assoc_distance, covariance, detection,
-                 confidence, points, quaternion=None, *, positions=None, cov6=None):
+                 confidence, points, quaternion=None, *, positions=None, cov6=None, rows=None):
         self.sensor_id = sensor_id  # (N,) int
         self.class_id = class_id  # (N,) int
         self.object_id = object_id  # (N,) int
@@ -162,6 +162,7 @@ class Observations:
         self._pos = positions  # (N, 3), when T_world_object is not given
         self.cov6 = cov6  # (N, 6) world-frame covariances as xx xy xz yy yz zz, when covariance is not given
         self._by_model = None  # by_model(), once asked for
+        self.rows = rows  # (N, 13) [positions, quaternion, cov6] when those three are its columns (world_observations)
 
     @property
     def T_world_object(self) -> np.ndarray:
@@ -172,7 +173,7 @@ class Observations:
 
     @T_world_object.setter
     def T_world_object(self, T) -> None:
-        self._T, self._pos, self._by_model = T, None, None
+        self._T, self._pos, self._by_model, self.rows = T, None, None, None
 
     def by_model(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(order, starts, positions[order]): the views sorted by (class, model), stable, and
@@ -195,7 +196,7 @@ class Observations:
 
     @covariance.setter
     def covariance(self, C) -> None:
-        self._cov, self.cov6 = C, None
+        self._cov, self.cov6, self.rows = C, None, None
 
     def __len__(self) -> int:
         return len(self.sensor_id)
@@ -229,6 +230,12 @@ class Observations:
         """The rows `idx` (indices or a boolean mask), in that order."""
         idx = np.flatnonzero(idx) if np.asarray(idx).dtype == bool else np.asarray(idx, np.int64)
         sub = lambda a: None if a is None else a[idx]  # noqa: E731
+        if self.rows is not None and self._T is None and self._cov is None:
+            rows = self.rows[idx]
+            return Observations(self.sensor_id[idx], self.class_id[idx], self.object_id[idx], None,
+                                self.assoc_distance[idx], None, self.detection[idx], self.confidence[idx],
+                                None if self.points is None else [self.points[i] for i in idx], rows[:, 3:7],
+                                positions=rows[:, :3], cov6=rows[:, 7:], rows=rows)
         return Observations(self.sensor_id[idx], self.class_id[idx], self.object_id[idx], sub(self._T),
                             self.assoc_distance[idx], sub(self._cov), self.detection[idx], self.confidence[idx],
                             None if self.points is None else [self.points[i] for i in idx], sub(self.quaternion),
@@ -285,7 +292,7 @@ def world_observations(msgs: np.ndarray, T_world_cam: np.ndarray, camera: np.nda
     return Observations(msgs["sensor_id"].astype(np.int64), msgs["class_id"].astype(np.int64),
                         msgs["object_id"].astype(np.int64), None, msgs["assoc_distance"].astype(float), None,
                         msgs["detection"].astype(np.int64), msgs["confidence"].astype(float), pts, y[:, 3:7],
-                        positions=y[:, :3], cov6=y[:, 7:])
+                        positions=y[:, :3], cov6=y[:, 7:], rows=y)
 
 
 _PAIRS = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]  # the 6-vector of a symmetric 3 x 3: xx xy xz yy yz zz
@@ -596,8 +603,9 @@ def _distinct_per_group(values: np.ndarray, sizes: np.ndarray) -> np.ndarray:
 
 def _fuse_multi(obs: Observations, idx: np.ndarray, sizes: np.ndarray, object_id: np.ndarray,
                 symmetries_of: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(G, 4, 4) poses, (G, 3, 3) covariances, (G,) association distances, (G, 4) quaternions of the groups of
-    two views or more: `idx` their views group after group, `sizes` how many each."""
+    """(G, 4, 4) poses, (G, 3, 3) covariances, (G,) association distances, (G, 4) quaternions
+    of the groups of two views or more: `idx` their views group after group, `sizes` how many
+    each, `object_id` each group's model."""
     starts = np.r_[0, np.cumsum(sizes)[:-1]]
     gid = np.repeat(np.arange(len(sizes)), sizes)
     d = np.maximum(obs.assoc_distance[idx], MIN_DISTANCE_M)
@@ -605,26 +613,56 @@ def _fuse_multi(obs: Observations, idx: np.ndarray, sizes: np.ndarray, object_id
     w /= np.add.reduceat(w, starts)[gid]
     ref = idx[np.minimum.reduceat(np.where(d == np.minimum.reduceat(d, starts)[gid], np.arange(len(d)), len(d)),
                                   starts)]
-    position = obs.positions[idx]
-    q = Rotation.from_matrix(obs.T_world_object[idx, :3, :3]).as_quat() if obs.quaternion is None else obs.quaternion[idx]
-    symmetric = np.array([len(symmetries_of.get(o) or ()) > 1 for o in object_id.tolist()])[gid]
-    if symmetric.any():  # only these views can change: the others keep their pose
-        r = np.flatnonzero(symmetric)
-        q_ref = obs.quaternion[ref[gid[r]]] if obs.quaternion is not None else \
-            Rotation.from_matrix(obs.T_world_object[ref[gid[r]], :3, :3]).as_quat()
-        position[r], q[r] = align_symmetric_quat(position[r], q[r], q_ref, obs.object_id[idx[r]], symmetries_of)
+    six = obs.cov6 is not None
+    # One row per view: w p (3), w c (6: the covariance 6-vector), w q_i q_j (10: eigh's lower triangle of w q q^T).
+    z = np.empty((len(idx), 19 if six else 13))
+    if obs.rows is not None:  # world_observations' rows [p, q, c]: one gather
+        view = obs.rows[idx]
+        position, q, c6 = view[:, :3], view[:, 3:7], view[:, 7:]
+    else:
+        position, c6 = obs.positions[idx], obs.cov6[idx] if six else None
+        q = Rotation.from_matrix(obs.T_world_object[idx, :3, :3]).as_quat() if obs.quaternion is None \
+            else obs.quaternion[idx]
+    q_ref = obs.quaternion[ref] if obs.quaternion is not None else Rotation.from_matrix(obs.T_world_object[ref, :3, :3]).as_quat()
+    _align_groups(position, q, q_ref, gid, object_id, symmetries_of)
+    np.multiply(w[:, None], position, out=z[:, :3])
+    np.multiply((w[:, None] * q)[:, _LOWER_I], q[:, _LOWER_J], out=z[:, 3:13])
+    if six:
+        np.multiply(w[:, None], c6, out=z[:, 13:])
+    sums = np.add.reduceat(z, starts)
     K = np.zeros((len(sizes), 4, 4))
-    K[:, _LOWER_I, _LOWER_J] = np.add.reduceat((w[:, None] * q)[:, _LOWER_I] * q[:, _LOWER_J], starts) / sizes[:, None]
+    K[:, _LOWER_I, _LOWER_J] = sums[:, 3:13] / sizes[:, None]
     T = np.zeros((len(sizes), 4, 4))
     r_mean = Rotation.from_quat(np.linalg.eigh(K)[1][..., -1])
     T[:, :3, :3] = r_mean.as_matrix()
-    T[:, :3, 3] = np.add.reduceat(w[:, None] * position, starts)
+    T[:, :3, 3] = sums[:, :3]
     T[:, 3, 3] = 1.0
-    if obs.cov6 is not None:  # the 6-vectors' weighted mean, then the matrices
-        cov = _cov_matrices(np.add.reduceat(w[:, None] * obs.cov6[idx], starts))
-    else:
-        cov = np.add.reduceat(w[:, None, None] * obs.covariance[idx], starts)
+    # the 6-vectors' weighted mean, then the matrices
+    cov = _cov_matrices(sums[:, 13:]) if six else np.add.reduceat(w[:, None, None] * obs.covariance[idx], starts)
     return T, cov, np.add.reduceat(w * d, starts), r_mean.as_quat()
+
+
+def _align_groups(position: np.ndarray, q: np.ndarray, q_ref: np.ndarray, gid: np.ndarray, object_id: np.ndarray,
+                  symmetries_of: dict) -> None:
+    """align_symmetric_quat in place for views grouped by object (`gid`: each view's group,
+    `q_ref`: (G, 4) each group's reference, `object_id`: (G,) its model): the angle test
+    |<s_k, q^-1 q_ref>| is |<q, q_ref s_k^-1>|, so the quaternion products are per group and
+    symmetry, and per view only a dot product."""
+    ks = np.array([len(symmetries_of.get(o) or ()) for o in object_id.tolist()])
+    for k in np.unique(ks[ks > 1]).tolist():
+        groups = np.flatnonzero(ks == k)
+        table = np.array([symmetries_of[o] for o in object_id[groups].tolist()], float)  # (n, K, 4, 4)
+        s = _quaternions(table[..., :3, :3].tobytes()).reshape(len(groups), k, 4)
+        u = quat_multiply(np.repeat(q_ref[groups], k, axis=0), (s * [-1.0, -1.0, -1.0, 1.0]).reshape(-1, 4))
+        at = np.full(len(ks), -1)
+        at[groups] = np.arange(len(groups))
+        g = at[gid]
+        r = np.flatnonzero(g >= 0)
+        best = np.argmax(np.abs(np.einsum("nj,nkj->nk", q[r], u.reshape(len(groups), k, 4)[g[r]])), axis=1)
+        turned = best > 0  # S_0 is the identity: the other views keep their pose
+        r, g, b = r[turned], g[r[turned]], best[turned]
+        position[r] += Rotation.from_quat(q[r]).apply(table[g, b, :3, 3])
+        q[r] = quat_multiply(q[r], s[g, b])
 
 
 def fuse_group(group: list[Observation], symmetries: list[np.ndarray] | None = None) -> FusedObject:
