@@ -31,6 +31,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial.transform import Rotation
 
 from edgemap.geometry import make_T, quat_multiply, rotation_angle_deg, transform_points
+from edgemap.messages import OBJECT_MESSAGE_SIZE
 
 MIN_DISTANCE_M = 1e-3  # floor on association distances so one perfect view cannot take all weight
 
@@ -273,24 +274,19 @@ def world_observations(msgs: np.ndarray, T_world_cam: np.ndarray, camera: np.nda
     n = len(msgs)
     T_world_cam = np.asarray(T_world_cam, float).reshape(-1, 4, 4)
     camera = np.zeros(n, np.int64) if camera is None else np.asarray(camera, np.int64)
-    x = np.empty((n, 13))
-    x[:, :3] = msgs["position"]
-    q = msgs["quaternion"].astype(float)
-    x[:, 3:7] = q / np.sqrt(np.einsum("ij,ij->i", q, q))[:, None]  # unit, as scipy's from_quat makes it
-    x[:, 7:] = msgs["covariance"]  # xx xy xz yy yz zz
+    # The 14 float32 words position (3), quaternion (4), distance, covariance (6) of every message, in one read.
+    x = np.ascontiguousarray(msgs).view("<u4").reshape(n, OBJECT_MESSAGE_SIZE // 4)[:, 5:19].view("<f4").astype(float)
+    q = x[:, 3:7]
+    q /= np.sqrt(np.einsum("ij,ij->i", q, q))[:, None]  # unit, as scipy's from_quat makes it
     maps, shift = _camera_maps(T_world_cam.tobytes())
-    y = np.empty((n, 13))
-    runs = np.flatnonzero(np.r_[True, camera[1:] != camera[:-1]]) if n else np.zeros(0, np.int64)
-    for s, e in zip(runs.tolist(), np.r_[runs[1:], n].tolist()):  # node.observations: one run per camera
-        c = int(camera[s])
-        np.matmul(x[s:e], maps[c], out=y[s:e])
-        y[s:e, :3] += shift[c]
+    y = _per_camera_product(x, camera, maps)
+    y[:, :3] += shift[camera]
     pts = None
     if points_cam is not None:
         T_wc = T_world_cam[camera]
         pts = [None if p is None else transform_points(T_wc[i], p) for i, p in enumerate(points_cam)]
     return Observations(msgs["sensor_id"].astype(np.int64), msgs["class_id"].astype(np.int64),
-                        msgs["object_id"].astype(np.int64), None, msgs["assoc_distance"].astype(float), None,
+                        msgs["object_id"].astype(np.int64), None, x[:, 7].copy(), None,
                         msgs["detection"].astype(np.int64), msgs["confidence"].astype(float), pts, y[:, 3:7],
                         positions=y[:, :3], cov6=y[:, 7:], rows=y)
 
@@ -301,20 +297,39 @@ _SYM9 = [0, 1, 2, 1, 3, 4, 2, 4, 5]  # 6-vector -> row-major 3 x 3
 
 @lru_cache(maxsize=64)
 def _camera_maps(T_world_cam: bytes) -> tuple[np.ndarray, np.ndarray]:
-    """(C, 13, 13) maps M and (C, 3) shifts t, one per camera pose of (C, 4, 4) float64 bytes:
-    a message row [p, q, c] (camera-frame position, unit quaternion x y z w, covariance
-    6-vector) times M, plus t on its first three, is the world row [R p + t, q_cam * q,
+    """(C, 14, 13) maps M and (C, 3) shifts t, one per camera pose of (C, 4, 4) float64 bytes:
+    a message row [p, q, d, c] (camera-frame position, unit quaternion x y z w, association
+    distance, covariance 6-vector) times M, plus t on its first three, is the world row [R p + t, q_cam * q,
     R C R^T as a 6-vector]. Cached: the cameras are the same frame-set after frame-set."""
     T = np.frombuffer(T_world_cam, float).reshape(-1, 4, 4)
-    maps = np.zeros((len(T), 13, 13))
+    maps = np.zeros((len(T), 14, 13))  # row 7, the message's distance, maps to nothing
     for c, (R, (ax, ay, az, aw)) in enumerate(zip(T[:, :3, :3], _quaternions(T[:, :3, :3].tobytes()))):
         maps[c, :3, :3] = R.T
         # q_cam * q = L q (the Hamilton product of edgemap.geometry.quat_multiply, q_cam fixed)
         maps[c, 3:7, 3:7] = np.array([[aw, -az, ay, ax], [az, aw, -ax, ay], [-ay, ax, aw, az], [-ax, -ay, -az, aw]]).T
         for o, (i, j) in enumerate(_PAIRS):  # (R C R^T)_ij = sum_kl R_ik R_jl C_kl, C_kl = C_lk stored once
             for m, (k, l) in enumerate(_PAIRS):
-                maps[c, 7 + m, 7 + o] = R[i, k] * R[j, l] + (R[i, l] * R[j, k] if k != l else 0.0)
+                maps[c, 8 + m, 7 + o] = R[i, k] * R[j, l] + (R[i, l] * R[j, k] if k != l else 0.0)
     return maps, np.ascontiguousarray(T[:, :3, 3])
+
+
+def _per_camera_product(x: np.ndarray, camera: np.ndarray, maps: np.ndarray) -> np.ndarray:
+    """(N, 13) rows x[i] @ maps[camera[i]]: the runs of one camera (node.observations sends
+    one per camera) laid out as a (runs, longest, 14) stack, padded where runs differ, for one
+    batched matrix product."""
+    n = len(x)
+    if not n:
+        return np.zeros((0, maps.shape[2]))
+    starts = np.flatnonzero(np.concatenate(([True], camera[1:] != camera[:-1])))
+    lengths = np.diff(np.append(starts, n))
+    stack_maps = maps[camera[starts]]
+    if (lengths == lengths[0]).all():
+        return (x.reshape(len(starts), lengths[0], -1) @ stack_maps).reshape(n, -1)
+    run = np.repeat(np.arange(len(starts)), lengths)
+    at = np.arange(n) - starts[run]
+    padded = np.zeros((len(starts), int(lengths.max()), x.shape[1]))
+    padded[run, at] = x
+    return (padded @ stack_maps)[run, at]
 
 
 def _poses(positions: np.ndarray, quaternion: np.ndarray) -> np.ndarray:
@@ -335,12 +350,18 @@ def _cov_matrices(cov6: np.ndarray) -> np.ndarray:
 def known_objects(object_id: np.ndarray, class_id: np.ndarray, class_ids: dict[int, int]) -> np.ndarray:
     """(N,) bool: the view names a loaded object model (`class_ids`: object id -> class id)
     with that model's class."""
-    ids = np.array(sorted(class_ids), np.int64)
+    ids, cls = _model_table(tuple(sorted(class_ids.items())))
     if not len(ids):
         return np.zeros(len(object_id), bool)
+    object_id = np.asarray(object_id).astype(np.int64)  # one cast, not one per look-up
     j = np.minimum(np.searchsorted(ids, object_id), len(ids) - 1)
-    cls = np.array([class_ids[i] for i in ids.tolist()], np.int64)
     return (ids[j] == object_id) & (cls[j] == class_id)
+
+
+@lru_cache(maxsize=8)
+def _model_table(items: tuple) -> tuple[np.ndarray, np.ndarray]:
+    """(object ids ascending, their class ids) of (object id, class id) pairs."""
+    return np.array([i for i, _ in items], np.int64), np.array([c for _, c in items], np.int64)
 
 
 def weights(obs: list[Observation]) -> np.ndarray:

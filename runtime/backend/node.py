@@ -340,7 +340,9 @@ class Backend:
                 continue
             T = t.T_world_object if j is not None else self.tracker.predicted_pose(t, fs.stamp)
             if j is not None and fused[j].points is not None:
-                sm = self.submaps.setdefault(t.track_id, VoxelSubmap(**self.cfg["submap"]))
+                sm = self.submaps.get(t.track_id)
+                if sm is None:
+                    sm = self.submaps[t.track_id] = VoxelSubmap(**self.cfg["submap"])
                 sm.integrate(fused[j].points, T)
             m = self.models[t.object_id]
             result.records.append(object_record(t.track_id, m.cls, m.name, T, t.views))
