@@ -647,7 +647,9 @@ def _fuse_multi(obs: Observations, idx: np.ndarray, sizes: np.ndarray, object_id
     q_ref = obs.quaternion[ref] if obs.quaternion is not None else Rotation.from_matrix(obs.T_world_object[ref, :3, :3]).as_quat()
     _align_groups(position, q, q_ref, gid, object_id, symmetries_of)
     np.multiply(w[:, None], position, out=z[:, :3])
-    np.multiply((w[:, None] * q)[:, _LOWER_I], q[:, _LOWER_J], out=z[:, 3:13])
+    wq = w[:, None] * q
+    for i in range(4):  # row i of the lower triangle: w q_i q_0 .. w q_i q_i, in _LOWER_I/_LOWER_J's order
+        np.multiply(wq[:, i:i + 1], q[:, :i + 1], out=z[:, 3 + i * (i + 1) // 2:3 + (i + 1) * (i + 2) // 2])
     if six:
         np.multiply(w[:, None], c6, out=z[:, 13:])
     sums = np.add.reduceat(z, starts)
