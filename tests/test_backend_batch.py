@@ -178,3 +178,127 @@ def test_the_trackers_batch_predictions_are_each_tracks_own():
         tracker.tracks.append(Track(k, 1, 1, make_T(np.eye(3), rng.normal(0, 1, 3)), np.eye(3), h[-1][0], 0.0, h))
     pred = tracker.predictions(6.0)
     assert np.allclose(pred, [t.predict(6.0, 3, 1.0) for t in tracker.tracks], rtol=0, atol=1e-12)
+
+
+def test_views_move_to_the_world_as_each_message_does_on_its_own():
+    """world_observations (one product per camera run, the covariance as a 6-vector) against
+    to_world per message, with runs of different lengths and an unnormalised quaternion."""
+    from edgemap.messages import object_records
+
+    rng = np.random.default_rng(5)
+    cams = [make_T(Rotation.random(random_state=i).as_matrix(), rng.normal(0, 3, 3)) for i in range(4)]
+    msgs, camera = [], []
+    for c in range(4):
+        for m in _messages(rng, int(rng.integers(1, 9)), sensor=c):
+            m.covariance = m.covariance + 0.002 * np.array([[0, 1, -1], [1, 0, 0.5], [-1, 0.5, 0]])
+            m.quaternion = m.quaternion * 1.0004
+            msgs.append(m)
+            camera.append(c)
+    rec = object_records(msgs)
+    obs = fusion.world_observations(rec, np.array(cams), np.array(camera))
+    for i, (m, c) in enumerate(zip(msgs, camera)):
+        m.quaternion = m.quaternion.astype(np.float32).astype(float)  # what the 84 bytes carry
+        m.position = m.position.astype(np.float32).astype(float)
+        m.covariance = m.covariance.astype(np.float32).astype(float)
+        o = fusion.to_world(m, cams[c])
+        assert np.abs(obs.T_world_object[i] - o.T_world_object).max() < 1e-12
+        assert np.abs(obs.covariance[i] - o.covariance).max() < 1e-15
+        assert obs.sensor_id[i] == c and obs.assoc_distance[i] == np.float32(m.assoc_distance)
+    groups = fusion.group_indices(obs, 100.0)  # one group per model; fused from the rows as from the matrices
+    full = fusion.Observations(obs.sensor_id, obs.class_id, obs.object_id, obs.T_world_object.copy(),
+                               obs.assoc_distance, obs.covariance.copy(), obs.detection, obs.confidence, None)
+    for a, b in zip(fusion.fuse_groups(obs, groups, {}), fusion.fuse_groups(full, groups, {})):
+        assert np.abs(a.T_world_object - b.T_world_object).max() < 1e-12
+        assert np.abs(a.covariance - b.covariance).max() < 1e-15 and a.views == b.views
+
+
+def test_symmetric_alignment_by_quaternions_picks_what_the_rotation_angles_pick():
+    """align_symmetric_quat against align_symmetric (the angle of each candidate T S_k to
+    the reference), with a symmetry axis off the mesh origin and a four-fold one."""
+    from edgemap.geometry import rotation_about_axis
+
+    rng = np.random.default_rng(6)
+    sym = {7: [rotation_about_axis([0, 0, 1.0], np.pi * k, [0.1, -0.05, 0]) for k in range(2)],
+           9: [rotation_about_axis([0, 0, 1.0], np.pi / 2 * k, [0, 0.2, 0]) for k in range(4)], 3: [np.eye(4)]}
+    n = 200
+    oid = rng.choice([7, 9, 3], n)
+    T = np.tile(np.eye(4), (n, 1, 1))
+    T[:, :3, :3] = Rotation.from_euler("z", rng.uniform(0, 360, (n, 1)), degrees=True).as_matrix()
+    T[:, :3, 3] = rng.normal(0, 1, (n, 3))
+    T_ref = T.copy()
+    T_ref[:, :3, :3] = (Rotation.from_matrix(T[:, :3, :3]) * Rotation.from_euler("z", rng.choice([0, 90, 180, 270], (n, 1))
+                        + rng.normal(0, 10, (n, 1)), degrees=True)).as_matrix()
+    q = lambda M: Rotation.from_matrix(M[:, :3, :3]).as_quat()  # noqa: E731
+    pos, qa = fusion.align_symmetric_quat(T[:, :3, 3], q(T), q(T_ref), oid, sym)
+    for i in range(n):
+        expect = fusion.align_symmetric(T[i], T_ref[i], sym[int(oid[i])])
+        assert np.abs(pos[i] - expect[:3, 3]).max() < 1e-12
+        assert np.abs(Rotation.from_quat(qa[i]).as_matrix() - expect[:3, :3]).max() < 1e-12
+
+
+def _consensus(sync, sensor, now):
+    """The synchroniser's consensus written out: the median of the other running sensors'
+    latest stamps (its own while alone) and the front (second-largest running, largest of all
+    once none runs)."""
+    running = {s: v for s, v in sync.latest_stamp.items() if not sync._stopped(s, now)}
+    others = [v for s, v in running.items() if s != sensor]
+    median = float(np.median(others)) if others else running.get(sensor)
+    r = sorted(running.values())
+    front = (r[-2] if len(r) > 1 else r[-1]) if r else max(sync.latest_stamp.values(), default=-np.inf)
+    return median, front
+
+
+def test_the_synchronisers_kept_consensus_is_the_median_and_front_of_its_definition():
+    from runtime.backend.sync import SensorFrame, Synchronizer
+
+    rng = np.random.default_rng(7)
+    now = [0.0]
+    sync = Synchronizer(range(9), max_lag_s=None, timeout_s=None, alive_s=2.0, clock=lambda: now[0])
+    for k in range(400):
+        s = int(rng.integers(9))
+        now[0] += float(rng.choice([0.01, 0.5, 3.0], p=[0.8, 0.15, 0.05]))
+        if rng.random() < 0.03:
+            sync.end_stream(s)
+        elif rng.random() < 0.03:
+            sync.ended.discard(s)
+        for probe in (s, int(rng.integers(9))):
+            median, front = _consensus(sync, probe, now[0])
+            assert sync._median_of_others(probe, sync._running(now[0])) == median
+            assert sync.front(now[0]) == front
+        sync.add(SensorFrame(s, k, k * 0.1 + float(rng.normal(0, 0.3)) + (100 if rng.random() < 0.02 else 0)))
+
+
+def test_the_trackers_quaternion_update_is_the_slerp_of_its_definition():
+    """Tracker.update (quaternions kept with the poses, symmetric alignment by quaternions)
+    against each track's update written out with rotation matrices, over frame-sets where
+    tables come labelled 180 degrees apart and chairs turn by small and large angles."""
+    from runtime.backend.fusion import FusedObject
+    from edgemap.geometry import rotation_about_axis
+
+    rng = np.random.default_rng(8)
+    yaw2 = [rotation_about_axis([0, 0, 1.0], np.pi * k, [0.05, 0, 0]) for k in range(2)]
+    sym = {20 + i: yaw2 for i in range(0, 12, 2)}
+    p = dict(rotation_gain=0.8, rotation_snap_deg=20.0, position_gain=0.7, n_min=1)
+    tracker = Tracker(p, sym)
+    yaw = rng.uniform(0, 360, 12)
+    for k in range(6):
+        yaw += rng.choice([2.0, 35.0], 12)
+        objs = []
+        for i in range(12):
+            T = make_T(Rotation.from_euler("zx", [yaw[i] + 180 * (i % 2 == 0 and rng.random() < 0.5), rng.normal(0, 2)],
+                                           degrees=True).as_matrix(), rng.normal(0, 0.05, 3) + [i, 0, 0])
+            objs.append(FusedObject(1, 20 + i, T, np.eye(3) * 0.01, 0.05, [0, 1]))
+        before = {t.object_id: (t.T_world_object.copy(), tracker.predictions(float(k))[n]) for n, t in enumerate(tracker.tracks)}
+        tracker.update(float(k), objs)
+        if k == 3:  # tracks restored from a state file carry no quaternions
+            tracker.restore(tracker.state())
+        for t in tracker.tracks:
+            if t.object_id not in before:
+                continue
+            T_old, pred = before[t.object_id]
+            T_obs = fusion.align_symmetric(objs[t.object_id - 20].T_world_object, T_old, sym.get(t.object_id, [np.eye(4)]))
+            R_old = Rotation.from_matrix(T_old[:3, :3])
+            delta = (R_old.inv() * Rotation.from_matrix(T_obs[:3, :3])).as_rotvec()
+            gain = 0.8 if np.degrees(np.linalg.norm(delta)) <= 20.0 else 1.0
+            assert np.abs(t.T_world_object[:3, :3] - (R_old * Rotation.from_rotvec(gain * delta)).as_matrix()).max() < 1e-12
+            assert np.abs(t.T_world_object[:3, 3] - (pred + 0.7 * (T_obs[:3, 3] - pred))).max() < 1e-12
