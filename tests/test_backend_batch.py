@@ -302,3 +302,24 @@ def test_the_trackers_quaternion_update_is_the_slerp_of_its_definition():
             gain = 0.8 if np.degrees(np.linalg.norm(delta)) <= 20.0 else 1.0
             assert np.abs(t.T_world_object[:3, :3] - (R_old * Rotation.from_rotvec(gain * delta)).as_matrix()).max() < 1e-12
             assert np.abs(t.T_world_object[:3, 3] - (pred + 0.7 * (T_obs[:3, 3] - pred))).max() < 1e-12
+
+
+def test_the_principal_eigenvectors_are_eighs_up_to_sign():
+    """Rotation means of views that agree (power iteration converges), of views 180 degrees
+    apart (no gap: eigh decides) and a start orthogonal to the answer."""
+    rng = np.random.default_rng(9)
+    K, start = [], []
+    for g in range(60):
+        n = int(rng.integers(2, 40))
+        base = Rotation.random(random_state=g)
+        spread = [0.02, 0.3, 3.0][g % 3]
+        q = (base * Rotation.from_rotvec(rng.normal(0, spread, (n, 3)))).as_quat()
+        if g % 7 == 0:
+            q[: n // 2] = (Rotation.from_quat(q[: n // 2]) * Rotation.from_euler("z", 180, degrees=True)).as_quat()
+        w = rng.uniform(0.1, 1, n)
+        K.append(np.einsum("n,ni,nj->ij", w / w.sum(), q, q) / n)
+        start.append(q[0] if g % 5 else np.linalg.svd(K[-1])[0][:, -1])
+    K, start = np.array(K), np.array(start)
+    v = fusion.principal_eigenvectors(K, start)
+    expect = np.linalg.eigh(K)[1][..., -1]
+    assert np.abs(np.abs(np.einsum("gi,gi->g", v, expect)) - 1).max() < 1e-12

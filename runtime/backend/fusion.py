@@ -654,15 +654,36 @@ def _fuse_multi(obs: Observations, idx: np.ndarray, sizes: np.ndarray, object_id
         np.multiply(w[:, None], c6, out=z[:, 13:])
     sums = np.add.reduceat(z, starts)
     K = np.zeros((len(sizes), 4, 4))
-    K[:, _LOWER_I, _LOWER_J] = sums[:, 3:13] / sizes[:, None]
+    K[:, _LOWER_I, _LOWER_J] = K[:, _LOWER_J, _LOWER_I] = sums[:, 3:13] / sizes[:, None]
     T = np.zeros((len(sizes), 4, 4))
-    r_mean = Rotation.from_quat(np.linalg.eigh(K)[1][..., -1])
+    r_mean = Rotation.from_quat(principal_eigenvectors(K, q[starts]))
     T[:, :3, :3] = r_mean.as_matrix()
     T[:, :3, 3] = sums[:, :3]
     T[:, 3, 3] = 1.0
     # the 6-vectors' weighted mean, then the matrices
     cov = _cov_matrices(sums[:, 13:]) if six else np.add.reduceat(w[:, None, None] * obs.covariance[idx], starts)
     return T, cov, np.add.reduceat(w * d, starts), r_mean.as_quat()
+
+
+def principal_eigenvectors(K: np.ndarray, start: np.ndarray, tolerance: float = 1e-13) -> np.ndarray:
+    """(G, 4) unit eigenvectors of the largest eigenvalue of the (G, 4, 4) symmetric positive
+    semi-definite K (the Markley mean's w q q^T), as numpy's eigh gives them up to sign.
+    Power iteration from `start` (a view of each group): where the views agree the second
+    eigenvalue is a tiny fraction of the first and a few steps converge; a group is taken
+    from eigh when its residual |K v - l v| does not bound the error of v, against the gap
+    l - l_2 >= 2 l - trace(K), below `tolerance`. By hand because eigh's per-matrix LAPACK
+    call costs more than the rest of a frame-set's rotation mean."""
+    v = start / np.linalg.norm(start, axis=1, keepdims=True)
+    for _ in range(4):
+        v = np.einsum("gij,gj->gi", K, v)
+        v /= np.linalg.norm(v, axis=1, keepdims=True)
+    Kv = np.einsum("gij,gj->gi", K, v)
+    lam = np.einsum("gi,gi->g", v, Kv)
+    gap = 2 * lam - np.trace(K, axis1=1, axis2=2)
+    bad = ~(np.linalg.norm(Kv - lam[:, None] * v, axis=1) <= tolerance * gap)  # NaN (no views' weight) too
+    if bad.any():
+        v[bad] = np.linalg.eigh(K[bad])[1][..., -1]
+    return v
 
 
 def _align_groups(position: np.ndarray, q: np.ndarray, q_ref: np.ndarray, gid: np.ndarray, object_id: np.ndarray,
@@ -684,8 +705,9 @@ def _align_groups(position: np.ndarray, q: np.ndarray, q_ref: np.ndarray, gid: n
         best = np.argmax(np.abs(np.einsum("nj,nkj->nk", q[r], u.reshape(len(groups), k, 4)[g[r]])), axis=1)
         turned = best > 0  # S_0 is the identity: the other views keep their pose
         r, g, b = r[turned], g[r[turned]], best[turned]
-        position[r] += Rotation.from_quat(q[r]).apply(table[g, b, :3, 3])
-        q[r] = quat_multiply(q[r], s[g, b])
+        if len(r):
+            position[r] += Rotation.from_quat(q[r]).apply(table[g, b, :3, 3])
+            q[r] = quat_multiply(q[r], s[g, b])
 
 
 def fuse_group(group: list[Observation], symmetries: list[np.ndarray] | None = None) -> FusedObject:
