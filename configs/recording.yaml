@@ -1,7 +1,7 @@
 # Multi-camera RGB-D recordings in the BEHAVE layout (scenegen/recording.py, docs/recordings.md).
 # Override any value with --set key=value; --scenario, --seed, --frames, --cameras, --width,
 # --height and --no-depth-noise are shortcuts for the keys below.
-scenario: chair_hand      # one of scenegen/scenarios.py: chair_hand chair_sit chair_sit_alike two_chairs table_moved lab
+scenario: chair_hand      # one of scenegen/scenarios.py: chair_hand chair_sit chair_sit_alike two_chairs table_moved lab far
 seed: null                # null: the scenario's own seed; held-out evaluation seeds are 1000 and up
 frames: 10                # frame-sets (every camera at one stamp)
 period_s: 1.0             # stamps t0001.000, t0002.000, ... like BEHAVE's 1 Hz image release

@@ -15,6 +15,9 @@ edge:
   cluster_radius: 0.05        # m, Euclidean clustering radius
   cluster_merge_m: 0.25       # m, clusters whose nearest point is this close to the largest join it
   min_points: 40              # min segment points after the voxel grid
+  cluster_noise_sigmas: 2.0   # the clustering reaches this many stereo-noise sigmas along the ray where that exceeds cluster_radius (0: off; docs/edge.md)
+  stereo_baseline_m: 0.095    # m, the depth camera's stereo baseline (D455) ...
+  stereo_disparity_sigma_px: 0.08  #   and its sub-pixel matching noise: sigma_z = z^2 sigma / (fx baseline)
   floor_threshold: 0.02       # m, RANSAC inlier distance for the floor plane
   floor_iterations: 200
   floor_max_angle_deg: 50.0   # floor normal within this angle of the image's up direction
@@ -78,6 +81,9 @@ segmenter:
                               #   3 px and 150 px find more far chairs than 2 px and 200 px (docs/edge.md)
   grow: true                  # grow instances over the depth points of the same object the network missed
   grow_shared: false          #   one clustering of a class's candidates for all its seeds (faster; docs/edge.md)
+  cluster_noise_sigmas: 0.0   # > 0: the instance clustering reaches this many stereo-noise sigmas along the ray (as edge.cluster_noise_sigmas; 0: off, docs/edge.md)
+  stereo_baseline_m: 0.095    # m, as edge.stereo_baseline_m
+  stereo_disparity_sigma_px: 0.08  # px, as edge.stereo_disparity_sigma_px
   class_weights: {chair: 10, table: 10, person: 6}   # prior shift (docs/edge.md): class probability times this before the per-pixel decision; {}: none
 
 # The sensor links (runtime/security.py; docs/security.md): zenoh's TLS, user/password

@@ -189,6 +189,7 @@ class SequenceRun:
     scenario: str | None = None  # the generator's scenario (recording root's config.yaml)
     edge_seconds: float = 0.0
     edge_frames: int = 0
+    edge_stats: dict = field(default_factory=dict)  # EdgeStats summed over the cameras' nodes
 
 
 def _detector(cfg: InputConfig, objects, seg_cfg: dict | None = None):
@@ -303,6 +304,7 @@ def run_sequence(seq_dir: Path, objects: list[ObjectModel], icfg: InputConfig, c
             pnp_packets.append((objects_key(sid), FramePacket(sid, seqno, frame.stamp, pnp_messages(dets)).encode()))
             run.gt_frames.setdefault(frame.name, {})[sid] = _slim(frame)
             last[sid] = (seqno, frame.stamp)
+    run.edge_stats = _summed_stats(nodes)
     for sid, (seqno, stamp) in last.items():
         packets.append((objects_key(sid), FramePacket(sid, seqno + 1, stamp, end_of_stream=True).encode()))
         pnp_packets.append(packets[-1])
@@ -327,6 +329,15 @@ def run_sequence(seq_dir: Path, objects: list[ObjectModel], icfg: InputConfig, c
     icp_results = _backend_replay(_inprocess_transport(pnp_packets), objects, seq, icp_cfg, None)
     _backend_errors(run, by_name, "icp_backend", [(r.frame, r.records) for r, _ in icp_results])
     return run
+
+
+def _summed_stats(nodes) -> dict:
+    """The nodes' EdgeStats (runtime.edge.node) added up field by field."""
+    total: dict = {}
+    for node in nodes:
+        for key, value in node.stats.as_dict().items():
+            total[key] = total.get(key, 0) + value
+    return total
 
 
 def pnp_messages(dets) -> list[bytes]:
@@ -654,6 +665,7 @@ def evaluate(sources: list[str], object_dirs: list[str], out_dir: Path, keypoint
         tracking={f"{s}|{c}": v for (s, c), v in tracking.items()},
         scenarios={f"{r.seq}|{r.config}": r.scenario for r in runs},
         edge_ms_per_frame={f"{r.seq}|{r.config}": 1000 * r.edge_seconds / max(1, r.edge_frames) for r in runs},
+        edge_stats={f"{r.seq}|{r.config}": r.edge_stats for r in runs},
         tracks={f"{r.seq}|{r.config}": r.tracks_path for r in runs}, rrd=rrds,
         static_map={f"{r.seq}|{r.config}": r.static_map for r in runs if r.static_map},
     )

@@ -225,6 +225,14 @@ def write_report(path: Path, results: dict) -> Path:
         out += ["## Edge time in this evaluation", "",
                 _table(["sequence | input", "ms per camera frame (all stages, this machine)"],
                        [[k, f"{v:.0f}"] for k, v in edge.items()]), ""]
+    stats = results.get("edge_stats", {})
+    if stats:
+        keys = list(next(iter(stats.values())))
+        out += ["## Edge stage counts (EdgeStats, all cameras)", "",
+                "What each stage of the edge nodes kept, summed over cameras and frames (docs/edge.md, "
+                "\"Stage counts\"): the first count that falls is where objects are lost.", "",
+                _table(["sequence", "input", *keys],
+                       [[*k.split("|", 1), *(str(v.get(c, "")) for c in keys)] for k, v in stats.items()]), ""]
     if results.get("overlays"):
         out += ["## Overlays", "", "Green: ground-truth silhouette outline; coloured fill: mesh at the fused "
                 "track pose; white dots: the track's sub-map voxels.", ""]

@@ -7,7 +7,8 @@ are drawn from the scenario's seed, so `(scenario, seed)` fixes a recording.
 
 They follow the paper's evaluation sequences: a chair moved by a person's hand (pushed), a
 person sitting on a chair, two different chair models, a pushed table, and a lab with five
-chairs, a table and two people.
+chairs, a table and two people; `far` puts chairs and a table 4-7 m from the cameras, where
+stereo depth noise (growing with the square of the range) is largest.
 
 Seeds: every scenario's own `seed` (1-99) is the one used while developing the generator and
 the runtime. HELD_OUT_SEEDS (1000 and up) are never used for tuning anything; report final
@@ -75,6 +76,11 @@ SCENARIOS: dict[str, Scenario] = {s.name: s for s in (
              (ObjectSpec("chair", None, (0.7, 1.1), 40.0), ObjectSpec("chair"), ObjectSpec("chair"),
               ObjectSpec("chair"), ObjectSpec("chair"), ObjectSpec("table")),
              (PersonSpec("push", 0), PersonSpec("sit", 1)), 2.0, (6.0, 7.5)),
+    Scenario("far", "far", "three chairs and a table 4-7 m from the corner cameras of a large room, one chair pushed",
+             7,
+             (ObjectSpec("chair", None, (0.6, 1.0), 40.0), ObjectSpec("chair"), ObjectSpec("chair"),
+              ObjectSpec("table")),
+             (PersonSpec("push", 0), PersonSpec("walk")), 1.3, (7.5, 8.0)),
 )}
 
 ACTIONS = ("push", "sit", "walk", "stand")

@@ -59,6 +59,12 @@ class EdgeConfig:
     cluster_radius: float = 0.05
     cluster_merge_m: float = 0.25  # clusters this close (nearest points) to the largest join it
     min_points: int = 40  # segment points after the voxel grid
+    # Stereo depth noise along the ray, sigma_z = z^2 disparity_sigma / (fx baseline): the
+    # clustering's reach along the ray grows to cluster_noise_sigmas of it where that exceeds
+    # cluster_radius (pointcloud.range_compressed; 0: off).
+    cluster_noise_sigmas: float = 2.0
+    stereo_baseline_m: float = 0.095
+    stereo_disparity_sigma_px: float = 0.08
     floor_threshold: float = 0.02
     floor_iterations: int = 200
     floor_max_angle_deg: float = 50.0
@@ -454,7 +460,10 @@ class EdgeNode:
         if plane is not None and len(pts):
             pts = pts[pointcloud.plane_distance(plane, pts) > c.floor_margin]
         pts = pointcloud.voxel_downsample(pts, c.voxel_size)
-        pts, clusters = pointcloud.filtered_clusters(pts, c.outlier_k, c.outlier_std, c.cluster_radius, c.min_points)
+        a = pointcloud.stereo_sigma_coefficient(float(frame.K[0, 0]), c.stereo_baseline_m, c.stereo_disparity_sigma_px)
+        metric = pointcloud.range_compressed(pts, c.cluster_radius, a, c.cluster_noise_sigmas)
+        pts, clusters = pointcloud.filtered_clusters(pts, c.outlier_k, c.outlier_std, c.cluster_radius, c.min_points,
+                                                     metric)
         if not clusters:
             return np.zeros((0, 3))
         # The largest cluster is the object; other big clusters close to it are parts split off

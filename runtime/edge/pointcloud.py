@@ -135,19 +135,58 @@ def _outlier_test(points: np.ndarray, k: int, std_ratio: float,
     return mean_d <= mean_d.mean() + std_ratio * mean_d.std(), dist, idx
 
 
+def stereo_sigma_coefficient(fx: float, baseline_m: float, disparity_sigma_px: float) -> float:
+    """a in sigma_z = a z^2: the depth noise (m, along the ray) of a stereo camera with focal
+    length fx (px), baseline baseline_m and sub-pixel matching noise disparity_sigma_px, from
+    z = f b / d (dz/dd = z^2 / (f b)); 0 when any is not positive (no noise model)."""
+    if fx <= 0 or baseline_m <= 0 or disparity_sigma_px <= 0:
+        return 0.0
+    return disparity_sigma_px / (fx * baseline_m)
+
+
+def range_compressed(points: np.ndarray, radius: float, sigma_a: float, sigmas: float) -> np.ndarray:
+    """(N, 3) camera-frame points moved along their rays so that a clustering radius `radius`
+    in the result spans `sigmas` standard deviations of stereo noise along the ray (sigma_z =
+    sigma_a z^2) and, across it, about the radius it spans in the input. Unchanged (the same
+    array) when sigma_a or sigmas is 0.
+
+    Stereo depth is noisy along the ray only, by z^2: at 6 m a 320x240 D455-like camera has
+    sigma_z near 0.19 m, four times a 5 cm clustering radius, while neighbouring pixels lie a
+    few cm apart across the ray. An isotropic radius large enough for the depth noise also
+    joins objects side by side; this map grows the reach along the ray only. Depth z becomes
+    h(z) with dh/dz = min(1, radius / (sigmas sigma_z(z))): h = z up to z0, where sigmas
+    sigma_z(z0) = radius, and 2 z0 - z0^2 / z beyond (continuous, increasing). A point moves
+    along its own ray (p h(z) / z), so pixels keep their directions; across the ray distances
+    shrink by h / z (0.73 at 2 z0), a reach of radius z / h there, much less than along it
+    (radius (z / z0)^2). Written here: no point-cloud library has an along-ray noise metric."""
+    if sigma_a <= 0 or sigmas <= 0 or len(points) == 0:
+        return points
+    z0 = float(np.sqrt(radius / (sigmas * sigma_a)))
+    z = points[:, 2]
+    if float(z.max()) <= z0:
+        return points
+    scale = np.ones(len(z))
+    far = z > z0
+    scale[far] = (2 * z0 - z0 * z0 / z[far]) / z[far]
+    return points * scale[:, None]
+
+
 KNOWN_NEIGHBOURS = 3  # neighbours per point that filtered_clusters gives the clustering (measured: 3 to 4 fastest)
 
 
 def filtered_clusters(points: np.ndarray, k: int, std_ratio: float, radius: float,
-                      min_points: int = 1) -> tuple[np.ndarray, list[np.ndarray]]:
+                      min_points: int = 1, metric: np.ndarray | None = None) -> tuple[np.ndarray, list[np.ndarray]]:
     """(kept points, their clusters): statistical_outlier_filter, then euclidean_clusters of
     what it keeps, the same figures. The filter's nearest-neighbour search already found the
     closest pairs: the first KNOWN_NEIGHBOURS of each kept point that are kept too and closer
     than the radius are edges of the radius graph, and cluster_labels uses them to skip the
-    pair search inside the large parts they connect (about 40 % of the clustering's time)."""
+    pair search inside the large parts they connect (about 40 % of the clustering's time).
+    metric: (N, 3) coordinates of the same points (e.g. range_compressed) in which the filter
+    and the clustering measure distances; the kept points are still those of `points`."""
+    space = points if metric is None else metric
     if len(points) <= k:
-        return points, euclidean_clusters(points, radius, min_points)
-    keep, dist, idx = _outlier_test(points, k, std_ratio, radius)
+        return points, euclidean_clusters(space, radius, min_points)
+    keep, dist, idx = _outlier_test(space, k, std_ratio, radius)
     m = min(k, KNOWN_NEIGHBOURS)
     a = np.repeat(np.arange(len(points)), m)
     b, d = idx[:, 1:m + 1].ravel(), dist[:, 1:m + 1].ravel()
@@ -155,8 +194,7 @@ def filtered_clusters(points: np.ndarray, k: int, std_ratio: float, radius: floa
     # pair search's own distance test.
     ok = keep[a] & keep[b] & (d < radius * (1 - 1e-9))
     renumber = np.cumsum(keep) - 1  # index among the kept points
-    kept = points[keep]
-    return kept, euclidean_clusters(kept, radius, min_points, (renumber[a[ok]], renumber[b[ok]]))
+    return points[keep], euclidean_clusters(space[keep], radius, min_points, (renumber[a[ok]], renumber[b[ok]]))
 
 
 def cluster_labels(points: np.ndarray, radius: float, known_pairs: tuple[np.ndarray, np.ndarray] | None = None,

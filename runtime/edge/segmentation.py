@@ -192,7 +192,8 @@ class OnnxSegmenter:
 
     def __init__(self, onnx_path: str | Path, cluster_radius: float = 0.05, min_pixels: int = 150,
                  stride: int = 3, threads: int = 0, grow: bool = True, class_weights: dict | None = None,
-                 grow_shared: bool = False):
+                 grow_shared: bool = False, cluster_noise_sigmas: float = 0.0, stereo_baseline_m: float = 0.095,
+                 stereo_disparity_sigma_px: float = 0.08):
         self.path = Path(onnx_path)
         card = self.card = _read_card(self.path)
         classes = card.get("classes")
@@ -204,6 +205,8 @@ class OnnxSegmenter:
         self.input_name = self.session.get_inputs()[0].name
         self.cluster_radius, self.min_pixels, self.stride = cluster_radius, min_pixels, stride
         self.grow, self.grow_shared = grow, grow_shared
+        # The instance clustering's reach along the ray (pointcloud.range_compressed), as the edge's.
+        self.noise = (float(cluster_noise_sigmas), float(stereo_baseline_m), float(stereo_disparity_sigma_px))
         self.log_prior = self._log_prior(class_weights or {})
         self._last = None  # (the colour image, its labels) of the last detect
 
@@ -287,7 +290,7 @@ class OnnxSegmenter:
             if name not in CLASSES:
                 continue
             for mask in split_instances(lab == ci, frame, self.cluster_radius, self.instance_min_pixels(lab.shape),
-                                        self.stride):
+                                        self.stride, self.noise):
                 # Score: the mean class probability over the instance (ranks detections for box AP).
                 box = mask_box(mask)
                 out.append(Detection2D(name, box, mask, _mean_in_box(prob[ci], mask, box)))
@@ -653,12 +656,18 @@ def _overlap(a: np.ndarray, box_a: np.ndarray, b: np.ndarray, box_b: np.ndarray)
     return np.count_nonzero(a[y0:y1, x0:x1] & b[y0:y1, x0:x1])
 
 
-def split_instances(mask: np.ndarray, frame: Frame, radius: float, min_pixels: int, stride: int = 2) -> list[np.ndarray]:
+def split_instances(mask: np.ndarray, frame: Frame, radius: float, min_pixels: int, stride: int = 2,
+                    noise: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> list[np.ndarray]:
     """Split a class mask (H, W) into instance masks by Euclidean clustering of its depth points.
 
     Clustering runs on every `stride`-th pixel; the remaining pixels join their nearest
-    clustered point's instance."""
+    clustered point's instance. noise (sigmas, stereo baseline m, disparity sigma px): the
+    clustering reaches `sigmas` stereo-noise sigmas along the ray where that exceeds the radius
+    (pointcloud.range_compressed; sigmas 0: off)."""
     v, u, pts = pointcloud.masked_points(mask, frame.depth_m, frame.K, frame.pointcloud_table)
+    sigmas, baseline, disparity = noise
+    a = pointcloud.stereo_sigma_coefficient(float(frame.K[0, 0]), baseline, disparity)
+    pts = pointcloud.range_compressed(pts, radius, a, sigmas)
     labels, count = _instance_labels(v, u, pts, float(frame.K[0, 0]), radius,
                                      max(1, min_pixels // (stride * stride)), stride)
     sizes = np.bincount(labels + 1, minlength=count + 1)[1:]
