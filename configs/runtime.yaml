@@ -18,6 +18,7 @@ edge:
   cluster_noise_sigmas: 2.0   # the clustering reaches this many stereo-noise sigmas along the ray where that exceeds cluster_radius (0: off; docs/edge.md)
   stereo_baseline_m: 0.095    # m, the depth camera's stereo baseline (D455) ...
   stereo_disparity_sigma_px: 0.08  #   and its sub-pixel matching noise: sigma_z = z^2 sigma / (fx baseline)
+  icp_noise_sigmas: 1.0       # ICP's final radius, its fitness radius and the view cost's margin: at least this many sigma_z at the segment's range (0: icp_max_dist_final everywhere)
   floor_threshold: 0.02       # m, RANSAC inlier distance for the floor plane
   floor_iterations: 200
   floor_max_angle_deg: 50.0   # floor normal within this angle of the image's up direction

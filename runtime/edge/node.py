@@ -65,6 +65,10 @@ class EdgeConfig:
     cluster_noise_sigmas: float = 2.0
     stereo_baseline_m: float = 0.095
     stereo_disparity_sigma_px: float = 0.08
+    # The fit figures' radius (icp_fitness, the fitness gate, the view cost's mean distance and
+    # its see-through margin) grows to icp_noise_sigmas stereo-noise sigmas at the segment's
+    # median range where that exceeds icp_max_dist_final (0: off); ICP's own radii stay.
+    icp_noise_sigmas: float = 1.0
     floor_threshold: float = 0.02
     floor_iterations: int = 200
     floor_max_angle_deg: float = 50.0
@@ -274,6 +278,7 @@ class _Candidate:
     segment_seeds: list = dataclasses.field(default_factory=list)
     segment_inliers: np.ndarray | None = None  # (K,) bool: keypoints segment mode also scores by (PnP's inliers)
     tree: cKDTree | None = None  # of `points`, built once for association and every ICP run
+    final_radius: float = 0.03  # the fit figures' radius for this segment (EdgeNode._final_radius)
     turn: int = 0  # the quarter turn the turn model cropped it with (0: standing)
 
     def segment_tree(self) -> cKDTree:
@@ -479,7 +484,16 @@ class EdgeNode:
         pts = self.segment_points(det.mask, frame, plane)
         if len(pts) < self.cfg.min_points:
             return None
-        return _Candidate(i, det, pts)
+        return _Candidate(i, det, pts, final_radius=self._final_radius(pts, frame))
+
+    def _final_radius(self, pts: np.ndarray, frame: Frame) -> float:
+        """icp_max_dist_final, or icp_noise_sigmas stereo-noise sigmas at the segment's median
+        depth where that is larger: at 6 m a 320x240 camera's sigma_z is near 0.19 m, so a 3 cm
+        radius keeps a few of a right pose's points and its fitness falls under icp_min_fitness."""
+        c = self.cfg
+        a = pointcloud.stereo_sigma_coefficient(float(frame.K[0, 0]), c.stereo_baseline_m, c.stereo_disparity_sigma_px)
+        z = float(np.median(pts[:, 2]))
+        return max(c.icp_max_dist_final, c.icp_noise_sigmas * a * z * z)
 
     def _models_for(self, det: Detection2D) -> list[ObjectModel]:
         models = self.by_class.get(det.cls, [])
@@ -601,19 +615,22 @@ class EdgeNode:
 
     def _icp(self, model, cand: _Candidate, T0, T_cam_floor, figures: bool = True) -> icp.IcpResult:
         c = self.cfg
+        # Far segments: the figures at the segment's own radius (_with_figures), not ICP's.
+        figures = figures and cand.final_radius <= c.icp_max_dist_final
         return icp.icp(self._cloud(model), cand.points, T0, c.icp_iterations, c.icp_max_dist, c.icp_max_dist_final,
                        T_cam_floor, c.icp_visible_only, c.icp_tolerance, c.icp_max_points,
                        c.icp_coarse_stride, c.icp_relative_tolerance, segment_tree=cand.segment_tree(),
                        figures=figures, from_model=c.icp_from_model, coarse_model_stride=c.icp_coarse_model_stride)
 
-    def _screen_icp(self, model, points: np.ndarray, T0, T_cam_floor) -> icp.IcpResult:
+    def _screen_icp(self, model, points: np.ndarray, T0, T_cam_floor, final: float) -> icp.IcpResult:
         """A short ICP (segment_screen_iterations) of a third of the model samples against
-        `points` (a subset of a segment), its figures on the same points."""
+        `points` (a subset of a segment), its figures on the same points at the segment's
+        radius `final`."""
         c, cloud = self.cfg, self._screen_cloud(model)
         r = icp.icp(cloud, points, T0, c.segment_screen_iterations, c.icp_max_dist, c.icp_max_dist_final,
                     T_cam_floor, c.icp_visible_only, c.icp_tolerance, 0, c.icp_coarse_stride,
                     c.icp_relative_tolerance, figures=False)
-        return icp.evaluate(cloud, points, r.T_cam_object, c.icp_max_dist_final, c.icp_visible_only, r.iterations)
+        return icp.evaluate(cloud, points, r.T_cam_object, final, c.icp_visible_only, r.iterations)
 
     def _figures(self, model: ObjectModel, cand: _Candidate, r: icp.IcpResult) -> dict:
         """The debug fit figures of a pose (icp.evaluate's where ICP ran without them)."""
@@ -668,12 +685,17 @@ class EdgeNode:
             pts = pts[np.linspace(0, len(pts) - 1, c.segment_screen_points).astype(int)]
         screened = None
         for model, T0 in starts:
-            screened = self._better(screened, model, self._screen_icp(model, pts, T0, T_cam_floor), frame, cand)
+            screened = self._better(screened, model, self._screen_icp(model, pts, T0, T_cam_floor, cand.final_radius),
+                                    frame, cand)
         model, r = screened
         return self._better(None, model, self._icp(model, cand, r.T_cam_object, T_cam_floor), frame, cand)
 
     def _better(self, best, model, r: icp.IcpResult, frame: Frame, cand: _Candidate | None = None):
-        r.cost = self._view_cost(model, r, frame) + (0.0 if cand is None else self._keypoint_cost(model, r, cand, frame))
+        if cand is not None:
+            r = self._with_figures(model, cand, r)
+        margin = self.cfg.icp_max_dist_final if cand is None else cand.final_radius
+        r.cost = self._view_cost(model, r, frame, margin) + (0.0 if cand is None else
+                                                             self._keypoint_cost(model, r, cand, frame))
         return (model, r) if best is None or r.cost < best[1].cost else best
 
     def _keypoint_cost(self, model: ObjectModel, r: icp.IcpResult, cand: _Candidate, frame: Frame) -> float:
@@ -695,11 +717,12 @@ class EdgeNode:
             best = min(best, float(np.minimum(d, c.icp_max_dist).mean()))
         return best
 
-    def _view_cost(self, model: ObjectModel, r: icp.IcpResult, frame: Frame) -> float:
+    def _view_cost(self, model: ObjectModel, r: icp.IcpResult, frame: Frame, margin: float) -> float:
         """Hypothesis score (lower is better): mean truncated segment-to-model distance plus
         a free-space term, the fraction of visible model points where the camera sees
-        farther than the model surface (it looks through where the object would be), times
-        icp_max_dist. Model points behind nearer surfaces (occluders) are not counted."""
+        farther than the model surface by more than `margin` (the segment's final ICP radius:
+        it looks through where the object would be), times icp_max_dist. Model points behind
+        nearer surfaces (occluders) are not counted."""
         c = self.cfg
         P = icp.visible_points(self._cloud(model), r.T_cam_object)
         P = P[P[:, 2] > 0.05]
@@ -709,7 +732,7 @@ class EdgeNode:
         observed = np.zeros(len(P))
         observed[inside] = frame.depth_m[uv[inside, 1], uv[inside, 0]]
         known = observed > 0
-        through = known & (observed > P[:, 2] + c.icp_max_dist_final)
+        through = known & (observed > P[:, 2] + margin)
         violation = through.sum() / max(1, known.sum())
         return r.cost_segment + c.icp_max_dist * float(violation)
 
@@ -720,11 +743,11 @@ class EdgeNode:
         poorly on small crops (on the tuning recordings, 5 of 64 online poses were on the right
         chair under another chair's name), the depth fit of the whole surface better."""
         r = self._with_figures(model, cand, r)
-        best = (self._view_cost(model, r, frame), cand, model, r)
+        best = (self._view_cost(model, r, frame, cand.final_radius), cand, model, r)
         for pnp_r, T_init in cand.alternatives:
             alt = dataclasses.replace(cand, pnp=pnp_r, T_init=T_init, alternatives=[])
             r_alt = self._with_figures(pnp_r.model, alt, self._icp(pnp_r.model, alt, T_init, T_cam_floor, figures=False))
-            cost = self._view_cost(pnp_r.model, r_alt, frame)
+            cost = self._view_cost(pnp_r.model, r_alt, frame, cand.final_radius)
             if cost < best[0]:
                 best = (cost, alt, pnp_r.model, r_alt)
         return best[1:]
@@ -734,7 +757,7 @@ class EdgeNode:
         if np.isfinite(r.cost_segment):
             return r
         c = self.cfg
-        return icp.evaluate(self._cloud(model), cand.points, r.T_cam_object, c.icp_max_dist_final,
+        return icp.evaluate(self._cloud(model), cand.points, r.T_cam_object, cand.final_radius,
                             c.icp_visible_only, r.iterations, cand.segment_tree())
 
     def _refine(self, cand: _Candidate, dist: float, frame: Frame, plane) -> Detection3D | None:
