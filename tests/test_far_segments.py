@@ -106,3 +106,38 @@ def test_two_far_chairs_side_by_side_stay_apart(chair):
     # A radius that grows with the noise in every direction (2 sigma_z) joins them.
     wide = pointcloud.euclidean_clusters(pts, 2 * a * 36.0, c.min_points)
     assert len(np.unique(owner[wide[0]])) == 2
+
+
+def test_far_chairs_get_poses_with_their_stage_counts(chair):
+    """The node end to end at 5 m (the recording's 2D keypoints): the fixed radius segments
+    nothing; the noise-aware clustering and fit figures give a pose of every chair, within a
+    few cm (the PnP pose is exact here; ICP against the noisy points moves it)."""
+    from runtime.sources import GtObject, gt_keypoints_2d
+
+    scenes = []
+    for seed in range(3):
+        T = geometry.make_T(Rotation.from_euler("z", 30 + 20 * seed, degrees=True).as_matrix(), [0, 0, 0])
+        frame, _, _ = _frame([posed(chair, T)], 5.0, seed)
+        frame.gt_objects = [GtObject(chair.name, "chair", T, 1,
+                                     gt_keypoints_2d(chair, frame.T_cam_world @ T, K, frame.dist, frame.size))]
+        scenes.append((frame, T))
+
+    def run(**edge):
+        node = EdgeNode({"edge": edge}, [chair], None, GroundTruthDetector({chair.name: chair.cls}))
+        errors = []
+        for frame, T in scenes:
+            for d in node.process(frame):
+                errors.append(geometry.symmetric_pose_error(frame.T_world_cam @ d.T_cam_object, T,
+                                                            chair.symmetry_transforms(), chair.mesh.centroid))
+        return node.stats, errors
+
+    stats, errors = run(cluster_noise_sigmas=0.0, icp_noise_sigmas=0.0)
+    assert (stats.detections, stats.segmented, stats.sent) == (3, 0, 0)
+    stats, errors = run()
+    assert (stats.segmented, stats.pnp, stats.associated, stats.icp_dropped, stats.sent) == (3, 3, 3, 0, 3)
+    for dt, dr in errors:
+        assert dt < 0.08 and dr < 20.0
+    # Without the noise-aware fit figures the same segments' right poses fall under the
+    # fitness gate (a 3 cm radius keeps few points with sigma_z 0.13 m at 5 m).
+    stats, _ = run(icp_noise_sigmas=0.0)
+    assert stats.segmented == 3 and stats.icp_dropped >= 1
