@@ -64,8 +64,12 @@ def test_iou_bandwidth_tracking_and_report(fixture_report):
     t = next(iter(res["tracking"].values()))
     assert t["num_frames"] == 3 and t["num_switches"] == 0 and t["mota"] == pytest.approx(1.0)
     report = (out / "report.md").read_text()
-    for heading in ("Pose errors", "IoU", "Bandwidth", "Static map", "Tracking", "Overlays"):
+    for heading in ("Pose errors", "IoU", "Bandwidth", "Static map", "Tracking", "Edge stage counts", "Overlays"):
         assert heading in report
+    # The edge nodes' stage counts, summed over the cameras: every camera frame, and no stage
+    # keeps more than the one before it.
+    stats = next(iter(res["edge_stats"].values()))
+    assert stats["frames"] == 12 and stats["detections"] >= stats["segmented"] >= stats["sent"] > 0
     assert "PnP + ICP fused on the backend" in report and "PnP + ICP on the backend" in report
     images = [l.split("(", 1)[1].rstrip(")") for l in report.splitlines() if l.startswith("![")]
     assert any("overlay" in i for i in images) and any("pose_errors" in i for i in images)
