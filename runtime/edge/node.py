@@ -720,8 +720,8 @@ class EdgeNode:
     def _view_cost(self, model: ObjectModel, r: icp.IcpResult, frame: Frame, margin: float) -> float:
         """Hypothesis score (lower is better): mean truncated segment-to-model distance plus
         a free-space term, the fraction of visible model points where the camera sees
-        farther than the model surface by more than `margin` (the segment's final ICP radius:
-        it looks through where the object would be), times icp_max_dist. Model points behind
+        farther than the model surface by more than `margin` (the segment's fit radius,
+        _final_radius: it looks through where the object would be), times icp_max_dist. Model points behind
         nearer surfaces (occluders) are not counted."""
         c = self.cfg
         P = icp.visible_points(self._cloud(model), r.T_cam_object)
