@@ -120,6 +120,9 @@ def test_merge_takes_the_class_of_the_rendered_scenes(tmp_path):
         (scenes / f"{i:06d}.done").write_text("")
     assert dataset.main(["merge", "--out", str(tmp_path)]) == 0
     doc = json.loads((tmp_path / "annotations" / "train.json").read_text())
-    assert [c["name"] for c in doc["categories"]] == ["table"] and len(doc["annotations"]) == 2
+    names = [c["name"] for c in doc["categories"]]
+    # The target class first (the keypoint category), then the mask-only categories of the
+    # static scene and persons (edgemap/masks.py); never the render default's chair.
+    assert names[0] == "table" and "chair" not in names and len(doc["annotations"]) == 2
     with pytest.raises(DatasetError, match="000000.json: field 'annotations\\[\\].category_id'"):
         dataset.main(["merge", "--out", str(tmp_path), "--class", "chair"])
