@@ -3,6 +3,7 @@ and the ObjectMessages a sensor would send for a known world pose."""
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 
 import numpy as np
@@ -77,3 +78,11 @@ def message(model, cam: Camera, T_world_object: np.ndarray, seq: int, stamp: flo
     return ObjectMessage(cam.sensor_id, seq, stamp, CATEGORY_IDS[model.cls], object_id(model.name), T_cam[:3, 3],
                          Rotation.from_matrix(R).as_quat(), dist,
                          cam.T_world_cam[:3, :3].T @ cov_world @ cam.T_world_cam[:3, :3], 0.9, 100, detection)
+
+
+def wait_for(cond, what: str, limit_s: float = 60.0, poll_s: float = 0.02) -> None:
+    """Poll until cond() holds; fail naming `what` after limit_s (generous: loaded machines)."""
+    deadline = time.monotonic() + limit_s
+    while not cond():
+        assert time.monotonic() < deadline, f"gave up waiting for {what}"
+        time.sleep(poll_s)

@@ -340,16 +340,22 @@ def test_onnx_detector_card_errors_name_the_field(tmp_path):
         OnnxDetector(tmp_path / "det.onnx")
 
 
+def _world_height(frame) -> np.ndarray:
+    """(H, W) world z of every pixel with depth, NaN elsewhere."""
+    pts = pointcloud.depth_points(frame.depth_m, frame.depth_m > 0, frame.K)
+    z = np.full(frame.depth_m.shape, np.nan)
+    vv, uu = np.nonzero(frame.depth_m > 0)
+    z[vv, uu] = geometry.transform_points(frame.T_world_cam, pts)[:, 2]
+    return z
+
+
 def test_grown_instances_recover_the_parts_the_network_missed(chair):
     from runtime.edge.segmentation import Detection2D, grow_detections, grow_instance, mask_box
 
     # Two chairs 0.65 m apart; the "network" found only the seat top of the first one.
     poses = [(chair, np.eye(4)), (chair, geometry.make_T(np.eye(3), [0, 0.65, 0]))]
     frame, ids = scene_frame(poses, w=200, h=150, eye=(2.0, 0.3, 1.4), target=(0, 0.3, 0.4))
-    pts = pointcloud.depth_points(frame.depth_m, frame.depth_m > 0, frame.K)
-    z = np.full(frame.depth_m.shape, np.nan)
-    vv, uu = np.nonzero(frame.depth_m > 0)
-    z[vv, uu] = geometry.transform_points(frame.T_world_cam, pts)[:, 2]
+    z = _world_height(frame)
     seat = (ids == 0) & (np.abs(z - 0.45) < 0.025)
     assert 50 < seat.sum() < 0.5 * (ids == 0).sum()
     free = ~seat
@@ -378,10 +384,7 @@ def test_shared_grow_grows_each_seed_over_its_own_object(chair):
 
     poses = [(chair, np.eye(4)), (chair, geometry.make_T(np.eye(3), [0, 0.65, 0]))]
     frame, ids = scene_frame(poses, w=200, h=150, eye=(2.0, 0.3, 1.4), target=(0, 0.3, 0.4))
-    pts = pointcloud.depth_points(frame.depth_m, frame.depth_m > 0, frame.K)
-    z = np.full(frame.depth_m.shape, np.nan)
-    vv, uu = np.nonzero(frame.depth_m > 0)
-    z[vv, uu] = geometry.transform_points(frame.T_world_cam, pts)[:, 2]
+    z = _world_height(frame)
     seats = [(ids == i) & (np.abs(z - 0.45) < 0.025) for i in (0, 1)]
     assert all(50 < s.sum() < 0.5 * (ids == i).sum() for i, s in enumerate(seats))
     grown = grow_shared(seats, ~(seats[0] | seats[1]), frame, radius=0.05)

@@ -13,7 +13,7 @@ import time
 import numpy as np
 import pytest
 
-from backend_helpers import make_chair, make_table, pose, ring_cameras
+from backend_helpers import make_chair, make_table, pose, ring_cameras, wait_for
 from edgemap.config import CONFIG_DIR, ConfigError, load_config
 from runtime.backend import foxglove as fox
 from runtime.backend.node import Backend
@@ -82,13 +82,6 @@ def _decoder(channel: dict):
     return cls.FromString
 
 
-def _wait(cond, what: str, limit_s: float = 60.0):
-    deadline = time.monotonic() + limit_s
-    while not cond():
-        assert time.monotonic() < deadline, f"gave up waiting for {what}"
-        time.sleep(0.05)
-
-
 def test_a_foxglove_client_sees_cameras_tracks_meshes_and_the_static_map(tmp_path):
     chair, table, cams = make_chair(tmp_path / "chair"), make_table(tmp_path / "table"), ring_cameras(3)
     out = fox.FoxgloveOutputs(port=0)
@@ -111,10 +104,10 @@ def test_a_foxglove_client_sees_cameras_tracks_meshes_and_the_static_map(tmp_pat
             time.sleep(0.05)
         centres = np.array([[0.0, 0.0, 0.0], [0.05, 0.0, 0.0], [0.0, 2.0, 1.0]])
         out.log_static_map(centres, np.array([1, 1, 2]), 0.05)
-        _wait(lambda: client.messages(fox.STATIC_TOPIC), "the static map")
+        wait_for(lambda: client.messages(fox.STATIC_TOPIC), "the static map")
         for j in range(k, k + 6):  # the objects leave: their tracks end
             send(b, cams, j, [])
-        _wait(lambda: any(m.deletions for m in client.messages(fox.SCENE_TOPIC)), "the deletions")
+        wait_for(lambda: any(m.deletions for m in client.messages(fox.SCENE_TOPIC)), "the deletions")
     finally:
         client.close()
         b.close()

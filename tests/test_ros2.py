@@ -7,7 +7,7 @@ import time
 import numpy as np
 import pytest
 
-from backend_helpers import make_chair, make_table, pose, ring_cameras
+from backend_helpers import make_chair, make_table, pose, ring_cameras, wait_for
 from edgemap import ros2_types as rt
 from edgemap.message_log import McapMessageLog, read_mcap_messages
 from edgemap.tracks import read_tracks
@@ -38,13 +38,6 @@ def test_type_hashes_match_the_ros2_interfaces():
     assert len(att) == 33 and struct.unpack("<qqB", att[:17]) == (7, 123, 16) and att[17:] == bytes(range(16))
 
 
-def _wait(cond, what: str, limit_s: float = 60.0):
-    deadline = time.monotonic() + limit_s
-    while not cond():
-        assert time.monotonic() < deadline, f"gave up waiting for {what}"
-        time.sleep(0.02)
-
-
 def test_a_zenoh_subscriber_receives_the_tracks_as_ros2_messages(scene):
     chair, table, cams = scene
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
@@ -59,14 +52,14 @@ def test_a_zenoh_subscriber_receives_the_tracks_as_ros2_messages(scene):
         subs = [ros_side.session.declare_subscriber(k, keep) for k in ("edgemap/tracks", "tf", "0/edgemap/tracks/*/*")]
         pub = ros2.ZenohRos2Publisher(backend_side.session)
         b = Backend(CFG, [chair, table], cams, outputs=[ros2.Ros2Outputs(pub)])
-        _wait(lambda: all(p.matching_status.matching for p in pub.publishers("/edgemap/tracks")), "the subscribers")
+        wait_for(lambda: all(p.matching_status.matching for p in pub.publishers("/edgemap/tracks")), "the subscribers")
         T_chair, T_table = pose(1.0, 0.5, 30), pose(-0.5, -0.5, 100)
         for k in range(3):
             send(b, cams, k, [(chair, T_chair), (table, T_table)], segments=True)
         b.flush()
         n_frames = b.counters.frame_sets
-        _wait(lambda: len([g for g in got if g[0] == "edgemap/tracks"]) == n_frames, "every frame-set's tracks")
-        _wait(lambda: len([g for g in got if g[0].startswith("0/")]) == n_frames, "the rmw_zenoh copies")
+        wait_for(lambda: len([g for g in got if g[0] == "edgemap/tracks"]) == n_frames, "every frame-set's tracks")
+        wait_for(lambda: len([g for g in got if g[0].startswith("0/")]) == n_frames, "the rmw_zenoh copies")
         tokens = sorted(str(r.ok.key_expr) for r in ros_side.session.liveliness().get("@ros2_lv/**") if r.ok)
         zid = str(backend_side.session.zid())
         b.close()

@@ -19,7 +19,6 @@ from __future__ import annotations
 import ipaddress
 import logging
 import time
-from functools import lru_cache
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -125,20 +124,9 @@ def _transform(stamp: float, child: str, T: np.ndarray):
                                 translation=_vec(T[:3, 3]), rotation=_quat_xyzw(Rotation.from_matrix(T[:3, :3]).as_quat()))
 
 
-@lru_cache(maxsize=64)
-def _glb(mesh_key: str, vertices: bytes, faces: bytes) -> bytes:
-    """The mesh as binary glTF (trimesh's exporter), built once per object model."""
-    import trimesh
-
-    v = np.frombuffer(vertices, np.float64).reshape(-1, 3)
-    f = np.frombuffer(faces, np.int64).reshape(-1, 3)
-    return trimesh.Trimesh(v, f, process=False).export(file_type="glb")
-
-
 def model_glb(model) -> bytes:
-    v = np.ascontiguousarray(model.mesh.vertices, np.float64)
-    f = np.ascontiguousarray(model.mesh.faces, np.int64)
-    return _glb(model.name, v.tobytes(), f.tobytes())
+    """The mesh as binary glTF (trimesh's exporter)."""
+    return model.mesh.export(file_type="glb")
 
 
 def static_cloud(stamp: float, centres: np.ndarray, labels: np.ndarray):
@@ -177,6 +165,7 @@ class FoxgloveOutputs:
         self.clock = clock
         self._live: set[int] = set()
         self._mesh_sent: dict[int, float] = {}
+        self._glb: dict[str, bytes] = {}  # object name -> its mesh as glTF, built once
         self.dropped = 0  # messages the server failed to take
         log.info("backend: Foxglove WebSocket server at %s", self.url)
 
@@ -194,7 +183,7 @@ class FoxgloveOutputs:
             if last is None or stamp - last >= self.mesh_period_s or stamp < last:
                 # The mesh is the heaviest part: sent when the track appears, then every
                 # mesh_period_s for viewers that join late; frame-locked to the track's frame.
-                entities.append(self._mesh_entity(stamp, frame, t.track_id, model))
+                entities.append(self._mesh_entity(stamp, frame, t.track_id, self._model_glb(model)))
                 self._mesh_sent[t.track_id] = stamp
         fm = _fm()
         deletions = []
@@ -237,11 +226,16 @@ class FoxgloveOutputs:
         return fm.SceneEntity(timestamp=_timestamp(stamp), frame_id=frame, id=f"track/{t.track_id}",
                               frame_locked=True, metadata=meta, cubes=cubes, texts=[label])
 
+    def _model_glb(self, model) -> bytes:
+        if model.name not in self._glb:
+            self._glb[model.name] = model_glb(model)
+        return self._glb[model.name]
+
     @staticmethod
-    def _mesh_entity(stamp, frame, track_id, model):
+    def _mesh_entity(stamp, frame, track_id, glb_bytes: bytes):
         fm = _fm()
         glb = fm.ModelPrimitive(pose=_pose((0, 0, 0)), scale=_vec((1, 1, 1)), color=_colour(track_colour(track_id), 0.8),
-                                override_color=True, media_type="model/gltf-binary", data=model_glb(model))
+                                override_color=True, media_type="model/gltf-binary", data=glb_bytes)
         return fm.SceneEntity(timestamp=_timestamp(stamp), frame_id=frame, id=f"mesh/{track_id}", frame_locked=True,
                               models=[glb])
 
