@@ -144,7 +144,8 @@ def test_backend_restart_keeps_tracks_consistent(scene, tmp_path):
     for k in range(3):
         send(b, cams, k, objs(k))
     ids_before = {o["object"]: o["track_id"] for o in read_tracks(out)[-1]["objects"]}
-    del b  # killed: no close, no flush
+    b.state_writer.flush()  # the state writer has written the last frame-set's state
+    del b  # then killed: no close, no flush
     b2 = Backend(CFG, [chair, table], cams, out_path=out, state_path=state)
     send(b2, cams, 2, objs(2))  # replayed after the restart: late, dropped
     assert b2.sync.stats.late == 3

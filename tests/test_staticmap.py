@@ -419,3 +419,69 @@ def test_the_map_is_written_off_the_frame_set_loop(tmp_path, monkeypatch):
     b.close()
     assert len(taker.maps) >= 2 and taker.threads == {threading.main_thread()}
     assert (tmp_path / "MAP.ply").is_file()
+
+
+def test_the_grid_state_file_is_open3ds_own_format(tmp_path):
+    """StaticMap.save (a snapshot written in any thread) gives the arrays Open3D's
+    VoxelBlockGrid.save writes, and Open3D's load reads it back into the same map."""
+    smap = StaticMap()
+    integrate(smap, cameras(), [_floor(), _box(*CABINET)])
+    smap.grid.save(str(tmp_path / "open3d.npz"))
+    smap.save(tmp_path / "ours.npz")
+    theirs, ours = np.load(tmp_path / "open3d.npz"), np.load(tmp_path / "ours.npz")
+    assert sorted(ours.keys()) == sorted(theirs.keys())
+    order = lambda z: np.lexsort(z["key"].T)
+    for k in theirs.keys():
+        a, b = theirs[k], ours[k]
+        if k == "key" or k.startswith("value_"):
+            a, b = a[order(theirs)], b[order(ours)]
+        assert a.dtype == b.dtype and a.shape == b.shape and np.array_equal(a, b), k
+    again = StaticMap.load(tmp_path / "ours.npz")
+    (c0, l0), (c1, l1) = smap.occupied(), again.occupied()
+    assert len(c0) > 300 and np.array_equal(c0[np.lexsort(c0.T)], c1[np.lexsort(c1.T)])
+
+
+def test_a_backend_stopped_right_after_a_frame_set_restores_all_it_saved(tmp_path, monkeypatch):
+    """Stopped (close) right after its last frame-set, with the state writer still busy: close
+    waits until the tracks, sub-maps and the static map's grid of that frame-set are on disk,
+    and a new backend restores exactly them. The grid's period is long, so only the stop saves it."""
+    import time
+
+    from backend_helpers import message
+    from runtime.backend import state as state_module
+    from runtime.backend import staticmap
+
+    slow_grid, slow_state = staticmap.GridSnapshot.save, state_module.save_state
+
+    def late(real):
+        def write(*args):
+            time.sleep(0.3)  # the writer is still at it when close is called
+            return real(*args)
+        return write
+
+    monkeypatch.setattr(staticmap.GridSnapshot, "save", late(slow_grid))
+    monkeypatch.setattr(state_module, "save_state", late(slow_state))
+    cams, chair = cameras(), make_chair(tmp_path / "chair")
+    state, out = tmp_path / "state.json", tmp_path / "MAP.ply"
+    cfg = {"sync": {"max_lag_s": None, "timeout_s": None}, "tracking": {"tau_track": 0.5},
+           "static_map": {"state_period_s": 1e6}}
+    meshes = [_floor(), _box(*CABINET)]
+    first = Backend(cfg, [chair], cams, state_path=state, static_map_path=out)
+    for k in range(3):
+        for sid, cam in cams.items():
+            first.receive(static_key(sid), view(cam, meshes, stamp=float(k), seq=k).encode())
+            m = message(chair, cam, pose(-1.0 + 0.1 * k, 0.8), k, float(k))
+            first.receive(objects_key(sid), FramePacket.from_messages(sid, k, float(k), [m]).encode())
+    first.flush()
+    first.close()  # integrates the views still waiting, then saves
+    saved = json.loads(json.dumps(first.state()))
+    before, labels_before = first.static_map.occupied()
+    assert first.state_writer.written >= 1 and static_state_path(state).is_file()
+    again = Backend(cfg, [chair], cams, state_path=state, static_map_path=out)
+    assert saved["tracker"]["tracks"] and again.tracker.state() == saved["tracker"]
+    assert again.sync.last_emitted == saved["last_emitted"] == 2.0
+    restored, labels = again.static_map.occupied()
+    o0, o1 = np.lexsort(before.T), np.lexsort(restored.T)
+    assert len(before) > 300 and np.array_equal(before[o0], restored[o1])
+    assert np.array_equal(labels_before[o0], labels[o1])
+    again.close()

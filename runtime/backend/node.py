@@ -3,7 +3,8 @@
 Backend.receive(key, payload) takes the raw bytes of one transport sample; every frame-set the
 synchroniser releases is fused (runtime.backend.fusion), tracked (runtime.backend.tracking), merged into the
 tracks' voxel sub-maps (runtime.backend.submap), written as one TRACKS.jsonl line and, when a state
-file is configured, saved atomically so that a restarted backend continues the same tracks.
+file is configured, handed to the state writer (runtime.backend.state: a thread that writes it
+atomically) so that a restarted backend continues the same tracks.
 Malformed bytes are logged, counted in `Backend.counters` and dropped; nothing a sensor sends
 can stop the backend.
 """
@@ -27,7 +28,7 @@ from runtime.backend.sync import FrameSet, SensorFrame, Synchronizer
 from runtime.backend.tracking import Tracker
 from edgemap.calibration import Camera
 from edgemap.tracks import TracksWriter, object_record, track_record
-from runtime.backend.state import load_state, save_state
+from runtime.backend.state import StateWriter, load_state
 from runtime.backend.staticmap import DEFAULTS as STATIC_DEFAULTS
 from runtime.transport import ALL_OBJECTS, ALL_SEGMENTS, ALL_STATIC, FramePacket, SegmentPacket, StaticPacket, sensor_of_key
 
@@ -146,6 +147,7 @@ class Backend:
             from runtime.backend.mapwriter import MapWriter
 
             self._map_writer = MapWriter(self.static_map_path)
+        self.state_writer = StateWriter(state_path, static_state_path(state_path)) if state_path else None
         self.writer = TracksWriter(out_path, append=resumed) if out_path else None
 
     # ----- input -----
@@ -245,13 +247,14 @@ class Backend:
                 self.counters.static_superseded += before - len(self._static_pending)
             self._static_pending.append(packet)
 
-    def _update_static(self, final: bool = False) -> None:
+    def _update_static(self, final: bool = False):
         """Integrate waiting static views, at most views_per_frame_set of them (0: all; all
         when `final`): a view costs about 10 ms, and views come at about 1 Hz per sensor, so
-        a live backend spreads them over its frame-sets. Then write the map and its state
-        when due (and always when `final`)."""
+        a live backend spreads them over its frame-sets. Then write the map when due (and
+        always when `final`). Returns the grid's snapshot when its state is due (and when
+        `final`), for the state writer; else None."""
         if self.static_map is None:
-            return
+            return None
         self._publish_static_map()
         c = self.cfg["static_map"]
         budget = int(c["views_per_frame_set"])
@@ -260,18 +263,23 @@ class Backend:
         for p in todo:
             self.static_map.integrate(p.depth_m, p.labels, p.K, self.cameras[p.sensor_id].T_world_cam, self._last_boxes)
         now = self.clock()
+        snapshot = None  # one copy of the grid's blocks for the map and the state when both are due
         if final or now - self._static_written >= float(c["write_period_s"]):
-            self.write_static_map(wait=final)
+            snapshot = self.static_map.snapshot()
+            self.write_static_map(wait=final, snapshot=snapshot)
             self._static_written = now
         if self.state_path and (final or now - self._static_saved >= float(c["state_period_s"])):
-            self.static_map.save(static_state_path(self.state_path))
             self._static_saved = now
+            return snapshot if snapshot is not None else self.static_map.snapshot()
+        return None
 
-    def write_static_map(self, wait: bool = False) -> None:
-        """MAP.ply of the map now, written by the writer thread (runtime/backend/mapwriter.py):
-        the loop only copies the grid's blocks. wait: until it (and every earlier write) is on
-        disk and has gone to the outputs."""
-        self._map_writer.submit(self.static_map.snapshot(), self._last_boxes, self.static_map.packets, always=wait)
+    def write_static_map(self, wait: bool = False, snapshot=None) -> None:
+        """MAP.ply of the map now (or of `snapshot`, a copy of its grid taken in this
+        frame-set), written by the writer thread (runtime/backend/mapwriter.py): the loop only
+        copies the grid's blocks. wait: until it (and every earlier write) is on disk and has
+        gone to the outputs."""
+        snapshot = snapshot if snapshot is not None else self.static_map.snapshot()
+        self._map_writer.submit(snapshot, self._last_boxes, self.static_map.packets, always=wait)
         if wait:
             self._publish_static_map(wait=True)
 
@@ -350,11 +358,11 @@ class Backend:
         self.counters.frame_sets += 1
         if self.static_map is not None:  # the boxes need the meshes: only the map uses them
             self._last_boxes = self._boxes(result.tracks)
-        self._update_static()
+        grid = self._update_static()
         if self.writer:
             self.writer.write(track_record(fs.stamp, fs.name, result.records))
-        if self.state_path:
-            save_state(self.state(), self.state_path)
+        if self.state_writer is not None:  # the snapshot here, the JSON and the writes in the writer's thread
+            self.state_writer.submit(self.state(), grid)
         if self.viz:
             self.viz.log_frame(self, result)
         for out in self.outputs:
@@ -445,7 +453,10 @@ class Backend:
         if self._closed:
             return
         self._closed = True
-        self._update_static(final=True)
+        grid = self._update_static(final=True)
+        if self.state_writer is not None:  # everything the last frame-set saved, on disk before close returns
+            self.state_writer.submit(self.state(), grid)
+            self.state_writer.close()
         if self._map_writer is not None:
             self._map_writer.close()
         for out in self.outputs:

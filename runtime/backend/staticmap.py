@@ -26,10 +26,9 @@ open3d is imported here only, when a StaticMap is made.
 """
 from __future__ import annotations
 
+import io
 import json
 import logging
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -164,18 +163,9 @@ class StaticMap:
 
     # ----- restart
     def save(self, path: str | Path) -> Path:
-        """The grid (TSDF, weights, class shares) as Open3D's .npz, written atomically."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".npz")
-        os.close(fd)
-        try:
-            self.grid.save(tmp)
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-        return path
+        """The grid (TSDF, weights, class shares) in Open3D's .npz, written atomically (what
+        the backend's state writer does with a snapshot, GridSnapshot.save)."""
+        return self.snapshot().save(path)
 
     @classmethod
     def load(cls, path: str | Path, **cfg) -> "StaticMap":
@@ -244,6 +234,21 @@ class GridSnapshot:
         path = Path(path)
         write_map(path, centres, labels, self.voxel_size)
         return path, len(centres), (centres, labels)
+
+    def save(self, path: str | Path) -> Path:
+        """The blocks as the .npz that Open3D's VoxelBlockGrid.save writes and .load reads
+        (block keys, one value array per attribute in attr_names order, each attribute's
+        index, the device, block resolution and voxel size; test_staticmap checks it against
+        Open3D's own file), written with an atomic, fsynced write. Written here, not by Open3D:
+        Open3D saves a live grid only, which the loop would have to stop integrating into while
+        it is written; this saves the snapshot, in any thread."""
+        buf = io.BytesIO()
+        np.savez(buf, value_000=self.tsdf[..., None], value_001=self.weight[..., None], value_002=self.share,
+                 key=self.keys.astype(np.int32), attr_name_tsdf=np.array([0], np.int32),
+                 attr_name_weight=np.array([1], np.int32), attr_name_color=np.array([2], np.int32),
+                 **{"CPU:0": np.array(0, np.uint8)}, block_resolution=np.array([self.res], np.int64),
+                 voxel_size=np.array([self.voxel_size], np.float32))
+        return atomic_write_bytes(path, buf.getbuffer())
 
 
 def _labels(share: np.ndarray) -> np.ndarray:
