@@ -1,6 +1,6 @@
 """Backend update time against the number of sensors and objects.
 
-    python -m evaluation.bench_backend [--sensors 4 16 64] [--objects 10 100] [--frames 8] [--seed 0] [--ros2]
+    python -m evaluation.bench_backend [--sensors 4 16 64] [--objects 10 100] [--frames 8] [--seed 0] [--ros2] [--state]
         [--config configs/runtime.yaml] [--set backend.fusion.identity_radius=0] [--json FIGURES.json] [--plot COST.png [--compare OTHER.json]]
 
 Synthetic but real bytes: every sensor on a ring sees every object (the worst case for the
@@ -14,13 +14,18 @@ object count; --compare draws another run's --json beside it, dashed). --ros2 ad
 outputs cost on top (runtime.backend.ros2: building and CDR-encoding the tracks, tf and markers
 of a frame-set, no network; every object carries the mesh of the catalogue's office chair or
 apron table, sent once, when its track appears): median CPU ms and bytes per frame-set, and the
-bytes of the frame-set that carried the meshes.
+bytes of the frame-set that carried the meshes. --state runs the backend with a state file (in a
+temporary folder): the frame-set loop takes the state's snapshot, the state writer's thread
+encodes and writes it (runtime/backend/state.py); it adds the loop thread's own CPU time per
+frame-set (time.thread_time, `loop_ms_median`) beside the process's, which counts the writer
+thread's work when it falls inside a frame-set.
 """
 from __future__ import annotations
 
 import argparse
 import json
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -91,10 +96,18 @@ def backend_config(path: Path, overrides: list[str] = ()) -> dict:
 
 
 def bench(n_sensors: int, n_objects: int, frames: int, seed: int, config: dict | None = None,
-          ros2: bool = False) -> dict:
+          ros2: bool = False, state: bool = False) -> dict:
     """Median and minimum CPU seconds per frame-set (the first one left out when there are
     more); with ros2 also the ROS 2 outputs' median CPU ms and bytes per frame-set and the
-    bytes of the first frame-set's outputs."""
+    bytes of the first frame-set's outputs; with state, a state file written (the loop
+    thread's own median CPU ms beside)."""
+    if state:
+        with tempfile.TemporaryDirectory() as tmp:
+            return _bench(n_sensors, n_objects, frames, seed, config, ros2, Path(tmp) / "state.json")
+    return _bench(n_sensors, n_objects, frames, seed, config, ros2, None)
+
+
+def _bench(n_sensors, n_objects, frames, seed, config, ros2, state_path) -> dict:
     rng = np.random.default_rng(seed)
     cams, models = ring(n_sensors), objects(n_objects)
     side = int(np.ceil(np.sqrt(n_objects)))
@@ -102,20 +115,24 @@ def bench(n_sensors: int, n_objects: int, frames: int, seed: int, config: dict |
                     [1.5 * (i % side), 1.5 * (i // side), 0.0]) for i in range(n_objects)]
     sink = _Ros2Cost(models) if ros2 else None
     backend = Backend(config or dict(sync=dict(max_lag_s=None, timeout_s=None)), models, cams,
-                      outputs=[sink] if sink else [])
-    times = []
+                      outputs=[sink] if sink else [], state_path=state_path)
+    times, loop = [], []
     for k in range(frames):
         packets = frame_packets(cams, models, poses, k, rng)
-        t0 = time.process_time()
+        t0, l0 = time.process_time(), time.thread_time()
         for key, data in packets:
             backend.receive(key, data)
         times.append(time.process_time() - t0)
+        loop.append(time.thread_time() - l0)
     assert backend.counters.frame_sets == frames and len(backend.tracker.confirmed()) == n_objects
+    backend.close()
     if sink is not None:  # the backend's own cost: the ROS 2 outputs are reported apart
         times = [t - c for t, c in zip(times, sink.cpu)]
     t = times[1:] if frames > 1 else times
     out = dict(sensors=n_sensors, objects=n_objects, messages=n_sensors * n_objects, frames=len(t),
                ms_median=round(1000 * float(np.median(t)), 3), ms_min=round(1000 * float(np.min(t)), 3))
+    if state_path is not None:
+        out["loop_ms_median"] = round(1000 * float(np.median(loop[1:] if frames > 1 else loop)), 3)
     if sink is not None:
         out.update(ros2_ms=round(1000 * float(np.median(sink.cpu[1:] or sink.cpu)), 3),
                    ros2_bytes=float(np.median(sink.bytes[1:] or sink.bytes)), ros2_bytes_meshes=sink.bytes[0])
@@ -181,6 +198,7 @@ def main(argv=None) -> None:
     ap.add_argument("--frames", type=int, default=8)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--ros2", action="store_true", help="also what the ROS 2 outputs cost per frame-set")
+    ap.add_argument("--state", action="store_true", help="with a state file (the loop thread's own CPU time beside)")
     ap.add_argument("--config", type=Path, default=CONFIG_DIR / "runtime.yaml", help="runtime config (its backend section)")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                     help="override a runtime config value, e.g. backend.fusion.identity_radius=0")
@@ -199,19 +217,22 @@ def main(argv=None) -> None:
         return
     cfg = backend_config(args.config, args.overrides)
     head = f"{'sensors':>8} {'objects':>8} {'messages':>9} {'ms/frame-set':>13}"  # evaluation.results reads these 4
-    print(head + (f" {'ros2 cpu ms':>12} {'ros2 kB':>8} {'ros2 kB, meshes':>16}" if args.ros2 else ""))
+    print(head + (f" {'ros2 cpu ms':>12} {'ros2 kB':>8} {'ros2 kB, meshes':>16}" if args.ros2 else "")
+          + (f" {'loop thread ms':>15}" if args.state else ""))
     rows = []
     for s in args.sensors:
         for o in args.objects:
-            r = bench(s, o, args.frames, args.seed, cfg, args.ros2)
+            r = bench(s, o, args.frames, args.seed, cfg, args.ros2, args.state)
             rows.append(r)
             line = f"{s:>8} {o:>8} {s * o:>9} {r['ms_median']:>13.1f}"
             if args.ros2:
                 line += f" {r['ros2_ms']:>12.1f} {r['ros2_bytes'] / 1000:>8.1f} {r['ros2_bytes_meshes'] / 1000:>16.1f}"
+            if args.state:
+                line += f" {r['loop_ms_median']:>15.1f}"
             print(line, flush=True)
     if args.json:
         atomic_write_text(args.json, json.dumps(dict(unit="CPU ms per frame-set", config=str(args.config), overrides=args.overrides,
-                                                     frames=args.frames, seed=args.seed, rows=rows), indent=1) + "\n")
+                                                     frames=args.frames, seed=args.seed, state=args.state, rows=rows), indent=1) + "\n")
     if args.plot:
         compare = json.loads(args.compare.read_text())["rows"] if args.compare else None
         print(f"plot: {plot(rows, args.plot, compare, args.labels)}", file=sys.stderr)

@@ -16,7 +16,10 @@ rule gives (a look every edge.static_period_s, a view sent on change or every
 edge.static_keepalive_s): each camera's first frame held still for --hold seconds (a room where
 nothing moves), then the recording (the chair moves), bytes sent over that time. The map's
 write: the whole of it, and the snapshot of the grid the frame-set loop takes before the
-writer thread does the rest (runtime/backend/mapwriter.py).
+writer thread does the rest (runtime/backend/mapwriter.py). The map's state (the grid's .npz
+beside the backend's state file, every backend.static_map.state_period_s): the state writer
+thread's write of the same snapshot (`state_write_ms`; runtime/backend/state.py), CPU and
+wall clock (it fsyncs).
 """
 from __future__ import annotations
 
@@ -94,7 +97,8 @@ def replay(views: list, hold_s: float, period_s: float):
 def backend_times(seq_dir: Path, by_stamp: dict, bcfg: dict, passes: int):
     """CPU seconds per frame-set (decode + integrate every packet) and per view, the final
     write's (snapshot, occupied voxels, MAP.ply), the snapshot's alone (what the frame-set loop
-    pays; the writer thread does the rest), the map's voxels."""
+    pays; the writer thread does the rest), the map's voxels, and the state write's CPU and
+    wall seconds (the snapshot's .npz)."""
     from runtime.backend.staticmap import StaticMap
     from runtime.launch import cameras_from_sequence
     from runtime.transport import StaticPacket
@@ -117,7 +121,10 @@ def backend_times(seq_dir: Path, by_stamp: dict, bcfg: dict, passes: int):
         snapshot_s = time.process_time() - t0
         _, n, _ = snap.write(Path(tmp) / "MAP.ply")
         write_s = time.process_time() - t0
-    return times, views, write_s, snapshot_s, n
+        t0, w0 = time.process_time(), time.perf_counter()
+        snap.save(Path(tmp) / "STATE.static.npz")
+        state_s = (time.process_time() - t0, time.perf_counter() - w0)
+    return times, views, write_s, snapshot_s, n, state_s
 
 
 def main(argv=None) -> int:
@@ -137,7 +144,7 @@ def main(argv=None) -> int:
     seq = resolve_sequence(args.source)
     by_stamp, edge_s, sending = edge_packets(seq, cfg, args.hold)
     sizes = [len(b) for v in by_stamp.values() for b in v]
-    backend_s, view_s, write_s, snapshot_s, voxels = backend_times(seq, by_stamp, merged_config(cfg.get("backend"))["static_map"],
+    backend_s, view_s, write_s, snapshot_s, voxels, state_s = backend_times(seq, by_stamp, merged_config(cfg.get("backend"))["static_map"],
                                                args.passes)
     period = float(cfg.get("edge", {}).get("static_period_s", 1.0))
     budget = int(merged_config(cfg.get("backend"))["static_map"]["views_per_frame_set"])
@@ -152,7 +159,8 @@ def main(argv=None) -> int:
                views_per_frame_set=budget,
                backend_ms_per_frame_set=1000 * statistics.median(view_s) * (budget if budget > 0 else len(sizes) / len(by_stamp)),
                backend_ms_per_frame_set_every_view=1000 * statistics.median(backend_s),
-               write_ms=1000 * write_s, snapshot_ms_in_loop=1000 * snapshot_s, voxels=voxels)
+               write_ms=1000 * write_s, snapshot_ms_in_loop=1000 * snapshot_s, voxels=voxels,
+               state_write_ms=1000 * state_s[0], state_write_wall_ms=1000 * state_s[1])
     for k, v in out.items():
         print(f"{k:>28}: {round(v, 2) if isinstance(v, float) else v}")
     if args.json:
