@@ -18,7 +18,19 @@ fall in a voxel (single noisy pixels are no surface). Figures:
 - object_voxels: such voxels inside any object's box at the last frame;
 - walls, with the generator's scene.json beside the recording: of the voxels on a wall (within
   one voxel of the room's side planes), the share labelled wall (`wall_recall`), and of those
-  labelled wall the share on a wall (`wall_precision`).
+  labelled wall the share on a wall (`wall_precision`);
+- labels against the masks, where the recording's frames say `static_labels` (their instance
+  masks carry the static scene's ids, edgemap/masks.py: floor, wall, ceiling, furniture and
+  clutter): the same back-projected depth with each pixel's class, one class per voxel (the
+  majority of its pixels, at least `--min-points` of them). Each map voxel within `--tolerance`
+  of such a voxel is scored against the nearest one's class, each class against the map label
+  it is learned as (floor, wall, ceiling; furniture and clutter: `other`): `label_confusion`
+  (mask class -> map label -> map voxels), `label_accuracy` (the share of those voxels with
+  their class's label), and per class in `class_figures`: `precision` (of the map voxels
+  labelled with the class's label, the share on that class), `recall` (of the map voxels on
+  the class, the share with its label), `coverage` (of the class's voxels, the share with a
+  map voxel within `--tolerance`, any label), the class's voxels and the map voxels on it.
+  Absent when no frame has static labels.
 """
 from __future__ import annotations
 
@@ -51,15 +63,63 @@ def read_map(path: Path) -> tuple[np.ndarray, np.ndarray, list[str], float]:
         float(meta["voxel_size"])
 
 
+# The static scene's mask classes (edgemap.masks: floor, wall, ceiling, furniture), in order.
+MASK_CLASSES = tuple(masks.STATIC_CLASSES)
+
+
+def map_label_of(names: list[str]) -> list[int | None]:
+    """The map label (index into MAP.json's `labels`) each mask class is scored against: the
+    segmentation class it is learned as where the map has that name (floor, wall, ceiling),
+    else `other` (furniture and clutter are no class of their own in the map); None when the
+    map has neither."""
+    out = []
+    for cls in MASK_CLASSES:
+        seg = masks.STATIC_CLASSES[cls][1]
+        name = seg if seg in names else ("other" if "other" in names else None)
+        out.append(None if name is None else names.index(name))
+    return out
+
+
+def mask_classes(ids: np.ndarray) -> np.ndarray:
+    """Index into MASK_CLASSES of each static mask id, -1 for any other id."""
+    out = np.full(ids.shape, -1, np.int64)
+    for i, cls in enumerate(MASK_CLASSES):
+        out[masks.in_range(ids, masks.STATIC_CLASSES[cls][0])] = i
+    return out
+
+
+def majority_voxels(keys: np.ndarray, classes: np.ndarray, min_points: int) -> tuple[np.ndarray, np.ndarray]:
+    """(V, 3) voxel keys with at least min_points points and each one's most frequent class
+    (ties: the lower class index)."""
+    if not len(keys):
+        return np.zeros((0, 3), np.int64), np.zeros(0, np.int64)
+    rows, counts = np.unique(np.c_[keys, classes], axis=0, return_counts=True)  # sorted: voxel, then class
+    _, voxel = np.unique(rows[:, :3], axis=0, return_inverse=True)
+    voxel = voxel.reshape(-1)
+    total = np.bincount(voxel, weights=counts)
+    order = np.lexsort((-counts, voxel))  # by voxel, the largest count first (stable: lower class on ties)
+    first = order[np.r_[True, voxel[order][1:] != voxel[order][:-1]]]
+    keep = total[voxel[first]] >= min_points
+    return rows[first[keep], :3], rows[first[keep], 3]
+
+
+def _has_static_labels(fp) -> bool:
+    from edgemap import behave
+
+    return fp.objects_gt is not None and behave.load_objects_gt(fp.objects_gt)[masks.STATIC_LABELS_KEY]
+
+
 def static_ground_truth(seq_dir: Path, objects, voxel: float, margin_px: int, min_points: int,
-                        max_depth: float) -> tuple[np.ndarray, list, np.ndarray | None]:
+                        max_depth: float) -> tuple[np.ndarray, list, np.ndarray | None, tuple | None]:
     """(M, 3) world centres of the voxels where the cameras see the static scene, the objects'
-    ground-truth poses per frame ({name: T} each), and the floor plane."""
+    ground-truth poses per frame ({name: T} each), the floor plane, and the voxels labelled by
+    the masks: ((L, 3) centres, (L,) index into MASK_CLASSES), None when no frame has static labels."""
     from edgemap import behave
     from runtime.sources import BehaveSource
 
     seq = behave.load_sequence(seq_dir)
-    keys, poses = [], {}
+    labelled = [_has_static_labels(fp) for fp in seq.frames]
+    keys, poses, lkeys, lclasses = [], {}, [], []
     for cam in sorted(seq.cameras):
         for f in BehaveSource(seq_dir, cam, objects):
             gone = np.zeros(f.depth_m.shape, bool)
@@ -77,14 +137,22 @@ def static_ground_truth(seq_dir: Path, objects, voxel: float, margin_px: int, mi
                 pc = np.stack([(u - f.K[0, 2]) / f.K[0, 0] * z, (v - f.K[1, 2]) / f.K[1, 1] * z, z], 1)
             keys.append(np.round(geometry.transform_points(f.T_world_cam, pc) / voxel).astype(np.int64))
             poses.setdefault(f.stamp, {}).update({g.name: g.T_world_object for g in f.gt_objects})
+            if labelled[f.seq] and f.instance_mask is not None:
+                cls = mask_classes(f.instance_mask[v, u])
+                lkeys.append(keys[-1][cls >= 0])
+                lclasses.append(cls[cls >= 0])
     idx, counts = np.unique(np.concatenate(keys), axis=0, return_counts=True)
-    return idx[counts >= min_points] * voxel, [poses[s] for s in sorted(poses)], seq.floor_world
+    by_class = None
+    if lkeys:
+        lidx, lcls = majority_voxels(np.concatenate(lkeys), np.concatenate(lclasses), min_points)
+        by_class = (lidx * voxel, lcls)
+    return idx[counts >= min_points] * voxel, [poses[s] for s in sorted(poses)], seq.floor_world, by_class
 
 
 def evaluate(map_path: Path, seq_dir: Path, objects, tolerance: float = 0.10, margin_px: int = 2,
              min_points: int = 3, moved: float = 0.10, max_depth: float = 8.0) -> dict:
     centres, labels, names, voxel = read_map(map_path)
-    gt, poses, floor = static_ground_truth(seq_dir, objects, voxel, margin_px, min_points, max_depth)
+    gt, poses, floor, by_class = static_ground_truth(seq_dir, objects, voxel, margin_px, min_points, max_depth)
     out = dict(map=str(map_path), source=str(seq_dir), voxels=len(centres), gt_voxels=len(gt), tolerance_m=tolerance)
     if len(centres) and len(gt):
         d_map, _ = cKDTree(gt).query(centres, distance_upper_bound=tolerance)
@@ -99,6 +167,8 @@ def evaluate(map_path: Path, seq_dir: Path, objects, tolerance: float = 0.10, ma
         out["floor_recall"] = float(is_floor[near].mean()) if near.any() else None
         out["floor_precision"] = float((np.abs(h[is_floor]) <= 2 * voxel).mean()) if is_floor.any() else None
     out.update(wall_figures(seq_dir, centres, labels, names, voxel))
+    if by_class is not None:
+        out.update(label_figures(centres, labels, names, *by_class, tolerance))
     # Ghosts and object voxels by geometry: above the floor's voxel layers (whatever their label).
     above = (centres @ floor[:3] + floor[3] > 1.5 * voxel) if floor is not None else ~is_floor
     by_name = {m.name: m for m in objects}
@@ -137,6 +207,42 @@ def wall_figures(seq_dir: Path, centres, labels, names, voxel: float) -> dict:
     near = (d <= voxel) & (z > 0.1) & (z < room["height"] - 0.1)
     return dict(wall_recall=float(is_wall[near].mean()) if near.any() else None,
                 wall_precision=float((d[is_wall] <= 2 * voxel).mean()) if is_wall.any() else None)
+
+
+def label_figures(centres: np.ndarray, labels: np.ndarray, names: list[str], gt_centres: np.ndarray,
+                  gt_classes: np.ndarray, tolerance: float) -> dict:
+    """The map's labels against the voxels the masks label (module docstring: label_confusion,
+    label_accuracy, class_figures)."""
+    target = map_label_of(names)
+    want = np.array([-1 if t is None else t for t in target], np.int64)
+    matched = np.zeros(len(centres), bool)
+    g = np.zeros(0, np.int64)
+    if len(centres) and len(gt_centres):
+        d, j = cKDTree(gt_centres).query(centres, distance_upper_bound=tolerance)
+        matched = np.isfinite(d)
+        g = gt_classes[j[matched]]
+    m = labels[matched]
+    covered = np.zeros(len(gt_centres), bool)
+    if len(centres) and len(gt_centres):
+        covered = np.isfinite(cKDTree(centres).query(gt_centres, distance_upper_bound=tolerance)[0])
+    confusion, figures = {}, {}
+    for c, cls in enumerate(MASK_CLASSES):
+        on = g == c
+        confusion[cls] = {n: int((m[on] == k).sum()) for k, n in enumerate(names) if (m[on] == k).any()}
+        t = target[c]
+        labelled_t = m == t if t is not None else np.zeros(len(m), bool)
+        ok = labelled_t & (want[g] == t) if t is not None else labelled_t
+        mine = gt_classes == c
+        figures[cls] = dict(map_label=None if t is None else names[t], gt_voxels=int(mine.sum()),
+                            map_voxels=int(on.sum()),
+                            precision=_share(ok.sum(), labelled_t.sum()), recall=_share((on & labelled_t).sum(), on.sum()),
+                            coverage=_share(covered[mine].sum(), mine.sum()))
+    return dict(labelled_gt_voxels=int(len(gt_centres)), label_matched_voxels=int(matched.sum()),
+                label_accuracy=_share((m == want[g]).sum(), len(m)), label_confusion=confusion, class_figures=figures)
+
+
+def _share(num, den) -> float | None:
+    return float(num) / float(den) if den else None
 
 
 def _in_box(points: np.ndarray, T: np.ndarray, lo, hi) -> np.ndarray:
