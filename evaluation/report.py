@@ -139,8 +139,30 @@ def static_map_rows(results: dict) -> list[list[str]]:
     for key, m in results.get("static_map", {}).items():
         seq, config = key.split("|")
         rows.append([seq, config, f"{m['voxels']}", f(m.get("precision")), f(m.get("recall")), f(m.get("floor_recall")),
-                     f(m.get("floor_precision")), f(m.get("wall_recall")), f(m.get("wall_precision")), f"{m['ghosts']}", ", ".join(m.get("moved_objects", [])) or "none",
+                     f(m.get("floor_precision")), f(m.get("wall_recall")), f(m.get("wall_precision")),
+                     f(m.get("label_accuracy")), f"{m['ghosts']}", ", ".join(m.get("moved_objects", [])) or "none",
                      f"{m['object_voxels']}"])
+    return rows
+
+
+def static_label_rows(results: dict) -> list[list[str]]:
+    """One row per run and static mask class (evaluation.staticmap's class_figures): the map
+    label it is scored against, its voxels, precision, recall, coverage, and what the map
+    labels its voxels (label_confusion, largest share first)."""
+    def f(v):
+        return "n/a" if v is None else f"{v:.3f}"
+
+    rows = []
+    for key, m in results.get("static_map", {}).items():
+        seq, config = key.split("|")
+        for cls, c in (m.get("class_figures") or {}).items():
+            if not c["gt_voxels"] and c["precision"] is None:
+                continue  # a class the cameras do not see and the map does not name there
+            conf = m.get("label_confusion", {}).get(cls, {})
+            total = sum(conf.values())
+            labelled = ", ".join(f"{n} {k / total:.2f}" for n, k in sorted(conf.items(), key=lambda kv: -kv[1])) or "-"
+            rows.append([seq, config, cls, c["map_label"] or "n/a", f"{c['gt_voxels']}", f"{c['map_voxels']}",
+                         f(c["precision"]), f(c["recall"]), f(c["coverage"]), labelled])
     return rows
 
 
@@ -212,11 +234,22 @@ def write_report(path: Path, results: dict) -> Path:
                 "scene (the recording's depth with the ground-truth object and person masks removed): precision, "
                 "the share of map voxels within 10 cm of it; recall, the share of it within 10 cm of a map voxel; "
                 "floor: the share of voxels on the floor labelled floor, and of those labelled floor the share on "
-                "it; walls likewise (with the generator's scene.json); ghosts: voxels above the floor inside the first-frame box of an object that moved; object "
+                "it; walls likewise (with the generator's scene.json); labels right: of the map voxels on the static "
+                "scene the masks label (recordings with static labels), the share with their class's label; ghosts: "
+                "voxels above the floor inside the first-frame box of an object that moved; object "
                 "voxels: above the floor inside an object's last-frame box.", "",
                 _table(["sequence", "input", "voxels", "precision", "recall", "floor labelled floor",
-                        "floor labels on the floor", "walls labelled wall", "wall labels on walls", "ghosts", "moved",
-                        "object voxels"], static_map_rows(results)), ""]
+                        "floor labels on the floor", "walls labelled wall", "wall labels on walls", "labels right",
+                        "ghosts", "moved", "object voxels"], static_map_rows(results)), ""]
+        labels = static_label_rows(results)
+        if labels:
+            out += ["Labels per class, against the recordings' static mask ids (each voxel: the majority class of "
+                    "its depth pixels; each map voxel scored against the nearest such voxel within 10 cm): "
+                    "precision, of the map voxels with the class's label the share on the class; recall, of the map "
+                    "voxels on the class the share with its label; coverage, of the class's voxels the share with a "
+                    "map voxel within 10 cm; labelled as, the map's labels on the class's voxels.", "",
+                    _table(["sequence", "input", "class", "map label", "voxels", "map voxels on it", "precision",
+                            "recall", "coverage", "labelled as"], labels), ""]
     out += ["## Tracking (motmetrics, 0.3 m gate on mesh centroids)", "",
             _table(["sequence", "input", "scenario (occlusion)", "frames", "MOTA", "ID switches", "fragmentations",
                     "misses", "false positives", "GT objects"], tracking_rows(results)), ""]

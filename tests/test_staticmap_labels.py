@@ -1,0 +1,125 @@
+"""evaluation.staticmap's label figures: the map's labels against the static scene's mask ids
+of a recording written here (a floor, a wall and a cabinet ray-cast with Open3D, the masks
+carrying the generator's static ids), and the report's rows of them."""
+import numpy as np
+import open3d as o3d
+import pytest
+import trimesh
+
+from edgemap import behave, masks
+from edgemap.geometry import invert_T, make_T
+from evaluation.report import static_label_rows, static_map_rows
+from evaluation.staticmap import evaluate, majority_voxels
+from runtime.backend.staticmap import write_map
+from runtime.transport import STATIC_LABELS
+
+W, H = 160, 120
+K = np.array([[90.0, 0, 79.5], [0, 90.0, 59.5], [0, 0, 1]])
+VOXEL = 0.05
+
+
+def _scene():
+    """(mesh, mask id, map label) of the floor (z = 0), a wall (x = -2) and a cabinet."""
+    floor = trimesh.creation.box(extents=(6.0, 6.0, 0.1))
+    floor.apply_translation([0, 0, -0.05])
+    wall = trimesh.creation.box(extents=(0.1, 6.0, 2.5))
+    wall.apply_translation([-2.05, 0, 1.25])
+    cabinet = trimesh.creation.box(extents=(0.6, 0.8, 1.0))
+    cabinet.apply_translation([-0.5, 0.6, 0.5])
+    return [(floor, masks.FLOOR, "floor"), (wall, masks.WALL, "wall"), (cabinet, masks.furniture_id(0), "other")]
+
+
+def _cameras():
+    cams = []
+    for k, (x, y) in enumerate([(2.5, 1.5), (2.5, -1.5)]):
+        c = np.array([x, y, 2.2])
+        z = np.array([-1.0, 0.0, 0.6]) - c
+        z /= np.linalg.norm(z)
+        xa = np.cross(z, [0, 0, 1.0])
+        xa /= np.linalg.norm(xa)
+        cams.append(behave.Camera(k, K, make_T(np.stack([xa, np.cross(z, xa), z], 1), c), W, H, np.zeros(8),
+                                  behave.pointcloud_table_from_K(K, W, H)))
+    return cams
+
+
+def _render(scene, cam):
+    """Planar depth and the mask id of the mesh each pixel sees (0: none)."""
+    rc = o3d.t.geometry.RaycastingScene()
+    ids = [rc.add_triangles(o3d.core.Tensor(np.asarray(m.vertices, np.float32)),
+                            o3d.core.Tensor(np.asarray(m.faces, np.uint32))) for m, _, _ in scene]
+    rays = rc.create_rays_pinhole(o3d.core.Tensor(K), o3d.core.Tensor(invert_T(cam.T_world_cam)), W, H)
+    hit = rc.cast_rays(rays)
+    t, r = hit["t_hit"].numpy(), rays.numpy()
+    pts = r[..., :3] + r[..., 3:] * np.where(np.isfinite(t), t, 0)[..., None]
+    z = ((pts.reshape(-1, 3) - cam.T_world_cam[:3, 3]) @ cam.T_world_cam[:3, 2]).reshape(H, W)
+    depth = np.where(np.isfinite(t), z, 0).astype(np.float32)
+    inst = np.zeros((H, W), np.uint16)
+    for g, (_, mid, _) in zip(ids, scene):
+        inst[(hit["geometry_ids"].numpy() == g) & np.isfinite(t)] = mid
+    return depth, inst
+
+
+def _recording(root, static_labels=True):
+    scene, cams = _scene(), _cameras()
+    behave.save_calibration(root, "Date09", cams)
+    behave.save_floor(root, "Date09", np.array([0, 0, 1.0, 0]))
+    seq = root / "sequences" / "Date09_Sub01_room"
+    behave.save_info(seq, "Date09", "room", [c.sensor_id for c in cams])
+    behave.save_objects(seq, [])
+    for stamp in (1.0, 2.0):
+        for cam in cams:
+            depth, inst = _render(scene, cam)
+            behave.save_frame(seq, stamp, cam.sensor_id, np.zeros((H, W, 3), np.uint8), depth, instance_mask=inst)
+        behave.save_objects_gt(seq, stamp, [], static_labels=static_labels)
+    return seq, scene
+
+
+def _map(path, scene, labels_of):
+    """MAP.ply of the meshes' surfaces, voxelised, each mesh's voxels with labels_of[map label]."""
+    centres, labels = [], []
+    for mesh, _, name in scene:
+        pts, _ = trimesh.sample.sample_surface_even(mesh, 40000, seed=1)
+        idx = np.unique(np.round(pts / VOXEL).astype(np.int64), axis=0)
+        centres.append(idx * VOXEL)
+        labels.append(np.full(len(idx), STATIC_LABELS.index(labels_of[name]), np.uint8))
+    write_map(path, np.concatenate(centres), np.concatenate(labels), VOXEL)
+    return path
+
+
+def test_majority_voxel_class():
+    keys = np.array([[0, 0, 0]] * 3 + [[1, 0, 0]] * 4 + [[2, 0, 0]])
+    idx, cls = majority_voxels(keys, np.array([1, 1, 0, 2, 3, 3, 2, 0]), min_points=2)
+    assert idx.tolist() == [[0, 0, 0], [1, 0, 0]] and cls.tolist() == [1, 2]  # a tie takes the lower class
+
+
+def test_the_maps_labels_are_scored_per_class_against_the_masks(tmp_path):
+    seq, scene = _recording(tmp_path / "rec")
+    right = evaluate(_map(tmp_path / "right.ply", scene, {"floor": "floor", "wall": "wall", "other": "other"}), seq, [])
+    assert right["label_accuracy"] > 0.97 and right["labelled_gt_voxels"] > 500
+    for cls in ("floor", "wall", "furniture"):
+        c = right["class_figures"][cls]
+        assert c["gt_voxels"] > 30 and c["precision"] > 0.9 and c["recall"] > 0.9 and c["coverage"] > 0.9, (cls, c)
+    assert right["class_figures"]["furniture"]["map_label"] == "other"
+    assert right["class_figures"]["ceiling"]["gt_voxels"] == 0  # the cameras see no ceiling
+    # The cabinet labelled wall: furniture loses its recall, wall its precision, floor keeps both.
+    wrong = evaluate(_map(tmp_path / "wrong.ply", scene, {"floor": "floor", "wall": "wall", "other": "wall"}), seq, [])
+    f = wrong["class_figures"]
+    assert f["furniture"]["recall"] < 0.1 and f["furniture"]["coverage"] > 0.9
+    assert f["wall"]["precision"] < right["class_figures"]["wall"]["precision"] - 0.05 and f["wall"]["recall"] > 0.9
+    assert f["floor"] == right["class_figures"]["floor"] and f["furniture"]["precision"] is None  # nothing labelled other
+    conf = wrong["label_confusion"]["furniture"]
+    assert max(conf, key=conf.get) == "wall" and wrong["label_accuracy"] < right["label_accuracy"]
+    # The report: the label column of the static-map table and one row per class seen.
+    results = {"static_map": {"room|gt-masks": wrong}}
+    assert static_map_rows(results)[0][9] == f"{wrong['label_accuracy']:.3f}"
+    rows = {r[2]: r for r in static_label_rows(results)}
+    assert set(rows) == {"floor", "wall", "furniture"} and rows["furniture"][3] == "other"
+    assert rows["furniture"][-1].startswith("wall ")
+
+
+def test_no_label_figures_without_static_labels(tmp_path):
+    seq, scene = _recording(tmp_path / "rec", static_labels=False)
+    figures = evaluate(_map(tmp_path / "m.ply", scene, {"floor": "floor", "wall": "wall", "other": "other"}), seq, [])
+    assert "class_figures" not in figures and figures["recall"] > 0.9
+    assert static_label_rows({"static_map": {"room|x": figures}}) == []
+    assert static_map_rows({"static_map": {"room|x": figures}})[0][9] == "n/a"
