@@ -128,6 +128,7 @@ def _bench(n_sensors, n_objects, frames, seed, config, ros2, state_path) -> dict
     backend.close()
     if sink is not None:  # the backend's own cost: the ROS 2 outputs are reported apart
         times = [t - c for t, c in zip(times, sink.cpu)]
+        loop = [t - c for t, c in zip(loop, sink.cpu)]
     t = times[1:] if frames > 1 else times
     out = dict(sensors=n_sensors, objects=n_objects, messages=n_sensors * n_objects, frames=len(t),
                ms_median=round(1000 * float(np.median(t)), 3), ms_min=round(1000 * float(np.min(t)), 3))
