@@ -1,6 +1,5 @@
 """The backend's state writer (runtime/backend/state.py): the newest snapshot wins, close
 waits for it, a failed write reaches the loop naming the file."""
-import json
 
 import numpy as np
 import pytest
@@ -38,4 +37,4 @@ def test_a_failed_write_is_raised_in_the_loop_naming_the_file(tmp_path):
     with pytest.raises(OSError, match="plain"):
         writer.flush()
     writer.close()  # the error was handed over once; closing is clean
-    assert not (tmp_path / "plain" / "state.json").exists() and json.loads("{}") == {}
+    assert not (tmp_path / "plain" / "state.json").exists()
