@@ -38,3 +38,15 @@ def test_a_failed_write_is_raised_in_the_loop_naming_the_file(tmp_path):
         writer.flush()
     writer.close()  # the error was handed over once; closing is clean
     assert not (tmp_path / "plain" / "state.json").exists()
+
+
+def test_a_backend_whose_state_write_fails_still_closes_its_outputs(tmp_path):
+    from backend_helpers import make_chair, ring_cameras
+    from runtime.backend.node import Backend
+
+    (tmp_path / "plain").write_text("a file where the state's folder should be")
+    b = Backend({}, [make_chair(tmp_path / "chair")], ring_cameras(2), out_path=tmp_path / "T.jsonl",
+                state_path=tmp_path / "plain" / "state.json")
+    with pytest.raises(OSError, match="plain"):
+        b.close()
+    assert b.writer._f.closed  # TRACKS.jsonl closed all the same

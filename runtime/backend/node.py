@@ -453,10 +453,18 @@ class Backend:
         if self._closed:
             return
         self._closed = True
-        grid = self._update_static(final=True)
-        if self.state_writer is not None:  # everything the last frame-set saved, on disk before close returns
-            self.state_writer.submit(self.state(), grid)
-            self.state_writer.close()
+        try:
+            grid = self._update_static(final=True)
+            if self.state_writer is not None:  # everything the last frame-set saved, on disk before close returns
+                self.state_writer.submit(self.state(), grid)
+        finally:  # a failed write is raised after every output is closed
+            try:
+                if self.state_writer is not None:
+                    self.state_writer.close()
+            finally:
+                self._close_outputs()
+
+    def _close_outputs(self) -> None:
         if self._map_writer is not None:
             self._map_writer.close()
         for out in self.outputs:
