@@ -40,6 +40,7 @@ from runtime.sources import Frame
 from runtime.transport import StaticPacket
 
 SEGMENT_MODE_MAX_CONFIDENCE = 0.5
+_NO_POINTS = np.zeros((0, 3))  # a candidate's points before its segment is computed (EdgeNode._segment)
 
 
 @dataclass
@@ -355,9 +356,16 @@ class EdgeNode:
             return []
         plane = self.floor_plane(frame, dets)
         self._static_view = (frame, found, plane)
-        cands = [c for c in (self._segment(i, d, frame, plane) for i, d in enumerate(dets)) if c is not None]
+        # Keypoints and PnP come before the segments: a detection whose keypoints give no pose
+        # and no segment-mode fallback is dropped there, and its segment (the outlier filter and
+        # the clustering, the stage's cost) is never computed.
+        cands = [_Candidate(i, d, _NO_POINTS) for i, d in enumerate(dets)]
         self._keypoints(cands, frame, plane)
         self._count_keypoints(cands)
+        cands = [c for c in (self._segment(k, frame, plane) for k in cands if self._needs_segment(k, frame))
+                 if c is not None]
+        self.stats.segmented += len(cands)
+        self._slide_to_segments(cands, plane)
         out = []
         for cand, dist in self._associate(cands, frame):
             self.stats.associated += cand.mode != "segment"
@@ -370,7 +378,6 @@ class EdgeNode:
 
     def _count_keypoints(self, cands: list["_Candidate"]) -> None:
         s, c = self.stats, self.cfg
-        s.segmented += len(cands)
         for k in cands:
             if k.keypoints is None:
                 continue
@@ -444,10 +451,17 @@ class EdgeNode:
 
     def segment_points(self, mask: np.ndarray, frame: Frame, plane: np.ndarray | None) -> np.ndarray:
         """(N, 3) camera-frame points of one instance mask, cleaned; empty if too few."""
+        return self._segment_points(mask, frame, plane)[0]
+
+    def _segment_points(self, mask: np.ndarray, frame: Frame,
+                        plane: np.ndarray | None) -> tuple[np.ndarray, cKDTree | None]:
+        """segment_points and, where the largest cluster alone is the segment and the merge test
+        built one, its pointcloud.kdtree (the tree _Candidate.segment_tree would build: the
+        same points, the same layout), else None."""
         c = self.cfg
         box = mask_box(mask)
         if box is None:
-            return np.zeros((0, 3))
+            return np.zeros((0, 3)), None
         # Fill, erosion and back-projection run in the mask's box with a margin wider than the
         # erosion (zeros around the mask, or the image border as before): the same pixels at
         # the object's cost rather than the frame's.
@@ -470,21 +484,32 @@ class EdgeNode:
         pts, clusters = pointcloud.filtered_clusters(pts, c.outlier_k, c.outlier_std, c.cluster_radius, c.min_points,
                                                      metric)
         if not clusters:
-            return np.zeros((0, 3))
+            return np.zeros((0, 3)), None
         # The largest cluster is the object; other big clusters close to it are parts split off
         # by occlusion (a person's arm across a chair), far ones are background seen through.
+        largest = pts[clusters[0]]
+        if len(clusters) == 1:
+            return largest, None
         keep = [clusters[0]]
-        tree = pointcloud.kdtree(pts[clusters[0]])
+        tree = pointcloud.kdtree(largest)
         for cl in clusters[1:]:
             if np.isfinite(tree.query(pts[cl], distance_upper_bound=c.cluster_merge_m)[0]).any():
                 keep.append(cl)
-        return pts[np.concatenate(keep)]
+        return (largest, tree) if len(keep) == 1 else (pts[np.concatenate(keep)], None)
 
-    def _segment(self, i: int, det: Detection2D, frame: Frame, plane) -> _Candidate | None:
-        pts = self.segment_points(det.mask, frame, plane)
+    def _needs_segment(self, k: _Candidate, frame: Frame) -> bool:
+        """Whether a candidate goes on to its segment: a PnP pose (eq. 2 and ICP), no keypoints
+        (segment mode), or keypoints without a pose that get the segment-mode fallback
+        (_unposed_fallback); the rest are decided without one."""
+        return k.keypoints is None or k.pnp is not None or self._unposed_fallback(k, frame)
+
+    def _segment(self, cand: _Candidate, frame: Frame, plane) -> _Candidate | None:
+        """The candidate with its segment points and fit radius; None under min_points."""
+        pts, tree = self._segment_points(cand.det.mask, frame, plane)
         if len(pts) < self.cfg.min_points:
             return None
-        return _Candidate(i, det, pts, final_radius=self._final_radius(pts, frame))
+        cand.points, cand.tree, cand.final_radius = pts, tree, self._final_radius(pts, frame)
+        return cand
 
     def _final_radius(self, pts: np.ndarray, frame: Frame) -> float:
         """icp_max_dist_final, or icp_noise_sigmas stereo-noise sigmas at the segment's median
@@ -526,15 +551,23 @@ class EdgeNode:
                 (k.pnp, k.T_init), k.alternatives = inits[0], inits[1:]
 
     def _initial_pose(self, r: pose.PnPResult, k: _Candidate, plane) -> np.ndarray:
-        """ICP's start from a PnP pose: made upright on the floor, slid onto the segment."""
+        """ICP's start from a PnP pose: made upright on the floor (_slide_to_segments then
+        slides it onto the segment, which comes later)."""
+        if plane is None or not self.cfg.upright or k.turn:  # a lying object does not stand on the floor
+            return r.T_cam_object
+        return pose.make_upright(r.model, r.T_cam_object, plane)
+
+    def _slide_to_segments(self, cands: list[_Candidate], plane) -> None:
+        """edge.pnp_slide_m: each upright PnP start slid along the line of sight onto its segment."""
         c = self.cfg
-        T = r.T_cam_object
-        if plane is None or not c.upright or k.turn:  # a lying object does not stand on the floor
-            return T
-        T = pose.make_upright(r.model, T, plane)
-        if c.pnp_slide_m > 0 and len(k.points):
-            T, _ = pose.slide_to_segment(r.model, T, plane, k.segment_tree(), c.pnp_slide_m)
-        return T
+        if c.pnp_slide_m <= 0 or plane is None or not c.upright:
+            return
+        for k in cands:
+            if k.T_init is None or k.turn or not len(k.points):
+                continue
+            slid = [(r, pose.slide_to_segment(r.model, T, plane, k.segment_tree(), c.pnp_slide_m)[0])
+                    for r, T in [(k.pnp, k.T_init)] + list(k.alternatives)]
+            (k.pnp, k.T_init), k.alternatives = slid[0], slid[1:]
 
     def _associate(self, cands: list[_Candidate], frame: Frame) -> list[tuple[_Candidate, float]]:
         """Eq. 2 for candidates with a keypoint pose; segment-mode candidates pass through."""
@@ -575,7 +608,8 @@ class EdgeNode:
                                                 segment_seeds=[(r.model, T) for r, T in ranked],
                                                 segment_inliers=k.pnp.inliers), np.nan))
         for k in cands:
-            if k.keypoints is None or (k.pnp is None and self._unposed_fallback(k, frame)):
+            # Keypoints without a PnP pose reach here only with the fallback (_needs_segment).
+            if k.keypoints is None or k.pnp is None:
                 k.mode = "segment"
                 out.append((k, np.nan))
         return sorted(out, key=lambda x: x[0].index)
