@@ -125,7 +125,11 @@ def _facing(points: np.ndarray, normals: np.ndarray, eye: np.ndarray) -> tuple[n
 
 def _step_free(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     """(4, 4) rigid transform taking src (N, 3) onto dst (N, 3), least squares (Kabsch)."""
-    cs, cd = src.mean(0), dst.mean(0)
+    n = len(src)
+    # Centroids column by column (numpy reduces an (N, 3) array along axis 0 one short row at
+    # a time, several times slower than three 1-D sums).
+    cs = np.array([np.add.reduce(src[:, i]) / n for i in range(3)])
+    cd = np.array([np.add.reduce(dst[:, i]) / n for i in range(3)])
     # The SVD of the 3 x 3 cross-covariance, as scipy's Rotation.align_vectors solves it,
     # without that function's per-call checks (a large part of a free ICP iteration).
     U, _, Vt = np.linalg.svd((src - cs).T @ (dst - cd))
@@ -137,16 +141,22 @@ def _step_free(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
 def _step_planar(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     """(4, 4) rotation about z plus a translation in x, y that best takes src (N, 3) onto dst
     (2D Procrustes on the first two coordinates): the yaw + floor step in floor coordinates."""
-    s, d = src[:, :2], dst[:, :2]
-    # np.add.reduce is what mean and sum run, without their Python wrappers (called every
-    # ICP iteration): the same sums.
-    cs, cd = np.add.reduce(s, 0) / len(s), np.add.reduce(d, 0) / len(d)
-    a, b = s - cs, d - cd
-    theta = np.arctan2(np.add.reduce(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]), np.add.reduce(a * b, axis=None))
+    return _planar_step(src[:, 0], src[:, 1], dst[:, 0], dst[:, 1])
+
+
+def _planar_step(sx: np.ndarray, sy: np.ndarray, dx: np.ndarray, dy: np.ndarray) -> np.ndarray:
+    """_step_planar on the coordinate columns (N,) of src and dst: 1-D arithmetic throughout
+    (on (N, 2) arrays numpy's reductions and products run two elements a row, most of an
+    ICP iteration's time besides the tree query)."""
+    n = len(sx)
+    csx, csy = np.add.reduce(sx) / n, np.add.reduce(sy) / n
+    cdx, cdy = np.add.reduce(dx) / n, np.add.reduce(dy) / n
+    ax, ay, bx, by = sx - csx, sy - csy, dx - cdx, dy - cdy
+    theta = np.arctan2(np.add.reduce(ax * by - ay * bx), np.add.reduce(ax * bx + ay * by))
     c, si = np.cos(theta), np.sin(theta)
     step = np.eye(4)
-    step[:2, :2] = [[c, -si], [si, c]]
-    step[:2, 3] = cd - step[:2, :2] @ cs
+    step[0, 0], step[0, 1], step[1, 0], step[1, 1] = c, -si, si, c
+    step[0, 3], step[1, 3] = cdx - (c * csx - si * csy), cdy - (si * csx + c * csy)
     return step
 
 
@@ -279,6 +289,8 @@ def _from_segment(w: _Work, seg: np.ndarray) -> tuple[np.ndarray, int]:
     # While the radius shrinks the pose is only roughed in: every coarse_stride-th point (one
     # contiguous copy for all those iterations: the same points).
     seg_coarse = np.ascontiguousarray(seg[::w.coarse_stride])
+    # The planar step reads x and y only: contiguous columns, gathered per iteration.
+    columns = {id(a): (np.ascontiguousarray(a[:, 0]), np.ascontiguousarray(a[:, 1])) for a in (seg, seg_coarse)}
     for it in range(1, w.iterations + 1):
         radius = w.radius(it)
         coarse = it <= w.iterations // 2
@@ -298,7 +310,12 @@ def _from_segment(w: _Work, seg: np.ndarray) -> tuple[np.ndarray, int]:
         ok = np.isfinite(d)
         if np.count_nonzero(ok) < 6:
             break
-        step = w.step(geometry.transform_points(T, model[idx[ok]]), pts[ok])
+        matched = model[idx[ok]]
+        if w.planar:  # x and y of the matched model points at pose T (transform_points' rows 0, 1)
+            px, py = columns[id(pts)]
+            step = _planar_step(matched @ T[0, :3] + T[0, 3], matched @ T[1, :3] + T[1, 3], px[ok], py[ok])
+        else:
+            step = _step_free(geometry.transform_points(T, matched), pts[ok])
         settled = w.settled(step, T)
         T = step @ T
         # Converged: the step moved no corner of the model's box by tolerance metres or more,
