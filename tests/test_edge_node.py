@@ -130,6 +130,31 @@ def _blob_scene(chair, onnx_path: Path):
     return frame, poses
 
 
+def test_keypoints_of_one_batch_equal_one_call_per_crop(chair, tmp_path):
+    """The node crops every box of a class (and, with the flip test, their mirrored copies)
+    into one ONNX Runtime call: the keypoints and confidences are those of one call per crop."""
+    from runtime.edge.keypoints import KeypointModel
+
+    frame, _ = _blob_scene(chair, tmp_path / "chair.onnx")
+    card = json.loads((tmp_path / "chair.json").read_text())
+    card["output"]["flip_pairs"] = [[0, 1], [3, 4]]
+    (tmp_path / "chair.json").write_text(json.dumps(card))
+    model = KeypointModel(tmp_path / "chair.onnx", threads=1)
+    rng = np.random.default_rng(0)
+    boxes = np.column_stack([rng.uniform(0, 400, (5, 2)), rng.uniform(40, 200, (5, 2))])
+    calls = []
+    run = model.session.run
+    model.session.run = lambda out, feed: calls.append(len(next(iter(feed.values())))) or run(out, feed)
+    for flip in (False, True):
+        calls.clear()
+        uv, conf = model.predict(frame.color, boxes, flip_test=flip, turns=np.array([0, 1, 0, 3, 2]))
+        assert calls == [len(boxes) * (2 if flip else 1)]
+        for i, (box, turn) in enumerate(zip(boxes, [0, 1, 0, 3, 2])):
+            one_uv, one_conf = model.predict(frame.color, box[None], flip_test=flip, turns=np.array([turn]))
+            np.testing.assert_allclose(one_uv[0], uv[i], atol=1e-9)
+            np.testing.assert_allclose(one_conf[0], conf[i], atol=1e-9)
+
+
 def test_rendered_chair_with_onnx_keypoint_model(cfg, chair, tmp_path):
     """Keypoint mode through real ONNX Runtime inference: a tiny network that finds coloured
     blobs, painted at the chair's projected keypoints."""
@@ -393,9 +418,11 @@ def test_a_chair_under_a_seated_person_is_posed_from_its_segment(cfg, chair, tmp
 
     off = node(False)
     assert off.process(frame) == []
-    assert off.stats.segmented == 1 and off.stats.keypoints == 1 and off.stats.pnp == 0 and off.stats.sent == 0
+    # Without a pose or the fallback the detection is decided at its keypoints: no segment.
+    assert off.stats.keypoints == 1 and off.stats.pnp == 0 and off.stats.segmented == 0 and off.stats.sent == 0
     on = node(True)
     dets = on.process(frame)
+    assert on.stats.segmented == 1
     assert len(dets) == 1 and dets[0].debug["mode"] == "segment"
     assert dets[0].message.confidence <= SEGMENT_MODE_MAX_CONFIDENCE
     dt, dr = geometry.symmetric_pose_error(frame.T_world_cam @ dets[0].T_cam_object, T_gt, [np.eye(4)],

@@ -479,6 +479,8 @@ class EdgeNode:
         if plane is not None and len(pts):
             pts = pts[pointcloud.plane_distance(plane, pts) > c.floor_margin]
         pts = pointcloud.voxel_downsample(pts, c.voxel_size)
+        if len(pts) < c.min_points:  # no cluster can reach min_points: decided before the filter
+            return np.zeros((0, 3)), None
         a = pointcloud.stereo_sigma_coefficient(float(frame.K[0, 0]), c.stereo_baseline_m, c.stereo_disparity_sigma_px)
         metric = pointcloud.range_compressed(pts, c.cluster_radius, a, c.cluster_noise_sigmas)
         pts, clusters = pointcloud.filtered_clusters(pts, c.outlier_k, c.outlier_std, c.cluster_radius, c.min_points,
