@@ -187,8 +187,10 @@ class EdgeStats:
 
     frames: int = 0
     detections: int = 0  # detector instances of the node's classes
-    segmented: int = 0  # ... with a depth segment of at least min_points
-    keypoints: int = 0  # ... given 2D keypoints (a network or the recording's)
+    # ... with a depth segment of at least min_points, of those that go on to one (a PnP pose,
+    # no keypoints, or the segment-mode fallback: the keypoint stage runs first)
+    segmented: int = 0
+    keypoints: int = 0  # detections given 2D keypoints (a network or the recording's)
     keypoints_confident: int = 0  # ... with at least 4 of them at pnp_min_confidence
     pnp: int = 0  # ... with a PnP pose
     pnp_inliers: int = 0  # PnP inlier keypoints, summed over those poses
