@@ -1,9 +1,10 @@
 """The edge sensor node: one RGB-D frame in, 84-byte object messages out.
 
-Stages (docs/edge.md): detection and instance masks -> depth segments (back-projection,
-floor removal, voxel grid, outlier filter, Euclidean clustering) -> 2D keypoints (ONNX model,
-or the recording's ground truth) -> PnP pose, made upright on the floor -> association of
-skeletons with segments (paper eqs. 1, 2) -> ICP refinement -> ObjectMessage in the camera frame.
+Stages (docs/edge.md): detection and instance masks -> 2D keypoints (ONNX model, or the
+recording's ground truth) -> PnP pose, made upright on the floor -> depth segments
+(back-projection, floor removal, voxel grid, outlier filter, Euclidean clustering) of the
+detections that still need one -> association of skeletons with segments (paper eqs. 1, 2) ->
+ICP refinement -> ObjectMessage in the camera frame.
 
 Pose modes, written to Detection3D.debug["mode"] and to the message confidence:
 - "keypoints": a keypoint network; confidence = mean heatmap maximum of the PnP inliers.
