@@ -29,6 +29,8 @@ edge:
                               #   models whose card has output.flip_pairs, as the zoo's; docs/edge.md)
   turn_models: true           # the turn model beside a keypoint model file (turn_<class>_fp32.onnx): lying
                               #   objects cropped turned upright, their poses free of the floor (docs/edge.md)
+  pnp_floor_fit: false        # refit the upright PnP pose to its keypoints on the floor (yaw + floor position: the
+                              #   keypoints' image rows fix the range; measured mixed, off; docs/edge.md)
   pnp_slide_m: 0.0            # m, slide the upright PnP pose along the line of sight onto its segment (0: off)
   pnp_min_confidence: 0.3     # keypoints below this heatmap maximum are not used
   pnp_reproj_px: 8.0          # RANSAC inlier threshold, px

@@ -184,8 +184,8 @@ def room_items(rng: np.random.Generator, room: dict, cfg: dict) -> list[Item]:
                           ((b[0] + b[2]) / 2, (b[1] + b[3]) / 2, H / 2), room["wall"], wall))
     if rng.random() < cfg.get("window_prob", 0.5):
         for k in range(int(rng.integers(1, 3))):
-            wall = int(rng.integers(4))
-            length = W if wall in (0, 2) else D
+            side = int(rng.integers(4))
+            length = W if side in (0, 2) else D
             ww, wh = rng.uniform(0.8, 1.8), rng.uniform(0.9, 1.5)
             s = rng.uniform(ww / 2 + 0.2, max(ww / 2 + 0.21, length - ww / 2 - 0.2))
             z = rng.uniform(0.8, max(0.81, H - wh - 0.2)) + wh / 2
@@ -193,8 +193,8 @@ def room_items(rng: np.random.Generator, room: dict, cfg: dict) -> list[Item]:
             mat = {"kind": "emission", "color": blackbody_rgb(kelvin), "strength": float(rng.uniform(2, 8))}
             eps = 0.002
             centre, size = {0: ((s, eps, z), (ww, 0.001, wh)), 1: ((W - eps, s, z), (0.001, ww, wh)),
-                            2: ((s, D - eps, z), (ww, 0.001, wh)), 3: ((eps, s, z), (0.001, ww, wh))}[wall]
-            items.append(_box(f"window{k}", "window", size, centre, mat, wall))
+                            2: ((s, D - eps, z), (ww, 0.001, wh)), 3: ((eps, s, z), (0.001, ww, wh))}[side]
+            items.append(_box(f"window{k}", "window", size, centre, mat, wall))  # windows are wall (edgemap.masks)
     return items
 
 

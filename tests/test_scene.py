@@ -162,3 +162,17 @@ def test_large_tables_are_tipped_as_often_as_configured(tmp_path):
             total += 1
     assert total > 150
     assert tipped / total < 0.08 + 0.06, (tipped, total)
+
+
+def test_windows_carry_the_wall_id_not_a_target_id():
+    """Windows are wall in the instance masks (edgemap.masks); an id in the targets' range
+    would put the window into a target's ground-truth mask."""
+    from edgemap import masks
+    from scenegen.scene import room_items
+
+    room = {"width": 5.0, "depth": 4.0, "height": 3.0, "wall": {"kind": "plaster"}, "floor": {"kind": "wood"},
+            "ceiling": {"kind": "plaster"}}
+    windows = [it for seed in range(20)
+               for it in room_items(np.random.default_rng(seed), room, {"window_prob": 1.0}) if it.role == "window"]
+    assert windows
+    assert {it.instance_id for it in windows} == {masks.WALL}

@@ -163,6 +163,39 @@ def make_upright(model: ObjectModel, T_cam_object: np.ndarray, plane_cam: np.nda
     return pose_on_floor(model, T_cam_floor, yaw, xy)
 
 
+def fit_on_floor(model: ObjectModel, T_cam_object: np.ndarray, plane_cam: np.ndarray, uv: np.ndarray,
+                 inliers: np.ndarray, labelling: int, K: np.ndarray, dist: np.ndarray,
+                 scale_px: float = 2.0) -> tuple[np.ndarray, float]:
+    """An upright pose refined to its keypoints with the floor as a constraint: the yaw and the
+    floor position (3 degrees of freedom) that minimise the reprojection error of the PnP
+    inliers uv (K, 2) (robust soft-L1 loss at scale_px), from the pose's own yaw and position;
+    returns (pose, RMS reprojection error in px).
+
+    PnP's six degrees of freedom from a small crop get the range worst (a few pixels of
+    keypoint error move a chair 4 m away by tens of centimetres along the ray, and a chair
+    under a sitter shows few keypoints); made upright afterwards, that error stays. With the
+    object standing on a known floor the image rows of its keypoints fix the range, so the
+    same keypoints give a far better-conditioned pose. scipy's least_squares does the fit."""
+    from scipy.optimize import least_squares
+
+    T_cam_floor = floor_frame(plane_cam)
+    yaw0, xy0 = floor_coordinates(model, T_cam_floor, T_cam_object)
+    pts = labellings(model)[labelling][inliers]
+    img = np.asarray(uv, float)[inliers]
+    d = np.asarray(dist, np.float64) if len(dist) else None
+
+    def residuals(p):
+        P = geometry.transform_points(pose_on_floor(model, T_cam_floor, p[0], p[1:]), pts)
+        if P[:, 2].min() <= 1e-3:
+            return np.full(2 * len(img), 1e3)
+        proj, _ = cv2.projectPoints(P, np.zeros(3), np.zeros(3), K, d)
+        return (proj.reshape(-1, 2) - img).ravel()
+
+    fit = least_squares(residuals, np.r_[yaw0, xy0], loss="soft_l1", f_scale=scale_px, x_scale=[0.1, 0.1, 0.1])
+    rms = float(np.sqrt(np.mean(np.sum(fit.fun.reshape(-1, 2) ** 2, axis=1))))
+    return pose_on_floor(model, T_cam_floor, fit.x[0], fit.x[1:]), rms
+
+
 def slide_to_segment(model: ObjectModel, T_cam_object: np.ndarray, plane_cam: np.ndarray, segment_tree,
                      search_m: float = 1.0, step_m: float = 0.05, min_range_m: float = 0.3) -> tuple[np.ndarray, float]:
     """An upright pose moved along the floor, on the line from the camera's foot through the
