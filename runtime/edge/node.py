@@ -82,6 +82,9 @@ class EdgeConfig:
     # a box it finds lying is cropped turned upright, and its pose is not made upright on the floor.
     turn_models: bool = True
     pnp_min_confidence: float = 0.3
+    # Refit the upright PnP pose to its keypoints standing on the floor (yaw + floor position,
+    # pose.fit_on_floor); off: on the demo recording it took the fused rotation error up (docs/edge.md).
+    pnp_floor_fit: bool = False
     pnp_slide_m: float = 0.0  # slide the upright PnP pose along the camera's line of sight to the segment, +- m (0: off)
     pnp_reproj_px: float = 8.0
     pnp_iterations: int = 300
@@ -551,16 +554,19 @@ class EdgeNode:
             ranked = pose.pnp_models(k.keypoints, k.confidences, self._models_for(k.det), frame.K, frame.dist,
                                      min_confidence=c.pnp_min_confidence, reproj_px=c.pnp_reproj_px,
                                      iterations=c.pnp_iterations)[:max(1, c.model_candidates)]
-            inits = [(r, self._initial_pose(r, k, plane)) for r in ranked]
+            inits = [(r, self._initial_pose(r, k, plane, frame)) for r in ranked]
             if inits:
                 (k.pnp, k.T_init), k.alternatives = inits[0], inits[1:]
 
-    def _initial_pose(self, r: pose.PnPResult, k: _Candidate, plane) -> np.ndarray:
-        """ICP's start from a PnP pose: made upright on the floor (_slide_to_segments then
-        slides it onto the segment, which comes later)."""
+    def _initial_pose(self, r: pose.PnPResult, k: _Candidate, plane, frame: Frame) -> np.ndarray:
+        """ICP's start from a PnP pose: made upright on the floor, with pnp_floor_fit refit to its
+        keypoints there (_slide_to_segments then slides it onto the segment, which comes later)."""
         if plane is None or not self.cfg.upright or k.turn:  # a lying object does not stand on the floor
             return r.T_cam_object
-        return pose.make_upright(r.model, r.T_cam_object, plane)
+        T = pose.make_upright(r.model, r.T_cam_object, plane)
+        if self.cfg.pnp_floor_fit:
+            T, _ = pose.fit_on_floor(r.model, T, plane, k.keypoints, r.inliers, r.labelling, frame.K, frame.dist)
+        return T
 
     def _slide_to_segments(self, cands: list[_Candidate], plane) -> None:
         """edge.pnp_slide_m: each upright PnP start slid along the line of sight onto its segment."""
