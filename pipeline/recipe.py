@@ -21,6 +21,7 @@ from edgemap.config import REPO_ROOT
 RECIPE_DIR = REPO_ROOT / "configs" / "recipes"
 CLASSES = ("chair", "table")
 PUBLISHED = "published"  # init_from: the checkpoint of the zoo the recipe starts from
+TRAIN_MODES = ("frames", "crops")  # data.train_mode: how the keypoint training sets are rendered (render.mode)
 
 
 class RecipeError(ValueError):
@@ -84,8 +85,8 @@ SCHEMA = {
     "": {"name", "description", "work", "objects", "data", "train", "qat", "segment", "turn", "export",
          "expected_minutes"},
     "objects": {"catalogue", "per_style", "val_catalogue", "val_per_style"},
-    "data": {"workers", "set", "chair", "table", "recordings"},
-    "data.class": {"train_images", "val_images", "seed", "val_seed", "set"},
+    "data": {"workers", "set", "train_mode", "chair", "table", "recordings"},
+    "data.class": {"train_images", "val_images", "seed", "val_seed", "segment_images", "set"},
     "data.recordings": {"count", "frames", "seed", "width", "height", "set"},
     "train": {"config", "set", "launcher", "chair", "table"},
     "train.class": {"init_from", "set"},
@@ -126,9 +127,14 @@ def check_recipe(doc: dict, path: Path) -> None:
         d = doc["data"].get(cls)
         if d is None:
             continue
-        for k in ("train_images", "val_images", "seed"):
+        for k in ("train_images", "val_images", "seed", "segment_images"):
+            if k == "segment_images" and k not in d:
+                continue
             if not isinstance(d.get(k), int) or isinstance(d.get(k), bool) or d[k] < 0:
                 raise RecipeError(f"{path}: field 'data.{cls}.{k}' must be a non-negative integer")
+    mode = (doc["data"] or {}).get("train_mode", "frames")
+    if mode not in TRAIN_MODES:
+        raise RecipeError(f"{path}: field 'data.train_mode' must be one of {', '.join(TRAIN_MODES)}, not {mode!r}")
     for where, value in _set_lists(doc):
         if not isinstance(value, list) or not all(isinstance(v, str) and "=" in v for v in value):
             raise RecipeError(f"{path}: field '{where}' must be a list of 'key=value' strings")
@@ -201,21 +207,37 @@ def build_stages(doc: dict, zoo: Path, base_zoo: Path | None = None) -> list[Sta
 
     data = doc["data"]
     workers = str(int(data.get("workers", 1)))
-    datasets = {}
+    crops = data.get("train_mode", "frames") == "crops"
+    datasets, segment_roots = {}, {}
+
+    def render(cls: str, name: str, folder: str, split: str, count: int, seed: int, mode: list[str]) -> Path:
+        out = work / "datasets" / folder
+        size = count if split == "train" else 5 * count  # --size N: N train images, N/5 val images
+        cmd = [py, "-m", "scenegen.dataset", "render", "--class", cls, "--size", str(size), "--split", split,
+               "--out", str(out), "--workers", workers, "--merge", "--set", f"seed={seed}",
+               "--set", f"objects.catalogue={catalogues[split]}", *_sets(data.get("set")),
+               *_sets(data[cls].get("set")), *mode]
+        after = [f"objects-{split}"] if objs.get("per_style" if split == "train" else "val_per_style") else []
+        add(Stage(name, cmd, out, after=after))
+        return out
+
     for cls in CLASSES:
         d = data.get(cls)
         if d is None:
             continue
-        for split, count, cat, seed in (("train", d["train_images"], catalogues["train"], d["seed"]),
-                                        ("val", d["val_images"], catalogues["val"], d.get("val_seed", d["seed"]))):
-            out = work / "datasets" / (cls if split == "train" else f"{cls}_val")
-            size = count if split == "train" else 5 * count  # --size N: N train images, N/5 val images
-            cmd = [py, "-m", "scenegen.dataset", "render", "--class", cls, "--size", str(size), "--split", split,
-                   "--out", str(out), "--workers", workers, "--merge", "--set", f"seed={seed}",
-                   "--set", f"objects.catalogue={cat}", *_sets(data.get("set")), *_sets(d.get("set"))]
-            after = [f"objects-{split}"] if objs.get("per_style" if split == "train" else "val_per_style") else []
-            add(Stage(f"data-{cls}-{split}", cmd, out, after=after))
-        datasets[cls] = (work / "datasets" / cls, work / "datasets" / f"{cls}_val")
+
+        # In crop mode only the keypoint training set is rendered as crops: the validation set stays
+        # whole frames (the cards' figures compare with frame-trained rounds, and the segmenter
+        # validates on it), and the segmenter gets a whole-frame training set of its own.
+        root = render(cls, f"data-{cls}-train", cls, "train", d["train_images"], d["seed"],
+                      ["--set", "render.mode=crops"] if crops else [])
+        val_root = render(cls, f"data-{cls}-val", f"{cls}_val", "val", d["val_images"], d.get("val_seed", d["seed"]), [])
+        datasets[cls] = (root, val_root)
+        if not crops:
+            segment_roots[cls] = root
+        elif doc.get("segment") is not None and d.get("segment_images"):
+            segment_roots[cls] = render(cls, f"data-{cls}-frames", f"{cls}_frames", "train", d["segment_images"],
+                                        d["seed"], ["--set", "render.mode=frames"])
 
     rec = data.get("recordings")
     rec_dir = None
@@ -256,7 +278,7 @@ def build_stages(doc: dict, zoo: Path, base_zoo: Path | None = None) -> list[Sta
     seg = doc.get("segment")
     seg_ckpt = None
     if seg is not None:
-        sets = [{"root": str(r), "cls": c, "train_split": "train", "val_split": None} for c, (r, _) in datasets.items()]
+        sets = [{"root": str(r), "cls": c, "train_split": "train", "val_split": None} for c, r in segment_roots.items()]
         sets += [{"root": str(v), "cls": c, "train_split": None, "val_split": "val"} for c, (_, v) in datasets.items()]
         if rec_dir is not None:
             sets.append({"root": str(rec_dir), "format": "behave", "train_split": "all", "val_split": None})

@@ -62,6 +62,9 @@ def test_published_init_uses_the_zoo_checkpoint_or_its_onnx(tmp_path):
      "'data.chair.val_images' must be a non-negative integer"),
     ("name: x\nwork: w\ndata: {set: [scene.width]}\ntrain: {}\nexport: {}\n", "'data.set' must be a list"),
     ("name: x\nwork: w\ndata: {}\nexport: {}\n", "'train' missing"),
+    ("name: x\nwork: w\ndata: {train_mode: crop}\ntrain: {}\nexport: {}\n", "'data.train_mode' must be one of"),
+    ("name: x\nwork: w\ndata: {chair: {train_images: 4, val_images: 1, seed: 0, segment_images: 2.5}}\n"
+     "train: {}\nexport: {}\n", "'data.chair.segment_images' must be a non-negative integer"),
     ("name: x\nwork: w\ndata: {}\ntrain: {chair: {init: published}}\nexport: {}\n", "'train.chair.init'"),
 ])
 def test_a_bad_recipe_names_file_and_field(tmp_path, text, field):
@@ -69,6 +72,39 @@ def test_a_bad_recipe_names_file_and_field(tmp_path, text, field):
     path.write_text(text)
     with pytest.raises(RecipeError, match=f"bad.yaml: field {field}"):
         load_recipe(str(path))
+
+
+def test_crop_mode_renders_only_the_keypoint_training_sets_as_crops(tmp_path):
+    recipe = load_recipe("cpu_crops")
+    recipe["work"] = str(tmp_path / "work")
+    stages = {s.name: s for s in build_stages(recipe, tmp_path / "zoo", base_zoo=Path(__file__).parent.parent / "assets" / "zoo")}
+
+    def mode(stage: str) -> str:
+        sets = [c for c in stages[stage].cmd if c.startswith("render.mode=")]
+        return sets[-1].split("=", 1)[1] if sets else "frames"
+
+    for cls in ("chair", "table"):
+        assert mode(f"data-{cls}-train") == "crops"
+        assert mode(f"data-{cls}-val") == "frames" and mode(f"data-{cls}-frames") == "frames"
+    # The segmenter trains on the whole-frame sets (and the recordings), never on the crops.
+    seg = stages["segment"].cmd
+    sets = json.loads(next(c for c in seg if c.startswith("data.sets=")).split("=", 1)[1])
+    roots = {Path(s["root"]).name for s in sets}
+    assert roots == {"chair_frames", "table_frames", "chair_val", "table_val", "recordings"}
+    assert set(stages["segment"].after) >= {"data-chair-frames", "data-table-frames"}
+    # The keypoint trainings and the turn model read the crops; the cpu recipe's commands are unchanged.
+    assert f"data.root={tmp_path / 'work' / 'datasets' / 'chair'}" in stages["train-chair"].cmd
+    cpu = {s.name: s for s in build_stages(load_recipe("cpu"), tmp_path / "zoo")}
+    assert "data-chair-frames" not in cpu
+    assert not any(c.startswith("render.mode=") for c in cpu["data-chair-train"].cmd)
+
+
+def test_crop_mode_without_a_segmenter_renders_no_frames(tmp_path):
+    recipe = load_recipe("cpu_crops")
+    recipe.pop("segment")
+    recipe.pop("turn")
+    names = [s.name for s in build_stages(recipe, tmp_path / "zoo")]
+    assert "data-chair-train" in names and not any(n.endswith("-frames") for n in names)
 
 
 def _stage(name: str, out: Path, code: str, after=(), resume_file: Path | None = None) -> Stage:
