@@ -267,6 +267,7 @@ def test_the_gpu_round_runs_each_class_whole_and_cpu_renders_on_the_cpu(tmp_path
     assert [s.name for s in stages] == ["data-chair-train", "data-chair-val", "train-chair", "qat-chair",
                                         "data-table-train", "data-table-val", "train-table", "qat-table"]
     assert "render.device=OPTIX" in stages[0].cmd
+    assert "render.mode=crops" in stages[0].cmd and "render.mode=crops" not in stages[1].cmd  # val: whole frames
     cpu = round_stages(round_recipe(tiny=True, cpu=True, seed=123, work=str(tmp_path)), base)
     render = cpu[0].cmd
     assert "render.device=CPU" in render and "render.device=OPTIX" not in render and "seed=123" in render

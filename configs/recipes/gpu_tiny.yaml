@@ -11,6 +11,7 @@ data:
   set: [scene.width=160, scene.height=120, scene.frames=2, scene.cameras.mounted=1, scene.cameras.free=0,
         "scene.people=[0, 1]", render.samples=1, render.denoiser=none, render.max_bounces=1, render.device=OPTIX,
         render.threads=1]
+  train_mode: crops        # as gpu.yaml: the training sets in crop mode, the validation sets whole frames
   chair: {train_images: 6, val_images: 4, seed: 50000}
   table: {train_images: 6, val_images: 4, seed: 50000}
 train:
