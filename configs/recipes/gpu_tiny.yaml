@@ -1,6 +1,7 @@
 # The GPU round in miniature: `python -m pipeline gpu-round --tiny` (with --cpu: its smoke path on
-# any machine, a few minutes on 2 cores; tests/test_pipeline.py runs it). A handful of 160x120
-# images per class, a few training steps, the same stages and files as configs/recipes/gpu.yaml.
+# any machine, a few minutes on 2 cores; tests/test_pipeline.py runs it). A handful of training
+# crops and val frames from 160x120 cameras per class, a few training steps, the same stages and
+# files as configs/recipes/gpu.yaml.
 name: gpu_tiny
 description: the GPU round in miniature (smoke test)
 work: cache/recipes/gpu_tiny
