@@ -1,6 +1,7 @@
 # The GPU round in miniature: `python -m pipeline gpu-round --tiny` (with --cpu: its smoke path on
-# any machine, a few minutes on 2 cores; tests/test_pipeline.py runs it). A handful of 160x120
-# images per class, a few training steps, the same stages and files as configs/recipes/gpu.yaml.
+# any machine, a few minutes on 2 cores; tests/test_pipeline.py runs it). A handful of training
+# crops and val frames from 160x120 cameras per class, a few training steps, the same stages and
+# files as configs/recipes/gpu.yaml.
 name: gpu_tiny
 description: the GPU round in miniature (smoke test)
 work: cache/recipes/gpu_tiny
@@ -11,6 +12,7 @@ data:
   set: [scene.width=160, scene.height=120, scene.frames=2, scene.cameras.mounted=1, scene.cameras.free=0,
         "scene.people=[0, 1]", render.samples=1, render.denoiser=none, render.max_bounces=1, render.device=OPTIX,
         render.threads=1]
+  train_mode: crops        # as gpu.yaml: the training sets in crop mode, the validation sets whole frames
   chair: {train_images: 6, val_images: 4, seed: 50000}
   table: {train_images: 6, val_images: 4, seed: 50000}
 train:
