@@ -653,9 +653,11 @@ def evaluate(sources: list[str], object_dirs: list[str], out_dir: Path, keypoint
                     overlay_files += report.overlays(run, by_name, renderer, out_dir / "images", overlays)
     finally:
         renderer.close()
+    from evaluation.bench import machine
+
     results = dict(
         sources=[str(s) for s in sources], configs=[c.__dict__ for c in configs], notes=notes,
-        backend=backend_mode,
+        backend=backend_mode, machine=machine(),
         errors=[e.__dict__ for r in runs for e in r.errors],
         summary={f"{c}|{s}": v for (c, s), v in summarise([e for r in runs for e in r.errors]).items()},
         summary_by_sequence={f"{r.seq}|{c}|{s}": v for r in runs for (c, s), v in summarise(r.errors).items()},

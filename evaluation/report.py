@@ -13,21 +13,14 @@ import cv2
 import numpy as np
 
 from edgemap.fileio import atomic_write_bytes, atomic_write_text
+from evaluation import paper
 
 STAGE_ORDER = ("pnp", "icp_sensor", "icp_backend", "backend")
 STAGE_TITLES = {"pnp": "PnP only", "icp_sensor": "PnP + ICP on the sensor", "icp_backend": "PnP + ICP on the backend",
                 "backend": "PnP + ICP fused on the backend"}
-# The paper's figures (Hau, Bultmann, Behnke, IRC 2022, Tables I and II): mean translation (cm)
-# and rotation (deg) errors on five BEHAVE sequences (chairblack hand, chairblack sit, chairwood
-# hand, chairwood sit, tablesquare move), per stage, with the dataset's segments (gt) or online.
-PAPER_TABLES = {
-    ("gt", "pnp"): [(5.87, 4.48), (5.23, 5.64), (10.79, 10.09), (13.17, 7.14), (12.56, 17.51)],
-    ("gt", "icp_sensor"): [(3.40, 3.33), (5.03, 5.74), (6.37, 8.23), (5.50, 5.44), (7.82, 3.37)],
-    ("gt", "icp_backend"): [(2.88, 3.52), (6.16, 6.24), (6.35, 6.16), (5.30, 5.38), (8.01, 3.93)],
-    ("online", "pnp"): [(7.48, 7.27), (8.09, 11.34), (9.05, 10.52), (5.42, 8.52), (15.76, 18.34)],
-    ("online", "icp_sensor"): [(6.99, 6.50), (7.54, 8.71), (6.47, 10.51), (5.38, 6.96), (8.65, 6.83)],
-    ("online", "icp_backend"): [(7.42, 6.75), (8.18, 10.79), (7.36, 8.32), (5.50, 6.29), (8.95, 7.52)],
-}
+# The paper's figures (evaluation.paper, Tables I and II): (E_trans cm, E_rot deg) of its five
+# BEHAVE sequences per stage, with the dataset's segments (gt) or online.
+PAPER_TABLES = {key: [(r[0], r[2]) for r in rows] for key, rows in paper.TABLES.items()}
 PAPER_FIGURES_NOTE = ("paper: the mean over the five BEHAVE sequences of Hau, Bultmann, Behnke (IRC 2022), "
                       "Tables I (the dataset's segments, beside our gt-masks rows) and II (online): the same "
                       "protocol on different data, not the same experiment")
@@ -35,11 +28,57 @@ PAPER_FIGURES_NOTE = ("paper: the mean over the five BEHAVE sequences of Hau, Bu
 
 def paper_figure(config: str, stage: str) -> str:
     """The paper's mean translation / rotation error for a row of ours."""
-    rows = PAPER_TABLES.get(("online" if config == "online" else "gt", stage))
-    if not rows:
+    m = paper.mean_errors(config, stage)
+    return "-" if m is None else f"{m[0]:.2f} cm / {m[1]:.2f} deg"
+
+
+def paper_scenario_figure(config: str, stage: str, scenario: str | None) -> str:
+    """The paper's error for a per-sequence row of ours: the mean over its sequences that show
+    the scenario's situation, named ("-" where none does or the stage is ours alone)."""
+    seqs = paper.matching_sequences(scenario)
+    m = paper.mean_errors(config, stage, seqs) if seqs else None
+    if m is None:
         return "-"
-    t, r = (sum(v[i] for v in rows) / len(rows) for i in (0, 1))
-    return f"{t:.2f} cm / {r:.2f} deg"
+    return f"{m[0]:.2f} cm / {m[1]:.2f} deg ({_sequences_label(seqs)})"
+
+
+def _sequences_label(seqs: tuple[str, ...]) -> str:
+    """"all five", one sequence's name, or "sit: chairblack, chairwood" for sequences that share
+    their situation."""
+    if seqs == paper.SEQUENCES:
+        return "all five"
+    if len(seqs) == 1:
+        return seqs[0]
+    situations = {s.split()[-1] for s in seqs}
+    if len(situations) == 1:
+        return f"{situations.pop()}: " + ", ".join(s.split()[0] for s in seqs)
+    return ", ".join(seqs)
+
+
+def paper_table_rows() -> list[list[str]]:
+    """The paper's Tables I and II side by side: one row per sequence and stage."""
+    rows = []
+    for i, seq in enumerate(paper.SEQUENCES):
+        for stage in paper.STAGES:
+            cells = [seq, STAGE_TITLES[stage]]
+            for table in ("gt", "online"):
+                t, st, r, sr = paper.TABLES[(table, stage)][i]
+                cells += [f"{t:.2f} ± {st:.2f}", f"{r:.2f} ± {sr:.2f}"]
+            rows.append(cells)
+    return rows
+
+
+def paper_iou_note() -> str:
+    """The paper's IoU (Tables III and IV), the mean of its five sequences' totals."""
+    mean = {k: sum(v) / len(v) for k, v in paper.IOU_TOTALS.items()}
+    return ("paper (Tables III and IV, the sensors' PnP + ICP poses, mean of the five sequences' totals): "
+            f"with the dataset's segmentation mesh {mean[('gt', 'mesh')]:.2f}, sub-map {mean[('gt', 'submap')]:.2f}; "
+            f"online mesh {mean[('online', 'mesh')]:.2f}, sub-map {mean[('online', 'submap')]:.2f}; "
+            "ours are of the fused tracks")
+
+
+PAPER_TABLE_HEADER = ["sequence", "stage", "Table I translation (cm)", "Table I rotation (deg)",
+                      "Table II translation (cm)", "Table II rotation (deg)"]
 
 
 def _fmt(mean: float, std: float, digits: int = 2) -> str:
@@ -181,15 +220,54 @@ def tracking_rows(results: dict, occlusion=OCCLUSION_SCENARIOS) -> list[list[str
     return rows
 
 
+def per_sequence_rows(results: dict) -> list[list[str]]:
+    """Per sequence, input and stage, with the paper's figure of the sequences that show the
+    same situation (Table I beside the ground-truth masks, Table II beside online)."""
+    by_seq = results.get("summary_by_sequence", {})
+    seqs = list(dict.fromkeys(k.split("|")[0] for k in by_seq))
+    configs = [c["name"] for c in results.get("configs", [])]
+    configs += sorted({k.split("|")[1] for k in by_seq} - set(configs))
+    rows = []
+    for key, v in sorted(by_seq.items(), key=lambda kv: _sequence_order(kv[0], seqs, configs)):
+        seq, config, stage = key.split("|")
+        scenario = results.get("scenarios", {}).get(f"{seq}|{config}")
+        rows.append([seq, config, STAGE_TITLES[stage], str(v["n"]), _fmt(v["t_mean_cm"], v["t_std_cm"]),
+                     _fmt(v["r_mean_deg"], v["r_std_deg"]), paper_scenario_figure(config, stage, scenario)])
+    return rows
+
+
+def _sequence_order(key: str, seqs: list[str], configs: list[str]) -> tuple[int, int, int]:
+    seq, config, stage = key.split("|")
+    return seqs.index(seq), configs.index(config), STAGE_ORDER.index(stage)
+
+
+def per_sequence_section(results: dict) -> list[str]:
+    if len({k.split("|")[0] for k in results.get("summary_by_sequence", {})}) < 2:
+        return []
+    return ["Per sequence, with the paper's figure beside each stage it has: the mean over its sequences that "
+            "show the same situation (a chair pushed by hand: chairblack and chairwood *hand*; a person seated "
+            "on the chair: the two *sit*; a table pushed: tablesquare *move*; the lab holds all three).", "",
+            _table(["sequence", "input", "stage", "poses", "translation error (cm)", "rotation error (deg)",
+                    "paper (same situation)"], per_sequence_rows(results)), ""]
+
+
+def _machine_text(machine: dict | None) -> str:
+    if not machine:
+        return ""
+    return (f" Machine: {machine.get('cpu', 'unknown CPU')}, {machine.get('cores', '?')} cores; "
+            f"{machine.get('date', '?')}, commit {machine.get('git_commit', '?')}.")
+
+
 def write_report(path: Path, results: dict) -> Path:
     """REPORT_DIR/report.md from the results of evaluation.evaluate."""
     path = Path(path)
     out = ["# Evaluation report", "",
-           f"Sources: {', '.join('`' + s + '`' for s in results['sources'])}. Backend: {results['backend']}.", ""]
+           f"Sources: {', '.join('`' + s + '`' for s in results['sources'])}. Backend: {results['backend']}."
+           + _machine_text(results.get("machine")), ""]
     out += ["Input configurations:", ""]
     out += [f"- `{c['name']}`: {c['note']}" for c in results["configs"]]
     out += [f"- **{n}**" for n in results["notes"]]
-    out += ["", "## Pose errors (shaped like the paper's Table I)", "",
+    out += ["", "## Pose errors (shaped like the paper's Tables I and II)", "",
             "Translation at the mesh centroid, rotation by the geodesic angle, minimum over the "
             "object's symmetry group; mean ± std over every matched pose (sensor stages: every "
             "camera frame; backend: every frame-set). A pose counts when it lies within "
@@ -201,26 +279,21 @@ def write_report(path: Path, results: dict) -> Path:
             "variant, `backend.icp`); *fused on the backend*: the tracks of the sensors' ICP poses "
             "(what `runtime launch` reports by default).", "",
             _table(POSE_HEADER, pose_rows(results)), "", f"*{PAPER_FIGURES_NOTE}*", ""]
-    by_seq = results.get("summary_by_sequence", {})
-    if len({k.split("|")[0] for k in by_seq}) > 1:
-        rows = []
-        seqs = list(dict.fromkeys(k.split("|")[0] for k in by_seq))
-        order = lambda k: (seqs.index(k.split("|")[0]), k.split("|")[1], STAGE_ORDER.index(k.split("|")[2]))  # noqa: E731
-        for key, v in sorted(by_seq.items(), key=lambda kv: order(kv[0])):
-            seq, config, stage = key.split("|")
-            rows.append([seq, config, STAGE_TITLES[stage], str(v["n"]), _fmt(v["t_mean_cm"], v["t_std_cm"]),
-                         _fmt(v["r_mean_deg"], v["r_std_deg"])])
-        out += ["Per sequence:", "", _table(["sequence", "input", "stage", "poses", "translation error (cm)",
-                                             "rotation error (deg)"], rows), ""]
+    out += per_sequence_section(results)
+    out += ["### The paper's Tables I and II", "",
+            "Hau, Bultmann, Behnke (IRC 2022): five BEHAVE sequences with four Kinects, mean ± std; Table I "
+            "with the dataset's segmentation, Table II online. The same protocol on different data.", "",
+            _table(PAPER_TABLE_HEADER, paper_table_rows()), ""]
     for p in results.get("plots", []):
         out += [f"![{Path(p).stem}]({p})", ""]
-    out += ["## IoU with the ground-truth masks (shaped like the paper's Table II)", "",
+    out += ["## IoU with the ground-truth masks (shaped like the paper's Tables III and IV)", "",
             "Mesh at the fused track pose, rendered with pyrender (offscreen), meshes occluding "
             "each other; sub-map: occupied voxel centres projected and dilated 10x10 px. Against the "
             "full object silhouette (BEHAVE obj_rend_mask, or the project's instance mask).", "",
             "*mesh IoU at GT pose*: the same rendering at the ground-truth pose, the ceiling that the "
             "masks allow (the BEHAVE sample's obj_rend_mask, for one, has holes inside the seat).", "",
-            _table(["input", "camera", "views", "mesh IoU", "sub-map IoU", "mesh IoU at GT pose"], iou_rows(results)), ""]
+            _table(["input", "camera", "views", "mesh IoU", "sub-map IoU", "mesh IoU at GT pose"], iou_rows(results)), "",
+            "*" + paper_iou_note() + "*", ""]
     out += ["## Bandwidth (bytes the backend received)", "",
             "Object messages are the 84-byte ObjectMessage; a frame packet adds the transport's "
             "22-byte header; segment messages carry the segment points, their packets add a 22-byte "
