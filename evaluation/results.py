@@ -375,6 +375,14 @@ def report_section(path: Path, results: dict | None) -> list[str]:
                 for k, t in tracking.items()]
         out += ["Tracking (motmetrics, 0.3 m gate):", "",
                 table(["sequence", "input", "MOTA", "ID switches", "misses", "false positives", "GT objects"], rows), ""]
+    static = results.get("static_map") or {}
+    if static:
+        rows = [[*k.split("|", 1), str(m.get("voxels", "-")), num(m.get("precision"), 3), num(m.get("recall"), 3),
+                 num(m.get("floor_recall"), 3), num(m.get("floor_precision"), 3), str(m.get("ghosts", "-")),
+                 str(m.get("object_voxels", "-"))] for k, m in static.items()]
+        out += ["Static map (evaluation.staticmap, within 10 cm of what the cameras see of the static scene):", "",
+                table(["sequence", "input", "voxels", "precision", "recall", "floor labelled floor",
+                       "floor labels on the floor", "ghosts", "object voxels"], rows), ""]
     for n in results.get("notes") or []:
         out += [f"Note: {n}", ""]
     return out
@@ -427,6 +435,22 @@ def _system_summary(results: dict | None, configs: tuple[str, ...]) -> str:
     return "; ".join(bits) or NOT_MEASURED
 
 
+def _static_map_summary(results: dict | None, config: str = "online") -> str:
+    """The static maps of one input configuration: the range of each figure over the recordings."""
+    maps = [m for k, m in ((results or {}).get("static_map") or {}).items() if k.split("|")[-1] == config]
+    if not maps:
+        return NOT_MEASURED
+
+    def span(key):
+        v = [m[key] for m in maps if isinstance(m.get(key), (int, float))]
+        return "-" if not v else f"{min(v):.2f}" if round(min(v), 2) == round(max(v), 2) else f"{min(v):.2f}-{max(v):.2f}"
+
+    return (f"{CONFIG_TITLES.get(config, config)}, {len(maps)} recordings: precision {span('precision')}, "
+            f"recall {span('recall')}, floor labelled floor {span('floor_recall')}, "
+            f"{sum(int(m.get('ghosts', 0)) for m in maps)} ghost and "
+            f"{sum(int(m.get('object_voxels', 0)) for m in maps)} object voxels")
+
+
 def _edge_summary(bench: dict | None) -> tuple[str, str]:
     b = (bench or {}).get("benchmarks") or {}
     bits, where = [], []
@@ -472,6 +496,7 @@ def readme_table(zoo: Path, cards: dict, bench_path: Path, bench: dict | None, r
             ["system, online", _system_summary(results, ("online",)), sys_machine, f"`{shown(report_path)}`"],
             ["system, ground truth in the loop", _system_summary(results, ("gt-masks+zoo-keypoints", "gt-masks+gt-keypoints")),
              sys_machine, f"`{shown(report_path)}`"],
+            ["static map", _static_map_summary(results), sys_machine, f"`{shown(report_path)}`"],
             ["edge latency", edge, edge_m, f"`{shown(bench_path)}`"],
             ["backend latency", be, be_m, f"`{shown(bench_path)}`"]]
     return "\n".join([table(["stage", "result", "measured on", "from"], rows), "",

@@ -114,7 +114,11 @@ def test_system_report_table(tmp_path):
                      "keypoints": {"chair": "zoo/keypoints_chair_fp32.onnx"}}],
         "summary": summary, "missed": missed, "notes": [],
         "tracking": {"seqA|online": {"mota": 0.75, "num_switches": 0, "num_misses": 1, "num_false_positives": 0,
-                                     "num_objects": 4}}}))
+                                     "num_objects": 4}},
+        "static_map": {"seqA|online": {"voxels": 1234, "precision": 0.98765, "recall": 0.8, "floor_recall": 0.996,
+                                       "floor_precision": 0.93, "ghosts": 0, "object_voxels": 2},
+                       "seqB|online": {"voxels": 999, "precision": 0.97, "recall": 0.85, "floor_recall": 0.999,
+                                       "floor_precision": 0.95, "ghosts": 1, "object_voxels": 0}}}))
     out = tmp_path / "results.md"
     assert results.main(["--zoo", str(zoo), "--bench", str(bench), "--report", str(report), "--out", str(out),
                          "--readme", str(readme)]) == 0
@@ -124,6 +128,10 @@ def test_system_report_table(tmp_path):
     assert "Machine: not recorded in results.json." in md
     assert "| seqA | online | 0.750 | 0 | 1 | 0 | 4 |" in md
     assert "3 of 4 object-frames fused, 1 false, 2.35 ± 1.00 cm / 1.50 ± 0.25 deg" in readme.read_text()
+    # the static maps: a row per recording, and their range in the README
+    assert "| seqA | online | 1234 | 0.988 | 0.800 | 0.996 | 0.930 | 0 | 2 |" in md
+    assert ("| static map | online (zoo segmentation + zoo keypoints), 2 recordings: precision 0.97-0.99, "
+            "recall 0.80-0.85, floor labelled floor 1.00, 1 ghost and 2 object voxels |") in readme.read_text()
 
 
 def test_readme_without_markers_is_refused(tmp_path, capsys):
