@@ -187,7 +187,7 @@ class SequenceRun:
     static_map: dict = field(default_factory=dict)  # evaluation.staticmap figures of the run's MAP.ply
     centres: dict = field(default_factory=dict)  # object name -> (3,) mesh-frame centroid
     scenario: str | None = None  # the generator's scenario (recording root's config.yaml)
-    edge_seconds: float = 0.0
+    edge_seconds: float = 0.0  # CPU seconds of the edge nodes (every thread of the process)
     edge_frames: int = 0
     edge_stats: dict = field(default_factory=dict)  # EdgeStats summed over the cameras' nodes
 
@@ -285,11 +285,11 @@ def run_sequence(seq_dir: Path, objects: list[ObjectModel], icfg: InputConfig, c
     last = {}
     for frames in zip(*sources):
         for node, frame in zip(nodes, frames):
-            t0 = time.perf_counter()
+            t0 = time.process_time()  # CPU time: wall time on a loaded machine measures the load
             dets = node.process(frame)
             encoded = node.encode(dets)
             static = node.static_packet()
-            run.edge_seconds += time.perf_counter() - t0
+            run.edge_seconds += time.process_time() - t0
             run.edge_frames += 1
             _edge_errors(run, by_name, frame, dets)
             sid, seqno = int(frame.sensor_id), frame.seq

@@ -329,8 +329,10 @@ def write_report(path: Path, results: dict) -> Path:
     edge = results.get("edge_ms_per_frame", {})
     if edge:
         out += ["## Edge time in this evaluation", "",
-                _table(["sequence | input", "ms per camera frame (all stages, this machine)"],
-                       [[k, f"{v:.0f}"] for k, v in edge.items()]), ""]
+                "CPU time of the edge nodes per camera frame, all stages, summed over the threads of the "
+                "process (onnxruntime's included), on the machine above.", "",
+                _table(["sequence", "input", "CPU ms per camera frame"],
+                       [[*k.split("|", 1), f"{v:.0f}"] for k, v in edge.items()]), ""]
     stats = results.get("edge_stats", {})
     if stats:
         keys = list(next(iter(stats.values())))

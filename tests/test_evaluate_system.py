@@ -71,6 +71,12 @@ def test_iou_bandwidth_tracking_and_report(fixture_report):
     stats = next(iter(res["edge_stats"].values()))
     assert stats["frames"] == 12 and stats["detections"] >= stats["segmented"] >= stats["sent"] > 0
     assert "PnP + ICP fused on the backend" in report and "PnP + ICP on the backend" in report
+    # the edge's CPU time per camera frame, one row per sequence and input, as many cells as the header
+    assert all(v > 0 for v in res["edge_ms_per_frame"].values())
+    edge_rows = report.split("## Edge time in this evaluation", 1)[1].split("##", 1)[0].splitlines()
+    table_rows = [l for l in edge_rows if l.startswith("|")]
+    assert table_rows[0] == "| sequence | input | CPU ms per camera frame |"
+    assert len(table_rows) == 2 + len(res["edge_ms_per_frame"]) and all(l.count("|") == 4 for l in table_rows)
     images = [l.split("(", 1)[1].rstrip(")") for l in report.splitlines() if l.startswith("![")]
     assert any("overlay" in i for i in images) and any("pose_errors" in i for i in images)
     for i in images:
