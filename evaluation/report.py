@@ -329,8 +329,9 @@ def write_report(path: Path, results: dict) -> Path:
     edge = results.get("edge_ms_per_frame", {})
     if edge:
         out += ["## Edge time in this evaluation", "",
-                "CPU time of the edge nodes per camera frame, all stages, summed over the threads of the "
-                "process (onnxruntime's included), on the machine above.", "",
+                "CPU time of the evaluation's process per camera frame while the edge nodes run, all stages, "
+                "summed over its threads: onnxruntime's thread pool, which spins while it waits, makes it an "
+                "upper bound of the work; an edge's time on one core is `make bench`'s (docs/benchmarks.md).", "",
                 _table(["sequence", "input", "CPU ms per camera frame"],
                        [[*k.split("|", 1), f"{v:.0f}"] for k, v in edge.items()]), ""]
     stats = results.get("edge_stats", {})
