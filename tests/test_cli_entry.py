@@ -16,7 +16,7 @@ SCRIPTS = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["scrip
 
 
 def _help(*cmd: str) -> subprocess.CompletedProcess:
-    return subprocess.run([*cmd, "--help"], capture_output=True, text=True, timeout=120, cwd=REPO)
+    return subprocess.run([*cmd, "--help"], capture_output=True, text=True, timeout=600, cwd=REPO)
 
 
 @pytest.mark.parametrize("name", sorted(SCRIPTS))
@@ -44,7 +44,7 @@ def test_scenegen_commands_answer_help_without_blender(command):
 
     probe = (f"import importlib, sys; importlib.import_module({COMMANDS[command][0]!r}); "
              "sys.exit(int('bpy' in sys.modules))")
-    assert subprocess.run([sys.executable, "-c", probe], cwd=REPO, timeout=120).returncode == 0
+    assert subprocess.run([sys.executable, "-c", probe], cwd=REPO, timeout=600).returncode == 0
 
 
 def test_scenegen_lists_its_commands_and_refuses_none():

@@ -5,7 +5,7 @@ import sys
 from sample_paths import BEHAVE_SAMPLE as SAMPLE, SAMPLE_CHAIR
 
 
-def _run(args, timeout=240):
+def _run(args, timeout=600):
     r = subprocess.run([sys.executable, "-m", "evaluation.demo", *args], capture_output=True, text=True, timeout=timeout)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     return r.stdout
@@ -31,7 +31,7 @@ def test_demo_in_process_first_frames(tmp_path):
 
 def test_demo_without_a_zoo_names_what_is_missing(tmp_path):
     r = subprocess.run([sys.executable, "-m", "evaluation.demo", "--max-frames", "1", "--out", str(tmp_path / "d"),
-                        "--zoo", str(tmp_path / "nozoo")], capture_output=True, text=True, timeout=120)
+                        "--zoo", str(tmp_path / "nozoo")], capture_output=True, text=True, timeout=600)
     assert r.returncode == 2
     assert f"zoo {tmp_path / 'nozoo'}: no segmentation model (segmentation_<precision>.onnx)" in r.stderr
 

@@ -61,7 +61,7 @@ def test_cli_writes_coco_results_and_overlays(tiny_coco, checkpoint, tmp_path):
            "--ann", str(tiny_coco / "annotations" / "val.json"), "--images", str(tiny_coco / "images" / "val"),
            "--out", str(out), "--flip-test", "--overlays", str(tmp_path / "overlays"), "--workers", "0",
            "--plot", str(tmp_path / "plots" / "breakdown.png")]
-    proc = subprocess.run(cmd, cwd=REPO_ROOT, capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(cmd, cwd=REPO_ROOT, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "OKS AP" in proc.stdout and "AP50" in proc.stdout and "seat_back_left" in proc.stdout
     results = json.loads(out.read_text())

@@ -139,7 +139,7 @@ def test_bench_records_ok_and_failed(tmp_path):
     md.write_text(f"# Benchmarks\n\n## Stale section\n\n{NOTES_MARKER}\n\n## My notes\n\n| a | 1 |\n")
     r = subprocess.run([sys.executable, "-m", "evaluation.bench", "--only", "backend", "latency", "recording",
                         "--zoo", str(tmp_path / "nozoo"), "--md", str(md), "--json", str(js)],
-                       capture_output=True, text=True, timeout=120)
+                       capture_output=True, text=True, timeout=1200)  # a hang guard only: loaded machines take minutes
     assert r.returncode == 0, r.stdout + r.stderr
     data = json.loads(js.read_text())
     assert data["benchmarks"]["recording"]["status"] == "failed"

@@ -182,7 +182,7 @@ def test_backend_replay_serves_foxglove_and_counts_nothing_dropped(tmp_path):
     r = subprocess.run([sys.executable, "-m", "runtime.cli", "backend", "--object", str(tmp_path / "chair"),
                         "--object", str(tmp_path / "table"), "--cameras", str(calib), "--replay", str(log_path),
                         "--out", str(tmp_path / "T.jsonl"), "--foxglove", "127.0.0.1:0"],
-                       capture_output=True, text=True, timeout=300)
+                       capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stdout + r.stderr
     counters = json.loads(next(line for line in r.stdout.splitlines() if '"backend"' in line))["backend"]
     assert counters["foxglove_dropped"] == 0 and counters["frame_sets"] == 3

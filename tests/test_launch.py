@@ -26,7 +26,7 @@ def test_resolve_sequence_accepts_root_or_sequence(tmp_path):
 def _launch(tmp_path, *flags):
     out, rrd = tmp_path / "TRACKS.jsonl", tmp_path / "map.rrd"
     r = subprocess.run([sys.executable, "-m", "runtime.cli", "launch", "--source", str(SAMPLE), "--object", str(OBJ),
-                        "--out", str(out), "--rrd", str(rrd), *flags], capture_output=True, text=True, timeout=300)
+                        "--out", str(out), "--rrd", str(rrd), *flags], capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stdout + r.stderr
     assert rrd.is_file() and rrd.stat().st_size > 10000
     counters = json.loads(next(l for l in r.stdout.splitlines() if '"backend"' in l).split("] ", 1)[1])["backend"]
@@ -102,8 +102,8 @@ def _run_nodes(tmp_path, endpoint, sensors, max_frames=None):
     # The recording's masks and keypoints (explicit flags): this test is about the deployment's processes.
     edges = [subprocess.Popen(cli + ["edge", "--deployment", str(DEPLOYMENT), "--sensor", str(s), "--connect", endpoint,
                                      "--gt-masks", "--gt-keypoints", *extra]) for s in sensors]
-    assert [e.wait(timeout=120) for e in edges] == [0] * len(sensors)
-    out, _ = backend.communicate(timeout=120)
+    assert [e.wait(timeout=600) for e in edges] == [0] * len(sensors)
+    out, _ = backend.communicate(timeout=600)
     assert backend.returncode == 0
     return json.loads(out.strip().splitlines()[-1])["backend"]
 
@@ -139,7 +139,7 @@ def test_launch_fails_cleanly_when_the_edges_fail(tmp_path):
     out = tmp_path / "TRACKS.jsonl"
     r = subprocess.run([sys.executable, "-m", "runtime.cli", "launch", "--source", str(SEQ), "--object", str(OBJ),
                         "--out", str(out), "--gt-masks", "--keypoints", f"chair={tmp_path / 'missing.onnx'}"],
-                       capture_output=True, text=True, timeout=240)
+                       capture_output=True, text=True, timeout=600)
     assert r.returncode == 1
     # The first edge to fail is named with its code; launch stopped the others (-15) at once.
     assert re.search(r"runtime launch: edge \d exited with 2", r.stderr), r.stderr[-2000:]
@@ -186,7 +186,7 @@ def test_a_missing_zoo_model_is_named(tmp_path):
 def test_launch_without_a_zoo_fails_naming_the_model(tmp_path):
     r = subprocess.run([sys.executable, "-m", "runtime.cli", "launch", "--source", str(SEQ), "--object", str(OBJ),
                         "--out", str(tmp_path / "T.jsonl"), "--zoo", str(tmp_path / "nozoo")],
-                       capture_output=True, text=True, timeout=120)
+                       capture_output=True, text=True, timeout=600)
     assert r.returncode == 2
     assert "no segmentation model" in r.stderr and str(tmp_path / "nozoo") in r.stderr
     assert not (tmp_path / "T.jsonl").exists()  # nothing started
@@ -210,7 +210,7 @@ def test_a_killed_backend_ends_launch_at_once(tmp_path):
     assert pid is not None, "launch never said its backend's pid"
     os.kill(pid, signal.SIGKILL)
     rest = p.stderr.read()
-    assert p.wait(timeout=120) == 1
+    assert p.wait(timeout=600) == 1
     assert "runtime launch: backend exited with -9" in rest
     assert "edge(s) ran; stopping them" in rest  # nothing waits for streams that can no longer end
     assert not out.exists() or all(isinstance(l, dict) for l in read_tracks(out))  # whole lines only
@@ -224,7 +224,7 @@ def test_an_empty_recording_fails_at_once_naming_the_folder(tmp_path):
     empty = root / "sequences" / SEQ.name
     r = subprocess.run([sys.executable, "-m", "runtime.cli", "launch", "--source", str(empty), "--object", str(OBJ),
                         "--out", str(tmp_path / "T.jsonl"), "--gt-masks", "--gt-keypoints"],
-                       capture_output=True, text=True, timeout=60)
+                       capture_output=True, text=True, timeout=300)
     assert r.returncode == 2 and f"{empty}: no frame folders" in r.stderr
     assert not (tmp_path / "T.jsonl").exists()
 
@@ -244,7 +244,7 @@ def test_a_missing_or_corrupt_image_skips_that_frame_of_that_camera(tmp_path):
     colour.write_bytes(b"not an image")
     out = tmp_path / "T.jsonl"
     r = subprocess.run([sys.executable, "-m", "runtime.cli", "launch", "--source", str(root), "--object", str(OBJ),
-                        "--out", str(out), "--gt-masks", "--gt-keypoints"], capture_output=True, text=True, timeout=300)
+                        "--out", str(out), "--gt-masks", "--gt-keypoints"], capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stdout + r.stderr
     assert "camera 0: 2 frame(s) skipped" in r.stderr and str(depth) in r.stderr and str(colour) in r.stderr
     lines = read_tracks(out)

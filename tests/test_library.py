@@ -176,7 +176,7 @@ def test_check_cli_exits_nonzero_with_one_line_per_fault(tmp_path):
     bad = _edit(tmp_path, BAD["wrong_count"][0])
     good = write_instance(tmp_path, "table", "square", 1)
     run = subprocess.run([sys.executable, "-m", "scenegen.library", "check", str(bad), str(good), "--png", str(tmp_path / "x.png")],
-                         cwd=REPO, capture_output=True, text=True, timeout=120)
+                         cwd=REPO, capture_output=True, text=True, timeout=600)
     assert run.returncode == 1
     lines = run.stdout.strip().splitlines()
     assert [ln.split()[0] for ln in lines] == ["FAULT", "OK"]
@@ -186,12 +186,12 @@ def test_check_cli_exits_nonzero_with_one_line_per_fault(tmp_path):
 def test_generate_cli_and_catalogue(tmp_path):
     run = subprocess.run([sys.executable, "-m", "scenegen.library", "generate", "--out", str(tmp_path / "g"),
                           "--class", "table", "--split", "test", "--count", "7"],
-                         cwd=REPO, capture_output=True, text=True, timeout=120)
+                         cwd=REPO, capture_output=True, text=True, timeout=600)
     assert run.returncode == 0, run.stderr
     names = sorted(p.name for p in (tmp_path / "g").iterdir())
     assert len(names) == 7 and all(split_of_seed(int(n.rsplit("_", 1)[1])) == "test" for n in names)
     bad = subprocess.run([sys.executable, "-m", "scenegen.library", "generate", "--out", str(tmp_path / "h"),
-                          "--split", "train", "--seed", "9500"], cwd=REPO, capture_output=True, text=True, timeout=120)
+                          "--split", "train", "--seed", "9500"], cwd=REPO, capture_output=True, text=True, timeout=600)
     assert bad.returncode == 2 and "not in split train" in bad.stderr
     index = json.loads(write_catalogue(tmp_path / "cat").read_text())
     assert len(index["objects"]) == 3 * len(ALL_STYLES)

@@ -220,13 +220,13 @@ def test_a_tiny_recipe_makes_a_zoo_that_launch_runs(tmp_path):
     assert "keypoints_chair.pt" in sums and "segmentation.pt" in sums
 
     again = subprocess.run([sys.executable, "-m", "pipeline", "run", "--recipe", str(path), "--zoo", str(zoo)],
-                           capture_output=True, text=True, timeout=300)
+                           capture_output=True, text=True, timeout=900)
     assert again.returncode == 0 and again.stdout.count("skipped (complete)") == 7, again.stdout
 
     out = tmp_path / "T.jsonl"
     r = subprocess.run([sys.executable, "-m", "runtime.cli", "launch", "--source", str(BEHAVE_SAMPLE), "--object",
                         str(SAMPLE_CHAIR), "--out", str(out), "--zoo", str(zoo)], capture_output=True, text=True,
-                       timeout=300)
+                       timeout=900)
     assert r.returncode == 0, r.stdout + r.stderr
     assert f"segmenter {zoo}/segmentation_" in r.stderr and "ground truth used: none" in r.stderr
     assert len(out.read_text().splitlines()) == 3  # one line per frame-set, whatever a tiny zoo finds

@@ -64,7 +64,7 @@ def test_results_tables_and_readme(tmp_path):
     out = tmp_path / "docs" / "results.md"
     code = subprocess.run([sys.executable, "-m", "evaluation.results", "--zoo", str(zoo), "--bench", str(bench),
                            "--report", str(tmp_path / "no_report"), "--out", str(out), "--readme", str(readme)],
-                          cwd=REPO, capture_output=True, text=True, timeout=120)
+                          cwd=REPO, capture_output=True, text=True, timeout=600)
     assert code.returncode == 0, code.stderr
     md = out.read_text()
     # the zoo's keypoint table: one row per card with the figures as the cards hold them

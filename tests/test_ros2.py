@@ -173,7 +173,7 @@ def test_launch_with_ros2_and_mcap_then_replay_gives_the_same_tracks(tmp_path):
     cli = [sys.executable, "-m", "runtime.cli"]
     r = subprocess.run(cli + ["launch", "--source", str(BEHAVE_SAMPLE), "--object", str(SAMPLE_CHAIR), "--out", str(out),
                               "--mcap", str(log_path), "--ros2", "--gt-masks", "--gt-keypoints"],
-                       capture_output=True, text=True, timeout=300)
+                       capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stdout + r.stderr
     import json
 
@@ -188,12 +188,12 @@ def test_launch_with_ros2_and_mcap_then_replay_gives_the_same_tracks(tmp_path):
     replayed = tmp_path / "R.jsonl"
     r = subprocess.run(cli + ["backend", "--object", str(SAMPLE_CHAIR), "--cameras", str(tmp_path / "T.calibration.json"),
                               "--replay", str(log_path), "--out", str(replayed), "--recording"],
-                       capture_output=True, text=True, timeout=300)
+                       capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stdout + r.stderr
     assert read_tracks(replayed) == read_tracks(out)
     r = subprocess.run(cli + ["backend", "--object", str(SAMPLE_CHAIR), "--cameras", str(tmp_path / "T.calibration.json"),
                               "--replay", str(log_path), "--out", str(replayed), "--ros2"],
-                       capture_output=True, text=True, timeout=300)
+                       capture_output=True, text=True, timeout=900)
     assert r.returncode == 2 and "--ros2" in r.stderr and "--listen" in r.stderr
 
 

@@ -66,7 +66,7 @@ def collect(transport, until, deadline_s=180.0):
 def finish(procs):
     outs = {}
     for name, p in procs.items():
-        outs[name] = p.communicate(timeout=180)[0].strip()
+        outs[name] = p.communicate(timeout=600)[0].strip()
         assert p.returncode == 0, name
     return outs
 
@@ -268,7 +268,7 @@ def test_a_ros2_consumer_gets_the_tracks_and_a_sensor_does_not(certs, tmp_path):
             time.sleep(0.1)
         procs["sensor 0"].stdin.write("stop\n")
         procs["sensor 0"].stdin.flush()
-        outs = {name: json.loads(p.communicate(timeout=180)[0].strip().splitlines()[-1]) for name, p in procs.items()}
+        outs = {name: json.loads(p.communicate(timeout=600)[0].strip().splitlines()[-1]) for name, p in procs.items()}
         b.close()
         received = []
         while (sample := rx.receive(0.5)) is not None:

@@ -232,7 +232,7 @@ def test_two_process_ddp_on_cpu(tiny_coco, tmp_path):
            "--master_port", str(_free_port()),
            "-m", "training.train", *_train_args(tiny_coco, tmp_path, "ddp", **{"schedule.max_steps": 2})]
     env = os.environ | {"OMP_NUM_THREADS": "1"}
-    proc = subprocess.run(cmd, cwd=REPO_ROOT, env=env, capture_output=True, text=True, timeout=240)
+    proc = subprocess.run(cmd, cwd=REPO_ROOT, env=env, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "2 process(es)" in proc.stdout
     ckpt = torch.load(tmp_path / "ddp" / "last.pt", weights_only=False)

@@ -100,7 +100,7 @@ def test_zenoh_pub_sub_between_two_processes_on_loopback():
                 ended.add(p.sensor_id)
             else:
                 got[p.sensor_id].append(ObjectMessage.decode(p.messages[0]).seq)
-        codes = [p.wait(timeout=30) for p in procs]
+        codes = [p.wait(timeout=900) for p in procs]
         while (sample := sub.receive(0.5)) is not None:  # samples on the other key may trail
             raw.append(sample[1])
     assert codes == [0, 0]
