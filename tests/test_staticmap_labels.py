@@ -1,8 +1,7 @@
 """evaluation.staticmap's label figures: the map's labels against the static scene's mask ids
-of a recording written here (a floor, a wall and a cabinet ray-cast with Open3D, the masks
+of a recording written here (a floor, a wall and a cabinet ray-cast, the masks
 carrying the generator's static ids), and the report's rows of them."""
 import numpy as np
-import open3d as o3d
 import pytest
 import trimesh
 
@@ -43,20 +42,19 @@ def _cameras():
 
 
 def _render(scene, cam):
-    """Planar depth and the mask id of the mesh each pixel sees (0: none)."""
-    rc = o3d.t.geometry.RaycastingScene()
-    ids = [rc.add_triangles(o3d.core.Tensor(np.asarray(m.vertices, np.float32)),
-                            o3d.core.Tensor(np.asarray(m.faces, np.uint32))) for m, _, _ in scene]
-    rays = rc.create_rays_pinhole(o3d.core.Tensor(K), o3d.core.Tensor(invert_T(cam.T_world_cam)), W, H)
-    hit = rc.cast_rays(rays)
-    t, r = hit["t_hit"].numpy(), rays.numpy()
-    pts = r[..., :3] + r[..., 3:] * np.where(np.isfinite(t), t, 0)[..., None]
-    z = ((pts.reshape(-1, 3) - cam.T_world_cam[:3, 3]) @ cam.T_world_cam[:3, 2]).reshape(H, W)
-    depth = np.where(np.isfinite(t), z, 0).astype(np.float32)
-    inst = np.zeros((H, W), np.uint16)
-    for g, (_, mid, _) in zip(ids, scene):
-        inst[(hit["geometry_ids"].numpy() == g) & np.isfinite(t)] = mid
-    return depth, inst
+    """Planar depth and the mask id of the mesh each pixel sees (0: none), ray-cast with
+    trimesh's own intersector (as tests/edge_helpers.render)."""
+    owner = np.concatenate([np.full(len(m.faces), mid) for m, mid, _ in scene])
+    merged = trimesh.util.concatenate([m for m, _, _ in scene])
+    u, v = np.meshgrid(np.arange(W), np.arange(H))
+    rays_c = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u, float)], -1).reshape(-1, 3)
+    R, c = cam.T_world_cam[:3, :3], cam.T_world_cam[:3, 3]
+    locs, ray, tri = trimesh.ray.ray_triangle.RayMeshIntersector(merged).intersects_location(
+        np.repeat(c[None], len(rays_c), 0), rays_c @ R.T, multiple_hits=False)
+    depth, inst = np.zeros(W * H, np.float32), np.zeros(W * H, np.uint16)
+    depth[ray] = (locs - c) @ R[:, 2]
+    inst[ray] = owner[tri]
+    return depth.reshape(H, W), inst.reshape(H, W)
 
 
 def _recording(root, static_labels=True):
