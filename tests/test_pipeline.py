@@ -167,7 +167,7 @@ def test_unknown_recipe_lists_the_known_ones(capsys):
     assert "recipe not found (recipes: " in capsys.readouterr().err
 
 
-TINY_RENDER = ["scene.width=64", "scene.height=48", "render.samples=1", "render.denoiser=none", "render.max_bounces=1",
+TINY_RENDER = ["scene.width=128", "scene.height=96", "render.samples=1", "render.denoiser=none", "render.max_bounces=1",
                "scene.frames=2", "scene.cameras.mounted=1", "scene.cameras.free=0", "scene.people=[1,1]",
                "labels.min_pixels=300", "render.threads=1"]
 

@@ -76,7 +76,7 @@ def _map(path, scene, labels_of):
     """MAP.ply of the meshes' surfaces, voxelised, each mesh's voxels with labels_of[map label]."""
     centres, labels = [], []
     for mesh, _, name in scene:
-        pts, _ = trimesh.sample.sample_surface_even(mesh, 40000, seed=1)
+        pts, _ = trimesh.sample.sample_surface(mesh, 200000, seed=1)  # not _even: its remove_close crashed in the full suite
         idx = np.unique(np.round(pts / VOXEL).astype(np.int64), axis=0)
         centres.append(idx * VOXEL)
         labels.append(np.full(len(idx), STATIC_LABELS.index(labels_of[name]), np.uint8))
