@@ -1,6 +1,10 @@
 """evaluation.staticmap's label figures: the map's labels against the static scene's mask ids
 of a recording written here (a floor, a wall and a cabinet ray-cast, the masks
 carrying the generator's static ids), and the report's rows of them."""
+import json
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 import trimesh
@@ -8,7 +12,7 @@ import trimesh
 from edgemap import behave, masks
 from edgemap.geometry import invert_T, make_T
 from evaluation.report import static_label_rows, static_map_rows
-from evaluation.staticmap import evaluate, majority_voxels
+from evaluation.staticmap import majority_voxels
 from runtime.backend.staticmap import write_map
 from runtime.transport import STATIC_LABELS
 
@@ -82,6 +86,20 @@ def _map(path, scene, labels_of):
         labels.append(np.full(len(idx), STATIC_LABELS.index(labels_of[name]), np.uint8))
     write_map(path, np.concatenate(centres), np.concatenate(labels), VOXEL)
     return path
+
+
+def evaluate(map_path, seq, objects):
+    """The figures of `python -m evaluation.staticmap`, the command a user runs (its own process:
+    in the suite's process, after the torch trainings of other tests, scipy's KD-tree crashed)."""
+    out = map_path.with_suffix(".figures.json")
+    from sample_paths import SAMPLE_CHAIR  # an object the room does not hold: the command needs one
+
+    cmd = [sys.executable, "-m", "evaluation.staticmap", "--map", str(map_path), "--source", str(seq), "--out", str(out)]
+    for o in objects or [SAMPLE_CHAIR]:
+        cmd += ["--object", str(o)]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    return json.loads(out.read_text())
 
 
 def test_majority_voxel_class():
